@@ -3,8 +3,11 @@
 //!
 //! ```text
 //! payload = version (1 byte, = LINK_VERSION) | tag (1 byte) | body (postcard) | crc32 (4 bytes LE)
-//! frame   = COBS(payload) | 0x00
+//! frame   = 0x00 | COBS(payload) | 0x00
 //! ```
+//!
+//! Both delimiters are sent so that line noise before a frame only ever corrupts itself: the
+//! decoder treats the empty frame between two delimiters as nothing.
 //!
 //! The CRC is CRC-32/ISO-HDLC (the zlib/Ethernet CRC) over version, tag and body. The full
 //! contract, with a worked example, is `docs/serial-protocol.md`.
@@ -31,6 +34,9 @@ pub const MAX_PAYLOAD: usize = 512;
 
 /// Largest COBS-encoded frame, without its delimiter: COBS adds one byte per 254 and one more.
 pub const MAX_ENCODED: usize = MAX_PAYLOAD + MAX_PAYLOAD.div_ceil(254) + 1;
+
+/// Largest frame on the line: both delimiters and the COBS-encoded payload.
+pub const MAX_FRAME: usize = MAX_ENCODED + 2;
 
 /// Message tags: the second byte of every payload.
 pub mod tag {
@@ -165,8 +171,8 @@ impl FrameStats {
     }
 }
 
-/// Frame `msg` into `out`, delimiter included; returns the number of bytes written.
-/// Allocation-free, for firmware. `out` needs at most [`MAX_ENCODED`] + 1 bytes.
+/// Frame `msg` into `out`, both delimiters included; returns the number of bytes written.
+/// Allocation-free, for firmware. `out` needs at most [`MAX_FRAME`] bytes.
 pub fn encode_frame(msg: &LinkMessage, out: &mut [u8]) -> Result<usize, EncodeError> {
     msg.validate().map_err(EncodeError::Invalid)?;
     let mut payload = [0u8; MAX_PAYLOAD];
@@ -187,14 +193,16 @@ pub fn encode_frame(msg: &LinkMessage, out: &mut [u8]) -> Result<usize, EncodeEr
     let crc = crc32fast::hash(&payload[..crc_at]);
     payload[crc_at..crc_at + 4].copy_from_slice(&crc.to_le_bytes());
     let payload = &payload[..crc_at + 4];
-    let n = cobs::try_encode(payload, out).map_err(|_| EncodeError::BufferTooSmall)?;
-    *out.get_mut(n).ok_or(EncodeError::BufferTooSmall)? = 0;
-    Ok(n + 1)
+    let (first, rest) = out.split_first_mut().ok_or(EncodeError::BufferTooSmall)?;
+    *first = 0;
+    let n = cobs::try_encode(payload, rest).map_err(|_| EncodeError::BufferTooSmall)?;
+    *rest.get_mut(n).ok_or(EncodeError::BufferTooSmall)? = 0;
+    Ok(n + 2)
 }
 
-/// Frame `msg` into a new vector, delimiter included.
+/// Frame `msg` into a new vector, both delimiters included.
 pub fn to_frame(msg: &LinkMessage) -> Result<alloc::vec::Vec<u8>, EncodeError> {
-    let mut out = alloc::vec![0u8; MAX_ENCODED + 1];
+    let mut out = alloc::vec![0u8; MAX_FRAME];
     let n = encode_frame(msg, &mut out)?;
     out.truncate(n);
     Ok(out)

@@ -32,6 +32,8 @@ mod time;
 #[cfg(feature = "json")]
 pub mod capture;
 
+/// Re-exported: [`link::CirReport`] holds a `heapless::Vec`.
+pub use heapless;
 pub use name::{Name, NameError, MAX_NAME_LEN};
 pub use time::{DeviceTime, TICKS_PER_SECOND, TICK_SECONDS, WRAP_TICKS};
 
