@@ -28,6 +28,12 @@ pub const FORMAT: &str = "uwb-capture";
 /// The version this module reads and writes.
 pub const VERSION: u64 = 1;
 
+/// How far (in samples) a `fp_index` may lie from the chip's 1/64-sample grid and still be
+/// read, snapped to the grid. Tools that print four decimals (DecaRanging's logs, and the
+/// converted public recordings) are off by at most 0.0001; a value further off was not reported
+/// by the chip and is rejected.
+pub const FP_GRID_TOLERANCE: f64 = 1e-3;
+
 /// Line 1 of a capture.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Header {
@@ -180,7 +186,7 @@ pub enum Problem {
     /// Both ends of a channel or range are the same device.
     #[error("both ends are device {0}")]
     SelfChannel(DeviceId),
-    /// An `fp_index` that is not a multiple of 1/64 sample.
+    /// An `fp_index` farther than [`FP_GRID_TOLERANCE`] from a multiple of 1/64 sample.
     #[error("{0} is not on the chip's 1/64-sample grid")]
     OffGrid(f64),
     /// An invalid site name.
@@ -705,15 +711,15 @@ fn parse_header(obj: &Obj<'_>) -> Result<Header, LineError> {
 
 fn parse_cir(obj: &Obj<'_>) -> Result<CirRecord, LineError> {
     let fp = obj.f64("fp_index")?;
-    let fp_index = match FpIndex::from_samples_exact(fp) {
-        Some(fp) => fp,
-        None if FpIndex::from_samples(fp).is_none() => {
+    let fp_index = match FpIndex::from_samples(fp) {
+        None => {
             return Err(obj.err(
                 "fp_index",
                 Problem::OutOfRange("a number of samples in [0, 1024)"),
             ))
         }
-        None => return Err(obj.err("fp_index", Problem::OffGrid(fp))),
+        Some(q) if (q.to_samples() - fp).abs() <= FP_GRID_TOLERANCE => q,
+        Some(_) => return Err(obj.err("fp_index", Problem::OffGrid(fp))),
     };
     let re = obj.i16s("re")?;
     let im = obj.i16s("im")?;

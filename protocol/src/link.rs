@@ -74,15 +74,6 @@ impl FpIndex {
         let rounded = (steps + 0.5) as u64;
         u16::try_from(rounded).ok().map(Self)
     }
-
-    /// `samples` as an index only if it lies exactly on the 1/64-sample grid, as values read
-    /// from a capture file must.
-    pub fn from_samples_exact(samples: f64) -> Option<Self> {
-        let fp = Self::from_samples(samples)?;
-        // 1/64 steps are exact in binary floating point, so equality is the right test.
-        let exact = fp.to_samples() == samples;
-        exact.then_some(fp)
-    }
 }
 
 /// The chip's first-path and noise diagnostics, reported with a CIR when the firmware reads them.
@@ -336,8 +327,6 @@ mod tests {
         assert_eq!(FpIndex::from_samples(-0.1), None);
         // Rounding to the nearest 1/64: 10.01 · 64 = 640.64 → 641.
         assert_eq!(FpIndex::from_samples(10.01).unwrap().raw(), 641);
-        assert_eq!(FpIndex::from_samples_exact(10.01), None);
-        assert_eq!(FpIndex::from_samples_exact(10.015_625).unwrap().raw(), 641);
     }
 
     #[test]

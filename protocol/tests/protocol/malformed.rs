@@ -270,7 +270,8 @@ fn capture_reports_line_and_field() {
             field("im"),
             Problem::LengthMismatch { re: 2, im: 1 },
         ),
-        // A first-path index off the chip's 1/64 grid: not what the chip reported.
+        // A first-path index off the chip's 1/64 grid: not what the chip reported. (3.3 is
+        // 0.003 samples from 3.296875, beyond the tolerance for values printed with 4 decimals.)
         (
             cir(&GOOD_CIR.replace("3.5", "3.3")),
             field("fp_index"),
@@ -325,6 +326,17 @@ fn capture_reports_line_and_field() {
         fault(r#"{"type":"cir","t":"#),
         (None, Problem::Json(_))
     ));
+}
+
+#[test]
+fn capture_snaps_four_decimal_first_path_indices() {
+    // 814.7188 is how a 4-decimal log prints the chip's 814.71875 (= 814 + 46/64).
+    let Ok(Line::Record(capture::Record::Cir(c))) =
+        line2(&cir(&GOOD_CIR.replace("3.5", "814.7188")))
+    else {
+        panic!("a 4-decimal fp_index must be read");
+    };
+    assert_eq!(c.fp_index.raw(), 814 * 64 + 46);
 }
 
 #[test]

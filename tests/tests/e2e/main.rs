@@ -1,0 +1,13 @@
+//! End-to-end tests of the Cirrus workspace, one module per area. Test data lives in
+//! `tests/data/`, each set with its source and licence.
+
+mod real_captures;
+
+use std::path::PathBuf;
+
+/// Path of a file under `tests/data/`.
+fn data(rel: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("data")
+        .join(rel)
+}
