@@ -92,7 +92,7 @@ fn first_paths_look_like_first_paths() {
                 "{}: peak {peak_at} vs first path {fp}",
                 e.file
             );
-            let noise_end = (fp as usize).saturating_sub(20);
+            let noise_end = usize::from(cir.fp_index.raw() / 64).saturating_sub(20);
             let noise = mag[..noise_end].iter().sum::<f64>() / noise_end as f64;
             assert!(
                 peak > 10.0 * noise,
