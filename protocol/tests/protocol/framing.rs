@@ -5,6 +5,7 @@ use cirrus_protocol::frame::{self, FrameDecoder, FrameError, MAX_ENCODED};
 use cirrus_protocol::link::LinkMessage;
 use proptest::prelude::*;
 
+use super::hex;
 use super::strategies::link_message;
 
 fn frames(msgs: &[LinkMessage]) -> Vec<Vec<u8>> {
@@ -215,4 +216,58 @@ fn version_and_tag_are_checked_after_the_crc() {
         assert!(ok.is_empty());
         assert_eq!(err, vec![expected]);
     }
+}
+
+/// COBS exactly as the C sketch of docs/serial-protocol.md writes it: a payload ending on a
+/// full 254-byte run gets a final `01` code byte, which the Rust encoder omits.
+fn c_sketch_cobs(payload: &[u8]) -> Vec<u8> {
+    let mut out = vec![0u8];
+    let mut code_at = out.len();
+    out.push(0);
+    let mut code = 1u8;
+    for &b in payload {
+        if b == 0 {
+            out[code_at] = code;
+            code_at = out.len();
+            out.push(0);
+            code = 1;
+            continue;
+        }
+        out.push(b);
+        code += 1;
+        if code == 0xFF {
+            out[code_at] = code;
+            code_at = out.len();
+            out.push(0);
+            code = 1;
+        }
+    }
+    out[code_at] = code;
+    out.push(0);
+    out
+}
+
+#[test]
+fn frames_from_the_documented_c_encoder_decode() {
+    // A 254-byte payload without zeros: version, an unknown tag (so reaching the tag check
+    // proves COBS and CRC passed), filler, and a CRC chosen free of zero bytes.
+    let mut decoder = FrameDecoder::new();
+    let filler = (1u8..=255)
+        .find(|&f| {
+            let mut p = vec![1, 0x7f];
+            p.extend(std::iter::repeat_n(f, 248));
+            !crc32fast::hash(&p).to_le_bytes().contains(&0)
+        })
+        .unwrap();
+    let mut p = vec![1, 0x7f];
+    p.extend(std::iter::repeat_n(filler, 248));
+    p.extend(crc32fast::hash(&p).to_le_bytes());
+    assert_eq!(p.len(), 254);
+    let c_style = c_sketch_cobs(&p);
+    assert_eq!(c_style[c_style.len() - 2], 0x01, "the C form ends with an empty run");
+    let (_, err) = decode_all(&mut decoder, &c_style);
+    assert_eq!(err, vec![FrameError::UnknownTag(0x7f)]);
+    // And the documented example, through the same C-style encoder.
+    let example = hex("01 03 09 00 00 80 3e 00 00 00 bf 98 75 2b 14 a3 22");
+    assert_eq!(c_sketch_cobs(&example), hex("00 04 01 03 09 01 03 80 3e 01 01 08 bf 98 75 2b 14 a3 22 00"));
 }
