@@ -264,10 +264,17 @@ fn frames_from_the_documented_c_encoder_decode() {
     p.extend(crc32fast::hash(&p).to_le_bytes());
     assert_eq!(p.len(), 254);
     let c_style = c_sketch_cobs(&p);
-    assert_eq!(c_style[c_style.len() - 2], 0x01, "the C form ends with an empty run");
+    assert_eq!(
+        c_style[c_style.len() - 2],
+        0x01,
+        "the C form ends with an empty run"
+    );
     let (_, err) = decode_all(&mut decoder, &c_style);
     assert_eq!(err, vec![FrameError::UnknownTag(0x7f)]);
     // And the documented example, through the same C-style encoder.
     let example = hex("01 03 09 00 00 80 3e 00 00 00 bf 98 75 2b 14 a3 22");
-    assert_eq!(c_sketch_cobs(&example), hex("00 04 01 03 09 01 03 80 3e 01 01 08 bf 98 75 2b 14 a3 22 00"));
+    assert_eq!(
+        c_sketch_cobs(&example),
+        hex("00 04 01 03 09 01 03 80 3e 01 01 08 bf 98 75 2b 14 a3 22 00")
+    );
 }

@@ -433,3 +433,18 @@ fn capture_policy_skip_or_stop() {
     let e = capture::read_str(&text, OnBadLine::Stop).unwrap_err();
     assert_eq!(e.line, 3);
 }
+
+#[test]
+fn non_minimal_varint_within_the_maximal_length() {
+    // Documented in docs/serial-protocol.md: `e9 80 00` is 105 written in three bytes. postcard
+    // accepts it (the value is unambiguous); four bytes for a u16 are refused (`overlong_varint`).
+    let msg = frame::decode_payload(&payload(
+        frame::tag::ODOMETRY,
+        &hex("e9 80 00 00 00 00 00 00 00 00 00 00"),
+    ))
+    .unwrap();
+    let cirrus_protocol::link::LinkMessage::Odometry(o) = msg else {
+        panic!("{msg:?}")
+    };
+    assert_eq!(o.device, DeviceId(105));
+}
