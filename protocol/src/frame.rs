@@ -16,6 +16,25 @@
 //! any size, and yields one result per delimited frame. Garbage, oversize frames and CRC errors
 //! cost only the frame they hit — the decoder resynchronises on the next `0x00` — and each is
 //! counted in [`FrameStats`].
+//!
+//! ```
+//! use cirrus_protocol::frame::{self, FrameDecoder};
+//! use cirrus_protocol::link::{LinkMessage, Odometry};
+//! use cirrus_protocol::DeviceId;
+//!
+//! let msg = LinkMessage::Odometry(Odometry { device: DeviceId(9), dp_m: 0.25, dtheta_rad: -0.5, interval_us: 15_000 });
+//! let bytes = frame::to_frame(&msg)?;
+//!
+//! // Line noise, then the frame split across two reads of the serial port.
+//! let mut decoder = FrameDecoder::new();
+//! let noise: Vec<_> = decoder.feed(&[0x13, 0x37, 0x00]).collect();
+//! assert!(noise[0].is_err());
+//! assert_eq!(decoder.feed(&bytes[..7]).count(), 0);
+//! let got: Vec<_> = decoder.feed(&bytes[7..]).collect();
+//! assert_eq!(got, vec![Ok(msg)]);
+//! assert_eq!((decoder.stats().frames, decoder.stats().errors()), (1, 1));
+//! # Ok::<(), frame::EncodeError>(())
+//! ```
 
 use crate::link::{CirReport, ImuSample, LinkMessage, Odometry, TwrReport};
 use crate::Invalid;

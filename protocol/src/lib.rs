@@ -15,6 +15,31 @@
 //! - [`keyspace`]: the one place that builds and parses zenoh key expressions;
 //! - [`capture`] (feature `json`): the `uwb-capture` v1 JSON Lines format of recordings.
 //!
+//! ```
+//! use cirrus_protocol::keyspace::Key;
+//! use cirrus_protocol::mesh::{self, TargetPath, TpQuality};
+//! use cirrus_protocol::{DeviceId, Name};
+//!
+//! // An edge node publishing a detected target path ...
+//! let site = Name::new("home")?;
+//! let key = Key::TargetPath { site, device: DeviceId(2), tx: DeviceId(1) };
+//! let tp = TargetPath {
+//!     t: 12.5,
+//!     rx: DeviceId(2),
+//!     tx: DeviceId(1),
+//!     delay_ns: 3.25,
+//!     quality: TpQuality { segments: 6, peak: 41.0 },
+//! };
+//! let payload = mesh::encode(&tp)?;
+//! assert_eq!(key.to_string(), "cirrus/home/node/2/tp/1");
+//!
+//! // ... and the fusion service receiving it.
+//! let parsed: Key = "cirrus/home/node/2/tp/1".parse()?;
+//! assert_eq!(parsed, key);
+//! assert_eq!(mesh::decode::<TargetPath>(&payload)?, tp);
+//! # Ok::<(), Box<dyn std::error::Error>>(())
+//! ```
+//!
 //! Every format is versioned and documented in `docs/`; any change to bytes on the wire is a
 //! breaking change and shows up in the golden-bytes tests.
 
