@@ -1,0 +1,198 @@
+//! `edge-node`: the process beside each UWB radio.
+//!
+//! Today it has one command, `filter`, which runs the CIR target-path filter over a capture file
+//! as fast as it can. The daemon (`run`: serial, replay and simulated radios → zenoh) is not built
+//! yet.
+
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::io::{BufRead, BufReader, BufWriter, Write};
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context, Result};
+use cirrus_edge::bank::FilterBank;
+use cirrus_edge::cir_filter::{Cir, Outcome, Params, Radio, Stats};
+use cirrus_protocol::capture::{CaptureReader, Line, Record};
+use cirrus_protocol::DeviceId;
+use clap::{Parser, Subcommand};
+
+#[derive(Parser)]
+#[command(
+    name = "edge-node",
+    version,
+    about = "Cirrus edge node: the process beside each UWB radio"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Run one CIR filter per channel over a capture; print each target path as a JSON line.
+    Filter {
+        /// Capture file (uwb-capture v1, JSON Lines).
+        capture: PathBuf,
+        /// Filter parameters (TOML); every key optional, defaults are thesis P5 Table 1.
+        #[arg(long)]
+        params: Option<PathBuf>,
+        /// Stop at the first bad line instead of skipping it.
+        #[arg(long)]
+        strict: bool,
+    },
+}
+
+/// Exit status for bad configuration (sysexits EX_CONFIG).
+const EXIT_CONFIG: u8 = 78;
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    match cli.command {
+        Command::Filter {
+            capture,
+            params,
+            strict,
+        } => {
+            let params = match load_params(params.as_deref()) {
+                Ok(p) => p,
+                Err(e) => {
+                    eprintln!("edge-node: {e:#}");
+                    return ExitCode::from(EXIT_CONFIG);
+                }
+            };
+            match filter(&capture, params, strict) {
+                Ok(()) => ExitCode::SUCCESS,
+                Err(e) => {
+                    eprintln!("edge-node: {e:#}");
+                    ExitCode::FAILURE
+                }
+            }
+        }
+    }
+}
+
+fn load_params(path: Option<&Path>) -> Result<Params> {
+    let Some(path) = path else {
+        return Ok(Params::default());
+    };
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    Params::from_toml_str(&text)
+        .with_context(|| format!("bad filter parameters in {}", path.display()))
+}
+
+#[derive(serde::Serialize)]
+struct TpLine {
+    t: f64,
+    rx: DeviceId,
+    tx: DeviceId,
+    tp_ns: f64,
+}
+
+fn filter(path: &Path, params: Params, strict: bool) -> Result<()> {
+    let file = File::open(path).with_context(|| format!("cannot open {}", path.display()))?;
+    let started = Instant::now();
+    let mut lines = BufReader::with_capacity(1 << 20, file);
+    let mut reader = CaptureReader::new();
+    let mut banks: BTreeMap<DeviceId, FilterBank> = BTreeMap::new();
+    let mut radio = None;
+    let mut out = BufWriter::new(std::io::stdout().lock());
+    let (mut bad_lines, mut unknown) = (0u64, 0u64);
+    let mut filtering = Duration::ZERO;
+    let mut buf = String::new();
+    loop {
+        buf.clear();
+        if lines
+            .read_line(&mut buf)
+            .with_context(|| format!("cannot read {}", path.display()))?
+            == 0
+        {
+            break;
+        }
+        let line = buf.strip_suffix('\n').unwrap_or(&buf);
+        match reader.read_line(line) {
+            Ok(Line::Header) => {
+                let h = reader.header().context("header just read")?;
+                radio = Some(Radio {
+                    sample_period_ns: h.sample_period_ns,
+                    preamble_symbols: h.preamble_symbols,
+                });
+            }
+            Ok(Line::Record(Record::Cir(c))) => {
+                let radio = radio.context("capture has no header")?;
+                let bank = match banks.entry(c.rx) {
+                    std::collections::btree_map::Entry::Occupied(e) => e.into_mut(),
+                    std::collections::btree_map::Entry::Vacant(e) => {
+                        e.insert(FilterBank::new(params.clone(), radio).with_context(|| {
+                            format!(
+                                "filter parameters do not suit the radio of {}",
+                                path.display()
+                            )
+                        })?)
+                    }
+                };
+                let cir = Cir {
+                    fp_index: c.fp_index,
+                    rxpacc: c.rxpacc,
+                    first_index: c.first_index,
+                    samples: &c.samples,
+                };
+                let t0 = Instant::now();
+                let outcome = bank.update(c.tx, &cir);
+                filtering += t0.elapsed();
+                if let Outcome::Target(d) = outcome {
+                    serde_json::to_writer(
+                        &mut out,
+                        &TpLine {
+                            t: c.t,
+                            rx: c.rx,
+                            tx: c.tx,
+                            tp_ns: d.delay_ns,
+                        },
+                    )?;
+                    out.write_all(b"\n")?;
+                }
+            }
+            Ok(Line::Record(_) | Line::Blank) => {}
+            Ok(Line::Unknown { type_name }) => {
+                unknown += 1;
+                if unknown == 1 {
+                    eprintln!(
+                        "edge-node: {}: line {}: skipping records of unknown type {type_name:?}",
+                        path.display(),
+                        reader.lines_read()
+                    );
+                }
+            }
+            Err(e) if strict || e.is_fatal() => bail!("{}: {e}", path.display()),
+            Err(e) => {
+                bad_lines += 1;
+                eprintln!("edge-node: {}: skipped {e}", path.display());
+            }
+        }
+    }
+    out.flush()?;
+    let mut total = Stats::default();
+    for bank in banks.values() {
+        total.add(&bank.stats());
+    }
+    let channels: usize = banks.values().map(|b| b.transmitters().count()).sum();
+    let secs = filtering.as_secs_f64();
+    eprintln!(
+        "edge-node filter: {} CIRs on {channels} channels; rejected: rxpacc {}, pre-first-path {}, amplitude {}, out-of-window {}; \
+         {} target paths; {bad_lines} bad lines, {unknown} unknown records skipped; \
+         filter {:.0} CIRs/s ({:.3} s), total {:.3} s",
+        total.cirs,
+        total.rejected_rxpacc,
+        total.rejected_pre_first_path,
+        total.rejected_amplitude,
+        total.rejected_out_of_window,
+        total.detections,
+        if secs > 0.0 { total.cirs as f64 / secs } else { 0.0 },
+        secs,
+        started.elapsed().as_secs_f64(),
+    );
+    Ok(())
+}
