@@ -111,7 +111,10 @@ fn bench(len: usize, rounds: usize) -> (f64, usize, u64) {
     }
     let st = filter.stats();
     // The stream must exercise the whole filter, not stop at an outlier rule.
-    let rejected = st.rejected_rxpacc + st.rejected_pre_first_path + st.rejected_amplitude + st.rejected_out_of_window;
+    let rejected = st.rejected_rxpacc
+        + st.rejected_pre_first_path
+        + st.rejected_amplitude
+        + st.rejected_out_of_window;
     assert!(rejected * 1000 < st.cirs, "{st:?}");
     (best, filter.state_bytes(), detections)
 }

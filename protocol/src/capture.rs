@@ -710,6 +710,11 @@ fn parse_header(obj: &Obj<'_>) -> Result<Header, LineError> {
 }
 
 fn parse_cir(obj: &Obj<'_>) -> Result<CirRecord, LineError> {
+    // Members are checked in the documented order, so the first one reported is the first one
+    // a reader of the line would look at.
+    let t = obj.f64("t")?;
+    let rx = obj.id("rx")?;
+    let tx = obj.id("tx")?;
     let fp = obj.f64("fp_index")?;
     let fp_index = match FpIndex::from_samples(fp) {
         None => {
@@ -721,6 +726,8 @@ fn parse_cir(obj: &Obj<'_>) -> Result<CirRecord, LineError> {
         Some(q) if (q.to_samples() - fp).abs() <= FP_GRID_TOLERANCE => q,
         Some(_) => return Err(obj.err("fp_index", Problem::OffGrid(fp))),
     };
+    let rxpacc = obj.u16("rxpacc")?;
+    let first_index = obj.u16("first_index")?;
     let re = obj.i16s("re")?;
     let im = obj.i16s("im")?;
     if re.len() != im.len() {
@@ -733,12 +740,12 @@ fn parse_cir(obj: &Obj<'_>) -> Result<CirRecord, LineError> {
         ));
     }
     Ok(CirRecord {
-        t: obj.f64("t")?,
-        rx: obj.id("rx")?,
-        tx: obj.id("tx")?,
+        t,
+        rx,
+        tx,
         fp_index,
-        rxpacc: obj.u16("rxpacc")?,
-        first_index: obj.u16("first_index")?,
+        rxpacc,
+        first_index,
         samples: re
             .into_iter()
             .zip(im)

@@ -1,1 +1,6 @@
-//! End-to-end tests of the Cirrus workspace live in `tests/`; this library holds what they share.
+//! What the end-to-end tests (`tests/e2e/`) and the accuracy benchmarks (`benches/`) share:
+//! a synthetic DW1000 channel and an independent reference implementation of the thesis' CIR
+//! filter. Nothing in the product depends on this crate.
+
+pub mod reference_filter;
+pub mod synthetic;

@@ -170,8 +170,8 @@ pub struct ChannelFilter {
     mean_bg: Box<[f64]>,
     /// Scratch: magnitudes, then innovations, of the used samples.
     z: Box<[f64]>,
-    /// Scratch: whether each segment counts in eq. 5.14.
-    flags: Box<[bool]>,
+    /// Scratch: whether each segment counts in eq. 5.14 (1) or not (0).
+    flags: Box<[u8]>,
     /// Scratch: the CFAR ratios and a copy to take their median (CFAR extension; else empty).
     ratio: Box<[f64]>,
     ratio_sorted: Box<[f64]>,
@@ -180,6 +180,26 @@ pub struct ChannelFilter {
     /// Accepted CIRs so far.
     accepted: u64,
     stats: Stats,
+}
+
+/// The largest value, with comparisons the compiler can vectorise (the inputs are finite).
+fn max(values: &[f64]) -> f64 {
+    let mut lanes = [f64::NEG_INFINITY; 4];
+    let mut chunks = values.chunks_exact(4);
+    for c in &mut chunks {
+        for (m, &v) in lanes.iter_mut().zip(c) {
+            *m = if v > *m { v } else { *m };
+        }
+    }
+    let tail = chunks
+        .remainder()
+        .iter()
+        .copied()
+        .fold(f64::NEG_INFINITY, |m, v| if v > m { v } else { m });
+    lanes
+        .iter()
+        .copied()
+        .fold(tail, |m, v| if v > m { v } else { m })
 }
 
 /// Fractions this close to 1 are treated as the next knot, so that a sample lying exactly on a
@@ -224,7 +244,7 @@ impl ChannelFilter {
                 Box::new([])
             },
             z: vec![0.0; max_used].into(),
-            flags: vec![false; segments].into(),
+            flags: vec![0; segments].into(),
             ratio: if x.cfar.enabled {
                 vec![0.0; segments].into()
             } else {
@@ -442,8 +462,8 @@ impl ChannelFilter {
                 return Some(Rejection::PreFirstPath);
             }
         }
-        let peak = z.iter().copied().fold(0.0, f64::max);
-        let h_max = self.h.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        let peak = max(z);
+        let h_max = max(&self.h);
         if peak < self.p.min_peak_ratio * h_max || peak > self.p.max_peak_ratio * h_max {
             return Some(Rejection::Amplitude);
         }
@@ -529,7 +549,7 @@ impl ChannelFilter {
         }
         if x.cfar.enabled || x.still_person.enabled {
             for l in 0..segments {
-                self.flags[l] = self.statistic(l, median_ratio) > 0.0;
+                self.flags[l] = u8::from(self.statistic(l, median_ratio) > 0.0);
             }
         } else {
             // The published method, as one tight loop: s̃_l = h̃_l − β·h̃B_l > 0.
@@ -540,18 +560,22 @@ impl ChannelFilter {
                 .zip(self.var.iter())
                 .zip(self.var_bg.iter())
             {
-                *f = v - beta * b > 0.0;
+                *f = u8::from(v - beta * b > 0.0);
             }
         }
         let (n_win, n_seg) = (self.p.n_win, self.p.n_seg);
         let flags = &self.flags;
+        // Fewer positive segments in all than one window needs: no target (the common case).
+        if flags.iter().map(|&f| usize::from(f)).sum::<usize>() < n_seg {
+            return None;
+        }
         // Sliding count of positive segments over l ..= min(l + n_win, last).
-        let mut count = flags[..=n_win.min(segments - 1)]
+        let mut count: usize = flags[..=n_win.min(segments - 1)]
             .iter()
-            .filter(|&&f| f)
-            .count();
+            .map(|&f| usize::from(f))
+            .sum();
         for l in 0..segments {
-            if flags[l] && count >= n_seg {
+            if flags[l] == 1 && count >= n_seg {
                 let end = (l + n_win).min(segments - 1);
                 let peak = (l..=end)
                     .map(|n| self.statistic(n, median_ratio))

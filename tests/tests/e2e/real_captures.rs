@@ -139,3 +139,42 @@ fn write_then_read_gives_the_same_capture() {
         assert!(text.lines().count() == c.records.len() + 1);
     }
 }
+
+#[test]
+fn relative_rxpacc_rule_suits_a_long_preamble_radio() {
+    use cirrus_edge::cir_filter::{ChannelFilter, Cir, Outcome, Params, Radio, Rejection};
+    // These radios accumulated ≈ 260–445 of 1024 preamble symbols: the published rule (half
+    // the preamble) rejects every CIR; judged against the channel's own typical RXPACC they
+    // pass.
+    for e in FILES {
+        let (_, c) = read(e.file);
+        let radio = Radio {
+            sample_period_ns: c.header.sample_period_ns,
+            preamble_symbols: c.header.preamble_symbols,
+        };
+        let mut relative = Params::default();
+        relative.extensions.rxpacc_relative.enabled = true;
+        let mut thesis = ChannelFilter::new(Params::default(), radio).unwrap();
+        let mut ours = ChannelFilter::new(relative, radio).unwrap();
+        let (mut n, mut thesis_rxpacc, mut ours_rxpacc) = (0, 0, 0);
+        for r in &c.records {
+            let Record::Cir(r) = r else { continue };
+            let cir = Cir {
+                fp_index: r.fp_index,
+                rxpacc: r.rxpacc,
+                first_index: r.first_index,
+                samples: &r.samples,
+            };
+            n += 1;
+            thesis_rxpacc +=
+                usize::from(thesis.update(&cir) == Outcome::Rejected(Rejection::Rxpacc));
+            ours_rxpacc += usize::from(ours.update(&cir) == Outcome::Rejected(Rejection::Rxpacc));
+        }
+        assert_eq!(thesis_rxpacc, n, "{}", e.file);
+        assert!(
+            ours_rxpacc * 20 < n,
+            "{}: {ours_rxpacc} of {n} rejected",
+            e.file
+        );
+    }
+}
