@@ -17,7 +17,12 @@ use cirrus_tests::synthetic::{script, Channel, Person};
 
 const SEEDS: u64 = 8;
 
-fn run(params: &Params, seed: u64, people: &[Person], noise_jump_at: Option<usize>) -> Vec<Outcome> {
+fn run(
+    params: &Params,
+    seed: u64,
+    people: &[Person],
+    noise_jump_at: Option<usize>,
+) -> Vec<Outcome> {
     let mut ch = Channel::room(seed);
     let mut f = ChannelFilter::new(params.clone(), Radio::dw1000(128)).unwrap();
     people
@@ -67,7 +72,14 @@ fn main() {
     println!("CIR filter on the synthetic channel, {SEEDS} seeds per scenario");
     println!(
         "{:<18} {:>9} {:>10} {:>10} {:>9} {:>10} {:>9} {:>11}",
-        "mode", "walk det", "med err", "med |err|", "|err|<1ns", "standing", "empty FA", "noise-jump FA"
+        "mode",
+        "walk det",
+        "med err",
+        "med |err|",
+        "|err|<1ns",
+        "standing",
+        "empty FA",
+        "noise-jump FA"
     );
     let walk = script(1200, 3000, 0);
     let stand = script(1200, 1500, 3000);
