@@ -4,3 +4,4 @@
 
 pub mod bank;
 pub mod cir_filter;
+pub mod sim;

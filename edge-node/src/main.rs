@@ -1,8 +1,8 @@
 //! `edge-node`: the process beside each UWB radio.
 //!
-//! Today it has one command, `filter`, which runs the CIR target-path filter over a capture file
-//! as fast as it can. The daemon (`run`: serial, replay and simulated radios → zenoh) is not built
-//! yet.
+//! Commands: `filter` runs the CIR target-path filter over a capture file as fast as it can;
+//! `sim` runs a simulated scene and writes its capture and ground truth. The daemon (`run`:
+//! serial, replay and simulated radios → zenoh) is not built yet.
 
 use std::collections::BTreeMap;
 use std::fs::File;
@@ -14,8 +14,9 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context, Result};
 use cirrus_edge::bank::FilterBank;
 use cirrus_edge::cir_filter::{Cir, Outcome, Params, Radio, Stats};
-use cirrus_protocol::capture::{CaptureReader, Line, Record};
-use cirrus_protocol::DeviceId;
+use cirrus_edge::sim::{Event, Scene, Simulator};
+use cirrus_protocol::capture::{CaptureDevice, CaptureReader, CaptureWriter, Header, Line, Record};
+use cirrus_protocol::{DeviceId, Name};
 use clap::{Parser, Subcommand};
 
 #[derive(Parser)]
@@ -42,6 +43,20 @@ enum Command {
         #[arg(long)]
         strict: bool,
     },
+    /// Simulate a scene: write what its radios would report, and the ground truth.
+    Sim {
+        /// Scene file (TOML); see edge-node/scenes/.
+        scene: PathBuf,
+        /// Simulated seconds.
+        #[arg(long, default_value_t = 60.0)]
+        duration: f64,
+        /// Capture to write (uwb-capture v1).
+        #[arg(long)]
+        capture: PathBuf,
+        /// Ground truth to write (JSON Lines).
+        #[arg(long)]
+        truth: PathBuf,
+    },
 }
 
 /// Exit status for bad configuration (sysexits EX_CONFIG).
@@ -50,6 +65,27 @@ const EXIT_CONFIG: u8 = 78;
 fn main() -> ExitCode {
     let cli = Cli::parse();
     match cli.command {
+        Command::Sim {
+            scene,
+            duration,
+            capture,
+            truth,
+        } => {
+            let scene = match load_scene(&scene) {
+                Ok(s) => s,
+                Err(e) => {
+                    eprintln!("edge-node: {e:#}");
+                    return ExitCode::from(EXIT_CONFIG);
+                }
+            };
+            match sim(scene, duration, &capture, &truth) {
+                Ok(()) => ExitCode::SUCCESS,
+                Err(e) => {
+                    eprintln!("edge-node: {e:#}");
+                    ExitCode::FAILURE
+                }
+            }
+        }
         Command::Filter {
             capture,
             params,
@@ -193,6 +229,171 @@ fn filter(path: &Path, params: Params, strict: bool) -> Result<()> {
         if secs > 0.0 { total.cirs as f64 / secs } else { 0.0 },
         secs,
         started.elapsed().as_secs_f64(),
+    );
+    Ok(())
+}
+
+/// Ground-truth lines, members in the documented order.
+#[derive(serde::Serialize)]
+struct TruthDevices {
+    r#type: &'static str,
+    positions: BTreeMap<String, [f64; 3]>,
+}
+
+#[derive(serde::Serialize)]
+struct TruthPerson<'a> {
+    r#type: &'static str,
+    t: f64,
+    id: &'a str,
+    x: f64,
+    y: f64,
+    moving: bool,
+}
+
+#[derive(serde::Serialize)]
+struct TruthTag {
+    r#type: &'static str,
+    t: f64,
+    id: String,
+    x: f64,
+    y: f64,
+    heading: f64,
+}
+
+fn load_scene(path: &Path) -> Result<Scene> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    Scene::from_toml_str(&text).with_context(|| format!("bad scene in {}", path.display()))
+}
+
+fn sim(scene: Scene, duration: f64, capture: &Path, truth: &Path) -> Result<()> {
+    if !(duration.is_finite() && duration > 0.0) {
+        bail!("--duration must be a positive number of seconds");
+    }
+    let started = Instant::now();
+    let header = Header {
+        site: Name::new(scene.site.clone()).context("scene site")?,
+        radio: "dw1000".into(),
+        sample_period_ns: cirrus_protocol::DW1000_SAMPLE_PERIOD_NS,
+        preamble_symbols: scene.radio.preamble_symbols,
+        devices: scene
+            .devices
+            .iter()
+            .map(|d| CaptureDevice {
+                id: DeviceId(d.id),
+                pos: d.surveyed.then_some(d.pos),
+            })
+            .chain(scene.tags.iter().map(|t| CaptureDevice {
+                id: DeviceId(t.id),
+                pos: None,
+            }))
+            .collect(),
+    };
+    let positions: BTreeMap<String, [f64; 3]> = scene
+        .devices
+        .iter()
+        .map(|d| (d.id.to_string(), d.pos))
+        .collect();
+    let mut simulator = Simulator::new(scene).context("scene")?;
+    let open = |p: &Path| -> Result<BufWriter<File>> {
+        Ok(BufWriter::with_capacity(
+            1 << 20,
+            File::create(p).with_context(|| format!("cannot create {}", p.display()))?,
+        ))
+    };
+    let (mut cap, mut tru) = (open(capture)?, open(truth)?);
+    let (mut writer, line) =
+        CaptureWriter::new(&header).map_err(|e| anyhow::anyhow!("capture header: {e}"))?;
+    writeln!(cap, "{line}")?;
+    serde_json::to_writer(
+        &mut tru,
+        &TruthDevices {
+            r#type: "devices",
+            positions,
+        },
+    )?;
+    tru.write_all(b"\n")?;
+    let mut failure: Option<anyhow::Error> = None;
+    let mut write = |e: Event| {
+        if failure.is_some() {
+            return;
+        }
+        let r: Result<()> = (|| {
+            match e {
+                Event::Cir(r) => writeln!(
+                    cap,
+                    "{}",
+                    writer
+                        .record(&Record::Cir(r))
+                        .map_err(|e| anyhow::anyhow!("{e}"))?
+                )?,
+                Event::Range(r) => writeln!(
+                    cap,
+                    "{}",
+                    writer
+                        .record(&Record::Range(r))
+                        .map_err(|e| anyhow::anyhow!("{e}"))?
+                )?,
+                Event::Odometry(r) => writeln!(
+                    cap,
+                    "{}",
+                    writer
+                        .record(&Record::Odometry(r))
+                        .map_err(|e| anyhow::anyhow!("{e}"))?
+                )?,
+                Event::Person(p) => {
+                    let line = TruthPerson {
+                        r#type: "person",
+                        t: p.t,
+                        id: &p.id,
+                        x: p.x,
+                        y: p.y,
+                        moving: p.moving,
+                    };
+                    serde_json::to_writer(&mut tru, &line)?;
+                    tru.write_all(b"\n")?;
+                }
+                Event::Tag(p) => {
+                    let line = TruthTag {
+                        r#type: "tag",
+                        t: p.t,
+                        id: p.id.to_string(),
+                        x: p.x,
+                        y: p.y,
+                        heading: p.heading,
+                    };
+                    serde_json::to_writer(&mut tru, &line)?;
+                    tru.write_all(b"\n")?;
+                }
+            }
+            Ok(())
+        })();
+        if let Err(e) = r {
+            failure = Some(e);
+        }
+    };
+    simulator.run_until(duration, &mut write);
+    if let Some(e) = failure {
+        return Err(e)
+            .with_context(|| format!("writing {} / {}", capture.display(), truth.display()));
+    }
+    cap.flush()?;
+    tru.flush()?;
+    let s = simulator.stats();
+    let wall = started.elapsed().as_secs_f64();
+    eprintln!(
+        "edge-node sim: {duration} s simulated in {wall:.2} s ({:.1}× real time); {} frames, {} CIRs, {} ranges; \
+         receptions {}: {:.1}% overlapped (ALOHA), lost {} (receiver busy {}), corrupted {}, late first path {}",
+        duration / wall,
+        s.frames,
+        s.cirs,
+        s.ranges,
+        s.receptions,
+        100.0 * s.overlapped as f64 / s.receptions.max(1) as f64,
+        s.lost_collision + s.lost_receiver_busy,
+        s.lost_receiver_busy,
+        s.corrupted,
+        s.late_first_path,
     );
     Ok(())
 }

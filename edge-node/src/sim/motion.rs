@@ -1,0 +1,498 @@
+//! How people and tags move: trajectories as legs (walk, pause, drive, turn) generated lazily
+//! from each mover's own random stream, and the body scatterers of a walking person.
+
+use std::f64::consts::{PI, TAU};
+
+use rand::RngExt;
+use rand_pcg::Pcg64Mcg;
+
+use super::scene::{point_in_polygon, PersonKind, PersonSpec, Posture, TagSpec};
+
+/// One straight stretch (or a pause, when `from == to`) of a person's trajectory.
+#[derive(Debug, Clone, Copy)]
+struct Leg {
+    t0: f64,
+    t1: f64,
+    from: [f64; 2],
+    to: [f64; 2],
+    /// Distance walked before this leg (drives the gait phase).
+    s0: f64,
+}
+
+/// Where a person is and what they do at one instant.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PersonState {
+    /// Position on the floor, metres.
+    pub pos: [f64; 2],
+    /// Velocity, m/s.
+    pub vel: [f64; 2],
+    /// Heading, radians.
+    pub heading: f64,
+    /// Walking (true) or standing/sitting still.
+    pub moving: bool,
+    /// Distance walked so far (gait phase).
+    pub walked: f64,
+    /// Posture.
+    pub posture: Posture,
+}
+
+/// A person's trajectory.
+#[derive(Debug, Clone)]
+pub struct Person {
+    spec: PersonSpec,
+    rng: Pcg64Mcg,
+    corners: Vec<[f64; 2]>,
+    legs: Vec<Leg>,
+    next_waypoint: usize,
+    last_heading: f64,
+}
+
+/// Keep walkers this far from walls, metres.
+const WALL_MARGIN: f64 = 0.35;
+
+fn dist_to_segment(q: [f64; 2], a: [f64; 2], b: [f64; 2]) -> f64 {
+    let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
+    let len2 = dx * dx + dy * dy;
+    let u = if len2 > 0.0 {
+        (((q[0] - a[0]) * dx + (q[1] - a[1]) * dy) / len2).clamp(0.0, 1.0)
+    } else {
+        0.0
+    };
+    let (px, py) = (a[0] + u * dx, a[1] + u * dy);
+    ((q[0] - px).powi(2) + (q[1] - py).powi(2)).sqrt()
+}
+
+impl Person {
+    /// A person of the scene with its own random stream.
+    pub fn new(spec: PersonSpec, corners: Vec<[f64; 2]>, rng: Pcg64Mcg) -> Self {
+        let mut p = Self {
+            spec,
+            rng,
+            corners,
+            legs: Vec::new(),
+            next_waypoint: 1,
+            last_heading: 0.0,
+        };
+        let start = match p.spec.kind {
+            PersonKind::Walker => p.spec.start.unwrap_or_else(|| p.random_point()),
+            PersonKind::Path => p.spec.waypoints[0],
+            PersonKind::Still => p.spec.pos.unwrap_or([0.0, 0.0]),
+        };
+        p.legs.push(Leg {
+            t0: f64::NEG_INFINITY,
+            t1: 0.0,
+            from: start,
+            to: start,
+            s0: 0.0,
+        });
+        p
+    }
+
+    /// The person's name.
+    pub fn id(&self) -> &str {
+        &self.spec.id
+    }
+
+    fn random_point(&mut self) -> [f64; 2] {
+        let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
+        for c in &self.corners {
+            for k in 0..2 {
+                lo[k] = lo[k].min(c[k]);
+                hi[k] = hi[k].max(c[k]);
+            }
+        }
+        for _ in 0..1000 {
+            let q = [
+                self.rng.random_range(lo[0]..hi[0]),
+                self.rng.random_range(lo[1]..hi[1]),
+            ];
+            let n = self.corners.len();
+            let clear = (0..n).all(|i| {
+                dist_to_segment(q, self.corners[i], self.corners[(i + 1) % n]) >= WALL_MARGIN
+            });
+            if point_in_polygon(q, &self.corners) && clear {
+                return q;
+            }
+        }
+        // A room too small for the margin: its first corner's neighbourhood will do.
+        self.corners[0]
+    }
+
+    fn extend(&mut self) {
+        let last = *self.legs.last().unwrap_or(&Leg {
+            t0: 0.0,
+            t1: 0.0,
+            from: [0.0; 2],
+            to: [0.0; 2],
+            s0: 0.0,
+        });
+        let here = last.to;
+        let walked = last.s0 + dist(last.from, last.to);
+        let was_pause = last.from == last.to;
+        match self.spec.kind {
+            PersonKind::Still => {
+                self.legs.push(Leg {
+                    t0: last.t1,
+                    t1: last.t1 + 3600.0,
+                    from: here,
+                    to: here,
+                    s0: walked,
+                });
+            }
+            PersonKind::Walker | PersonKind::Path => {
+                let [lo, hi] = self.spec.pause_s;
+                if !was_pause && hi > 0.0 {
+                    let pause = if hi > lo {
+                        self.rng.random_range(lo..hi)
+                    } else {
+                        lo
+                    };
+                    self.legs.push(Leg {
+                        t0: last.t1,
+                        t1: last.t1 + pause,
+                        from: here,
+                        to: here,
+                        s0: walked,
+                    });
+                    return;
+                }
+                let target = if self.spec.kind == PersonKind::Walker {
+                    self.random_point()
+                } else {
+                    let w = self.spec.waypoints[self.next_waypoint % self.spec.waypoints.len()];
+                    self.next_waypoint += 1;
+                    w
+                };
+                // Walkers vary their pace a little from leg to leg.
+                let speed = self.spec.speed
+                    * if self.spec.kind == PersonKind::Walker {
+                        self.rng.random_range(0.85..1.15)
+                    } else {
+                        1.0
+                    };
+                let d = dist(here, target).max(1e-3);
+                self.legs.push(Leg {
+                    t0: last.t1,
+                    t1: last.t1 + d / speed,
+                    from: here,
+                    to: target,
+                    s0: walked,
+                });
+            }
+        }
+    }
+
+    /// State at time `t` (seconds, ≥ 0). Queries may go back in time within the trajectory.
+    pub fn at(&mut self, t: f64) -> PersonState {
+        while self.legs.last().is_some_and(|l| l.t1 <= t) {
+            self.extend();
+        }
+        let i = self
+            .legs
+            .partition_point(|l| l.t1 <= t)
+            .min(self.legs.len() - 1);
+        let leg = self.legs[i];
+        let moving = leg.from != leg.to;
+        let u = if moving {
+            ((t - leg.t0) / (leg.t1 - leg.t0)).clamp(0.0, 1.0)
+        } else {
+            0.0
+        };
+        let pos = [
+            leg.from[0] + u * (leg.to[0] - leg.from[0]),
+            leg.from[1] + u * (leg.to[1] - leg.from[1]),
+        ];
+        let (vel, heading) = if moving {
+            let dt = leg.t1 - leg.t0;
+            let v = [
+                (leg.to[0] - leg.from[0]) / dt,
+                (leg.to[1] - leg.from[1]) / dt,
+            ];
+            self.last_heading = v[1].atan2(v[0]);
+            (v, self.last_heading)
+        } else {
+            ([0.0; 2], self.last_heading)
+        };
+        let walked = leg.s0 + u * dist(leg.from, leg.to);
+        PersonState {
+            pos,
+            vel,
+            heading,
+            moving,
+            walked,
+            posture: self.spec.posture,
+        }
+    }
+
+    /// Drop legs that ended before `t` (queries earlier than `t` are no longer possible).
+    pub fn forget_before(&mut self, t: f64) {
+        let keep_from = self.legs.partition_point(|l| l.t1 < t).saturating_sub(1);
+        if keep_from > 0 {
+            self.legs.drain(..keep_from);
+        }
+    }
+}
+
+fn dist(a: [f64; 2], b: [f64; 2]) -> f64 {
+    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt()
+}
+
+/// A point reflector on a body: position (metres) and bistatic reflectivity.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BodyPoint {
+    /// Position, metres.
+    pub pos: [f64; 3],
+    /// Reflectivity (see `Scatterer::reflectivity`).
+    pub reflectivity: f64,
+}
+
+/// Stride length (two steps), metres: one gait cycle per stride.
+const STRIDE_M: f64 = 1.4;
+
+/// The body as six scatterers — torso, head, two arms, two legs — moved by the gait while
+/// walking and by breathing and sway always. `t` drives breathing.
+pub fn body(s: &PersonState, t: f64) -> [BodyPoint; 6] {
+    let (ch, sh) = (s.heading.cos(), s.heading.sin());
+    // Forward and left unit vectors.
+    let fwd = [ch, sh];
+    let left = [-sh, ch];
+    let gait = TAU * s.walked / STRIDE_M;
+    let m = if s.moving { 1.0 } else { 0.0 };
+    let sitting = s.posture == Posture::Sitting;
+    // Breathing (≈ 4 mm of chest motion at 0.25 Hz) and a slow sway when still.
+    let breath = 0.004 * (TAU * 0.25 * t).sin();
+    let sway = (1.0 - m) * 0.005 * (TAU * 0.2 * t + 1.0).sin();
+    let at = |f: f64, l: f64, z: f64| {
+        [
+            s.pos[0] + f * fwd[0] + l * left[0],
+            s.pos[1] + f * fwd[1] + l * left[1],
+            z,
+        ]
+    };
+    let bob = m * 0.02 * (2.0 * gait).sin().abs();
+    let torso_z = if sitting { 0.85 } else { 1.25 } + bob;
+    let head_z = if sitting { 1.2 } else { 1.65 } + bob;
+    let arm = m * 0.25;
+    let leg = m * 0.3;
+    let (leg_z, leg_r) = if sitting { (0.45, 0.04) } else { (0.45, 0.05) };
+    // In sitting posture the legs point forward, still.
+    let leg_f = if sitting { 0.35 } else { 0.0 };
+    [
+        BodyPoint {
+            pos: at(breath + sway, 0.0, torso_z),
+            reflectivity: 0.15,
+        },
+        BodyPoint {
+            pos: at(sway, 0.0, head_z),
+            reflectivity: 0.04,
+        },
+        BodyPoint {
+            pos: at(arm * gait.sin(), 0.2, torso_z - 0.25),
+            reflectivity: 0.035,
+        },
+        BodyPoint {
+            pos: at(arm * (gait + PI).sin(), -0.2, torso_z - 0.25),
+            reflectivity: 0.035,
+        },
+        BodyPoint {
+            pos: at(leg_f + leg * (gait + PI).sin(), 0.1, leg_z),
+            reflectivity: leg_r,
+        },
+        BodyPoint {
+            pos: at(leg_f + leg * gait.sin(), -0.1, leg_z),
+            reflectivity: leg_r,
+        },
+    ]
+}
+
+/// Radius of the body cylinder that shadows a line of sight, metres.
+pub const BODY_RADIUS: f64 = 0.22;
+
+/// Height of the body cylinder, metres.
+pub fn body_height(p: Posture) -> f64 {
+    if p == Posture::Sitting {
+        1.3
+    } else {
+        1.8
+    }
+}
+
+/// One stretch of a robot's path: a straight drive or a turn on the spot.
+#[derive(Debug, Clone, Copy)]
+enum TagLeg {
+    Drive {
+        t0: f64,
+        t1: f64,
+        from: [f64; 2],
+        to: [f64; 2],
+        heading: f64,
+    },
+    Turn {
+        t0: f64,
+        t1: f64,
+        pos: [f64; 2],
+        from: f64,
+        to: f64,
+    },
+}
+
+impl TagLeg {
+    fn t1(&self) -> f64 {
+        match *self {
+            TagLeg::Drive { t1, .. } | TagLeg::Turn { t1, .. } => t1,
+        }
+    }
+}
+
+/// Pose of a tag.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TagPose {
+    /// Position, metres.
+    pub pos: [f64; 2],
+    /// Heading, radians.
+    pub heading: f64,
+}
+
+/// A differential-drive robot carrying a tag: drives straight between waypoints, turns on the
+/// spot at each.
+#[derive(Debug, Clone)]
+pub struct Robot {
+    spec: TagSpec,
+    legs: Vec<TagLeg>,
+    next: usize,
+}
+
+fn wrap_angle(a: f64) -> f64 {
+    (a + PI).rem_euclid(TAU) - PI
+}
+
+impl Robot {
+    /// The robot of a tag spec, starting at its first waypoint facing the second.
+    pub fn new(spec: TagSpec) -> Self {
+        let (a, b) = (spec.waypoints[0], spec.waypoints[1]);
+        let h = (b[1] - a[1]).atan2(b[0] - a[0]);
+        let legs = vec![TagLeg::Turn {
+            t0: f64::NEG_INFINITY,
+            t1: 0.0,
+            pos: a,
+            from: h,
+            to: h,
+        }];
+        Self {
+            spec,
+            legs,
+            next: 1,
+        }
+    }
+
+    /// The tag's id.
+    pub fn id(&self) -> u16 {
+        self.spec.id
+    }
+
+    /// The spec.
+    pub fn spec(&self) -> &TagSpec {
+        &self.spec
+    }
+
+    fn extend(&mut self) {
+        let last = *self.legs.last().expect("a robot always has a leg");
+        let n = self.spec.waypoints.len();
+        match last {
+            TagLeg::Turn {
+                t1,
+                pos,
+                to: heading,
+                ..
+            } => {
+                let target = self.spec.waypoints[self.next % n];
+                self.next += 1;
+                let d = dist(pos, target);
+                self.legs.push(TagLeg::Drive {
+                    t0: t1,
+                    t1: t1 + d / self.spec.speed,
+                    from: pos,
+                    to: target,
+                    heading,
+                });
+            }
+            TagLeg::Drive {
+                t1, to, heading, ..
+            } => {
+                let target = self.spec.waypoints[self.next % n];
+                let want = (target[1] - to[1]).atan2(target[0] - to[0]);
+                let turn = wrap_angle(want - heading);
+                self.legs.push(TagLeg::Turn {
+                    t0: t1,
+                    t1: t1 + turn.abs() / self.spec.turn_rate,
+                    pos: to,
+                    from: heading,
+                    to: heading + turn,
+                });
+            }
+        }
+    }
+
+    /// Pose at time `t` ≥ 0.
+    pub fn at(&mut self, t: f64) -> TagPose {
+        while self.legs.last().is_some_and(|l| l.t1() <= t) {
+            self.extend();
+        }
+        let i = self
+            .legs
+            .partition_point(|l| l.t1() <= t)
+            .min(self.legs.len() - 1);
+        match self.legs[i] {
+            TagLeg::Drive {
+                t0,
+                t1,
+                from,
+                to,
+                heading,
+            } => {
+                let u = ((t - t0) / (t1 - t0)).clamp(0.0, 1.0);
+                TagPose {
+                    pos: [
+                        from[0] + u * (to[0] - from[0]),
+                        from[1] + u * (to[1] - from[1]),
+                    ],
+                    heading: wrap_angle(heading),
+                }
+            }
+            TagLeg::Turn {
+                t0,
+                t1,
+                pos,
+                from,
+                to,
+            } => {
+                let u = if t1 > t0 {
+                    ((t - t0) / (t1 - t0)).clamp(0.0, 1.0)
+                } else {
+                    1.0
+                };
+                TagPose {
+                    pos,
+                    heading: wrap_angle(from + u * (to - from)),
+                }
+            }
+        }
+    }
+
+    /// Distance driven and heading turned between `t0` and `t1` (the true odometry).
+    pub fn motion_between(&mut self, t0: f64, t1: f64) -> (f64, f64) {
+        let a = self.at(t0);
+        let b = self.at(t1);
+        // Legs are either straight or on the spot, and an odometry interval is short, so the
+        // chord is the distance driven (exact unless the interval spans a corner).
+        (dist(a.pos, b.pos), wrap_angle(b.heading - a.heading))
+    }
+
+    /// Drop legs that ended before `t`.
+    pub fn forget_before(&mut self, t: f64) {
+        let keep_from = self.legs.partition_point(|l| l.t1() < t).saturating_sub(1);
+        if keep_from > 0 {
+            self.legs.drain(..keep_from);
+        }
+    }
+}
