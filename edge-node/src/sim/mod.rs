@@ -719,3 +719,53 @@ fn add_paths(
         }
     }
 }
+
+/// The simulator as a live radio source: what the hosts of some devices would receive, released
+/// as time passes. Every process of a site that runs the same scene (same seed) from the same
+/// start time sees the same world, so one `SimRadio` per edge-node process, each for its own
+/// device, agrees with one `SimRadio` for every device.
+#[derive(Debug)]
+pub struct SimRadio {
+    sim: Simulator,
+    device: Option<DeviceId>,
+}
+
+impl SimRadio {
+    /// A source for `device`'s host, or for every device of the scene when `None`.
+    pub fn new(scene: Scene, device: Option<DeviceId>) -> Result<Self, SceneError> {
+        let sim = Simulator::new(scene)?;
+        if let Some(d) = device {
+            if !sim.radio_ids().contains(&d) {
+                return Err(SceneError::Invalid {
+                    key: "device".into(),
+                    reason: format!("{d} is not a radio of the scene"),
+                });
+            }
+        }
+        Ok(Self { sim, device })
+    }
+
+    /// The simulator behind the source.
+    pub fn simulator(&self) -> &Simulator {
+        &self.sim
+    }
+
+    /// Hand `out` every radio event that happened before `elapsed` seconds since the shared
+    /// start: CIRs the device received, ranges it initiated, its own odometry. Ground truth is
+    /// not radio output and is left out.
+    pub fn poll(&mut self, elapsed: f64, out: &mut impl FnMut(Event)) {
+        let device = self.device;
+        let mine = |id: DeviceId| device.is_none_or(|d| d == id);
+        self.sim.run_until(elapsed, &mut |e| {
+            let keep = match &e {
+                Event::Cir(c) => mine(c.rx),
+                Event::Range(r) => mine(r.a),
+                Event::Odometry(o) => mine(o.device),
+                Event::Person(_) | Event::Tag(_) => false,
+            };
+            if keep {
+                out(e);
+            }
+        });
+    }
+}

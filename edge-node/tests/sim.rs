@@ -1,0 +1,448 @@
+//! The simulated radio against independent expectations: geometry, the physics of a walking
+//! versus a standing person, the ALOHA formula, configured range statistics, determinism, and
+//! the scene files.
+
+use std::f64::consts::PI;
+use std::path::PathBuf;
+
+use cirrus_edge::sim::channel::{self, PathKind, C_M_PER_NS};
+use cirrus_edge::sim::scene::{Device, PersonKind, PersonSpec, Posture, Scene};
+use cirrus_edge::sim::{Event, Simulator};
+use cirrus_protocol::capture::CirRecord;
+use cirrus_protocol::DeviceId;
+
+fn scenes_dir() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("scenes")
+}
+
+fn load(name: &str) -> Scene {
+    Scene::from_toml_str(&std::fs::read_to_string(scenes_dir().join(name)).unwrap()).unwrap()
+}
+
+/// Two radios 4 m apart across a 5 m × 5 m room; nobody in it; ranging off.
+fn pair() -> Scene {
+    Scene::from_toml_str(
+        r#"
+        seed = 7
+        [room]
+        size = [5.0, 5.0]
+        [ranging]
+        rate_hz = 0.0
+        [[device]]
+        id = 1
+        pos = [0.5, 2.0, 1.2]
+        [[device]]
+        id = 2
+        pos = [4.5, 2.0, 1.2]
+        "#,
+    )
+    .unwrap()
+}
+
+fn events(sim: &mut Simulator, until: f64) -> Vec<Event> {
+    let mut out = Vec::new();
+    sim.run_until(until, &mut |e| out.push(e));
+    out
+}
+
+fn cirs(events: &[Event], rx: u16, tx: u16) -> Vec<CirRecord> {
+    events
+        .iter()
+        .filter_map(|e| match e {
+            Event::Cir(c) if c.rx == DeviceId(rx) && c.tx == DeviceId(tx) => Some(c.clone()),
+            _ => None,
+        })
+        .collect()
+}
+
+#[test]
+fn every_example_scene_parses_and_round_trips() {
+    let mut names: Vec<String> = std::fs::read_dir(scenes_dir())
+        .unwrap()
+        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .filter(|n| n.ends_with(".toml"))
+        .collect();
+    names.sort();
+    assert!(names.len() >= 5, "{names:?}");
+    for n in &names {
+        let s = load(n);
+        let back = Scene::from_toml_str(&s.to_toml_string()).unwrap_or_else(|e| panic!("{n}: {e}"));
+        assert_eq!(back, s, "{n}");
+    }
+}
+
+#[test]
+fn bad_scenes_name_the_key() {
+    let base = "[room]\nsize = [4.0, 4.0]\n[[device]]\nid = 1\npos = [1.0, 1.0, 1.0]\n[[device]]\nid = 2\npos = [3.0, 1.0, 1.0]\n";
+    // A typo is refused, not defaulted.
+    let e = Scene::from_toml_str(&format!("sede = 3\n{base}"))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("sede"), "{e}");
+    let e = Scene::from_toml_str(&base.replace("[3.0, 1.0, 1.0]", "[9.0, 1.0, 1.0]"))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("device[1].pos"), "{e}");
+    let e = Scene::from_toml_str(&format!("{base}[radio]\npreamble_symbols = 100\n"))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("radio.preamble_symbols"), "{e}");
+    let e = Scene::from_toml_str(&format!("{base}[[person]]\nid = \"x\"\nkind = \"still\"\n"))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("person[0].pos"), "{e}");
+}
+
+#[test]
+fn path_geometry() {
+    let s = pair();
+    let room = channel::Room::new(&s.room, s.radio.carrier_ghz());
+    let (a, b) = ([0.5, 2.0, 1.2], [4.5, 2.0, 1.2]);
+    let mut paths = Vec::new();
+    room.static_paths(a, b, &mut paths);
+    let delay = |m: f64| m / C_M_PER_NS;
+    // Direct: 4 m.
+    assert!((paths[0].delay_ns - delay(4.0)).abs() < 1e-9);
+    assert_eq!(paths[0].kind, PathKind::Direct);
+    // Floor image: the transmitter mirrored to z = −1.2: √(4² + 2.4²).
+    assert!((paths[1].delay_ns - delay((16.0f64 + 2.4 * 2.4).sqrt())).abs() < 1e-9);
+    // Ceiling (2.5 m): mirrored to z = 3.8, 2.6 above the receiver.
+    assert!((paths[2].delay_ns - delay((16.0f64 + 2.6 * 2.6).sqrt())).abs() < 1e-9);
+    // Walls y = 0 and y = 5 mirror to y = −2 and y = 8: √(4² + 4²) and √(4² + 6²); the walls
+    // x = 0 and x = 5 (behind the radios) reflect along the baseline: 0.5 + 4.5 + ... = 5 m
+    // and 0.5 + 0.5 + 4 = 5 m.
+    let mut walls: Vec<f64> = paths[3..].iter().map(|p| p.delay_ns * C_M_PER_NS).collect();
+    walls.sort_by(f64::total_cmp);
+    let mut expected = [32f64.sqrt(), 52f64.sqrt(), 5.0, 5.0];
+    expected.sort_by(f64::total_cmp);
+    assert_eq!(walls.len(), 4);
+    for (w, e) in walls.iter().zip(expected) {
+        assert!((w - e).abs() < 1e-9, "{walls:?} vs {expected:?}");
+    }
+    // A scatterer: its excess delay is the ellipse of thesis eq. 5.1.
+    let p = [2.5, 4.0, 1.2];
+    let sp = room.scatter_path(a, b, p, 0.1, PathKind::Clutter);
+    let excess = sp.delay_ns - paths[0].delay_ns;
+    let ellipse = (2.0 * (4.0f64 + 4.0).sqrt() - 4.0) / C_M_PER_NS;
+    assert!((excess - ellipse).abs() < 1e-9);
+    // Amplitudes fall with distance: 1/d for the direct path, ρ/(d₁d₂) for the scatterer.
+    assert!((paths[0].gain.norm() - 0.25).abs() < 1e-12);
+    assert!((sp.gain.norm() - 0.1 / 8.0).abs() < 1e-12);
+}
+
+#[test]
+fn body_on_the_line_of_sight_shadows_it() {
+    let (a, b) = ([0.5, 2.0, 1.2], [4.5, 2.0, 1.2]);
+    assert!((channel::shadowing(a, b, [2.5, 2.0], 0.22, 1.8) - 1.0).abs() < 1e-12);
+    assert!(channel::shadowing(a, b, [2.5, 2.5], 0.22, 1.8) < 0.01);
+    // Behind a radio, or lower than the line: no shadow.
+    assert_eq!(channel::shadowing(a, b, [5.0, 2.0], 0.22, 1.8), 0.0);
+    assert_eq!(channel::shadowing(a, b, [2.5, 2.0], 0.22, 1.0), 0.0);
+}
+
+fn with_person(mut s: Scene, p: PersonSpec) -> Scene {
+    s.people.push(p);
+    s
+}
+
+fn person(kind: PersonKind) -> PersonSpec {
+    PersonSpec {
+        id: "p".into(),
+        kind,
+        speed: 0.8,
+        pause_s: [0.0, 0.0],
+        start: None,
+        waypoints: vec![],
+        pos: None,
+        posture: Posture::Standing,
+    }
+}
+
+/// Variance of the CIR magnitude across CIRs, in 0.25 ns bins of delay after the reported
+/// first path. CIRs with a short accumulation (collisions) are left out, as the edge node's
+/// outlier rule 1 would.
+fn variance_profile(cirs: &[CirRecord]) -> Vec<f64> {
+    let ts = cirrus_protocol::DW1000_SAMPLE_PERIOD_NS;
+    let bins = 160;
+    let (mut sum, mut sum2, mut n) = (vec![0.0; bins], vec![0.0; bins], vec![0.0; bins]);
+    for c in cirs.iter().filter(|c| c.rxpacc >= 64) {
+        let fp = c.fp_index.to_samples();
+        for (k, z) in c.samples.iter().enumerate() {
+            let tau = (f64::from(c.first_index) + k as f64 - fp) * ts;
+            if (0.0..40.0).contains(&tau) {
+                let m = f64::from(z.norm_sqr()).sqrt();
+                #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
+                let i = (tau / 0.25) as usize;
+                sum[i] += m;
+                sum2[i] += m * m;
+                n[i] += 1.0;
+            }
+        }
+    }
+    (0..bins)
+        .map(|i| {
+            if n[i] > 1.0 {
+                sum2[i] / n[i] - (sum[i] / n[i]).powi(2)
+            } else {
+                0.0
+            }
+        })
+        .collect()
+}
+
+#[test]
+fn a_walking_person_raises_variance_at_their_delay_a_standing_one_barely() {
+    // Radios at (0.5, 2) and (4.5, 2); the person paces between (2.5, 4.0) and (2.5, 4.4):
+    // excess delay (2·√(2² + d²) − 4)/c = 5.5 … 7.5 ns, seen 2σ of the pulse (1.6 ns) after
+    // the first-path index, where the direct pulse peaks: 7.1 … 9.1 ns.
+    let mut walker = person(PersonKind::Path);
+    walker.waypoints = vec![[2.5, 4.0], [2.5, 4.4]];
+    let mut still = person(PersonKind::Still);
+    still.pos = Some([2.5, 4.2]);
+    let profile = |s: Scene| {
+        let mut sim = Simulator::new(s).unwrap();
+        let ev = events(&mut sim, 6.0);
+        variance_profile(&cirs(&ev, 2, 1))
+    };
+    let walking = profile(with_person(pair(), walker));
+    let standing = profile(with_person(pair(), still));
+    // The static room (direct pulse, wall and floor echoes sampled at random sub-sample
+    // offsets) gives both the same variance; what walking adds peaks at the person's delay.
+    let added: Vec<f64> = walking.iter().zip(&standing).map(|(w, s)| w - s).collect();
+    let (peak_bin, _) = added
+        .iter()
+        .enumerate()
+        .skip(16)
+        .fold((0, f64::MIN), |a, (i, &v)| if v > a.1 { (i, v) } else { a });
+    let peak_ns = peak_bin as f64 * 0.25;
+    assert!(
+        (6.5..=10.0).contains(&peak_ns),
+        "added variance peaks at {peak_ns} ns: {added:?}"
+    );
+    // In the person's band walking raises the variance well above standing.
+    let band = |p: &[f64]| p[28..37].iter().sum::<f64>();
+    assert!(
+        band(&walking) > 3.0 * band(&standing),
+        "walking {} vs standing {}",
+        band(&walking),
+        band(&standing)
+    );
+    // Far from every echo (30–38 ns) both are receiver noise alone.
+    let tail = |p: &[f64]| p[120..152].iter().sum::<f64>() / 32.0;
+    assert!((tail(&walking) / tail(&standing) - 1.0).abs() < 0.3);
+}
+
+#[test]
+fn collision_rate_matches_the_aloha_formula() {
+    // Pure ALOHA: a frame of air time T is hit when any of the other N − 1 devices starts within
+    // ±T of it: P = 1 − exp(−2T·(N − 1)·λ). The receiver's own frames (half duplex) make it deaf
+    // with P = 1 − exp(−2T·λ).
+    let mut s = load("empty-room.toml");
+    s.ranging.rate_hz = 0.0;
+    let mut sim = Simulator::new(s.clone()).unwrap();
+    events(&mut sim, 15.0);
+    let st = sim.stats();
+    let t = s.radio.frame_seconds();
+    let lambda = s.radio.rate_hz;
+    let n = s.devices.len() as f64;
+    let expected = 1.0 - (-2.0 * t * (n - 1.0) * lambda).exp();
+    let measured = st.overlapped as f64 / st.receptions as f64;
+    assert!(
+        (measured / expected - 1.0).abs() < 0.05,
+        "overlap {measured:.4} vs ALOHA {expected:.4}"
+    );
+    let busy = st.lost_receiver_busy as f64 / st.receptions as f64;
+    let busy_expected = 1.0 - (-2.0 * t * lambda).exp();
+    assert!(
+        (busy / busy_expected - 1.0).abs() < 0.08,
+        "receiver busy {busy:.4} vs {busy_expected:.4}"
+    );
+    // Every reception is accounted for.
+    assert_eq!(
+        st.cirs + st.lost_collision + st.lost_receiver_busy,
+        st.receptions
+    );
+    // Corrupted receptions are there and carry a short accumulation (outlier rule 1).
+    let ev = events(&mut Simulator::new(s.clone()).unwrap(), 3.0);
+    let short = ev.iter().filter(|e| matches!(e, Event::Cir(c) if f64::from(c.rxpacc) < 0.5 * f64::from(s.radio.preamble_symbols))).count();
+    assert!(short > 0);
+}
+
+#[test]
+fn ranges_have_the_configured_statistics() {
+    // Antenna delays 0.4 + 0.6 ns bias every range by c·(0.4 + 0.6)/2 ns = 0.1499 m; clocks
+    // 25 ppm apart must not matter (DS-TWR cancels drift); noise 3 cm.
+    let mut s = pair();
+    s.ranging.rate_hz = 20.0;
+    s.ranging.std_m = 0.03;
+    s.radio.rate_hz = 0.0;
+    s.devices = vec![
+        Device {
+            id: 1,
+            pos: [0.5, 2.0, 1.2],
+            antenna_delay_ns: 0.4,
+            clock_ppm: 15.0,
+            surveyed: false,
+        },
+        Device {
+            id: 2,
+            pos: [4.5, 2.0, 1.2],
+            antenna_delay_ns: 0.6,
+            clock_ppm: -10.0,
+            surveyed: false,
+        },
+    ];
+    let ev = events(&mut Simulator::new(s).unwrap(), 30.0);
+    let r: Vec<f64> = ev
+        .iter()
+        .filter_map(|e| {
+            if let Event::Range(r) = e {
+                Some(r.range_m)
+            } else {
+                None
+            }
+        })
+        .collect();
+    assert!(r.len() > 550, "{}", r.len());
+    let mean = r.iter().sum::<f64>() / r.len() as f64;
+    let std = (r.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (r.len() - 1) as f64).sqrt();
+    let bias = 0.5 * C_M_PER_NS;
+    assert!(
+        (mean - (4.0 + bias)).abs() < 0.005,
+        "mean {mean}, expected {}",
+        4.0 + bias
+    );
+    assert!((std / 0.03 - 1.0).abs() < 0.15, "std {std}");
+}
+
+#[test]
+fn a_body_on_the_line_of_sight_lengthens_the_range() {
+    let mut s = pair();
+    s.ranging.rate_hz = 20.0;
+    s.radio.rate_hz = 0.0;
+    let mean = |s: Scene| {
+        let ev = events(&mut Simulator::new(s).unwrap(), 10.0);
+        let r: Vec<f64> = ev
+            .iter()
+            .filter_map(|e| {
+                if let Event::Range(r) = e {
+                    Some(r.range_m)
+                } else {
+                    None
+                }
+            })
+            .collect();
+        r.iter().sum::<f64>() / r.len() as f64
+    };
+    let mut blocker = person(PersonKind::Still);
+    blocker.pos = Some([2.5, 2.0]);
+    let clear = mean(s.clone());
+    let blocked = mean(with_person(s.clone(), blocker));
+    let extra = blocked - clear;
+    assert!(
+        (extra - s.ranging.body_extra_m).abs() < 0.02,
+        "extra {extra}"
+    );
+}
+
+#[test]
+fn same_seed_same_events_whatever_the_time_slices() {
+    let s = load("four-devices-walker.toml");
+    let whole = events(&mut Simulator::new(s.clone()).unwrap(), 2.0);
+    let mut sim = Simulator::new(s.clone()).unwrap();
+    let mut sliced = Vec::new();
+    for t in [0.3, 0.31, 1.1, 2.0] {
+        sim.run_until(t, &mut |e| sliced.push(e));
+    }
+    assert!(whole.len() > 1000);
+    assert_eq!(whole, sliced);
+    let mut other = s.clone();
+    other.seed += 1;
+    assert_ne!(events(&mut Simulator::new(other).unwrap(), 2.0), whole);
+    // Events come in time order.
+    assert!(whole.windows(2).all(|w| w[0].t() <= w[1].t()));
+}
+
+#[test]
+fn ground_truth_at_100_hz_and_cirs_as_the_chip_reports_them() {
+    let s = load("two-people.toml");
+    let ev = events(&mut Simulator::new(s).unwrap(), 2.0);
+    for name in ["alice", "bob"] {
+        let n = ev
+            .iter()
+            .filter(|e| matches!(e, Event::Person(p) if p.id == name))
+            .count();
+        assert_eq!(n, 200, "{name}");
+    }
+    for e in &ev {
+        if let Event::Cir(c) = e {
+            assert_eq!(c.samples.len(), 64);
+            // The first-path sample is the 9th carried; the index sits near 745.
+            assert_eq!(
+                u32::from(c.first_index),
+                u32::from(c.fp_index.raw() / 64) - 8
+            );
+            assert!((740.0..760.0).contains(&c.fp_index.to_samples()));
+            assert!(c.rxpacc > 0 && c.rxpacc <= 128);
+        }
+    }
+}
+
+#[test]
+fn late_first_paths_at_the_configured_rate() {
+    let mut s = load("empty-room.toml");
+    s.channel.late_fp_probability = 0.01;
+    let mut sim = Simulator::new(s).unwrap();
+    events(&mut sim, 10.0);
+    let st = sim.stats();
+    let rate = st.late_first_path as f64 / (st.cirs as f64);
+    assert!((0.007..0.013).contains(&rate), "{rate}");
+}
+
+#[test]
+fn tag_antenna_shapes_the_first_path_by_angle() {
+    // The same angle gives the same shape; different angles differ; an angle and its mirror
+    // about the forward axis are similar but not equal — the ambiguity P4's network must learn.
+    let shape = |a: f64| channel::tag_antenna(a).map(|(_, g)| g);
+    let dist = |x: [nalgebra::Complex<f64>; 3], y: [nalgebra::Complex<f64>; 3]| {
+        x.iter().zip(&y).map(|(a, b)| (a - b).norm()).sum::<f64>()
+    };
+    let a = 40f64.to_radians();
+    assert_eq!(shape(a), shape(a));
+    let far = dist(shape(a), shape(a + PI / 2.0));
+    let mirror = dist(shape(a), shape(-a));
+    assert!(far > 0.2, "{far}");
+    assert!(
+        mirror > 0.0 && mirror < far / 3.0,
+        "mirror {mirror} vs far {far}"
+    );
+    // Through the robot's body (from behind) the range bias grows.
+    assert!(channel::tag_range_bias(PI) > channel::tag_range_bias(0.0) + 0.03);
+}
+
+#[test]
+fn one_source_per_device_agrees_with_one_for_the_site() {
+    use cirrus_edge::sim::SimRadio;
+    let s = load("four-devices-walker.toml");
+    let mut all = Vec::new();
+    let mut site = SimRadio::new(s.clone(), None).unwrap();
+    // Polled at a different rhythm than the per-device sources.
+    for t in [0.5, 1.0, 1.5] {
+        site.poll(t, &mut |e| all.push(e));
+    }
+    let mut per_device = Vec::new();
+    for id in 1..=4 {
+        let mut one = SimRadio::new(s.clone(), Some(DeviceId(id))).unwrap();
+        for t in [0.2, 0.9, 1.5] {
+            one.poll(t, &mut |e| per_device.push(e));
+        }
+    }
+    assert!(all.len() > 2000);
+    let key = |e: &Event| format!("{e:?}");
+    let mut a: Vec<String> = all.iter().map(key).collect();
+    let mut b: Vec<String> = per_device.iter().map(key).collect();
+    a.sort();
+    b.sort();
+    assert_eq!(a, b);
+    assert!(SimRadio::new(s, Some(DeviceId(77))).is_err());
+}
