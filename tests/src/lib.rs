@@ -2,5 +2,6 @@
 //! a synthetic DW1000 channel and an independent reference implementation of the thesis' CIR
 //! filter. Nothing in the product depends on this crate.
 
+pub mod pipeline;
 pub mod reference_filter;
 pub mod synthetic;

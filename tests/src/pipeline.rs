@@ -1,0 +1,102 @@
+//! The simulated radio run through the edge node's filter banks, with every detection compared
+//! to the ellipse of the true person position (thesis P5 eq. 5.1).
+
+use std::collections::BTreeMap;
+
+use cirrus_edge::bank::FilterBank;
+use cirrus_edge::cir_filter::{Cir, Outcome, Params, Radio};
+use cirrus_edge::sim::{Event, Scene, Simulator};
+use cirrus_protocol::DeviceId;
+
+/// A scene of `edge-node/scenes/`.
+pub fn scene(name: &str) -> Scene {
+    let path = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../edge-node/scenes")
+        .join(name);
+    let text = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    Scene::from_toml_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+}
+
+/// What the filters found over a simulated run.
+#[derive(Debug, Clone, Default)]
+pub struct Detections {
+    /// detected − true excess delay, ns, one per target path; the true delay is that of the
+    /// nearest person's ellipse (torso height).
+    pub errors_ns: Vec<f64>,
+    /// Target paths detected (with or without a person in the room).
+    pub detections: usize,
+    /// CIRs accepted by channels past warm-up.
+    pub accepted: usize,
+}
+
+impl Detections {
+    /// Share of accepted CIRs (after warm-up) that yielded a target path.
+    pub fn rate(&self) -> f64 {
+        self.detections as f64 / self.accepted.max(1) as f64
+    }
+}
+
+/// Run `scene` for `seconds` with one filter bank per receiver.
+pub fn run(scene: Scene, params: &Params, seconds: f64) -> Detections {
+    let pos: BTreeMap<DeviceId, [f64; 3]> = scene
+        .devices
+        .iter()
+        .map(|d| (DeviceId(d.id), d.pos))
+        .collect();
+    let radio = Radio::dw1000(scene.radio.preamble_symbols);
+    let warmup = params.warmup;
+    let mut sim = Simulator::new(scene).expect("a valid scene");
+    let mut banks: BTreeMap<DeviceId, FilterBank> = BTreeMap::new();
+    let mut people: BTreeMap<String, [f64; 3]> = BTreeMap::new();
+    let mut out = Detections::default();
+    let c = cirrus_protocol::SPEED_OF_LIGHT * 1e-9;
+    let dist = |u: [f64; 3], v: [f64; 3]| {
+        ((u[0] - v[0]).powi(2) + (u[1] - v[1]).powi(2) + (u[2] - v[2]).powi(2)).sqrt()
+    };
+    sim.run_until(seconds, &mut |e| match e {
+        Event::Person(p) => {
+            people.insert(p.id, [p.x, p.y, 1.25]);
+        }
+        Event::Cir(r) => {
+            let (Some(&a), Some(&b)) = (pos.get(&r.tx), pos.get(&r.rx)) else {
+                return;
+            };
+            let bank = banks.entry(r.rx).or_insert_with(|| {
+                FilterBank::new(params.clone(), radio).expect("valid parameters")
+            });
+            let cir = Cir {
+                fp_index: r.fp_index,
+                rxpacc: r.rxpacc,
+                first_index: r.first_index,
+                samples: &r.samples,
+            };
+            let outcome = bank.update(r.tx, &cir);
+            if bank.channel(r.tx).is_some_and(|f| f.accepted() > warmup)
+                && !matches!(outcome, Outcome::Rejected(_))
+            {
+                out.accepted += 1;
+            }
+            if let Outcome::Target(d) = outcome {
+                out.detections += 1;
+                let best = people
+                    .values()
+                    .map(|&p| d.delay_ns - (dist(a, p) + dist(p, b) - dist(a, b)) / c)
+                    .min_by(|x, y| x.abs().total_cmp(&y.abs()));
+                if let Some(e) = best {
+                    out.errors_ns.push(e);
+                }
+            }
+        }
+        _ => {}
+    });
+    out
+}
+
+/// The median of `v`.
+pub fn median(mut v: Vec<f64>) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
