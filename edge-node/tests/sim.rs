@@ -262,6 +262,30 @@ fn collision_rate_matches_the_aloha_formula() {
         st.cirs + st.lost_collision + st.lost_receiver_busy,
         st.receptions
     );
+    // With unequal rates each sender's frames see the others' total rate: device 1 at 400 Hz,
+    // the others at 188 Hz.
+    let mut uneven = s.clone();
+    uneven.devices[0].rate_hz = Some(400.0);
+    let mut sim = Simulator::new(uneven).unwrap();
+    let ev = events(&mut sim, 10.0);
+    let count = |tx: u16| {
+        ev.iter()
+            .filter(|e| matches!(e, Event::Cir(c) if c.tx == DeviceId(tx)))
+            .count() as f64
+    };
+    let ratio = count(1) / count(2);
+    assert!(
+        (1.9..2.5).contains(&ratio),
+        "device 1 heard {ratio:.2}× as often as device 2"
+    );
+    let overall = sim.stats().overlapped as f64 / sim.stats().receptions as f64;
+    let w1 = 400.0 / (400.0 + 3.0 * lambda);
+    let mix = w1 * (1.0 - (-2.0 * t * 3.0 * lambda).exp())
+        + (1.0 - w1) * (1.0 - (-2.0 * t * (400.0 + 2.0 * lambda)).exp());
+    assert!(
+        (overall / mix - 1.0).abs() < 0.06,
+        "overlap {overall:.4} vs {mix:.4}"
+    );
     // Corrupted receptions are there and carry a short accumulation (outlier rule 1).
     let ev = events(&mut Simulator::new(s.clone()).unwrap(), 3.0);
     let short = ev.iter().filter(|e| matches!(e, Event::Cir(c) if f64::from(c.rxpacc) < 0.5 * f64::from(s.radio.preamble_symbols))).count();
@@ -283,6 +307,7 @@ fn ranges_have_the_configured_statistics() {
             antenna_delay_ns: 0.4,
             clock_ppm: 15.0,
             surveyed: false,
+            rate_hz: None,
         },
         Device {
             id: 2,
@@ -290,6 +315,7 @@ fn ranges_have_the_configured_statistics() {
             antenna_delay_ns: 0.6,
             clock_ppm: -10.0,
             surveyed: false,
+            rate_hz: None,
         },
     ];
     let ev = events(&mut Simulator::new(s).unwrap(), 30.0);

@@ -167,6 +167,7 @@ pub struct Simulator {
     frame_s: f64,
     ts_ns: f64,
     next_tx: Vec<f64>,
+    rates: Vec<f64>,
     pending: Vec<Tx>,
     next_range: Vec<((usize, usize), f64)>,
     next_odometry: Vec<f64>,
@@ -226,17 +227,12 @@ impl Simulator {
             r.clock_offset_ticks = clock_rng.random_range(0.0..cirrus_protocol::WRAP_TICKS as f64);
         }
         let mut mac_rng = stream(scene.seed, 2);
-        let rate = scene.radio.rate_hz;
-        let next_tx = radios
+        let rates = scene.radio_rates();
+        let next_tx = rates
             .iter()
-            .map(|_| {
-                if rate > 0.0 {
-                    Exp::new(rate)
-                        .map(|e| e.sample(&mut mac_rng))
-                        .unwrap_or(f64::INFINITY)
-                } else {
-                    f64::INFINITY
-                }
+            .map(|&rate| match Exp::new(rate) {
+                Ok(e) if rate > 0.0 => e.sample(&mut mac_rng),
+                _ => f64::INFINITY,
             })
             .collect();
         let mut range_rng = stream(scene.seed, 3);
@@ -264,6 +260,7 @@ impl Simulator {
             range_rng,
             odo_rng: stream(scene.seed, 5),
             next_tx,
+            rates,
             pending: Vec::new(),
             next_range,
             next_odometry,
@@ -334,15 +331,16 @@ impl Simulator {
         }
         // Transmissions up to a frame past the chunk, so overlaps across its end are seen.
         let lookahead = c1 + 2.0 * self.frame_s;
-        if let Ok(exp) = Exp::new(self.scene.radio.rate_hz) {
-            for r in 0..self.radios.len() {
-                while self.next_tx[r] < lookahead {
-                    self.pending.push(Tx {
-                        t: self.next_tx[r],
-                        radio: r,
-                    });
-                    self.next_tx[r] += exp.sample(&mut self.mac_rng);
-                }
+        for r in 0..self.radios.len() {
+            let Ok(exp) = Exp::new(self.rates[r]) else {
+                continue;
+            };
+            while self.next_tx[r] < lookahead {
+                self.pending.push(Tx {
+                    t: self.next_tx[r],
+                    radio: r,
+                });
+                self.next_tx[r] += exp.sample(&mut self.mac_rng);
             }
         }
         self.pending

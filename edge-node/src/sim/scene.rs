@@ -109,6 +109,9 @@ pub struct Device {
     /// Whether the capture header gives its position (as if surveyed).
     #[serde(default)]
     pub surveyed: bool,
+    /// Frames this device broadcasts per second, overriding `radio.rate_hz`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rate_hz: Option<f64>,
 }
 
 /// A point scatterer.
@@ -212,6 +215,9 @@ pub struct TagSpec {
     /// Clock frequency offset, ppm.
     #[serde(default)]
     pub clock_ppm: f64,
+    /// Frames the tag broadcasts per second, overriding `radio.rate_hz`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rate_hz: Option<f64>,
 }
 
 fn default_tag_speed() -> f64 {
@@ -475,6 +481,14 @@ impl Scene {
                 return Err(invalid(key, "must be a non-negative number"));
             }
         }
+        for (i, r) in self.radio_rates().into_iter().enumerate() {
+            if !(r.is_finite() && (0.0..=2000.0).contains(&r)) {
+                return Err(invalid(
+                    format!("radio {i}: rate_hz"),
+                    "must lie in [0, 2000]",
+                ));
+            }
+        }
         let inside = |p: [f64; 2]| point_in_polygon(p, &corners);
         let mut ids = std::collections::BTreeSet::new();
         if self.devices.len() + self.tags.len() < 2 {
@@ -567,6 +581,16 @@ impl Scene {
             }
         }
         Ok(())
+    }
+
+    /// Broadcast rate of every radio, fixed devices first, Hz.
+    pub fn radio_rates(&self) -> Vec<f64> {
+        let r = self.radio.rate_hz;
+        self.devices
+            .iter()
+            .map(|d| d.rate_hz.unwrap_or(r))
+            .chain(self.tags.iter().map(|t| t.rate_hz.unwrap_or(r)))
+            .collect()
     }
 
     /// Every radio's id, fixed devices first.
