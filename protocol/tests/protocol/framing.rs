@@ -75,11 +75,17 @@ proptest! {
             owner.extend(std::iter::repeat_n(i, f.len()));
             stream.extend(f);
         }
-        let mut hit = vec![false; msgs.len()];
+        let original = stream.clone();
         for (at, bit) in &flips {
             let at = at.index(stream.len());
             stream[at] ^= 1 << bit;
-            hit[owner[at]] = true;
+        }
+        // A frame is hit when any of its bytes ended up changed (two flips of one bit cancel).
+        let mut hit = vec![false; msgs.len()];
+        for (i, (a, b)) in original.iter().zip(&stream).enumerate() {
+            if a != b {
+                hit[owner[i]] = true;
+            }
         }
         let mut decoder = FrameDecoder::new();
         let (ok, _) = decode_all(&mut decoder, &stream);
