@@ -4,4 +4,7 @@
 
 pub mod bank;
 pub mod cir_filter;
+pub mod config;
+pub mod daemon;
+pub mod node;
 pub mod sim;

@@ -43,6 +43,8 @@ enum Command {
         #[arg(long)]
         strict: bool,
     },
+    /// Run the node: read the radio, filter, publish on zenoh, until SIGTERM or SIGINT.
+    Run(Box<RunArgs>),
     /// Simulate a scene: write what its radios would report, and the ground truth.
     Sim {
         /// Scene file (TOML); see edge-node/scenes/.
@@ -59,12 +61,48 @@ enum Command {
     },
 }
 
-/// Exit status for bad configuration (sysexits EX_CONFIG).
-const EXIT_CONFIG: u8 = 78;
+#[derive(clap::Args)]
+struct RunArgs {
+    /// Configuration file (TOML); see deploy/edge-node.toml.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Site name.
+    #[arg(long)]
+    site: Option<String>,
+    /// This node's device id.
+    #[arg(long)]
+    device: Option<u16>,
+    /// Radio source: serial, replay or sim.
+    #[arg(long)]
+    source: Option<String>,
+    /// Serial port of the radio.
+    #[arg(long)]
+    port: Option<String>,
+    /// Capture to replay.
+    #[arg(long)]
+    capture: Option<PathBuf>,
+    /// Replay speed: a factor, or `max`.
+    #[arg(long)]
+    speed: Option<String>,
+    /// Scene of the simulated radio.
+    #[arg(long)]
+    scene: Option<PathBuf>,
+    /// zenoh endpoint to listen on (repeatable), e.g. tcp/0.0.0.0:7447.
+    #[arg(long)]
+    listen: Vec<String>,
+    /// zenoh endpoint to connect to (repeatable).
+    #[arg(long)]
+    connect: Vec<String>,
+}
+
+/// Exit status for bad configuration, parameters or scenes (sysexits EX_USAGE), before
+/// anything is opened.
+const EXIT_CONFIG: u8 = 64;
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
     match cli.command {
+        Command::Run(args) => run(*args),
         Command::Sim {
             scene,
             duration,
@@ -396,4 +434,79 @@ fn sim(scene: Scene, duration: f64, capture: &Path, truth: &Path) -> Result<()> 
         s.late_first_path,
     );
     Ok(())
+}
+
+fn run(args: RunArgs) -> ExitCode {
+    let flags = cirrus_edge::config::Overrides {
+        site: args.site,
+        device: args.device,
+        source: args.source,
+        port: args.port,
+        capture: args.capture,
+        speed: args.speed,
+        scene: args.scene,
+        listen: args.listen,
+        connect: args.connect,
+    };
+    let config = match cirrus_edge::config::Config::load(args.config.as_deref(), &flags) {
+        Ok(c) => c,
+        Err(e) => {
+            eprintln!("edge-node: bad configuration: {e}");
+            return ExitCode::from(EXIT_CONFIG);
+        }
+    };
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .or_else(|_| tracing_subscriber::EnvFilter::try_new(&config.log))
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let ansi = std::io::IsTerminal::is_terminal(&std::io::stderr());
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_ansi(ansi)
+        .with_writer(std::io::stderr)
+        .init();
+    let runtime = match tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+    {
+        Ok(r) => r,
+        Err(e) => {
+            eprintln!("edge-node: cannot start the runtime: {e}");
+            return ExitCode::FAILURE;
+        }
+    };
+    let result = runtime.block_on(async {
+        let shutdown = async {
+            #[cfg(unix)]
+            {
+                let mut term =
+                    match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
+                    {
+                        Ok(s) => s,
+                        Err(_) => {
+                            let _ = tokio::signal::ctrl_c().await;
+                            return;
+                        }
+                    };
+                tokio::select! {
+                    _ = term.recv() => {}
+                    _ = tokio::signal::ctrl_c() => {}
+                }
+            }
+            #[cfg(not(unix))]
+            {
+                let _ = tokio::signal::ctrl_c().await;
+            }
+        };
+        cirrus_edge::daemon::run(config, shutdown).await
+    });
+    // Do not wait for zenoh's background tasks beyond a moment.
+    runtime.shutdown_timeout(std::time::Duration::from_millis(300));
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("edge-node: {e}");
+            ExitCode::FAILURE
+        }
+    }
 }

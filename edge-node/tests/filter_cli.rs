@@ -161,7 +161,7 @@ fn bad_parameters_name_the_key_and_the_file() {
         "--params",
         p.to_str().unwrap(),
     ]);
-    assert_eq!(out.status.code(), Some(78), "EX_CONFIG");
+    assert_eq!(out.status.code(), Some(64), "EX_USAGE");
     let stderr = String::from_utf8(out.stderr).unwrap();
     assert!(
         stderr.contains("n_seg") && stderr.contains("bad.toml"),
@@ -175,7 +175,7 @@ fn bad_parameters_name_the_key_and_the_file() {
         "--params",
         p.to_str().unwrap(),
     ]);
-    assert_eq!(out.status.code(), Some(78));
+    assert_eq!(out.status.code(), Some(64));
     let stderr = String::from_utf8(out.stderr).unwrap();
     assert!(
         stderr.contains("bta") && stderr.contains("bad.toml"),

@@ -83,7 +83,7 @@ fn a_bad_scene_names_the_key_and_the_file() {
         ])
         .output()
         .unwrap();
-    assert_eq!(out.status.code(), Some(78));
+    assert_eq!(out.status.code(), Some(64));
     let e = String::from_utf8_lossy(&out.stderr);
     assert!(
         e.contains("device[0].pos") && e.contains("bad-scene.toml"),

@@ -227,7 +227,7 @@ impl NodeMessage for Odometry {
     }
 }
 
-/// CIRs rejected by each outlier rule of thesis P5 §4.4.
+/// CIRs rejected by each outlier rule of thesis P5 §4.4 (and for lying outside the window).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 pub struct RejectionCounts {
     /// RXPACC too low: the preamble was not fully accumulated (collision, weak signal).
@@ -236,6 +236,31 @@ pub struct RejectionCounts {
     pub pre_first_path: u64,
     /// The CIR's peak is far below or above the running mean's.
     pub amplitude: u64,
+    /// No sample of the CIR in the filter's window.
+    #[serde(default)]
+    pub out_of_window: u64,
+}
+
+/// The radio link's health, for nodes reading a serial radio.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub struct LinkCounts {
+    /// Frames decoded.
+    pub frames: u64,
+    /// Frames dropped (CRC, COBS, oversize, undecodable, invalid).
+    pub errors: u64,
+    /// Times the port was reopened after the device disappeared.
+    pub reconnects: u64,
+}
+
+/// The node's zenoh session.
+#[derive(Debug, Clone, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub struct ZenohState {
+    /// `peer` or `client`.
+    pub mode: String,
+    /// Peers connected now.
+    pub peers: u32,
+    /// Routers connected now.
+    pub routers: u32,
 }
 
 /// What radio an edge node drives.
@@ -249,7 +274,8 @@ pub struct RadioInfo {
     pub preamble_symbols: u32,
 }
 
-/// Health of one edge node, published periodically on `…/node/<id>/status`.
+/// Health of one edge node, published periodically on `…/node/<id>/status` and answered by a
+/// queryable on the same key.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct NodeStatus {
     /// The node's device.
@@ -258,10 +284,22 @@ pub struct NodeStatus {
     pub uptime_s: f64,
     /// CIRs received per second over the last reporting interval.
     pub cir_rate_hz: f64,
+    /// CIRs received since start.
+    #[serde(default)]
+    pub cirs: u64,
     /// CIRs rejected, by rule, since start.
     pub rejections: RejectionCounts,
+    /// Target paths detected since start.
+    #[serde(default)]
+    pub detections: u64,
     /// The radio.
     pub radio: RadioInfo,
+    /// The serial link (zero for replayed or simulated radios).
+    #[serde(default)]
+    pub link: LinkCounts,
+    /// The zenoh session.
+    #[serde(default)]
+    pub zenoh: ZenohState,
 }
 
 /// Where one device is, as self-localization estimated it.

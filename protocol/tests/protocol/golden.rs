@@ -261,7 +261,8 @@ fn mesh_odometry() {
 #[test]
 fn json_messages() {
     use mesh::{
-        DevicePosition, DevicePositions, NodeStatus, RadioInfo, RejectionCounts, TagPose, Track,
+        DevicePosition, DevicePositions, LinkCounts, NodeStatus, RadioInfo, RejectionCounts,
+        TagPose, Track, ZenohState,
     };
 
     fn check<T: mesh::JsonMessage + PartialEq + std::fmt::Debug>(msg: T, text: &str) {
@@ -332,17 +333,30 @@ fn json_messages() {
             device: DeviceId(4),
             uptime_s: 60.0,
             cir_rate_hz: 188.0,
+            cirs: 11280,
             rejections: RejectionCounts {
                 rxpacc: 1,
                 pre_first_path: 2,
                 amplitude: 3,
+                out_of_window: 0,
             },
+            detections: 5000,
             radio: RadioInfo {
                 radio: "dw1000".into(),
                 sample_period_ns: 1.001602564102564,
                 preamble_symbols: 128,
             },
+            link: LinkCounts {
+                frames: 11290,
+                errors: 2,
+                reconnects: 1,
+            },
+            zenoh: ZenohState {
+                mode: "peer".into(),
+                peers: 3,
+                routers: 0,
+            },
         },
-        r#"{"v":1,"device":4,"uptime_s":60.0,"cir_rate_hz":188.0,"rejections":{"rxpacc":1,"pre_first_path":2,"amplitude":3},"radio":{"radio":"dw1000","sample_period_ns":1.001602564102564,"preamble_symbols":128}}"#,
+        r#"{"v":1,"device":4,"uptime_s":60.0,"cir_rate_hz":188.0,"cirs":11280,"rejections":{"rxpacc":1,"pre_first_path":2,"amplitude":3,"out_of_window":0},"detections":5000,"radio":{"radio":"dw1000","sample_period_ns":1.001602564102564,"preamble_symbols":128},"link":{"frames":11290,"errors":2,"reconnects":1},"zenoh":{"mode":"peer","peers":3,"routers":0}}"#,
     );
 }

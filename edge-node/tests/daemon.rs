@@ -1,0 +1,344 @@
+//! The `edge-node run` daemon end to end: a replayed capture reaches an in-process zenoh
+//! subscriber on the documented keys; status answers queries; liveliness tokens exist; the
+//! serial source survives garbage and an unplugged radio; bad configuration and SIGTERM exit as
+//! documented.
+
+use std::io::Write;
+use std::net::TcpListener;
+use std::path::PathBuf;
+use std::process::Command;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use cirrus_edge::config::{Config, Overrides};
+use cirrus_edge::daemon::sources::{self, LinkCounters, Reading};
+use cirrus_edge::sim::{Event, Scene, Simulator};
+use cirrus_protocol::capture::{CaptureDevice, CaptureWriter, Header, Record};
+use cirrus_protocol::frame;
+use cirrus_protocol::keyspace::Key;
+use cirrus_protocol::link::{LinkMessage, Odometry};
+use cirrus_protocol::mesh::{self, NodeStatus, TargetPath};
+use cirrus_protocol::{DeviceId, Name};
+
+fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("cirrus-daemon-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    dir.join(name)
+}
+
+fn free_port() -> u16 {
+    TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+/// A capture of the simulated four-device room, `seconds` long.
+fn sim_capture(seconds: f64) -> PathBuf {
+    let path = scratch(&format!("room-{seconds}.jsonl"));
+    if path.exists() {
+        return path;
+    }
+    let scene_path =
+        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("scenes/four-devices-walker.toml");
+    let scene = Scene::from_toml_str(&std::fs::read_to_string(scene_path).unwrap()).unwrap();
+    let header = Header {
+        site: Name::new("home").unwrap(),
+        radio: "dw1000".into(),
+        sample_period_ns: cirrus_protocol::DW1000_SAMPLE_PERIOD_NS,
+        preamble_symbols: 128,
+        devices: scene
+            .devices
+            .iter()
+            .map(|d| CaptureDevice {
+                id: DeviceId(d.id),
+                pos: None,
+            })
+            .collect(),
+    };
+    let (mut w, mut text) = CaptureWriter::new(&header).unwrap();
+    text.push('\n');
+    let mut sim = Simulator::new(scene).unwrap();
+    sim.run_until(seconds, &mut |e| {
+        let r = match e {
+            Event::Cir(c) => Record::Cir(c),
+            Event::Range(r) => Record::Range(r),
+            _ => return,
+        };
+        text.push_str(&w.record(&r).unwrap());
+        text.push('\n');
+    });
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+fn client_config(port: u16) -> zenoh::Config {
+    let mut c = zenoh::Config::default();
+    c.insert_json5("mode", r#""peer""#).unwrap();
+    c.insert_json5("listen/endpoints", "[]").unwrap();
+    c.insert_json5("connect/endpoints", &format!(r#"["tcp/127.0.0.1:{port}"]"#))
+        .unwrap();
+    c.insert_json5("scouting/multicast/enabled", "false")
+        .unwrap();
+    c
+}
+
+#[test]
+fn replay_reaches_a_subscriber_on_the_documented_keys() {
+    let capture = sim_capture(12.0);
+    let port = free_port();
+    let toml = format!(
+        "site = \"home\"\ndevice = 2\nstatus_interval_s = 0.5\n[source]\nkind = \"replay\"\ncapture = \"{}\"\nspeed = 4.0\n\
+         [filter]\nwarmup = 300\n[zenoh]\nlisten = [\"tcp/127.0.0.1:{port}\"]\n",
+        capture.display()
+    );
+    let config = Config::from_toml_str(&toml, None, &Overrides::default()).unwrap();
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap();
+    rt.block_on(async {
+        let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+        let node = tokio::spawn(cirrus_edge::daemon::run(config, async {
+            let _ = stop_rx.await;
+        }));
+        // Give the node a moment to listen, then connect a subscriber.
+        tokio::time::sleep(Duration::from_millis(300)).await;
+        let session = zenoh::open(client_config(port)).await.unwrap();
+        let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel();
+        let _sub = session
+            .declare_subscriber("cirrus/home/node/**")
+            .callback(move |s| {
+                let _ = tx.send((
+                    s.key_expr().to_string(),
+                    s.payload().to_bytes().to_vec(),
+                    s.encoding().to_string(),
+                ));
+            })
+            .await
+            .unwrap();
+        let (mut tps, mut ranges, mut statuses) = (0, 0, 0);
+        let deadline = Instant::now() + Duration::from_secs(20);
+        while (tps < 20 || ranges < 5 || statuses < 1) && Instant::now() < deadline {
+            let Ok(Some((key, payload, encoding))) =
+                tokio::time::timeout(Duration::from_secs(5), rx.recv()).await
+            else {
+                break;
+            };
+            match key.parse::<Key>().unwrap() {
+                Key::TargetPath { site, device, tx } => {
+                    assert_eq!((site.as_str(), device), ("home", DeviceId(2)));
+                    let tp: TargetPath = mesh::decode(&payload).unwrap();
+                    assert_eq!((tp.rx, tp.tx), (device, tx));
+                    assert!((-4.0..36.1).contains(&tp.delay_ns));
+                    tps += 1;
+                }
+                Key::Range { device, peer, .. } => {
+                    let r: mesh::Range = mesh::decode(&payload).unwrap();
+                    assert_eq!((r.a, r.b), (device, peer));
+                    assert_eq!(device, DeviceId(2), "only this node's ranges");
+                    assert!((1.0..8.0).contains(&r.range_m), "{}", r.range_m);
+                    ranges += 1;
+                }
+                Key::Status { device, .. } => {
+                    assert_eq!(encoding, "application/json");
+                    let st: NodeStatus = mesh::from_json(&payload).unwrap();
+                    assert_eq!(st.device, device);
+                    statuses += 1;
+                }
+                other => panic!("unexpected key {other}"),
+            }
+        }
+        assert!(
+            tps >= 20 && ranges >= 5 && statuses >= 1,
+            "tp {tps}, ranges {ranges}, status {statuses}"
+        );
+        // The status answers queries, as JSON.
+        let replies = session.get("cirrus/home/node/2/status").await.unwrap();
+        let reply = tokio::time::timeout(Duration::from_secs(5), replies.recv_async())
+            .await
+            .unwrap()
+            .unwrap();
+        let sample = reply.result().unwrap();
+        let st: NodeStatus = mesh::from_json(&sample.payload().to_bytes()).unwrap();
+        assert!(st.cirs > 0 && st.detections > 0, "{st:?}");
+        assert_eq!(st.zenoh.mode, "peer");
+        // The liveliness token is there.
+        let alive = session
+            .liveliness()
+            .get("cirrus/home/node/*/alive")
+            .await
+            .unwrap();
+        let token = tokio::time::timeout(Duration::from_secs(5), alive.recv_async())
+            .await
+            .unwrap()
+            .unwrap();
+        assert_eq!(
+            token.result().unwrap().key_expr().as_str(),
+            "cirrus/home/node/2/alive"
+        );
+        // Shutdown is prompt.
+        let t0 = Instant::now();
+        stop_tx.send(()).unwrap();
+        tokio::time::timeout(Duration::from_secs(2), node)
+            .await
+            .unwrap()
+            .unwrap()
+            .unwrap();
+        assert!(t0.elapsed() < Duration::from_secs(1), "{:?}", t0.elapsed());
+        session.close().await.unwrap();
+    });
+}
+
+#[test]
+fn serial_source_survives_garbage_and_an_unplugged_radio() {
+    use serialport::TTYPort;
+    // The daemon opens the radio through a symlink, as through /dev/serial/by-id/…; unplugging
+    // removes the pseudo-terminal, plugging in makes a new one the link points to.
+    let link = scratch("radio");
+    let plug = |link: &PathBuf| {
+        let (master, slave) = TTYPort::pair().unwrap();
+        let name = serialport::SerialPort::name(&slave).unwrap();
+        drop(slave);
+        let _ = std::fs::remove_file(link);
+        std::os::unix::fs::symlink(&name, link).unwrap();
+        master
+    };
+    let msg = |i: u16| {
+        LinkMessage::Odometry(Odometry {
+            device: DeviceId(9),
+            dp_m: f32::from(i),
+            dtheta_rad: 0.0,
+            interval_us: 15_000,
+        })
+    };
+    let mut master = plug(&link);
+    let (tx, mut rx) = tokio::sync::mpsc::channel(1024);
+    let stop = Arc::new(AtomicBool::new(false));
+    let counters = Arc::new(LinkCounters::default());
+    let source = {
+        let (port, stop, counters) = (link.display().to_string(), stop.clone(), counters.clone());
+        std::thread::spawn(move || sources::serial(port, 115_200, tx, stop, counters))
+    };
+    let wait_for = |rx: &mut tokio::sync::mpsc::Receiver<Reading>, n: usize| {
+        let mut got = Vec::new();
+        let deadline = Instant::now() + Duration::from_secs(10);
+        while got.len() < n && Instant::now() < deadline {
+            match rx.try_recv() {
+                Ok(Reading::Link { msg, .. }) => got.push(*msg),
+                Ok(_) => {}
+                Err(_) => std::thread::sleep(Duration::from_millis(10)),
+            }
+        }
+        got
+    };
+    // Let the source open the port before writing.
+    std::thread::sleep(Duration::from_millis(300));
+    for i in 0..10 {
+        master
+            .write_all(&frame::to_frame(&msg(i)).unwrap())
+            .unwrap();
+        // Line noise between frames.
+        master
+            .write_all(&[0x13, 0x37, 0x00, 0xff, 0xfe, 0x00])
+            .unwrap();
+    }
+    master.flush().unwrap();
+    let first = wait_for(&mut rx, 10);
+    assert_eq!(first, (0..10).map(msg).collect::<Vec<_>>());
+    // Unplug: the pseudo-terminal disappears; the source notices and retries.
+    drop(master);
+    std::thread::sleep(Duration::from_millis(400));
+    let mut master = plug(&link);
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while counters.reconnects.load(Ordering::Relaxed) == 0 && Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    assert_eq!(counters.reconnects.load(Ordering::Relaxed), 1);
+    std::thread::sleep(Duration::from_millis(100));
+    for i in 10..15 {
+        master
+            .write_all(&frame::to_frame(&msg(i)).unwrap())
+            .unwrap();
+    }
+    master.flush().unwrap();
+    let second = wait_for(&mut rx, 5);
+    assert_eq!(second, (10..15).map(msg).collect::<Vec<_>>());
+    assert_eq!(counters.frames.load(Ordering::Relaxed), 15);
+    // Each noise burst is two bad frames (COBS, then too short).
+    assert!(
+        counters.errors.load(Ordering::Relaxed) >= 10,
+        "{}",
+        counters.errors.load(Ordering::Relaxed)
+    );
+    stop.store(true, Ordering::Relaxed);
+    drop(rx);
+    source.join().unwrap();
+}
+
+#[test]
+fn bad_configuration_exits_64_naming_key_and_file() {
+    let cfg = scratch("bad.toml");
+    std::fs::write(&cfg, "site = \"home\"\ndevice = 2\n[source]\nkind = \"replay\"\ncapture = \"x.jsonl\"\nspeed = \"fast\"\n").unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_edge-node"))
+        .args(["run", "--config", cfg.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(64));
+    let e = String::from_utf8_lossy(&out.stderr);
+    assert!(e.contains("source.speed") && e.contains("bad.toml"), "{e}");
+    let out = Command::new(env!("CARGO_BIN_EXE_edge-node"))
+        .args(["run", "--site", "home"])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(64));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("device"));
+}
+
+#[test]
+fn sigterm_exits_0_within_a_second() {
+    let capture = sim_capture(12.0);
+    let port = free_port();
+    let mut child = Command::new(env!("CARGO_BIN_EXE_edge-node"))
+        .args([
+            "run",
+            "--site",
+            "home",
+            "--device",
+            "1",
+            "--source",
+            "replay",
+            "--capture",
+            capture.to_str().unwrap(),
+        ])
+        .args(["--listen", &format!("tcp/127.0.0.1:{port}")])
+        .env("RUST_LOG", "warn")
+        .spawn()
+        .unwrap();
+    // Wait until it listens (a connection succeeds), then ask it to stop.
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() && Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let t0 = Instant::now();
+    let status = Command::new("kill")
+        .args(["-TERM", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let code = loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            break s;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(3),
+            "still running after SIGTERM"
+        );
+        std::thread::sleep(Duration::from_millis(10));
+    };
+    assert_eq!(code.code(), Some(0));
+    assert!(t0.elapsed() < Duration::from_secs(1), "{:?}", t0.elapsed());
+}
