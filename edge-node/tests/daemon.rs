@@ -342,3 +342,94 @@ fn sigterm_exits_0_within_a_second() {
     assert_eq!(code.code(), Some(0));
     assert!(t0.elapsed() < Duration::from_secs(1), "{:?}", t0.elapsed());
 }
+
+/// Run a node from `toml` in-process; collect the keys published under `cirrus/home/node/**`
+/// until `enough` says so (or 20 s pass); stop the node.
+fn keys_published(
+    toml: &str,
+    port: u16,
+    enough: impl Fn(&std::collections::BTreeSet<String>) -> bool,
+) -> std::collections::BTreeSet<String> {
+    let config = Config::from_toml_str(toml, None, &Overrides::default()).unwrap();
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap();
+    rt.block_on(async {
+        let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+        let node = tokio::spawn(cirrus_edge::daemon::run(config, async {
+            let _ = stop_rx.await;
+        }));
+        tokio::time::sleep(Duration::from_millis(300)).await;
+        let session = zenoh::open(client_config(port)).await.unwrap();
+        let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel();
+        let _sub = session
+            .declare_subscriber("cirrus/home/node/**")
+            .callback(move |s| {
+                let _ = tx.send(s.key_expr().to_string());
+            })
+            .await
+            .unwrap();
+        let mut keys = std::collections::BTreeSet::new();
+        let deadline = Instant::now() + Duration::from_secs(20);
+        while !enough(&keys) && Instant::now() < deadline {
+            if let Ok(Some(k)) = tokio::time::timeout(Duration::from_secs(5), rx.recv()).await {
+                keys.insert(k);
+            }
+        }
+        stop_tx.send(()).unwrap();
+        tokio::time::timeout(Duration::from_secs(2), node)
+            .await
+            .unwrap()
+            .unwrap()
+            .unwrap();
+        session.close().await.unwrap();
+        keys
+    })
+}
+
+#[test]
+fn one_process_replays_a_whole_network() {
+    let capture = sim_capture(12.0);
+    let port = free_port();
+    let toml = format!(
+        "site = \"home\"\ndevice = 1\n[source]\nkind = \"replay\"\ncapture = \"{}\"\nspeed = \"max\"\nall_devices = true\n\
+         [filter]\nwarmup = 300\n[zenoh]\nlisten = [\"tcp/127.0.0.1:{port}\"]\n",
+        capture.display()
+    );
+    let receivers = |keys: &std::collections::BTreeSet<String>| {
+        keys.iter()
+            .filter(|k| k.contains("/tp/"))
+            .map(|k| k.split('/').nth(3).unwrap_or("").to_string())
+            .collect::<std::collections::BTreeSet<_>>()
+    };
+    let keys = keys_published(&toml, port, |k| receivers(k).len() >= 4);
+    assert_eq!(
+        receivers(&keys).len(),
+        4,
+        "target paths from every receiver: {keys:?}"
+    );
+}
+
+#[test]
+fn a_simulated_tag_publishes_cir_windows_and_odometry() {
+    let scene = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("scenes/vacuum-tag.toml");
+    let port = free_port();
+    let toml = format!(
+        "site = \"home\"\ndevice = 9\nrole = \"tag\"\n[source]\nkind = \"sim\"\nscene = \"{}\"\nall_devices = true\n\
+         [zenoh]\nlisten = [\"tcp/127.0.0.1:{port}\"]\n",
+        scene.display()
+    );
+    let want = [
+        "cirrus/home/node/9/odom",
+        "cirrus/home/node/9/cir/1",
+        "cirrus/home/node/1/range/9",
+    ];
+    let keys = keys_published(&toml, port, |k| want.iter().all(|w| k.contains(*w)));
+    for w in want {
+        assert!(keys.contains(w), "{w} missing from {keys:?}");
+    }
+    // The tag is not run through the radar filter.
+    assert!(!keys.iter().any(|k| k.starts_with("cirrus/home/node/9/tp/")));
+}
