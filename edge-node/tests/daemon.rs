@@ -393,10 +393,13 @@ fn keys_published(
 fn one_process_replays_a_whole_network() {
     let capture = sim_capture(12.0);
     let port = free_port();
+    let recording = scratch("recording.jsonl");
+    let _ = std::fs::remove_file(&recording);
     let toml = format!(
         "site = \"home\"\ndevice = 1\n[source]\nkind = \"replay\"\ncapture = \"{}\"\nspeed = \"max\"\nall_devices = true\n\
-         [filter]\nwarmup = 300\n[zenoh]\nlisten = [\"tcp/127.0.0.1:{port}\"]\n",
-        capture.display()
+         [filter]\nwarmup = 300\n[zenoh]\nlisten = [\"tcp/127.0.0.1:{port}\"]\n[record]\npath = \"{}\"\n",
+        capture.display(),
+        recording.display()
     );
     let receivers = |keys: &std::collections::BTreeSet<String>| {
         keys.iter()
