@@ -8,8 +8,9 @@
 
 use std::collections::{BTreeMap, BTreeSet};
 
+use cirrus_protocol::capture::{self, Record};
 use cirrus_protocol::keyspace::Key;
-use cirrus_protocol::link::{Complex16, FpIndex, TwrReport};
+use cirrus_protocol::link::{Complex16, FpIndex, LinkMessage, TwrReport};
 use cirrus_protocol::mesh::{
     self, CirWindow, MeshError, RadioInfo, RejectionCounts, TpQuality, CIR_WINDOW_FP,
     CIR_WINDOW_LEN,
@@ -271,6 +272,112 @@ impl NodeCore {
                 }
             }
         }
+    }
+
+    /// Feed a capture record (replay, sim). `dt_s` is the odometry interval when known.
+    pub fn update_record(&mut self, r: &Record, dt_s: Option<f64>, out: &mut Vec<Publication>) {
+        match r {
+            Record::Cir(c) => {
+                let cir = Cir {
+                    fp_index: c.fp_index,
+                    rxpacc: c.rxpacc,
+                    first_index: c.first_index,
+                    samples: &c.samples,
+                };
+                self.update(
+                    Input::Cir {
+                        t: c.t,
+                        rx: c.rx,
+                        tx: c.tx,
+                        cir,
+                    },
+                    out,
+                );
+            }
+            Record::Range(x) => self.update(
+                Input::Range {
+                    t: x.t,
+                    a: x.a,
+                    b: x.b,
+                    range_m: x.range_m,
+                },
+                out,
+            ),
+            Record::Odometry(o) => {
+                self.update(
+                    Input::Odometry {
+                        t: o.t,
+                        device: o.device,
+                        dp_m: o.dp,
+                        dtheta_rad: o.dtheta,
+                        dt_s,
+                    },
+                    out,
+                );
+            }
+            // IMU samples are recorded, not published: no key carries them yet.
+            Record::Imu(_) => {}
+        }
+    }
+
+    /// Feed a radio-link message received at `t`; returns it as a capture record (DS-TWR
+    /// timestamps as the range they give) for recording, or `None` for inconsistent timestamps.
+    pub fn update_link(
+        &mut self,
+        t: f64,
+        msg: LinkMessage,
+        out: &mut Vec<Publication>,
+    ) -> Option<Record> {
+        let (record, dt) = match msg {
+            LinkMessage::Cir(c) => (
+                Record::Cir(capture::CirRecord {
+                    t,
+                    rx: c.rx,
+                    tx: c.tx,
+                    fp_index: c.fp_index,
+                    rxpacc: c.rxpacc,
+                    first_index: c.first_index,
+                    samples: c.samples.to_vec(),
+                }),
+                None,
+            ),
+            LinkMessage::Twr(report) => {
+                let (a, b, range_m) = match report {
+                    TwrReport::DsTwr(x) => match x.range_m() {
+                        Ok(r) => (x.initiator, x.responder, r),
+                        Err(_) => {
+                            self.counts.bad_twr += 1;
+                            return None;
+                        }
+                    },
+                    TwrReport::Range(r) => (r.initiator, r.responder, f64::from(r.range_m)),
+                };
+                (
+                    Record::Range(capture::RangeRecord { t, a, b, range_m }),
+                    None,
+                )
+            }
+            LinkMessage::Odometry(o) => (
+                Record::Odometry(capture::OdometryRecord {
+                    t,
+                    device: o.device,
+                    dp: f64::from(o.dp_m),
+                    dtheta: f64::from(o.dtheta_rad),
+                }),
+                Some(f64::from(o.interval_us) * 1e-6),
+            ),
+            LinkMessage::Imu(i) => (
+                Record::Imu(capture::ImuRecord {
+                    t,
+                    device: i.device,
+                    acc: i.acc.map(f64::from),
+                    gyr: i.gyr.map(f64::from),
+                }),
+                None,
+            ),
+        };
+        self.update_record(&record, dt, out);
+        Some(record)
     }
 
     fn range(

@@ -16,15 +16,14 @@ use std::time::{Duration, Instant};
 
 use cirrus_protocol::capture::{self as cap, Record};
 use cirrus_protocol::keyspace::Key;
-use cirrus_protocol::link::LinkMessage;
 use cirrus_protocol::mesh::{self, NodeStatus};
 use cirrus_protocol::DeviceId;
 use tracing::{info, warn};
 use zenoh::bytes::Encoding;
 
-use crate::cir_filter::{Cir, Radio};
+use crate::cir_filter::Radio;
 use crate::config::{Config, Role, Source};
-use crate::node::{Input, NodeCore, NodeSettings};
+use crate::node::{NodeCore, NodeSettings};
 use crate::sim::{Scene, SimRadio};
 use recorder::Recorder;
 use sources::{Devices, LinkCounters, Reading};
@@ -378,140 +377,14 @@ fn feed(
             *source_open = false;
             return;
         }
-        Reading::Record(r) => r,
-        Reading::Link { t, msg } => {
-            // Link messages become publications directly; recordings store them as records.
-            match *msg {
-                LinkMessage::Cir(c) => {
-                    let cir = Cir {
-                        fp_index: c.fp_index,
-                        rxpacc: c.rxpacc,
-                        first_index: c.first_index,
-                        samples: &c.samples,
-                    };
-                    core.update(
-                        Input::Cir {
-                            t,
-                            rx: c.rx,
-                            tx: c.tx,
-                            cir,
-                        },
-                        out,
-                    );
-                    if let Some(r) = recorder.as_mut() {
-                        let rec = Record::Cir(cap::CirRecord {
-                            t,
-                            rx: c.rx,
-                            tx: c.tx,
-                            fp_index: c.fp_index,
-                            rxpacc: c.rxpacc,
-                            first_index: c.first_index,
-                            samples: c.samples.to_vec(),
-                        });
-                        record_or_warn(r, &rec);
-                    }
-                }
-                LinkMessage::Twr(report) => {
-                    core.update(Input::Twr { t, report }, out);
-                    if let Some(r) = recorder.as_mut() {
-                        let range = match report {
-                            cirrus_protocol::link::TwrReport::DsTwr(x) => {
-                                x.range_m().ok().map(|m| (x.initiator, x.responder, m))
-                            }
-                            cirrus_protocol::link::TwrReport::Range(f) => {
-                                Some((f.initiator, f.responder, f64::from(f.range_m)))
-                            }
-                        };
-                        if let Some((a, b, range_m)) = range {
-                            record_or_warn(
-                                r,
-                                &Record::Range(cap::RangeRecord { t, a, b, range_m }),
-                            );
-                        }
-                    }
-                }
-                LinkMessage::Odometry(o) => {
-                    let dt = f64::from(o.interval_us) * 1e-6;
-                    core.update(
-                        Input::Odometry {
-                            t,
-                            device: o.device,
-                            dp_m: f64::from(o.dp_m),
-                            dtheta_rad: f64::from(o.dtheta_rad),
-                            dt_s: Some(dt),
-                        },
-                        out,
-                    );
-                    if let Some(r) = recorder.as_mut() {
-                        record_or_warn(
-                            r,
-                            &Record::Odometry(cap::OdometryRecord {
-                                t,
-                                device: o.device,
-                                dp: f64::from(o.dp_m),
-                                dtheta: f64::from(o.dtheta_rad),
-                            }),
-                        );
-                    }
-                }
-                LinkMessage::Imu(i) => {
-                    if let Some(r) = recorder.as_mut() {
-                        record_or_warn(
-                            r,
-                            &Record::Imu(cap::ImuRecord {
-                                t,
-                                device: i.device,
-                                acc: i.acc.map(f64::from),
-                                gyr: i.gyr.map(f64::from),
-                            }),
-                        );
-                    }
-                }
-            }
-            return;
+        Reading::Link { t, msg } => core.update_link(t, *msg, out),
+        Reading::Record(r) => {
+            core.update_record(&r, None, out);
+            Some(r)
         }
     };
-    if let Some(r) = recorder.as_mut() {
-        record_or_warn(r, &record);
-    }
-    match &record {
-        Record::Cir(c) => {
-            let cir = Cir {
-                fp_index: c.fp_index,
-                rxpacc: c.rxpacc,
-                first_index: c.first_index,
-                samples: &c.samples,
-            };
-            core.update(
-                Input::Cir {
-                    t: c.t,
-                    rx: c.rx,
-                    tx: c.tx,
-                    cir,
-                },
-                out,
-            );
-        }
-        Record::Range(x) => core.update(
-            Input::Range {
-                t: x.t,
-                a: x.a,
-                b: x.b,
-                range_m: x.range_m,
-            },
-            out,
-        ),
-        Record::Odometry(o) => core.update(
-            Input::Odometry {
-                t: o.t,
-                device: o.device,
-                dp_m: o.dp,
-                dtheta_rad: o.dtheta,
-                dt_s: None,
-            },
-            out,
-        ),
-        Record::Imu(_) => {}
+    if let (Some(r), Some(rec)) = (recorder.as_mut(), record) {
+        record_or_warn(r, &rec);
     }
 }
 
