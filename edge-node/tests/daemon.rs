@@ -436,3 +436,62 @@ fn a_simulated_tag_publishes_cir_windows_and_odometry() {
     // The tag is not run through the radar filter.
     assert!(!keys.iter().any(|k| k.starts_with("cirrus/home/node/9/tp/")));
 }
+
+#[test]
+fn a_node_serves_over_mutual_tls() {
+    let tls = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/data/tls");
+    let capture = sim_capture(12.0);
+    let port = free_port();
+    let toml = format!(
+        "site = \"home\"\ndevice = 3\nstatus_interval_s = 0.3\n[source]\nkind = \"replay\"\ncapture = \"{}\"\n\
+         [zenoh]\nlisten = [\"tls/127.0.0.1:{port}\"]\n[zenoh.tls]\nroot_ca = \"{t}/ca.pem\"\ncert = \"{t}/node.pem\"\nkey = \"{t}/node.key\"\n",
+        capture.display(),
+        t = tls.display()
+    );
+    let config = Config::from_toml_str(&toml, None, &Overrides::default()).unwrap();
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap();
+    rt.block_on(async {
+        let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+        let node = tokio::spawn(cirrus_edge::daemon::run(config, async {
+            let _ = stop_rx.await;
+        }));
+        tokio::time::sleep(Duration::from_millis(300)).await;
+        let mut c = zenoh::Config::default();
+        let p = |f: &str| format!("\"{}\"", tls.join(f).display());
+        c.insert_json5("mode", r#""peer""#).unwrap();
+        c.insert_json5("listen/endpoints", "[]").unwrap();
+        c.insert_json5("connect/endpoints", &format!(r#"["tls/localhost:{port}"]"#))
+            .unwrap();
+        c.insert_json5("scouting/multicast/enabled", "false")
+            .unwrap();
+        c.insert_json5("transport/link/tls/root_ca_certificate", &p("ca.pem"))
+            .unwrap();
+        c.insert_json5("transport/link/tls/connect_certificate", &p("node.pem"))
+            .unwrap();
+        c.insert_json5("transport/link/tls/connect_private_key", &p("node.key"))
+            .unwrap();
+        c.insert_json5("transport/link/tls/enable_mtls", "true")
+            .unwrap();
+        let session = zenoh::open(c).await.unwrap();
+        let replies = session.get("cirrus/home/node/3/status").await.unwrap();
+        let reply = tokio::time::timeout(Duration::from_secs(5), replies.recv_async())
+            .await
+            .unwrap()
+            .unwrap();
+        let st: NodeStatus =
+            mesh::from_json(&reply.result().unwrap().payload().to_bytes()).unwrap();
+        assert_eq!(st.device, DeviceId(3));
+        assert_eq!(st.zenoh.peers, 1, "the TLS client is connected");
+        stop_tx.send(()).unwrap();
+        tokio::time::timeout(Duration::from_secs(2), node)
+            .await
+            .unwrap()
+            .unwrap()
+            .unwrap();
+        session.close().await.unwrap();
+    });
+}
