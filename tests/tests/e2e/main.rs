@@ -4,6 +4,7 @@
 mod filter_agreement;
 mod filter_behaviour;
 mod real_captures;
+mod self_localization;
 mod sim_pipeline;
 
 use std::path::PathBuf;

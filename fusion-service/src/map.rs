@@ -1,0 +1,817 @@
+//! Self-localization: where the radios are, from the ranges they measure to each other.
+//!
+//! 1. **Robust per-pair statistics**: the last `window` ranges of each pair; samples farther
+//!    than `outlier_mads` robust standard deviations (1.4826·MAD) from the median are dropped
+//!    (NLOS, multipath, bad exchanges); the pair's distance is the inliers' mean and its
+//!    uncertainty their standard error (plus a floor for model error).
+//! 2. **Start**: classical multidimensional scaling of the distance matrix (double-centred
+//!    squared distances, top eigenvectors), missing pairs filled by shortest paths.
+//! 3. **Refinement**: weighted nonlinear least squares on ‖xₐ − x_b‖ − d_ab (Levenberg–Marquardt,
+//!    the `levenberg-marquardt` crate), with Huber weights re-estimated a few times so that a
+//!    pair that still disagrees cannot pull the map.
+//! 4. **Frame**: by default a canonical one — the lowest id at the origin, the second on +x, the
+//!    third on the +y side; or an origin and x-axis device from config; or a best rigid fit
+//!    (rotation, translation and, if needed, reflection) onto surveyed positions.
+//! 5. **Report**: residual per pair, RMS residual, per-device 1-σ position uncertainty from the
+//!    weighted Jacobian.
+//!
+//! Pure: ranges in, a solution out; no clock, no I/O.
+
+use std::collections::{BTreeMap, BTreeSet, VecDeque};
+
+use cirrus_protocol::DeviceId;
+use levenberg_marquardt::{LeastSquaresProblem, LevenbergMarquardt};
+use nalgebra::{DMatrix, DVector, Dyn, Owned, SymmetricEigen, Vector3};
+
+/// Planar or spatial map.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Dims {
+    /// x, y: ranges are taken as planar distances (radios at one height).
+    Two,
+    /// x, y, z.
+    Three,
+}
+
+impl Dims {
+    fn n(self) -> usize {
+        match self {
+            Dims::Two => 2,
+            Dims::Three => 3,
+        }
+    }
+}
+
+/// How the map is placed in space.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Reference {
+    /// Lowest id at the origin, second lowest on +x, third on +y (+z: fourth above the plane).
+    Canonical,
+    /// `origin` at the origin, `x_axis` on +x, the remaining devices' mean on +y.
+    Anchored {
+        /// The device at the origin.
+        origin: DeviceId,
+        /// The device on the +x axis.
+        x_axis: DeviceId,
+    },
+    /// Best rigid fit onto surveyed positions of some devices (at least 3, not collinear).
+    Surveyed(BTreeMap<DeviceId, [f64; 3]>),
+}
+
+/// Parameters; `Default` is what the service uses.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MapParams {
+    /// Planar or spatial.
+    pub dims: Dims,
+    /// Ranges kept per pair.
+    pub window: usize,
+    /// A pair enters the map with at least this many ranges.
+    pub min_samples: usize,
+    /// Samples beyond this many robust standard deviations from the pair's median are outliers.
+    pub outlier_mads: f64,
+    /// Uncertainty floor of a pair's distance, metres (model error: antenna offsets, heights).
+    pub floor_m: f64,
+    /// Huber threshold in units of a pair's uncertainty.
+    pub huber_k: f64,
+    /// Where the map is placed.
+    pub reference: Reference,
+}
+
+impl Default for MapParams {
+    fn default() -> Self {
+        Self {
+            dims: Dims::Two,
+            window: 200,
+            min_samples: 5,
+            outlier_mads: 3.0,
+            floor_m: 0.01,
+            huber_k: 3.0,
+            reference: Reference::Canonical,
+        }
+    }
+}
+
+/// The robust distance of one pair.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PairEstimate {
+    /// Distance, metres.
+    pub distance_m: f64,
+    /// Its standard uncertainty, metres.
+    pub std_m: f64,
+    /// Inlier samples used.
+    pub inliers: usize,
+    /// Samples dropped as outliers.
+    pub outliers: usize,
+}
+
+/// A located network.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Solution {
+    /// Positions, metres (z = 0 in a planar map).
+    pub positions: BTreeMap<DeviceId, Vector3<f64>>,
+    /// 1-σ position uncertainty per device, metres.
+    pub std_m: BTreeMap<DeviceId, f64>,
+    /// Fitted minus measured distance per pair, metres.
+    pub residuals: BTreeMap<(DeviceId, DeviceId), f64>,
+    /// RMS of the residuals, metres.
+    pub rms_residual_m: f64,
+}
+
+/// Why no map can be made yet.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[non_exhaustive]
+pub enum MapError {
+    /// Fewer devices with enough ranges than the dimension needs (3 for 2-D, 4 for 3-D).
+    #[error("{have} devices with enough ranges; a {dims}-D map needs at least {need}")]
+    TooFewDevices {
+        /// Devices usable.
+        have: usize,
+        /// Devices needed.
+        need: usize,
+        /// 2 or 3.
+        dims: usize,
+    },
+    /// The ranges do not connect all devices into one network.
+    #[error("the ranged pairs do not connect every device")]
+    Disconnected,
+    /// The geometry does not fix the map (devices collinear, or coplanar in 3-D).
+    #[error("the devices are collinear (or coplanar in 3-D): the map is not determined")]
+    Degenerate,
+    /// A reference device of the configuration has no position in the map.
+    #[error("reference device {0} is not in the map")]
+    MissingReference(DeviceId),
+}
+
+/// The self-localization state: per-pair ranges and the latest solution.
+#[derive(Debug, Clone)]
+pub struct NetworkMap {
+    p: MapParams,
+    pairs: BTreeMap<(DeviceId, DeviceId), VecDeque<f64>>,
+}
+
+fn key(a: DeviceId, b: DeviceId) -> (DeviceId, DeviceId) {
+    if a < b {
+        (a, b)
+    } else {
+        (b, a)
+    }
+}
+
+fn median(v: &mut [f64]) -> f64 {
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        0.5 * (v[n / 2 - 1] + v[n / 2])
+    }
+}
+
+impl NetworkMap {
+    /// An empty map.
+    pub fn new(params: MapParams) -> Self {
+        Self {
+            p: params,
+            pairs: BTreeMap::new(),
+        }
+    }
+
+    /// Add a range between `a` and `b` (either direction); non-finite or negative ranges and
+    /// self-ranges are ignored.
+    pub fn add_range(&mut self, a: DeviceId, b: DeviceId, range_m: f64) {
+        if a == b || !range_m.is_finite() || range_m < 0.0 {
+            return;
+        }
+        let q = self.pairs.entry(key(a, b)).or_default();
+        if q.len() == self.p.window {
+            q.pop_front();
+        }
+        q.push_back(range_m);
+    }
+
+    /// Forget a device (it left the network).
+    pub fn remove_device(&mut self, d: DeviceId) {
+        self.pairs.retain(|&(a, b), _| a != d && b != d);
+    }
+
+    /// The robust estimate of one pair, once it has enough ranges.
+    pub fn pair(&self, a: DeviceId, b: DeviceId) -> Option<PairEstimate> {
+        let q = self.pairs.get(&key(a, b))?;
+        if q.len() < self.p.min_samples {
+            return None;
+        }
+        let mut v: Vec<f64> = q.iter().copied().collect();
+        let med = median(&mut v);
+        let mut dev: Vec<f64> = v.iter().map(|x| (x - med).abs()).collect();
+        let sigma = 1.4826 * median(&mut dev);
+        let limit = self.p.outlier_mads * sigma.max(1e-4);
+        let inl: Vec<f64> = v
+            .iter()
+            .copied()
+            .filter(|x| (x - med).abs() <= limit)
+            .collect();
+        let n = inl.len() as f64;
+        let mean = inl.iter().sum::<f64>() / n;
+        let var = if inl.len() > 1 {
+            inl.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0)
+        } else {
+            0.0
+        };
+        let std_m = (var / n + self.p.floor_m * self.p.floor_m).sqrt();
+        Some(PairEstimate {
+            distance_m: mean,
+            std_m,
+            inliers: inl.len(),
+            outliers: v.len() - inl.len(),
+        })
+    }
+
+    /// Locate every device that has enough ranges.
+    pub fn solve(&self) -> Result<Solution, MapError> {
+        let k = self.p.dims.n();
+        let mut est: BTreeMap<(DeviceId, DeviceId), PairEstimate> = BTreeMap::new();
+        for &(a, b) in self.pairs.keys() {
+            if let Some(e) = self.pair(a, b) {
+                est.insert((a, b), e);
+            }
+        }
+        let ids: Vec<DeviceId> = est
+            .keys()
+            .flat_map(|&(a, b)| [a, b])
+            .collect::<BTreeSet<_>>()
+            .into_iter()
+            .collect();
+        let n = ids.len();
+        if n < k + 1 {
+            return Err(MapError::TooFewDevices {
+                have: n,
+                need: k + 1,
+                dims: k,
+            });
+        }
+        let index: BTreeMap<DeviceId, usize> =
+            ids.iter().enumerate().map(|(i, &d)| (d, i)).collect();
+        // Distances, missing ones by shortest path (Floyd–Warshall) for the start only.
+        let mut d = DMatrix::from_element(n, n, f64::INFINITY);
+        for i in 0..n {
+            d[(i, i)] = 0.0;
+        }
+        for (&(a, b), e) in &est {
+            let (i, j) = (index[&a], index[&b]);
+            d[(i, j)] = e.distance_m;
+            d[(j, i)] = e.distance_m;
+        }
+        for m in 0..n {
+            for i in 0..n {
+                for j in 0..n {
+                    let via = d[(i, m)] + d[(m, j)];
+                    if via < d[(i, j)] {
+                        d[(i, j)] = via;
+                    }
+                }
+            }
+        }
+        if d.iter().any(|v| !v.is_finite()) {
+            return Err(MapError::Disconnected);
+        }
+        let x0 = classical_mds(&d, k).ok_or(MapError::Degenerate)?;
+        // Refinement with Huber re-weighting.
+        let pairs: Vec<(usize, usize, f64, f64)> = est
+            .iter()
+            .map(|(&(a, b), e)| (index[&a], index[&b], e.distance_m, e.std_m))
+            .collect();
+        let mut x = x0;
+        let mut robust = vec![1.0; pairs.len()];
+        for _ in 0..4 {
+            let problem = Problem {
+                pairs: &pairs,
+                robust: &robust,
+                k,
+                x: x.clone(),
+            };
+            let (solved, _report) = LevenbergMarquardt::new().minimize(problem);
+            x = solved.x;
+            for (w, &(i, j, dist, std)) in robust.iter_mut().zip(&pairs) {
+                let r = (distance(&x, i, j, k) - dist) / std;
+                *w = if r.abs() <= self.p.huber_k {
+                    1.0
+                } else {
+                    self.p.huber_k / r.abs()
+                };
+            }
+        }
+        // Uncertainty from the weighted Jacobian at the solution (pseudo-inverse: the map's
+        // position and orientation are free).
+        let problem = Problem {
+            pairs: &pairs,
+            robust: &robust,
+            k,
+            x: x.clone(),
+        };
+        let std = problem.jacobian().map(|j| {
+            let jtj = j.transpose() * &j;
+            let cov = jtj
+                .pseudo_inverse(1e-9)
+                .unwrap_or_else(|_| DMatrix::zeros(n * k, n * k));
+            (0..n)
+                .map(|i| {
+                    (0..k)
+                        .map(|c| cov[(i * k + c, i * k + c)].max(0.0))
+                        .sum::<f64>()
+                        .sqrt()
+                })
+                .collect::<Vec<f64>>()
+        });
+        let mut pos: Vec<Vector3<f64>> = (0..n)
+            .map(|i| {
+                Vector3::new(
+                    x[i * k],
+                    x[i * k + 1],
+                    if k == 3 { x[i * k + 2] } else { 0.0 },
+                )
+            })
+            .collect();
+        place(&mut pos, &ids, &self.p.reference, k)?;
+        let mut residuals = BTreeMap::new();
+        let mut ss = 0.0;
+        for (&(a, b), e) in &est {
+            let r = (pos[index[&a]] - pos[index[&b]]).norm() - e.distance_m;
+            ss += r * r;
+            residuals.insert((a, b), r);
+        }
+        Ok(Solution {
+            positions: ids.iter().zip(&pos).map(|(&d, p)| (d, *p)).collect(),
+            std_m: ids
+                .iter()
+                .enumerate()
+                .map(|(i, &d)| (d, std.as_ref().map_or(f64::NAN, |s| s[i])))
+                .collect(),
+            rms_residual_m: (ss / est.len() as f64).sqrt(),
+            residuals,
+        })
+    }
+}
+
+fn distance(x: &DVector<f64>, i: usize, j: usize, k: usize) -> f64 {
+    (0..k)
+        .map(|c| (x[i * k + c] - x[j * k + c]).powi(2))
+        .sum::<f64>()
+        .sqrt()
+}
+
+/// Classical MDS: coordinates (n·k, row-major by device) whose distances best match `d`.
+fn classical_mds(d: &DMatrix<f64>, k: usize) -> Option<DVector<f64>> {
+    let n = d.nrows();
+    let d2 = d.map(|v| v * v);
+    let j = DMatrix::identity(n, n) - DMatrix::from_element(n, n, 1.0 / n as f64);
+    let b = -0.5 * &j * d2 * &j;
+    let eig = SymmetricEigen::new(b);
+    let mut order: Vec<usize> = (0..n).collect();
+    order.sort_by(|&a, &c| eig.eigenvalues[c].total_cmp(&eig.eigenvalues[a]));
+    let mut x = DVector::zeros(n * k);
+    let scale = eig.eigenvalues[order[0]].max(0.0);
+    for (c, &o) in order.iter().take(k).enumerate() {
+        let lambda = eig.eigenvalues[o];
+        // A vanishing eigenvalue: all devices on a line (or a plane in 3-D).
+        if lambda.is_nan() || lambda <= 1e-6 * scale.max(1e-12) {
+            return None;
+        }
+        for i in 0..n {
+            x[i * k + c] = eig.eigenvectors[(i, o)] * lambda.sqrt();
+        }
+    }
+    Some(x)
+}
+
+/// The weighted residuals (‖xᵢ − xⱼ‖ − d)·w/σ of every pair, for Levenberg–Marquardt.
+struct Problem<'a> {
+    pairs: &'a [(usize, usize, f64, f64)],
+    robust: &'a [f64],
+    k: usize,
+    x: DVector<f64>,
+}
+
+impl LeastSquaresProblem<f64, Dyn, Dyn> for Problem<'_> {
+    type ResidualStorage = Owned<f64, Dyn>;
+    type JacobianStorage = Owned<f64, Dyn, Dyn>;
+    type ParameterStorage = Owned<f64, Dyn>;
+
+    fn set_params(&mut self, x: &DVector<f64>) {
+        self.x.copy_from(x);
+    }
+
+    fn params(&self) -> DVector<f64> {
+        self.x.clone()
+    }
+
+    fn residuals(&self) -> Option<DVector<f64>> {
+        Some(DVector::from_iterator(
+            self.pairs.len(),
+            self.pairs
+                .iter()
+                .zip(self.robust)
+                .map(|(&(i, j, d, s), &w)| (distance(&self.x, i, j, self.k) - d) * w.sqrt() / s),
+        ))
+    }
+
+    fn jacobian(&self) -> Option<DMatrix<f64>> {
+        let mut jac = DMatrix::zeros(self.pairs.len(), self.x.len());
+        for (row, (&(i, j, _, s), &w)) in self.pairs.iter().zip(self.robust).enumerate() {
+            let dist = distance(&self.x, i, j, self.k).max(1e-9);
+            for c in 0..self.k {
+                let g = (self.x[i * self.k + c] - self.x[j * self.k + c]) / dist * w.sqrt() / s;
+                jac[(row, i * self.k + c)] = g;
+                jac[(row, j * self.k + c)] = -g;
+            }
+        }
+        Some(jac)
+    }
+}
+
+/// Move the map into the reference frame.
+fn place(
+    pos: &mut [Vector3<f64>],
+    ids: &[DeviceId],
+    reference: &Reference,
+    k: usize,
+) -> Result<(), MapError> {
+    let at = |d: DeviceId| {
+        ids.iter()
+            .position(|&x| x == d)
+            .ok_or(MapError::MissingReference(d))
+    };
+    match reference {
+        Reference::Canonical => frame(pos, 0, 1, k),
+        Reference::Anchored { origin, x_axis } => frame(pos, at(*origin)?, at(*x_axis)?, k),
+        Reference::Surveyed(known) => {
+            let pairs: Vec<(usize, Vector3<f64>)> = known
+                .iter()
+                .filter_map(|(d, p)| {
+                    ids.iter()
+                        .position(|x| x == d)
+                        .map(|i| (i, Vector3::new(p[0], p[1], if k == 3 { p[2] } else { 0.0 })))
+                })
+                .collect();
+            if pairs.len() < 3 {
+                return Err(MapError::MissingReference(
+                    *known
+                        .keys()
+                        .find(|d| !ids.contains(d))
+                        .unwrap_or(&DeviceId(0)),
+                ));
+            }
+            rigid_fit(pos, &pairs);
+            Ok(())
+        }
+    }
+}
+
+/// Canonical frame: `o` at the origin, `x` on +x, the first other device with y > 0 (and, in
+/// 3-D, the first device off the plane with z > 0).
+fn frame(pos: &mut [Vector3<f64>], o: usize, x: usize, k: usize) -> Result<(), MapError> {
+    let origin = pos[o];
+    for p in pos.iter_mut() {
+        *p -= origin;
+    }
+    let ex = pos[x].normalize();
+    // The first device not on the x axis fixes the +y side.
+    let third = (0..pos.len())
+        .find(|&i| i != o && i != x && pos[i].cross(&ex).norm() > 1e-6)
+        .ok_or(MapError::Degenerate)?;
+    let mut ey = pos[third] - ex * pos[third].dot(&ex);
+    if k == 2 {
+        ey.z = 0.0;
+    }
+    let ey = ey.normalize();
+    let ez = ex.cross(&ey);
+    let mut rotated: Vec<Vector3<f64>> = pos
+        .iter()
+        .map(|p| {
+            Vector3::new(
+                p.dot(&ex),
+                p.dot(&ey),
+                if k == 3 { p.dot(&ez) } else { 0.0 },
+            )
+        })
+        .collect();
+    if k == 3 {
+        // The first device off the x–y plane goes to +z.
+        if let Some(f) = rotated.iter().find(|p| p.z.abs() > 1e-6) {
+            if f.z < 0.0 {
+                for p in &mut rotated {
+                    p.z = -p.z;
+                }
+            }
+        }
+    }
+    pos.copy_from_slice(&rotated);
+    Ok(())
+}
+
+/// Kabsch fit (rotation or reflection, and translation) of `pos` onto the surveyed points.
+fn rigid_fit(pos: &mut [Vector3<f64>], known: &[(usize, Vector3<f64>)]) {
+    let n = known.len() as f64;
+    let cm = known.iter().map(|(i, _)| pos[*i]).sum::<Vector3<f64>>() / n;
+    let cs = known.iter().map(|(_, p)| *p).sum::<Vector3<f64>>() / n;
+    let mut h = nalgebra::Matrix3::zeros();
+    for (i, s) in known {
+        h += (pos[*i] - cm) * (s - cs).transpose();
+    }
+    let svd = h.svd(true, true);
+    let (Some(u), Some(vt)) = (svd.u, svd.v_t) else {
+        return;
+    };
+    // A reflection is allowed: a self-localised map may come out mirrored.
+    let r = vt.transpose() * u.transpose();
+    for p in pos.iter_mut() {
+        *p = r * (*p - cm) + cs;
+    }
+}
+
+#[cfg(test)]
+// Device indices in tests are small.
+#[allow(clippy::cast_possible_truncation)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+    use rand_distr::{Distribution, Normal};
+
+    fn d(i: u16) -> DeviceId {
+        DeviceId(i)
+    }
+
+    /// A map fed `samples` ranges per pair of the true positions, with Gaussian noise.
+    fn fed(
+        truth: &[[f64; 3]],
+        noise: f64,
+        samples: usize,
+        params: MapParams,
+        seed: u64,
+    ) -> NetworkMap {
+        let mut m = NetworkMap::new(params);
+        let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(seed);
+        let n = Normal::new(0.0, noise.max(1e-12)).unwrap();
+        for _ in 0..samples {
+            for a in 0..truth.len() {
+                for b in a + 1..truth.len() {
+                    let (p, q) = (Vector3::from(truth[a]), Vector3::from(truth[b]));
+                    let r = (p - q).norm() + if noise > 0.0 { n.sample(&mut rng) } else { 0.0 };
+                    m.add_range(d(a as u16 + 1), d(b as u16 + 1), r);
+                }
+            }
+        }
+        m
+    }
+
+    /// Largest error after the best rigid fit onto the truth (frame-independent).
+    fn aligned_error(s: &Solution, truth: &[[f64; 3]]) -> f64 {
+        let mut pos: Vec<Vector3<f64>> = (1..=truth.len())
+            .map(|i| s.positions[&d(i as u16)])
+            .collect();
+        let known: Vec<(usize, Vector3<f64>)> = truth
+            .iter()
+            .enumerate()
+            .map(|(i, t)| (i, Vector3::from(*t)))
+            .collect();
+        rigid_fit(&mut pos, &known);
+        pos.iter()
+            .zip(truth)
+            .map(|(p, t)| (p - Vector3::from(*t)).norm())
+            .fold(0.0, f64::max)
+    }
+
+    const SQUARE: [[f64; 3]; 4] = [
+        [0.4, 0.4, 0.0],
+        [4.6, 0.4, 0.0],
+        [4.6, 3.6, 0.0],
+        [0.4, 3.6, 0.0],
+    ];
+
+    #[test]
+    fn exact_ranges_give_the_exact_geometry() {
+        let m = fed(&SQUARE, 0.0, 5, MapParams::default(), 1);
+        let s = m.solve().unwrap();
+        assert!(aligned_error(&s, &SQUARE) < 1e-6);
+        assert!(s.rms_residual_m < 1e-6);
+        // Canonical frame: device 1 at the origin, device 2 on +x, device 3 at y > 0.
+        assert!(s.positions[&d(1)].norm() < 1e-9);
+        assert!(s.positions[&d(2)].y.abs() < 1e-9 && s.positions[&d(2)].x > 0.0);
+        assert!(s.positions[&d(3)].y > 0.0);
+        assert!((s.positions[&d(2)].x - 4.2).abs() < 1e-6);
+    }
+
+    #[test]
+    fn three_devices_are_enough_two_are_not() {
+        let tri = [[0.0, 0.0, 0.0], [4.0, 0.0, 0.0], [1.0, 3.0, 0.0]];
+        let s = fed(&tri, 0.0, 5, MapParams::default(), 1).solve().unwrap();
+        assert!(aligned_error(&s, &tri) < 1e-6);
+        let two = fed(&tri[..2], 0.0, 5, MapParams::default(), 1);
+        assert_eq!(
+            two.solve(),
+            Err(MapError::TooFewDevices {
+                have: 2,
+                need: 3,
+                dims: 2
+            })
+        );
+        // Collinear devices do not fix a plane.
+        let line = [[0.0, 0.0, 0.0], [2.0, 0.0, 0.0], [5.0, 0.0, 0.0]];
+        assert_eq!(
+            fed(&line, 0.0, 5, MapParams::default(), 1).solve(),
+            Err(MapError::Degenerate)
+        );
+    }
+
+    #[test]
+    fn noisy_ranges_locate_within_centimetres() {
+        // 3 cm range noise, 100 ranges per pair: each pair's mean is good to 3 mm.
+        let six = [
+            [0.3, 0.3, 0.0],
+            [5.7, 0.3, 0.0],
+            [5.7, 4.7, 0.0],
+            [0.3, 4.7, 0.0],
+            [3.0, 0.3, 0.0],
+            [3.0, 4.7, 0.0],
+        ];
+        let s = fed(&six, 0.03, 100, MapParams::default(), 7)
+            .solve()
+            .unwrap();
+        let e = aligned_error(&s, &six);
+        assert!(e < 0.02, "error {e}");
+        // The reported uncertainty is of the right order: millimetres, not metres or zero.
+        for (&id, &u) in &s.std_m {
+            assert!(u > 1e-4 && u < 0.05, "{id}: {u}");
+        }
+    }
+
+    #[test]
+    fn outlying_ranges_do_not_move_the_map() {
+        // 13 % of the ranges of four pairs come back 0.5–2 m long (NLOS, bad exchanges).
+        let mut m = fed(&SQUARE, 0.02, 100, MapParams::default(), 3);
+        for k in 0..60 {
+            let extra = 0.5 + 1.5 * (k as f64 / 60.0);
+            let (a, b) = ((k % 4) as usize, ((k + 1) % 4) as usize);
+            let r = (Vector3::from(SQUARE[a]) - Vector3::from(SQUARE[b])).norm() + extra;
+            m.add_range(d(a as u16 + 1), d(b as u16 + 1), r);
+        }
+        let s = m.solve().unwrap();
+        assert!(
+            aligned_error(&s, &SQUARE) < 0.02,
+            "{}",
+            aligned_error(&s, &SQUARE)
+        );
+        let p = m.pair(d(1), d(2)).unwrap();
+        assert!(p.outliers > 0);
+    }
+
+    #[test]
+    fn a_persistently_wrong_pair_is_down_weighted() {
+        // One pair reads 40 cm long every time (a wall in the way): its median is wrong, the
+        // per-pair filter cannot help; with six devices (15 pairs for 9 unknowns) the Huber
+        // weights keep the other pairs in charge. (Four devices, 6 pairs for 5 unknowns, leave
+        // too little redundancy to tell which pair is wrong.)
+        let six = [
+            [0.3, 0.3, 0.0],
+            [5.7, 0.3, 0.0],
+            [5.7, 4.7, 0.0],
+            [0.3, 4.7, 0.0],
+            [3.0, 0.3, 0.0],
+            [3.0, 4.7, 0.0],
+        ];
+        let mut m = fed(&six, 0.02, 100, MapParams::default(), 5);
+        m.pairs.remove(&key(d(1), d(3)));
+        let diag = (Vector3::from(six[0]) - Vector3::from(six[2])).norm();
+        for _ in 0..100 {
+            m.add_range(d(1), d(3), diag + 0.4);
+        }
+        let s = m.solve().unwrap();
+        assert!(
+            aligned_error(&s, &six) < 0.05,
+            "{}",
+            aligned_error(&s, &six)
+        );
+        assert!(
+            s.residuals[&(d(1), d(3))].abs() > 0.3,
+            "the bad pair shows in its residual"
+        );
+    }
+
+    #[test]
+    fn surveyed_positions_fix_rotation_translation_and_reflection() {
+        let truth = [
+            [1.0, 2.0, 0.0],
+            [5.0, 2.5, 0.0],
+            [4.0, 6.0, 0.0],
+            [0.5, 5.0, 0.0],
+        ];
+        let surveyed: BTreeMap<DeviceId, [f64; 3]> =
+            (1..=3).map(|i| (d(i), truth[usize::from(i) - 1])).collect();
+        let params = MapParams {
+            reference: Reference::Surveyed(surveyed),
+            ..MapParams::default()
+        };
+        let s = fed(&truth, 0.0, 5, params, 1).solve().unwrap();
+        for (i, t) in truth.iter().enumerate() {
+            let e = (s.positions[&d(i as u16 + 1)] - Vector3::from(*t)).norm();
+            assert!(e < 1e-6, "device {}: {e}", i + 1);
+        }
+    }
+
+    #[test]
+    fn anchored_frame() {
+        let params = MapParams {
+            reference: Reference::Anchored {
+                origin: d(3),
+                x_axis: d(4),
+            },
+            ..MapParams::default()
+        };
+        let s = fed(&SQUARE, 0.0, 5, params, 1).solve().unwrap();
+        assert!(s.positions[&d(3)].norm() < 1e-9);
+        assert!((s.positions[&d(4)] - Vector3::new(4.2, 0.0, 0.0)).norm() < 1e-6);
+        let bad = MapParams {
+            reference: Reference::Anchored {
+                origin: d(9),
+                x_axis: d(4),
+            },
+            ..MapParams::default()
+        };
+        assert_eq!(
+            fed(&SQUARE, 0.0, 5, bad, 1).solve(),
+            Err(MapError::MissingReference(d(9)))
+        );
+    }
+
+    #[test]
+    fn three_dimensional_map() {
+        let truth = [
+            [0.0, 0.0, 0.5],
+            [4.0, 0.0, 2.2],
+            [4.0, 3.0, 1.0],
+            [0.0, 3.0, 2.4],
+            [2.0, 1.5, 0.3],
+        ];
+        let params = MapParams {
+            dims: Dims::Three,
+            ..MapParams::default()
+        };
+        let s = fed(&truth, 0.01, 50, params, 2).solve().unwrap();
+        assert!(
+            aligned_error(&s, &truth) < 0.03,
+            "{}",
+            aligned_error(&s, &truth)
+        );
+        let four_coplanar = [
+            [0.0, 0.0, 1.0],
+            [4.0, 0.0, 1.0],
+            [4.0, 3.0, 1.0],
+            [0.0, 3.0, 1.0],
+        ];
+        let params = MapParams {
+            dims: Dims::Three,
+            ..MapParams::default()
+        };
+        assert_eq!(
+            fed(&four_coplanar, 0.0, 5, params, 1).solve(),
+            Err(MapError::Degenerate)
+        );
+    }
+
+    #[test]
+    fn devices_join_and_leave() {
+        let mut m = fed(&SQUARE, 0.0, 5, MapParams::default(), 1);
+        assert_eq!(m.solve().unwrap().positions.len(), 4);
+        // Device 5 joins, ranging to two others only: located through them.
+        for _ in 0..5 {
+            m.add_range(
+                d(5),
+                d(1),
+                (Vector3::new(2.5, 2.0, 0.0) - Vector3::from(SQUARE[0])).norm(),
+            );
+            m.add_range(
+                d(5),
+                d(2),
+                (Vector3::new(2.5, 2.0, 0.0) - Vector3::from(SQUARE[1])).norm(),
+            );
+            m.add_range(
+                d(5),
+                d(3),
+                (Vector3::new(2.5, 2.0, 0.0) - Vector3::from(SQUARE[2])).norm(),
+            );
+        }
+        assert_eq!(m.solve().unwrap().positions.len(), 5);
+        m.remove_device(d(5));
+        m.remove_device(d(4));
+        let s = m.solve().unwrap();
+        assert_eq!(
+            s.positions.keys().copied().collect::<Vec<_>>(),
+            vec![d(1), d(2), d(3)]
+        );
+        // A device ranging to nobody usable is not in the map; a split network is an error.
+        let mut split = NetworkMap::new(MapParams::default());
+        for _ in 0..5 {
+            split.add_range(d(1), d(2), 3.0);
+            split.add_range(d(3), d(4), 3.0);
+        }
+        assert_eq!(split.solve(), Err(MapError::Disconnected));
+    }
+}
