@@ -1,5 +1,6 @@
 //! The fusion service's pure core. Today: `map`, self-localization of the radios from their
-//! pairwise ranges. Person tracking, presence, state queries and the zenoh service are not
-//! built yet.
+//! pairwise ranges, and `thesis_tracker`, the person tracker of thesis P5 §5.2. The default
+//! multi-person tracker, presence, state queries and the zenoh service are not built yet.
 
 pub mod map;
+pub mod thesis_tracker;

@@ -100,3 +100,124 @@ pub fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);
     v[v.len() / 2]
 }
+
+/// Tracking errors of the thesis pipeline over a simulated run: self-localization from the
+/// simulated ranges, the edge filters, then the thesis particle filter on every target path.
+#[derive(Debug, Clone, Default)]
+pub struct TrackRun {
+    /// (time, error in metres) of the estimate after each target path, against the nearest
+    /// person (the thesis tracker follows one).
+    pub errors: Vec<(f64, f64)>,
+    /// Worst anchor position error of the self-localized map, metres (after a rigid fit).
+    pub map_error_m: f64,
+}
+
+/// Run `scene` for `seconds` through self-localization, the edge filters and the thesis tracker.
+pub fn track_thesis(scene: Scene, params: &Params, seconds: f64, seed: u64) -> TrackRun {
+    use cirrus_fusion::map::{MapParams, NetworkMap, Reference};
+    use cirrus_fusion::thesis_tracker::{Area, Observation, ThesisParams, ThesisTracker};
+    use rand::SeedableRng;
+
+    let truth: BTreeMap<DeviceId, [f64; 3]> = scene
+        .devices
+        .iter()
+        .map(|d| (DeviceId(d.id), d.pos))
+        .collect();
+    // Surveyed frame from three devices, so that errors compare with the scene's coordinates.
+    let surveyed = scene
+        .devices
+        .iter()
+        .take(3)
+        .map(|d| (DeviceId(d.id), [d.pos[0], d.pos[1], 0.0]))
+        .collect();
+    let corners = scene.room.corners();
+    let area = Area {
+        min: [
+            corners.iter().map(|c| c[0]).fold(f64::INFINITY, f64::min),
+            corners.iter().map(|c| c[1]).fold(f64::INFINITY, f64::min),
+        ],
+        max: [
+            corners
+                .iter()
+                .map(|c| c[0])
+                .fold(f64::NEG_INFINITY, f64::max),
+            corners
+                .iter()
+                .map(|c| c[1])
+                .fold(f64::NEG_INFINITY, f64::max),
+        ],
+    };
+    let radio = Radio::dw1000(scene.radio.preamble_symbols);
+    // First the map, from the first 5 s of ranges (the devices do not move).
+    let mut map = NetworkMap::new(MapParams {
+        reference: Reference::Surveyed(surveyed),
+        ..MapParams::default()
+    });
+    let mut sim = Simulator::new(scene.clone()).expect("a valid scene");
+    sim.run_until(5.0, &mut |e| {
+        if let Event::Range(r) = e {
+            if truth.contains_key(&r.a) && truth.contains_key(&r.b) {
+                map.add_range(r.a, r.b, r.range_m);
+            }
+        }
+    });
+    let solved = map.solve().expect("the scene's devices can be located");
+    let pos: BTreeMap<DeviceId, [f64; 2]> = solved
+        .positions
+        .iter()
+        .map(|(d, p)| (*d, [p.x, p.y]))
+        .collect();
+    let map_error_m = truth
+        .iter()
+        .map(|(d, t)| ((pos[d][0] - t[0]).powi(2) + (pos[d][1] - t[1]).powi(2)).sqrt())
+        .fold(0.0, f64::max);
+    // Then tracking, on a fresh run of the same scene.
+    let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(seed);
+    let mut tracker = ThesisTracker::new(ThesisParams::default(), area, &mut rng);
+    let mut banks: BTreeMap<DeviceId, FilterBank> = BTreeMap::new();
+    let mut people: BTreeMap<String, [f64; 2]> = BTreeMap::new();
+    let mut out = TrackRun {
+        errors: Vec::new(),
+        map_error_m,
+    };
+    let mut sim = Simulator::new(scene).expect("a valid scene");
+    sim.run_until(seconds, &mut |e| match e {
+        Event::Person(p) => {
+            people.insert(p.id, [p.x, p.y]);
+        }
+        Event::Cir(r) => {
+            let (Some(&tx), Some(&rx)) = (pos.get(&r.tx), pos.get(&r.rx)) else {
+                return;
+            };
+            let bank = banks.entry(r.rx).or_insert_with(|| {
+                FilterBank::new(params.clone(), radio).expect("valid parameters")
+            });
+            let cir = Cir {
+                fp_index: r.fp_index,
+                rxpacc: r.rxpacc,
+                first_index: r.first_index,
+                samples: &r.samples,
+            };
+            if let Outcome::Target(d) = bank.update(r.tx, &cir) {
+                let est = tracker.update(
+                    &Observation {
+                        t: r.t,
+                        tx,
+                        rx,
+                        delay_ns: d.delay_ns,
+                    },
+                    &mut rng,
+                );
+                let err = people
+                    .values()
+                    .map(|p| ((est.pos[0] - p[0]).powi(2) + (est.pos[1] - p[1]).powi(2)).sqrt())
+                    .fold(f64::INFINITY, f64::min);
+                if err.is_finite() {
+                    out.errors.push((r.t, err));
+                }
+            }
+        }
+        _ => {}
+    });
+    out
+}

@@ -6,6 +6,7 @@ mod filter_behaviour;
 mod real_captures;
 mod self_localization;
 mod sim_pipeline;
+mod thesis_tracking;
 
 use std::path::PathBuf;
 
