@@ -74,6 +74,57 @@ fn sim_capture(seconds: f64) -> PathBuf {
     path
 }
 
+fn runtime() -> tokio::runtime::Runtime {
+    tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap()
+}
+
+/// Wait until something accepts TCP connections on `port` (the node listens), at most 10 s.
+async fn listening(port: u16) {
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while tokio::net::TcpStream::connect(("127.0.0.1", port))
+        .await
+        .is_err()
+    {
+        assert!(Instant::now() < deadline, "nothing listens on {port}");
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+}
+
+/// A node running in-process.
+struct Node {
+    stop: tokio::sync::oneshot::Sender<()>,
+    task: tokio::task::JoinHandle<Result<(), cirrus_edge::daemon::DaemonError>>,
+}
+
+impl Node {
+    /// Start a node from `toml` (listening on `port`) and wait until it listens.
+    async fn start(toml: &str, port: u16) -> Node {
+        let config = Config::from_toml_str(toml, None, &Overrides::default()).unwrap();
+        let (stop, stop_rx) = tokio::sync::oneshot::channel::<()>();
+        let task = tokio::spawn(cirrus_edge::daemon::run(config, async {
+            let _ = stop_rx.await;
+        }));
+        listening(port).await;
+        Node { stop, task }
+    }
+
+    /// Stop it; how long that took.
+    async fn stop(self) -> Duration {
+        let t0 = Instant::now();
+        self.stop.send(()).unwrap();
+        tokio::time::timeout(Duration::from_secs(2), self.task)
+            .await
+            .unwrap()
+            .unwrap()
+            .unwrap();
+        t0.elapsed()
+    }
+}
+
 fn client_config(port: u16) -> zenoh::Config {
     let mut c = zenoh::Config::default();
     c.insert_json5("mode", r#""peer""#).unwrap();
@@ -94,19 +145,8 @@ fn replay_reaches_a_subscriber_on_the_documented_keys() {
          [filter]\nwarmup = 300\n[zenoh]\nlisten = [\"tcp/127.0.0.1:{port}\"]\n",
         capture.display()
     );
-    let config = Config::from_toml_str(&toml, None, &Overrides::default()).unwrap();
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .build()
-        .unwrap();
-    rt.block_on(async {
-        let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-        let node = tokio::spawn(cirrus_edge::daemon::run(config, async {
-            let _ = stop_rx.await;
-        }));
-        // Give the node a moment to listen, then connect a subscriber.
-        tokio::time::sleep(Duration::from_millis(300)).await;
+    runtime().block_on(async {
+        let node = Node::start(&toml, port).await;
         let session = zenoh::open(client_config(port)).await.unwrap();
         let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel();
         let _sub = session
@@ -181,14 +221,8 @@ fn replay_reaches_a_subscriber_on_the_documented_keys() {
             "cirrus/home/node/2/alive"
         );
         // Shutdown is prompt.
-        let t0 = Instant::now();
-        stop_tx.send(()).unwrap();
-        tokio::time::timeout(Duration::from_secs(2), node)
-            .await
-            .unwrap()
-            .unwrap()
-            .unwrap();
-        assert!(t0.elapsed() < Duration::from_secs(1), "{:?}", t0.elapsed());
+        let took = node.stop().await;
+        assert!(took < Duration::from_secs(1), "{took:?}");
         session.close().await.unwrap();
     });
 }
@@ -235,8 +269,17 @@ fn serial_source_survives_garbage_and_an_unplugged_radio() {
         }
         got
     };
-    // Let the source open the port before writing.
-    std::thread::sleep(Duration::from_millis(300));
+    // Wait until the source has the port open, then write.
+    let until = |what: &str, cond: &dyn Fn() -> bool| {
+        let deadline = Instant::now() + Duration::from_secs(10);
+        while !cond() {
+            assert!(Instant::now() < deadline, "timed out waiting for {what}");
+            std::thread::sleep(Duration::from_millis(5));
+        }
+    };
+    until("the port to open", &|| {
+        counters.connected.load(Ordering::Relaxed)
+    });
     for i in 0..10 {
         master
             .write_all(&frame::to_frame(&msg(i)).unwrap())
@@ -251,14 +294,15 @@ fn serial_source_survives_garbage_and_an_unplugged_radio() {
     assert_eq!(first, (0..10).map(msg).collect::<Vec<_>>());
     // Unplug: the pseudo-terminal disappears; the source notices and retries.
     drop(master);
-    std::thread::sleep(Duration::from_millis(400));
+    until("the loss to be noticed", &|| {
+        !counters.connected.load(Ordering::Relaxed)
+    });
+    // Plug in again: a new pseudo-terminal behind the same link.
     let mut master = plug(&link);
-    let deadline = Instant::now() + Duration::from_secs(10);
-    while counters.reconnects.load(Ordering::Relaxed) == 0 && Instant::now() < deadline {
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    until("the reconnect", &|| {
+        counters.connected.load(Ordering::Relaxed)
+    });
     assert_eq!(counters.reconnects.load(Ordering::Relaxed), 1);
-    std::thread::sleep(Duration::from_millis(100));
     for i in 10..15 {
         master
             .write_all(&frame::to_frame(&msg(i)).unwrap())
@@ -350,18 +394,8 @@ fn keys_published(
     port: u16,
     enough: impl Fn(&std::collections::BTreeSet<String>) -> bool,
 ) -> std::collections::BTreeSet<String> {
-    let config = Config::from_toml_str(toml, None, &Overrides::default()).unwrap();
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .build()
-        .unwrap();
-    rt.block_on(async {
-        let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-        let node = tokio::spawn(cirrus_edge::daemon::run(config, async {
-            let _ = stop_rx.await;
-        }));
-        tokio::time::sleep(Duration::from_millis(300)).await;
+    runtime().block_on(async {
+        let node = Node::start(toml, port).await;
         let session = zenoh::open(client_config(port)).await.unwrap();
         let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel();
         let _sub = session
@@ -378,12 +412,7 @@ fn keys_published(
                 keys.insert(k);
             }
         }
-        stop_tx.send(()).unwrap();
-        tokio::time::timeout(Duration::from_secs(2), node)
-            .await
-            .unwrap()
-            .unwrap()
-            .unwrap();
+        node.stop().await;
         session.close().await.unwrap();
         keys
     })
@@ -448,18 +477,8 @@ fn a_node_serves_over_mutual_tls() {
         capture.display(),
         t = tls.display()
     );
-    let config = Config::from_toml_str(&toml, None, &Overrides::default()).unwrap();
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .build()
-        .unwrap();
-    rt.block_on(async {
-        let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-        let node = tokio::spawn(cirrus_edge::daemon::run(config, async {
-            let _ = stop_rx.await;
-        }));
-        tokio::time::sleep(Duration::from_millis(300)).await;
+    runtime().block_on(async {
+        let node = Node::start(&toml, port).await;
         let mut c = zenoh::Config::default();
         let p = |f: &str| format!("\"{}\"", tls.join(f).display());
         c.insert_json5("mode", r#""peer""#).unwrap();
@@ -486,12 +505,7 @@ fn a_node_serves_over_mutual_tls() {
             mesh::from_json(&reply.result().unwrap().payload().to_bytes()).unwrap();
         assert_eq!(st.device, DeviceId(3));
         assert_eq!(st.zenoh.peers, 1, "the TLS client is connected");
-        stop_tx.send(()).unwrap();
-        tokio::time::timeout(Duration::from_secs(2), node)
-            .await
-            .unwrap()
-            .unwrap()
-            .unwrap();
+        node.stop().await;
         session.close().await.unwrap();
     });
 }

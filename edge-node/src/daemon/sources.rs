@@ -41,6 +41,8 @@ pub struct LinkCounters {
     pub errors: AtomicU64,
     /// Port reopened after the device disappeared.
     pub reconnects: AtomicU64,
+    /// Whether the port is open now.
+    pub connected: AtomicBool,
 }
 
 /// Seconds since the Unix epoch, now.
@@ -98,6 +100,7 @@ pub fn serial(
         }
         opened_before = true;
         warned = false;
+        counters.connected.store(true, Ordering::Relaxed);
         backoff = Duration::from_millis(100);
         let mut decoder = FrameDecoder::new();
         let mut buf = [0u8; 4096];
@@ -139,6 +142,7 @@ pub fn serial(
                 }
             }
         }
+        counters.connected.store(false, Ordering::Relaxed);
     }
 }
 
