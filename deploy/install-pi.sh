@@ -14,7 +14,8 @@ if [ -z "$bin" ]; then
     (cd "$here/.." && cargo build --release -p cirrus-edge --bin edge-node)
     bin="$here/../target/release/edge-node"
 fi
-install -m 0755 "$bin" /usr/local/bin/edge-node
+# Stripped: the release build keeps line tables for backtraces, which a Pi does not need.
+install -s -m 0755 "$bin" /usr/local/bin/edge-node
 id cirrus >/dev/null 2>&1 || useradd --system --no-create-home --groups dialout --shell /usr/sbin/nologin cirrus
 install -d -m 0755 /etc/cirrus
 if [ ! -e /etc/cirrus/edge-node.toml ]; then
