@@ -214,6 +214,8 @@ pub struct Overrides {
     pub listen: Vec<String>,
     /// `--connect` (replaces the file's list when given).
     pub connect: Vec<String>,
+    /// `--all-devices`: a replay or sim source publishes for every device.
+    pub all_devices: bool,
 }
 
 impl Config {
@@ -340,7 +342,7 @@ impl Config {
                     capture,
                     speed,
                     looping: s.looping.unwrap_or(false),
-                    all_devices: s.all_devices.unwrap_or(false),
+                    all_devices: flags.all_devices || s.all_devices.unwrap_or(false),
                 }
             }
             "sim" => {
@@ -363,7 +365,7 @@ impl Config {
                 Source::Sim {
                     scene,
                     start: s.start,
-                    all_devices: s.all_devices.unwrap_or(false),
+                    all_devices: flags.all_devices || s.all_devices.unwrap_or(false),
                 }
             }
             other => {
@@ -588,6 +590,23 @@ mod tests {
             }
         );
         assert_eq!(c.zenoh.listen, vec!["tcp/127.0.0.1:7000".to_string()]);
+        let all = Overrides {
+            all_devices: true,
+            ..flags
+        };
+        let c = Config::from_toml_str(
+            "site = \"home\"\ndevice = 3\n[source]\ncapture = \"rec.jsonl\"\n",
+            Some(Path::new("/etc/cirrus/e.toml")),
+            &all,
+        )
+        .unwrap();
+        assert!(matches!(
+            c.source,
+            Source::Replay {
+                all_devices: true,
+                ..
+            }
+        ));
     }
 
     #[test]

@@ -93,6 +93,9 @@ struct RunArgs {
     /// zenoh endpoint to connect to (repeatable).
     #[arg(long)]
     connect: Vec<String>,
+    /// With a replay or sim source: publish for every device of the capture or scene.
+    #[arg(long)]
+    all_devices: bool,
 }
 
 /// Exit status for bad configuration, parameters or scenes (sysexits EX_USAGE), before
@@ -447,6 +450,7 @@ fn run(args: RunArgs) -> ExitCode {
         scene: args.scene,
         listen: args.listen,
         connect: args.connect,
+        all_devices: args.all_devices,
     };
     let config = match cirrus_edge::config::Config::load(args.config.as_deref(), &flags) {
         Ok(c) => c,
