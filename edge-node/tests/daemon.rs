@@ -35,12 +35,15 @@ fn free_port() -> u16 {
         .port()
 }
 
-/// A capture of the simulated four-device room, `seconds` long.
-fn sim_capture(seconds: f64) -> PathBuf {
+/// A 12 s capture of the simulated four-device room, made once per test process (tests run in
+/// parallel: a lazily written file could be read half-written).
+fn sim_capture() -> PathBuf {
+    static CAPTURE: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
+    CAPTURE.get_or_init(|| make_sim_capture(12.0)).clone()
+}
+
+fn make_sim_capture(seconds: f64) -> PathBuf {
     let path = scratch(&format!("room-{seconds}.jsonl"));
-    if path.exists() {
-        return path;
-    }
     let scene_path =
         PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("scenes/four-devices-walker.toml");
     let scene = Scene::from_toml_str(&std::fs::read_to_string(scene_path).unwrap()).unwrap();
@@ -138,7 +141,7 @@ fn client_config(port: u16) -> zenoh::Config {
 
 #[test]
 fn replay_reaches_a_subscriber_on_the_documented_keys() {
-    let capture = sim_capture(12.0);
+    let capture = sim_capture();
     let port = free_port();
     let toml = format!(
         "site = \"home\"\ndevice = 2\nstatus_interval_s = 0.5\n[source]\nkind = \"replay\"\ncapture = \"{}\"\nspeed = 4.0\n\
@@ -344,7 +347,7 @@ fn bad_configuration_exits_64_naming_key_and_file() {
 
 #[test]
 fn sigterm_exits_0_within_a_second() {
-    let capture = sim_capture(12.0);
+    let capture = sim_capture();
     let port = free_port();
     let mut child = Command::new(env!("CARGO_BIN_EXE_edge-node"))
         .args([
@@ -420,7 +423,7 @@ fn keys_published(
 
 #[test]
 fn one_process_replays_a_whole_network() {
-    let capture = sim_capture(12.0);
+    let capture = sim_capture();
     let port = free_port();
     let recording = scratch("recording.jsonl");
     let _ = std::fs::remove_file(&recording);
@@ -469,7 +472,7 @@ fn a_simulated_tag_publishes_cir_windows_and_odometry() {
 #[test]
 fn a_node_serves_over_mutual_tls() {
     let tls = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/data/tls");
-    let capture = sim_capture(12.0);
+    let capture = sim_capture();
     let port = free_port();
     let toml = format!(
         "site = \"home\"\ndevice = 3\nstatus_interval_s = 0.3\n[source]\nkind = \"replay\"\ncapture = \"{}\"\n\

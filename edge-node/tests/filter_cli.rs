@@ -85,8 +85,9 @@ fn capture(path: &Path, bad_line_at: Option<usize>) {
     std::fs::write(path, text).unwrap();
 }
 
-fn params(warmup: u64) -> PathBuf {
-    let p = scratch(&format!("params-{warmup}.toml"));
+/// A parameter file for one test (`name`): tests run in parallel and must not share files.
+fn params(name: &str, warmup: u64) -> PathBuf {
+    let p = scratch(&format!("params-{name}.toml"));
     std::fs::write(
         &p,
         format!("# short warm-up for a short capture\nwarmup = {warmup}\n"),
@@ -103,7 +104,7 @@ fn prints_each_target_path_as_a_json_line() {
         "filter",
         cap.to_str().unwrap(),
         "--params",
-        params(60).to_str().unwrap(),
+        params("json-lines", 60).to_str().unwrap(),
     ]);
     assert!(
         out.status.success(),
@@ -191,7 +192,7 @@ fn bad_lines_are_skipped_or_stop_the_run() {
         "filter",
         cap.to_str().unwrap(),
         "--params",
-        params(60).to_str().unwrap(),
+        params("bad-lines", 60).to_str().unwrap(),
     ]);
     assert!(ok.status.success());
     let stderr = String::from_utf8(ok.stderr).unwrap();
