@@ -1,0 +1,60 @@
+//! Target-path updates per second of the thesis particle filter on one core, at N_p = 200 (the
+//! thesis) and 2000. Run with `cargo bench -p cirrus-fusion --bench tracker`.
+
+// Printing the figures is this program's purpose.
+#![allow(clippy::print_stdout)]
+
+use std::hint::black_box;
+use std::time::Instant;
+
+use cirrus_fusion::thesis_tracker::{
+    excess_delay_ns, Area, Observation, ThesisParams, ThesisTracker,
+};
+use rand::SeedableRng;
+
+fn main() {
+    let quick = !std::env::args().any(|a| a == "--bench");
+    let radios = [[0.4, 0.4], [4.6, 0.4], [4.6, 3.6], [0.4, 3.6]];
+    let area = Area {
+        min: [0.0, 0.0],
+        max: [5.0, 4.0],
+    };
+    println!(
+        "thesis tracker, one core, 4 radios, a person on a circle, one target path per update:"
+    );
+    for particles in [200usize, 2000] {
+        let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(1);
+        let mut tracker = ThesisTracker::new(
+            ThesisParams {
+                particles,
+                ..ThesisParams::default()
+            },
+            area,
+            &mut rng,
+        );
+        let n = if quick {
+            2_000
+        } else {
+            200_000 / (particles / 200)
+        };
+        let start = Instant::now();
+        for k in 0..n {
+            let t = k as f64 / 564.0;
+            let truth = [2.5 + 1.2 * (t / 1.2).cos(), 2.0 + 1.2 * (t / 1.2).sin()];
+            let (a, b) = (k % 4, (k + 1 + k / 4 % 3) % 4);
+            let o = Observation {
+                t,
+                tx: radios[a],
+                rx: radios[b],
+                delay_ns: excess_delay_ns(radios[a], radios[b], truth),
+            };
+            black_box(tracker.update(&o, &mut rng));
+        }
+        let rate = n as f64 / start.elapsed().as_secs_f64();
+        println!(
+            "  N_p = {particles:>4}: {:>9.0} updates/s ({:.1} µs each)",
+            rate,
+            1e6 / rate
+        );
+    }
+}
