@@ -512,3 +512,85 @@ fn a_node_serves_over_mutual_tls() {
         session.close().await.unwrap();
     });
 }
+
+#[test]
+fn replay_paces_and_loops() {
+    use cirrus_edge::daemon::sources::Devices;
+    // A 2 s capture: 4 frames per second from device 1 to device 2.
+    let path = scratch("loop.jsonl");
+    let header = Header {
+        site: Name::new("home").unwrap(),
+        radio: "dw1000".into(),
+        sample_period_ns: cirrus_protocol::DW1000_SAMPLE_PERIOD_NS,
+        preamble_symbols: 128,
+        devices: vec![
+            CaptureDevice {
+                id: DeviceId(1),
+                pos: None,
+            },
+            CaptureDevice {
+                id: DeviceId(2),
+                pos: None,
+            },
+        ],
+    };
+    let (mut w, mut text) = CaptureWriter::new(&header).unwrap();
+    text.push('\n');
+    for k in 0..8 {
+        let r = Record::Range(cirrus_protocol::capture::RangeRecord {
+            t: 100.0 + f64::from(k) * 0.25,
+            a: DeviceId(1),
+            b: DeviceId(2),
+            range_m: 3.0,
+        });
+        text.push_str(&w.record(&r).unwrap());
+        text.push('\n');
+    }
+    std::fs::write(&path, text).unwrap();
+    let times = |speed: Option<f64>, looping: bool, want: usize| {
+        let (tx, mut rx) = tokio::sync::mpsc::channel(64);
+        let stop = Arc::new(AtomicBool::new(false));
+        let worker = {
+            let (path, stop) = (path.clone(), stop.clone());
+            std::thread::spawn(move || {
+                sources::replay(path, speed, looping, Devices::All, 1000.0, tx, stop)
+            })
+        };
+        let t0 = Instant::now();
+        let mut got = Vec::new();
+        while got.len() < want {
+            match rx.blocking_recv() {
+                Some(Reading::Record(Record::Range(r))) => {
+                    got.push((r.t, t0.elapsed().as_secs_f64()))
+                }
+                Some(Reading::Finished) | None => break,
+                Some(_) => {}
+            }
+        }
+        stop.store(true, Ordering::Relaxed);
+        drop(rx);
+        worker.join().unwrap();
+        got
+    };
+    // Once, as fast as possible: the capture's times moved to start at 1000.
+    let once = times(None, false, 100);
+    assert_eq!(
+        once.iter().map(|x| x.0).collect::<Vec<_>>(),
+        (0..8)
+            .map(|k| 1000.0 + f64::from(k) * 0.25)
+            .collect::<Vec<_>>()
+    );
+    // Looping: the second pass follows the first's last record after 1 s, times keep rising.
+    let looped = times(None, true, 20);
+    assert_eq!(looped.len(), 20);
+    assert!(
+        (looped[8].0 - (looped[7].0 + 1.0)).abs() < 1e-9,
+        "{:?}",
+        &looped[6..10]
+    );
+    assert!(looped.windows(2).all(|w| w[1].0 > w[0].0));
+    // At 4× the recorded pace, 1.75 s of capture take ≈ 0.44 s.
+    let paced = times(Some(4.0), false, 100);
+    let wall = paced.last().unwrap().1 - paced[0].1;
+    assert!((0.35..0.8).contains(&wall), "{wall} s");
+}
