@@ -98,4 +98,13 @@ impl Invalid {
     pub(crate) const fn new(field: &'static str, reason: &'static str) -> Self {
         Self { field, reason }
     }
+
+    /// `Ok` for a finite `v`, else the error every message reports for it.
+    pub(crate) fn finite(field: &'static str, v: impl Into<f64>) -> Result<(), Self> {
+        if v.into().is_finite() {
+            Ok(())
+        } else {
+            Err(Self::new(field, "not a finite number"))
+        }
+    }
 }

@@ -285,25 +285,17 @@ impl LinkMessage {
                 if r.initiator == r.responder {
                     return Err(Invalid::new("responder", "a radio cannot range to itself"));
                 }
-                finite("range_m", r.range_m)
+                Invalid::finite("range_m", r.range_m)
             }
             LinkMessage::Odometry(o) => {
-                finite("dp_m", o.dp_m)?;
-                finite("dtheta_rad", o.dtheta_rad)
+                Invalid::finite("dp_m", o.dp_m)?;
+                Invalid::finite("dtheta_rad", o.dtheta_rad)
             }
             LinkMessage::Imu(i) => {
-                i.acc.iter().try_for_each(|&v| finite("acc", v))?;
-                i.gyr.iter().try_for_each(|&v| finite("gyr", v))
+                i.acc.iter().try_for_each(|&v| Invalid::finite("acc", v))?;
+                i.gyr.iter().try_for_each(|&v| Invalid::finite("gyr", v))
             }
         }
-    }
-}
-
-fn finite(field: &'static str, v: f32) -> Result<(), Invalid> {
-    if v.is_finite() {
-        Ok(())
-    } else {
-        Err(Invalid::new(field, "not a finite number"))
     }
 }
 

@@ -158,18 +158,6 @@ pub struct Odometry {
     pub dt_s: f32,
 }
 
-fn finite64(field: &'static str, v: f64) -> Result<(), Invalid> {
-    if v.is_finite() {
-        Ok(())
-    } else {
-        Err(Invalid::new(field, "not a finite number"))
-    }
-}
-
-fn finite32(field: &'static str, v: f32) -> Result<(), Invalid> {
-    finite64(field, f64::from(v))
-}
-
 fn distinct(field: &'static str, a: DeviceId, b: DeviceId) -> Result<(), Invalid> {
     if a == b {
         Err(Invalid::new(field, "a channel needs two different devices"))
@@ -180,19 +168,19 @@ fn distinct(field: &'static str, a: DeviceId, b: DeviceId) -> Result<(), Invalid
 
 impl NodeMessage for TargetPath {
     fn validate(&self) -> Result<(), Invalid> {
-        finite64("t", self.t)?;
+        Invalid::finite("t", self.t)?;
         distinct("tx", self.rx, self.tx)?;
-        finite32("delay_ns", self.delay_ns)?;
-        finite32("quality.peak", self.quality.peak)
+        Invalid::finite("delay_ns", self.delay_ns)?;
+        Invalid::finite("quality.peak", self.quality.peak)
     }
 }
 
 impl NodeMessage for Range {
     fn validate(&self) -> Result<(), Invalid> {
-        finite64("t", self.t)?;
+        Invalid::finite("t", self.t)?;
         distinct("b", self.a, self.b)?;
-        finite32("range_m", self.range_m)?;
-        finite32("std_m", self.std_m)?;
+        Invalid::finite("range_m", self.range_m)?;
+        Invalid::finite("std_m", self.std_m)?;
         if self.std_m < 0.0 {
             return Err(Invalid::new(
                 "std_m",
@@ -205,7 +193,7 @@ impl NodeMessage for Range {
 
 impl NodeMessage for CirWindow {
     fn validate(&self) -> Result<(), Invalid> {
-        finite64("t", self.t)?;
+        Invalid::finite("t", self.t)?;
         distinct("tx", self.rx, self.tx)?;
         if !(0.0..1.0).contains(&self.fp_offset) {
             return Err(Invalid::new("fp_offset", "must lie in [0, 1)"));
@@ -216,10 +204,10 @@ impl NodeMessage for CirWindow {
 
 impl NodeMessage for Odometry {
     fn validate(&self) -> Result<(), Invalid> {
-        finite64("t", self.t)?;
-        finite32("dp_m", self.dp_m)?;
-        finite32("dtheta_rad", self.dtheta_rad)?;
-        finite32("dt_s", self.dt_s)?;
+        Invalid::finite("t", self.t)?;
+        Invalid::finite("dp_m", self.dp_m)?;
+        Invalid::finite("dtheta_rad", self.dtheta_rad)?;
+        Invalid::finite("dt_s", self.dt_s)?;
         if self.dt_s < 0.0 {
             return Err(Invalid::new("dt_s", "an interval cannot be negative"));
         }
@@ -387,20 +375,20 @@ fn all_finite<'a>(
     field: &'static str,
     vs: impl IntoIterator<Item = &'a f64>,
 ) -> Result<(), Invalid> {
-    vs.into_iter().try_for_each(|&v| finite64(field, v))
+    vs.into_iter().try_for_each(|&v| Invalid::finite(field, v))
 }
 
 impl JsonMessage for NodeStatus {
     fn validate(&self) -> Result<(), Invalid> {
-        finite64("uptime_s", self.uptime_s)?;
-        finite64("cir_rate_hz", self.cir_rate_hz)?;
-        finite64("radio.sample_period_ns", self.radio.sample_period_ns)
+        Invalid::finite("uptime_s", self.uptime_s)?;
+        Invalid::finite("cir_rate_hz", self.cir_rate_hz)?;
+        Invalid::finite("radio.sample_period_ns", self.radio.sample_period_ns)
     }
 }
 
 impl JsonMessage for DevicePositions {
     fn validate(&self) -> Result<(), Invalid> {
-        finite64("t", self.t)?;
+        Invalid::finite("t", self.t)?;
         for d in &self.devices {
             all_finite("devices[].x/y/z/std_m", [&d.x, &d.y, &d.z, &d.std_m])?;
         }
@@ -427,7 +415,7 @@ impl JsonMessage for Track {
 
 impl JsonMessage for Occupancy {
     fn validate(&self) -> Result<(), Invalid> {
-        finite64("since", self.since)
+        Invalid::finite("since", self.since)
     }
 }
 
