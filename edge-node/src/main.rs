@@ -361,27 +361,6 @@ fn sim(scene: Scene, duration: f64, capture: &Path, truth: &Path) -> Result<()> 
         }
         let r: Result<()> = (|| {
             match e {
-                Event::Cir(r) => writeln!(
-                    cap,
-                    "{}",
-                    writer
-                        .record(&Record::Cir(r))
-                        .map_err(|e| anyhow::anyhow!("{e}"))?
-                )?,
-                Event::Range(r) => writeln!(
-                    cap,
-                    "{}",
-                    writer
-                        .record(&Record::Range(r))
-                        .map_err(|e| anyhow::anyhow!("{e}"))?
-                )?,
-                Event::Odometry(r) => writeln!(
-                    cap,
-                    "{}",
-                    writer
-                        .record(&Record::Odometry(r))
-                        .map_err(|e| anyhow::anyhow!("{e}"))?
-                )?,
                 Event::Person(p) => {
                     let line = TruthPerson {
                         r#type: "person",
@@ -405,6 +384,12 @@ fn sim(scene: Scene, duration: f64, capture: &Path, truth: &Path) -> Result<()> 
                     };
                     serde_json::to_writer(&mut tru, &line)?;
                     tru.write_all(b"\n")?;
+                }
+                radio => {
+                    if let Some(record) = radio.into_record() {
+                        let line = writer.record(&record).map_err(|e| anyhow::anyhow!("{e}"))?;
+                        writeln!(cap, "{line}")?;
+                    }
                 }
             }
             Ok(())

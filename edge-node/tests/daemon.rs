@@ -13,7 +13,7 @@ use std::time::{Duration, Instant};
 
 use cirrus_edge::config::{Config, Overrides};
 use cirrus_edge::daemon::sources::{self, LinkCounters, Reading};
-use cirrus_edge::sim::{Event, Scene, Simulator};
+use cirrus_edge::sim::{Scene, Simulator};
 use cirrus_protocol::capture::{CaptureDevice, CaptureWriter, Header, Record};
 use cirrus_protocol::frame;
 use cirrus_protocol::keyspace::Key;
@@ -65,11 +65,7 @@ fn make_sim_capture(seconds: f64) -> PathBuf {
     text.push('\n');
     let mut sim = Simulator::new(scene).unwrap();
     sim.run_until(seconds, &mut |e| {
-        let r = match e {
-            Event::Cir(c) => Record::Cir(c),
-            Event::Range(r) => Record::Range(r),
-            _ => return,
-        };
+        let Some(r) = e.into_record() else { return };
         text.push_str(&w.record(&r).unwrap());
         text.push('\n');
     });

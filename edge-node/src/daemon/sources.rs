@@ -14,7 +14,7 @@ use cirrus_protocol::DeviceId;
 use tokio::sync::mpsc::Sender;
 use tracing::{debug, info, warn};
 
-use crate::sim::{Event, SimRadio};
+use crate::sim::SimRadio;
 
 /// What a source read, stamped on the site clock (Unix seconds).
 #[derive(Debug, Clone)]
@@ -224,7 +224,7 @@ pub fn replay(
             if !devices.keeps(&record) {
                 continue;
             }
-            let t = record_t(&record);
+            let t = record.t();
             let by = *pass_shift.get_or_insert(if first_pass {
                 start - t
             } else {
@@ -256,15 +256,6 @@ pub fn replay(
     }
 }
 
-fn record_t(r: &Record) -> f64 {
-    match r {
-        Record::Cir(c) => c.t,
-        Record::Range(x) => x.t,
-        Record::Odometry(o) => o.t,
-        Record::Imu(i) => i.t,
-    }
-}
-
 /// Run the simulated radio in real time from `start` (Unix seconds), polling every 10 ms.
 pub fn sim(mut radio: SimRadio, start: f64, tx: Sender<Reading>, stop: Arc<AtomicBool>) {
     while !stop.load(Ordering::Relaxed) {
@@ -274,11 +265,8 @@ pub fn sim(mut radio: SimRadio, start: f64, tx: Sender<Reading>, stop: Arc<Atomi
             if closed {
                 return;
             }
-            let mut record = match e {
-                Event::Cir(c) => Record::Cir(c),
-                Event::Range(r) => Record::Range(r),
-                Event::Odometry(o) => Record::Odometry(o),
-                Event::Person(_) | Event::Tag(_) => return,
+            let Some(mut record) = e.into_record() else {
+                return;
             };
             shift(&mut record, start);
             closed = tx.blocking_send(Reading::Record(record)).is_err();

@@ -25,7 +25,7 @@ pub mod scene;
 
 use std::f64::consts::TAU;
 
-use cirrus_protocol::capture::{CirRecord, OdometryRecord, RangeRecord};
+use cirrus_protocol::capture::{CirRecord, OdometryRecord, RangeRecord, Record};
 use cirrus_protocol::link::{Complex16, DsTwr, FpIndex};
 use cirrus_protocol::{DeviceId, DeviceTime, TICKS_PER_SECOND};
 use nalgebra::Complex;
@@ -34,7 +34,7 @@ use rand_distr::{Distribution, Exp, Normal};
 use rand_pcg::Pcg64Mcg;
 
 use channel::{Path, PathKind, C_M_PER_NS};
-use motion::{body, body_height, Person, Robot, BODY_RADIUS};
+use motion::{body, body_height, wrap_angle, Person, Robot, BODY_RADIUS};
 pub use scene::{Scene, SceneError};
 
 /// Accumulator index around which the chip places the first path (DW1000, 64 MHz PRF).
@@ -92,6 +92,17 @@ pub enum Event {
 }
 
 impl Event {
+    /// The event as a capture record: what the radios' hosts report. `None` for ground
+    /// truth, which no capture holds.
+    pub fn into_record(self) -> Option<Record> {
+        match self {
+            Event::Cir(r) => Some(Record::Cir(r)),
+            Event::Range(r) => Some(Record::Range(r)),
+            Event::Odometry(r) => Some(Record::Odometry(r)),
+            Event::Person(_) | Event::Tag(_) => None,
+        }
+    }
+
     /// The event's time, seconds.
     pub fn t(&self) -> f64 {
         match self {
@@ -417,7 +428,7 @@ impl Simulator {
         }
         let direct_delay = paths[0].delay_ns;
         paths[0].gain *= unshadowed;
-        let alpha = heading.map(|h| wrap((ptx[1] - prx[1]).atan2(ptx[0] - prx[0]) - h));
+        let alpha = heading.map(|h| wrap_angle((ptx[1] - prx[1]).atan2(ptx[0] - prx[0]) - h));
         if let Some(a) = alpha {
             // The tag's antenna turns the direct pulse into its angle-dependent cluster; its
             // body attenuates what arrives from behind.
@@ -559,7 +570,7 @@ impl Simulator {
         // A tag's angle-dependent bias (thesis P1/P2), repeatable except through its body.
         for (heading, other, me) in [(ha, pb, pa), (hb, pa, pb)] {
             if let Some(h) = heading {
-                let alpha = wrap((other[1] - me[1]).atan2(other[0] - me[0]) - h);
+                let alpha = wrap_angle((other[1] - me[1]).atan2(other[0] - me[0]) - h);
                 let block = channel::tag_body_blockage(alpha);
                 extra_m += channel::tag_range_bias(alpha) + 0.08 * block * standard_normal(rng);
             }
@@ -663,10 +674,6 @@ impl Simulator {
             }
         }
     }
-}
-
-fn wrap(a: f64) -> f64 {
-    (a + std::f64::consts::PI).rem_euclid(TAU) - std::f64::consts::PI
 }
 
 fn standard_normal(rng: &mut Pcg64Mcg) -> f64 {

@@ -362,7 +362,8 @@ pub struct Robot {
     next: usize,
 }
 
-fn wrap_angle(a: f64) -> f64 {
+/// `a` wrapped into [−π, π).
+pub(crate) fn wrap_angle(a: f64) -> f64 {
     (a + PI).rem_euclid(TAU) - PI
 }
 
