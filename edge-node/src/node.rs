@@ -1,9 +1,10 @@
 //! The pure core of the edge-node daemon: what the radio reported in, what to publish out.
 //!
-//! Radio sources (serial, replay, sim) turn what they read into [`Input`]s stamped with a time;
-//! [`NodeCore::update`] runs the CIR filter banks, computes DS-TWR ranges, cuts angle-of-arrival
-//! windows for tags, and returns [`Publication`]s — a key of the keyspace and its encoded
-//! payload. The daemon only moves those to zenoh. No I/O, no clock: the same core runs on a live
+//! Radio sources hand over radio-link messages stamped with a time ([`NodeCore::update_link`],
+//! serial) or capture records ([`NodeCore::update_record`], replay and sim); both become
+//! [`Input`]s for [`NodeCore::update`], which runs the CIR filter banks, publishes ranges (DS-TWR
+//! timestamps are turned into a time of flight on the way in), cuts angle-of-arrival windows for
+//! tags, and returns [`Publication`]s — a key of the keyspace and its encoded payload. The daemon only moves those to zenoh. No I/O, no clock: the same core runs on a live
 //! radio, in replay and in tests.
 
 use std::collections::{BTreeMap, BTreeSet};
@@ -12,8 +13,7 @@ use cirrus_protocol::capture::{self, Record};
 use cirrus_protocol::keyspace::Key;
 use cirrus_protocol::link::{Complex16, FpIndex, LinkMessage, TwrReport};
 use cirrus_protocol::mesh::{
-    self, CirWindow, MeshError, RadioInfo, RejectionCounts, TpQuality, CIR_WINDOW_FP,
-    CIR_WINDOW_LEN,
+    self, CirWindow, RadioInfo, RejectionCounts, TpQuality, CIR_WINDOW_FP, CIR_WINDOW_LEN,
 };
 use cirrus_protocol::{DeviceId, Name};
 
@@ -33,13 +33,6 @@ pub enum Input<'a> {
         tx: DeviceId,
         /// The CIR.
         cir: Cir<'a>,
-    },
-    /// A two-way ranging outcome reported at `t`.
-    Twr {
-        /// Time.
-        t: f64,
-        /// The report.
-        report: TwrReport,
     },
     /// A range already computed (a capture's `range` record), from `a` to `b`.
     Range {
@@ -190,7 +183,7 @@ impl NodeCore {
                 out.push(Publication { key, payload });
                 true
             }
-            Err(MeshError::Invalid(_) | MeshError::Body(_)) | Err(_) => {
+            Err(_) => {
                 self.counts.unencodable += 1;
                 false
             }
@@ -235,19 +228,6 @@ impl NodeCore {
                         self.counts.target_paths += 1;
                     }
                 }
-            }
-            Input::Twr { t, report } => {
-                let (a, b, range_m) = match report {
-                    TwrReport::DsTwr(x) => match x.range_m() {
-                        Ok(r) => (x.initiator, x.responder, r),
-                        Err(_) => {
-                            self.counts.bad_twr += 1;
-                            return;
-                        }
-                    },
-                    TwrReport::Range(r) => (r.initiator, r.responder, f64::from(r.range_m)),
-                };
-                self.range(t, a, b, range_m, out);
             }
             Input::Range { t, a, b, range_m } => self.range(t, a, b, range_m, out),
             Input::Odometry {
@@ -510,42 +490,28 @@ mod tests {
             final_rx: t(203_000),
         };
         let mut out = Vec::new();
-        c.update(
-            Input::Twr {
-                t: 5.0,
-                report: TwrReport::DsTwr(x),
-            },
-            &mut out,
-        );
+        c.update_link(5.0, LinkMessage::Twr(TwrReport::DsTwr(x)), &mut out);
         assert_eq!(out[0].key.to_string(), "cirrus/home/node/1/range/2");
         let r: mesh::Range = mesh::decode(&out[0].payload).unwrap();
         // 1000 ticks of flight: 4.6918 m.
         assert!((f64::from(r.range_m) - x.range_m().unwrap()).abs() < 1e-5);
         assert_eq!((r.t, r.std_m), (5.0, 0.1));
         // Firmware ranges pass through; inconsistent timestamps are counted, not published.
-        c.update(
-            Input::Twr {
-                t: 6.0,
-                report: TwrReport::Range(FirmwareRange {
-                    initiator: DeviceId(3),
-                    responder: DeviceId(1),
-                    seq: 1,
-                    range_m: 2.5,
-                }),
-            },
-            &mut out,
-        );
+        let fw = FirmwareRange {
+            initiator: DeviceId(3),
+            responder: DeviceId(1),
+            seq: 1,
+            range_m: 2.5,
+        };
+        c.update_link(6.0, LinkMessage::Twr(TwrReport::Range(fw)), &mut out);
         assert_eq!(out[1].key.to_string(), "cirrus/home/node/3/range/1");
         let bad = DsTwr {
             resp_rx: t(10),
             ..x
         };
-        c.update(
-            Input::Twr {
-                t: 7.0,
-                report: TwrReport::DsTwr(bad),
-            },
-            &mut out,
+        assert_eq!(
+            c.update_link(7.0, LinkMessage::Twr(TwrReport::DsTwr(bad)), &mut out),
+            None
         );
         assert_eq!(out.len(), 2);
         assert_eq!(c.counts().bad_twr, 1);
