@@ -12,8 +12,8 @@ use std::process::ExitCode;
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
-use cirrus_edge::bank::FilterBank;
-use cirrus_edge::cir_filter::{Cir, Outcome, Params, Radio, Stats};
+use cirrus_edge::bank::Receivers;
+use cirrus_edge::cir_filter::{Cir, Outcome, Params, Radio};
 use cirrus_edge::sim::{Event, Scene, Simulator};
 use cirrus_protocol::capture::{CaptureDevice, CaptureReader, CaptureWriter, Header, Line, Record};
 use cirrus_protocol::{DeviceId, Name};
@@ -173,8 +173,8 @@ fn filter(path: &Path, params: Params, strict: bool) -> Result<()> {
     let started = Instant::now();
     let mut lines = BufReader::with_capacity(1 << 20, file);
     let mut reader = CaptureReader::new();
-    let mut banks: BTreeMap<DeviceId, FilterBank> = BTreeMap::new();
-    let mut radio = None;
+    // Built when the header has told the radio's settings.
+    let mut receivers: Option<Receivers> = None;
     let mut out = BufWriter::new(std::io::stdout().lock());
     let (mut bad_lines, mut unknown) = (0u64, 0u64);
     let mut filtering = Duration::ZERO;
@@ -192,32 +192,22 @@ fn filter(path: &Path, params: Params, strict: bool) -> Result<()> {
         match reader.read_line(line) {
             Ok(Line::Header) => {
                 let h = reader.header().context("header just read")?;
-                radio = Some(Radio {
+                let radio = Radio {
                     sample_period_ns: h.sample_period_ns,
                     preamble_symbols: h.preamble_symbols,
-                });
+                };
+                receivers = Some(Receivers::new(params.clone(), radio).with_context(|| {
+                    format!(
+                        "filter parameters do not suit the radio of {}",
+                        path.display()
+                    )
+                })?);
             }
             Ok(Line::Record(Record::Cir(c))) => {
-                let radio = radio.context("capture has no header")?;
-                let bank = match banks.entry(c.rx) {
-                    std::collections::btree_map::Entry::Occupied(e) => e.into_mut(),
-                    std::collections::btree_map::Entry::Vacant(e) => {
-                        e.insert(FilterBank::new(params.clone(), radio).with_context(|| {
-                            format!(
-                                "filter parameters do not suit the radio of {}",
-                                path.display()
-                            )
-                        })?)
-                    }
-                };
-                let cir = Cir {
-                    fp_index: c.fp_index,
-                    rxpacc: c.rxpacc,
-                    first_index: c.first_index,
-                    samples: &c.samples,
-                };
+                let receivers = receivers.as_mut().context("capture has no header")?;
+                let cir = Cir::from(&c);
                 let t0 = Instant::now();
-                let outcome = bank.update(c.tx, &cir);
+                let outcome = receivers.update(c.rx, c.tx, &cir);
                 filtering += t0.elapsed();
                 if let Outcome::Target(d) = outcome {
                     serde_json::to_writer(
@@ -251,11 +241,8 @@ fn filter(path: &Path, params: Params, strict: bool) -> Result<()> {
         }
     }
     out.flush()?;
-    let mut total = Stats::default();
-    for bank in banks.values() {
-        total.add(&bank.stats());
-    }
-    let channels: usize = banks.values().map(|b| b.transmitters().count()).sum();
+    let total = receivers.as_ref().map(Receivers::total).unwrap_or_default();
+    let channels = receivers.as_ref().map_or(0, Receivers::channels);
     let secs = filtering.as_secs_f64();
     eprintln!(
         "edge-node filter: {} CIRs on {channels} channels; rejected: rxpacc {}, pre-first-path {}, amplitude {}, out-of-window {}; \

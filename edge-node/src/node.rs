@@ -17,7 +17,7 @@ use cirrus_protocol::mesh::{
 };
 use cirrus_protocol::{DeviceId, Name};
 
-use crate::bank::FilterBank;
+use crate::bank::Receivers;
 use crate::cir_filter::{Cir, Outcome, Params, ParamsError, Radio, Stats};
 
 /// What a radio source delivers.
@@ -107,7 +107,7 @@ pub struct NodeCounts {
 #[derive(Debug)]
 pub struct NodeCore {
     s: NodeSettings,
-    banks: BTreeMap<DeviceId, FilterBank>,
+    receivers: Receivers,
     last_odometry: BTreeMap<DeviceId, f64>,
     counts: NodeCounts,
 }
@@ -115,10 +115,9 @@ pub struct NodeCore {
 impl NodeCore {
     /// A core with no channels yet; `settings.params` are validated now.
     pub fn new(settings: NodeSettings) -> Result<Self, ParamsError> {
-        FilterBank::new(settings.params.clone(), settings.radio)?;
         Ok(Self {
+            receivers: Receivers::new(settings.params.clone(), settings.radio)?,
             s: settings,
-            banks: BTreeMap::new(),
             last_odometry: BTreeMap::new(),
             counts: NodeCounts::default(),
         })
@@ -136,15 +135,12 @@ impl NodeCore {
 
     /// Filter counts of receiver `device` (all zero before its first CIR).
     pub fn filter_stats(&self, device: DeviceId) -> Stats {
-        self.banks
-            .get(&device)
-            .map(FilterBank::stats)
-            .unwrap_or_default()
+        self.receivers.stats(device)
     }
 
     /// Receivers heard so far.
     pub fn receivers(&self) -> impl Iterator<Item = DeviceId> + '_ {
-        self.banks.keys().copied()
+        self.receivers.receivers()
     }
 
     /// The status of receiver `device` (the daemon fills in uptime, rate, link and zenoh).
@@ -199,12 +195,7 @@ impl NodeCore {
                     self.cir_window(t, rx, tx, &cir, out);
                     return;
                 }
-                let (params, radio) = (&self.s.params, self.s.radio);
-                let bank = self.banks.entry(rx).or_insert_with(|| {
-                    FilterBank::new(params.clone(), radio)
-                        .unwrap_or_else(|_| unreachable!("validated in new"))
-                });
-                if let Outcome::Target(d) = bank.update(tx, &cir) {
+                if let Outcome::Target(d) = self.receivers.update(rx, tx, &cir) {
                     #[allow(clippy::cast_possible_truncation)]
                     let tp = mesh::TargetPath {
                         t,
@@ -258,12 +249,7 @@ impl NodeCore {
     pub fn update_record(&mut self, r: &Record, dt_s: Option<f64>, out: &mut Vec<Publication>) {
         match r {
             Record::Cir(c) => {
-                let cir = Cir {
-                    fp_index: c.fp_index,
-                    rxpacc: c.rxpacc,
-                    first_index: c.first_index,
-                    samples: &c.samples,
-                };
+                let cir = Cir::from(c);
                 self.update(
                     Input::Cir {
                         t: c.t,

@@ -3,44 +3,10 @@
 
 use std::collections::BTreeMap;
 
-use cirrus_edge::bank::FilterBank;
+use cirrus_edge::bank::Receivers;
 use cirrus_edge::cir_filter::{Cir, Outcome, Params, Radio};
 use cirrus_edge::sim::{Event, Scene, Simulator};
 use cirrus_protocol::DeviceId;
-
-/// One filter bank per receiver, created on its first CIR, as the edge node runs them.
-struct Receivers<'p> {
-    params: &'p Params,
-    radio: Radio,
-    banks: BTreeMap<DeviceId, FilterBank>,
-}
-
-impl<'p> Receivers<'p> {
-    fn new(params: &'p Params, radio: Radio) -> Self {
-        Self {
-            params,
-            radio,
-            banks: BTreeMap::new(),
-        }
-    }
-
-    /// The outcome of `r`, and how many CIRs its channel has accepted.
-    fn update(&mut self, r: &cirrus_protocol::capture::CirRecord) -> (Outcome, u64) {
-        let (params, radio) = (self.params, self.radio);
-        let bank = self
-            .banks
-            .entry(r.rx)
-            .or_insert_with(|| FilterBank::new(params.clone(), radio).expect("valid parameters"));
-        let cir = Cir {
-            fp_index: r.fp_index,
-            rxpacc: r.rxpacc,
-            first_index: r.first_index,
-            samples: &r.samples,
-        };
-        let outcome = bank.update(r.tx, &cir);
-        (outcome, bank.channel(r.tx).map_or(0, |f| f.accepted()))
-    }
-}
 
 /// A scene of `edge-node/scenes/`.
 pub fn scene(name: &str) -> Scene {
@@ -80,7 +46,7 @@ pub fn run(scene: Scene, params: &Params, seconds: f64) -> Detections {
     let radio = Radio::dw1000(scene.radio.preamble_symbols);
     let warmup = params.warmup;
     let mut sim = Simulator::new(scene).expect("a valid scene");
-    let mut receivers = Receivers::new(params, radio);
+    let mut receivers = Receivers::new(params.clone(), radio).expect("valid parameters");
     let mut people: BTreeMap<String, [f64; 3]> = BTreeMap::new();
     let mut out = Detections::default();
     let c = cirrus_protocol::SPEED_OF_LIGHT * 1e-9;
@@ -95,7 +61,11 @@ pub fn run(scene: Scene, params: &Params, seconds: f64) -> Detections {
             let (Some(&a), Some(&b)) = (pos.get(&r.tx), pos.get(&r.rx)) else {
                 return;
             };
-            let (outcome, accepted) = receivers.update(&r);
+            let outcome = receivers.update(r.rx, r.tx, &Cir::from(&r));
+            let accepted = receivers
+                .bank(r.rx)
+                .and_then(|b| b.channel(r.tx))
+                .map_or(0, |f| f.accepted());
             if accepted > warmup && !matches!(outcome, Outcome::Rejected(_)) {
                 out.accepted += 1;
             }
@@ -197,7 +167,7 @@ pub fn track_thesis(scene: Scene, params: &Params, seconds: f64, seed: u64) -> T
     // Then tracking, on a fresh run of the same scene.
     let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(seed);
     let mut tracker = ThesisTracker::new(ThesisParams::default(), area, &mut rng);
-    let mut receivers = Receivers::new(params, radio);
+    let mut receivers = Receivers::new(params.clone(), radio).expect("valid parameters");
     let mut people: BTreeMap<String, [f64; 2]> = BTreeMap::new();
     let mut out = TrackRun {
         errors: Vec::new(),
@@ -212,7 +182,7 @@ pub fn track_thesis(scene: Scene, params: &Params, seconds: f64, seed: u64) -> T
             let (Some(&tx), Some(&rx)) = (pos.get(&r.tx), pos.get(&r.rx)) else {
                 return;
             };
-            if let (Outcome::Target(d), _) = receivers.update(&r) {
+            if let Outcome::Target(d) = receivers.update(r.rx, r.tx, &Cir::from(&r)) {
                 let est = tracker.update(
                     &Observation {
                         t: r.t,

@@ -60,6 +60,18 @@ pub struct Cir<'a> {
     pub samples: &'a [Complex16],
 }
 
+impl<'a> From<&'a cirrus_protocol::capture::CirRecord> for Cir<'a> {
+    /// The CIR of a capture record.
+    fn from(r: &'a cirrus_protocol::capture::CirRecord) -> Self {
+        Self {
+            fp_index: r.fp_index,
+            rxpacc: r.rxpacc,
+            first_index: r.first_index,
+            samples: &r.samples,
+        }
+    }
+}
+
 /// Why a CIR was not used (thesis P5 §4.4, plus a CIR that has no sample in the window).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum Rejection {

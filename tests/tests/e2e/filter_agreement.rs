@@ -160,12 +160,7 @@ fn agree_on_real_recordings() {
             ..RefParams::thesis(c.header.sample_period_ns, 512)
         };
         let cirs = c.records.iter().filter_map(|r| match r {
-            Record::Cir(r) => Some(Cir {
-                fp_index: r.fp_index,
-                rxpacc: r.rxpacc,
-                first_index: r.first_index,
-                samples: &r.samples,
-            }),
+            Record::Cir(r) => Some(Cir::from(r)),
             _ => None,
         });
         let t = agree(params, reference, radio, cirs);

@@ -159,12 +159,7 @@ fn relative_rxpacc_rule_suits_a_long_preamble_radio() {
         let (mut n, mut thesis_rxpacc, mut ours_rxpacc) = (0, 0, 0);
         for r in &c.records {
             let Record::Cir(r) = r else { continue };
-            let cir = Cir {
-                fp_index: r.fp_index,
-                rxpacc: r.rxpacc,
-                first_index: r.first_index,
-                samples: &r.samples,
-            };
+            let cir = Cir::from(r);
             n += 1;
             thesis_rxpacc +=
                 usize::from(thesis.update(&cir) == Outcome::Rejected(Rejection::Rxpacc));
