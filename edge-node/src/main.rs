@@ -111,41 +111,34 @@ fn main() -> ExitCode {
             duration,
             capture,
             truth,
-        } => {
-            let scene = match load_scene(&scene) {
-                Ok(s) => s,
-                Err(e) => {
-                    eprintln!("edge-node: {e:#}");
-                    return ExitCode::from(EXIT_CONFIG);
-                }
-            };
-            match sim(scene, duration, &capture, &truth) {
-                Ok(()) => ExitCode::SUCCESS,
-                Err(e) => {
-                    eprintln!("edge-node: {e:#}");
-                    ExitCode::FAILURE
-                }
-            }
-        }
+        } => match load_scene(&scene) {
+            Ok(scene) => exit(sim(scene, duration, &capture, &truth)),
+            Err(e) => config_error(&e),
+        },
         Command::Filter {
             capture,
             params,
             strict,
-        } => {
-            let params = match load_params(params.as_deref()) {
-                Ok(p) => p,
-                Err(e) => {
-                    eprintln!("edge-node: {e:#}");
-                    return ExitCode::from(EXIT_CONFIG);
-                }
-            };
-            match filter(&capture, params, strict) {
-                Ok(()) => ExitCode::SUCCESS,
-                Err(e) => {
-                    eprintln!("edge-node: {e:#}");
-                    ExitCode::FAILURE
-                }
-            }
+        } => match load_params(params.as_deref()) {
+            Ok(params) => exit(filter(&capture, params, strict)),
+            Err(e) => config_error(&e),
+        },
+    }
+}
+
+/// A configuration, parameter or scene error: say so, exit 64.
+fn config_error(e: &anyhow::Error) -> ExitCode {
+    eprintln!("edge-node: {e:#}");
+    ExitCode::from(EXIT_CONFIG)
+}
+
+/// The exit status of a command that ran.
+fn exit(result: Result<()>) -> ExitCode {
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("edge-node: {e:#}");
+            ExitCode::FAILURE
         }
     }
 }
@@ -478,11 +471,5 @@ fn run(args: RunArgs) -> ExitCode {
     });
     // Do not wait for zenoh's background tasks beyond a moment.
     runtime.shutdown_timeout(std::time::Duration::from_millis(300));
-    match result {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("edge-node: {e}");
-            ExitCode::FAILURE
-        }
-    }
+    exit(result.map_err(anyhow::Error::from))
 }
