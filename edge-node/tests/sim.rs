@@ -45,6 +45,20 @@ fn events(sim: &mut Simulator, until: f64) -> Vec<Event> {
     out
 }
 
+/// Every range among `events`, metres.
+fn ranges(events: &[Event]) -> Vec<f64> {
+    events
+        .iter()
+        .filter_map(|e| {
+            if let Event::Range(r) = e {
+                Some(r.range_m)
+            } else {
+                None
+            }
+        })
+        .collect()
+}
+
 fn cirs(events: &[Event], rx: u16, tx: u16) -> Vec<CirRecord> {
     events
         .iter()
@@ -318,17 +332,7 @@ fn ranges_have_the_configured_statistics() {
             rate_hz: None,
         },
     ];
-    let ev = events(&mut Simulator::new(s).unwrap(), 30.0);
-    let r: Vec<f64> = ev
-        .iter()
-        .filter_map(|e| {
-            if let Event::Range(r) = e {
-                Some(r.range_m)
-            } else {
-                None
-            }
-        })
-        .collect();
+    let r = ranges(&events(&mut Simulator::new(s).unwrap(), 30.0));
     assert!(r.len() > 550, "{}", r.len());
     let mean = r.iter().sum::<f64>() / r.len() as f64;
     let std = (r.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (r.len() - 1) as f64).sqrt();
@@ -347,17 +351,7 @@ fn a_body_on_the_line_of_sight_lengthens_the_range() {
     s.ranging.rate_hz = 20.0;
     s.radio.rate_hz = 0.0;
     let mean = |s: Scene| {
-        let ev = events(&mut Simulator::new(s).unwrap(), 10.0);
-        let r: Vec<f64> = ev
-            .iter()
-            .filter_map(|e| {
-                if let Event::Range(r) = e {
-                    Some(r.range_m)
-                } else {
-                    None
-                }
-            })
-            .collect();
+        let r = ranges(&events(&mut Simulator::new(s).unwrap(), 10.0));
         r.iter().sum::<f64>() / r.len() as f64
     };
     let mut blocker = person(PersonKind::Still);

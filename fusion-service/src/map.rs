@@ -579,6 +579,16 @@ mod tests {
             .fold(0.0, f64::max)
     }
 
+    /// Six radios around a 5.4 m × 4.4 m room: the corners and the middles of the long walls.
+    const SIX: [[f64; 3]; 6] = [
+        [0.3, 0.3, 0.0],
+        [5.7, 0.3, 0.0],
+        [5.7, 4.7, 0.0],
+        [0.3, 4.7, 0.0],
+        [3.0, 0.3, 0.0],
+        [3.0, 4.7, 0.0],
+    ];
+
     const SQUARE: [[f64; 3]; 4] = [
         [0.4, 0.4, 0.0],
         [4.6, 0.4, 0.0],
@@ -624,14 +634,7 @@ mod tests {
     #[test]
     fn noisy_ranges_locate_within_centimetres() {
         // 3 cm range noise, 100 ranges per pair: each pair's mean is good to 3 mm.
-        let six = [
-            [0.3, 0.3, 0.0],
-            [5.7, 0.3, 0.0],
-            [5.7, 4.7, 0.0],
-            [0.3, 4.7, 0.0],
-            [3.0, 0.3, 0.0],
-            [3.0, 4.7, 0.0],
-        ];
+        let six = SIX;
         let s = fed(&six, 0.03, 100, MapParams::default(), 7)
             .solve()
             .unwrap();
@@ -669,14 +672,7 @@ mod tests {
         // per-pair filter cannot help; with six devices (15 pairs for 9 unknowns) the Huber
         // weights keep the other pairs in charge. (Four devices, 6 pairs for 5 unknowns, leave
         // too little redundancy to tell which pair is wrong.)
-        let six = [
-            [0.3, 0.3, 0.0],
-            [5.7, 0.3, 0.0],
-            [5.7, 4.7, 0.0],
-            [0.3, 4.7, 0.0],
-            [3.0, 0.3, 0.0],
-            [3.0, 4.7, 0.0],
-        ];
+        let six = SIX;
         let mut m = fed(&six, 0.02, 100, MapParams::default(), 5);
         m.pairs.remove(&key(d(1), d(3)));
         let diag = (Vector3::from(six[0]) - Vector3::from(six[2])).norm();
