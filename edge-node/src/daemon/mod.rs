@@ -102,60 +102,55 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> Result<(
     let start_unix = sources::unix_now();
     let radio = Radio::dw1000(config.preamble_symbols);
     // Which devices this process speaks for, and which of them are tags.
+    // A sim source's scene is read once, here: it also says which radios are tags.
+    let mut scene = match &config.source {
+        Source::Sim { scene, .. } => Some(load_scene(scene)?),
+        _ => None,
+    };
+    let configured_tag = if config.role == Role::Tag {
+        BTreeSet::from([config.device])
+    } else {
+        BTreeSet::new()
+    };
+    let this = BTreeSet::from([config.device]);
+    // Which devices this process speaks for, and which of them are tags.
     let (devices, tags, source_devices): (BTreeSet<DeviceId>, BTreeSet<DeviceId>, Devices) =
-        match &config.source {
-            Source::Sim {
-                scene,
-                all_devices: true,
-                ..
-            } => {
-                let s = load_scene(scene)?;
-                (
-                    s.radio_ids().into_iter().map(DeviceId).collect(),
-                    s.tags.iter().map(|t| DeviceId(t.id)).collect(),
-                    Devices::All,
-                )
-            }
-            Source::Replay {
-                capture,
-                all_devices: true,
-                ..
-            } => {
-                let header = capture_header(capture)?;
-                let ids = header.devices.iter().map(|d| d.id).collect();
-                let tags = if config.role == Role::Tag {
-                    BTreeSet::from([config.device])
-                } else {
-                    BTreeSet::new()
-                };
-                (ids, tags, Devices::All)
-            }
-            Source::Sim { scene, .. } => {
-                let s = load_scene(scene)?;
+        match (&config.source, &scene) {
+            (
+                Source::Sim {
+                    all_devices: true, ..
+                },
+                Some(s),
+            ) => (
+                s.radio_ids().into_iter().map(DeviceId).collect(),
+                s.tags.iter().map(|t| DeviceId(t.id)).collect(),
+                Devices::All,
+            ),
+            (Source::Sim { .. }, Some(s)) => {
                 let tags = s
                     .tags
                     .iter()
                     .map(|t| DeviceId(t.id))
-                    .filter(|&d| d == config.device)
+                    .filter(|d| this.contains(d))
                     .collect();
-                (
-                    BTreeSet::from([config.device]),
-                    tags,
-                    Devices::One(config.device),
-                )
+                (this, tags, Devices::One(config.device))
             }
-            _ => {
-                let tags = if config.role == Role::Tag {
-                    BTreeSet::from([config.device])
-                } else {
-                    BTreeSet::new()
-                };
-                (
-                    BTreeSet::from([config.device]),
-                    tags,
-                    Devices::One(config.device),
-                )
+            (
+                Source::Replay {
+                    capture,
+                    all_devices: true,
+                    ..
+                },
+                _,
+            ) => {
+                let ids = capture_header(capture)?
+                    .devices
+                    .iter()
+                    .map(|d| d.id)
+                    .collect();
+                (ids, configured_tag, Devices::All)
             }
+            _ => (this, configured_tag, Devices::One(config.device)),
         };
     let mut core = NodeCore::new(NodeSettings {
         site: config.site.clone(),
@@ -229,11 +224,13 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> Result<(
                 )
             }),
             Source::Sim {
-                scene,
+                scene: path,
                 start,
                 all_devices,
             } => {
-                let scene = load_scene(&scene)?;
+                let scene = scene.take().ok_or_else(|| {
+                    DaemonError::Source(format!("{}: not loaded", path.display()))
+                })?;
                 let who = if all_devices {
                     None
                 } else {
