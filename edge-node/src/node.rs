@@ -188,7 +188,6 @@ impl NodeCore {
 
     /// Feed one input; publications are appended to `out`.
     pub fn update(&mut self, input: Input<'_>, out: &mut Vec<Publication>) {
-        let site = self.s.site.clone();
         match input {
             Input::Cir { t, rx, tx, cir } => {
                 if self.s.tags.contains(&rx) {
@@ -209,7 +208,7 @@ impl NodeCore {
                     };
                     if self.push(
                         Key::TargetPath {
-                            site,
+                            site: self.s.site.clone(),
                             device: rx,
                             tx,
                         },
@@ -238,7 +237,14 @@ impl NodeCore {
                     dtheta_rad: dtheta_rad as f32,
                     dt_s: dt as f32,
                 };
-                if self.push(Key::Odometry { site, device }, &msg, out) {
+                if self.push(
+                    Key::Odometry {
+                        site: self.s.site.clone(),
+                        device,
+                    },
+                    &msg,
+                    out,
+                ) {
                     self.counts.odometry += 1;
                 }
             }
