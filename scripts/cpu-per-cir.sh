@@ -5,11 +5,17 @@
 # covers 12 channels), and reads the process's user + system CPU time from /proc when the
 # replay has finished.
 #
-#   scripts/cpu-per-cir.sh            # release build
+#   scripts/cpu-per-cir.sh            # release build of this tree
+#   EDGE_NODE=/tmp/old/edge-node scripts/cpu-per-cir.sh
 set -euo pipefail
 cd "$(dirname "$0")/.."
-cargo build --release -p cirrus-edge --bin edge-node >&2
-bin=target/release/edge-node
+# EDGE_NODE=path/to/edge-node measures another build (to compare two versions).
+if [ -n "${EDGE_NODE:-}" ]; then
+    bin=$EDGE_NODE
+else
+    cargo build --release -p cirrus-edge --bin edge-node >&2
+    bin=target/release/edge-node
+fi
 dir=$(mktemp -d)
 trap 'rm -rf "$dir"' EXIT
 $bin sim edge-node/scenes/four-devices-walker.toml --duration 60 --capture "$dir/c.jsonl" --truth "$dir/t.jsonl" 2>/dev/null
