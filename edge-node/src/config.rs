@@ -144,7 +144,7 @@ struct RawConfig {
     #[serde(default)]
     ranging: RawRanging,
     #[serde(default)]
-    zenoh: RawZenoh,
+    zenoh: ZenohSection,
     record: Option<RawRecord>,
 }
 
@@ -175,14 +175,78 @@ struct RawRanging {
     std_m: Option<f64>,
 }
 
+/// A `[zenoh]` table as written (shared with fusion-service's configuration): every key
+/// optional, unknown keys refused; [`ZenohSection::resolve`] validates it.
 #[derive(Debug, Default, Deserialize)]
 #[serde(deny_unknown_fields)]
-struct RawZenoh {
+pub struct ZenohSection {
     mode: Option<String>,
     listen: Option<Vec<String>>,
     connect: Option<Vec<String>>,
     multicast_scouting: Option<bool>,
     tls: Option<Tls>,
+}
+
+impl ZenohSection {
+    /// Validate, with command-line `listen` / `connect` endpoints replacing the file's when
+    /// given; relative TLS paths are taken from the directory of `file`.
+    pub fn resolve(
+        self,
+        file: Option<&Path>,
+        flag_listen: &[String],
+        flag_connect: &[String],
+    ) -> Result<Zenoh, ConfigError> {
+        let err = |key: &str, reason: String| ConfigError {
+            file: file.map(Path::to_path_buf),
+            key: key.into(),
+            reason,
+        };
+        let rel = |p: PathBuf| match (file.and_then(Path::parent), p.is_relative()) {
+            (Some(dir), true) if !dir.as_os_str().is_empty() => dir.join(p),
+            _ => p,
+        };
+        let z = self;
+        let mode = z.mode.unwrap_or_else(|| "peer".into());
+        if mode != "peer" && mode != "client" {
+            return Err(err("zenoh.mode", format!("{mode:?} is not peer or client")));
+        }
+        let listen = if flag_listen.is_empty() {
+            z.listen.unwrap_or_default()
+        } else {
+            flag_listen.to_vec()
+        };
+        let connect = if flag_connect.is_empty() {
+            z.connect.unwrap_or_default()
+        } else {
+            flag_connect.to_vec()
+        };
+        for (key, list) in [("zenoh.listen", &listen), ("zenoh.connect", &connect)] {
+            if let Some(bad) = list.iter().find(|e| !e.contains('/')) {
+                return Err(err(
+                    key,
+                    format!("{bad:?} is not an endpoint like tcp/192.168.1.10:7447"),
+                ));
+            }
+        }
+        if mode == "client" && connect.is_empty() {
+            return Err(err(
+                "zenoh.connect",
+                "client mode needs at least one router to connect to".into(),
+            ));
+        }
+        let tls = z.tls.map(|t| Tls {
+            root_ca: rel(t.root_ca),
+            cert: rel(t.cert),
+            key: rel(t.key),
+        });
+        Ok(Zenoh {
+            mode,
+            listen,
+            connect,
+            multicast_scouting: z.multicast_scouting.unwrap_or(false),
+            tls,
+        })
+    }
 }
 
 #[derive(Debug, Deserialize)]
@@ -246,18 +310,7 @@ impl Config {
     }
 
     fn parse(text: &str, file: Option<&Path>) -> Result<RawConfig, ConfigError> {
-        toml::from_str(text).map_err(|e| {
-            let key = e
-                .span()
-                .map(|span| key_at(text, span.start))
-                .unwrap_or_else(|| "(syntax)".into());
-            let reason = e.message().trim().replace('\n', " ");
-            ConfigError {
-                file: file.map(Path::to_path_buf),
-                key,
-                reason,
-            }
-        })
+        toml::from_str(text).map_err(|e| toml_error(text, file, &e))
     }
 
     fn build(raw: RawConfig, file: Option<&Path>, flags: &Overrides) -> Result<Self, ConfigError> {
@@ -417,46 +470,7 @@ impl Config {
                 "must lie in [0.1, 3600]".into(),
             ));
         }
-        let z = raw.zenoh;
-        let mode = z.mode.unwrap_or_else(|| "peer".into());
-        if mode != "peer" && mode != "client" {
-            return Err(err(
-                true,
-                "zenoh.mode",
-                format!("{mode:?} is not peer or client"),
-            ));
-        }
-        let listen = if flags.listen.is_empty() {
-            z.listen.unwrap_or_default()
-        } else {
-            flags.listen.clone()
-        };
-        let connect = if flags.connect.is_empty() {
-            z.connect.unwrap_or_default()
-        } else {
-            flags.connect.clone()
-        };
-        for (key, list) in [("zenoh.listen", &listen), ("zenoh.connect", &connect)] {
-            if let Some(bad) = list.iter().find(|e| !e.contains('/')) {
-                return Err(err(
-                    true,
-                    key,
-                    format!("{bad:?} is not an endpoint like tcp/192.168.1.10:7447"),
-                ));
-            }
-        }
-        if mode == "client" && connect.is_empty() {
-            return Err(err(
-                true,
-                "zenoh.connect",
-                "client mode needs at least one router to connect to".into(),
-            ));
-        }
-        let tls = z.tls.map(|t| Tls {
-            root_ca: rel(t.root_ca),
-            cert: rel(t.cert),
-            key: rel(t.key),
-        });
+        let zenoh = raw.zenoh.resolve(file, &flags.listen, &flags.connect)?;
         let record = match raw.record {
             None => None,
             Some(r) => {
@@ -485,15 +499,23 @@ impl Config {
             range_std_m,
             status_interval_s,
             log: raw.log.unwrap_or_else(|| "info".into()),
-            zenoh: Zenoh {
-                mode,
-                listen,
-                connect,
-                multicast_scouting: z.multicast_scouting.unwrap_or(false),
-                tls,
-            },
+            zenoh,
             record,
         })
+    }
+}
+
+/// A TOML parse or type error of `text` (read from `file`) as a [`ConfigError`] naming the key.
+pub fn toml_error(text: &str, file: Option<&Path>, e: &toml::de::Error) -> ConfigError {
+    let key = e
+        .span()
+        .map(|span| key_at(text, span.start))
+        .unwrap_or_else(|| "(syntax)".into());
+    let reason = e.message().trim().replace('\n', " ");
+    ConfigError {
+        file: file.map(Path::to_path_buf),
+        key,
+        reason,
     }
 }
 

@@ -15,8 +15,8 @@ use anyhow::{bail, Context, Result};
 use cirrus_edge::bank::Receivers;
 use cirrus_edge::cir_filter::{Cir, Outcome, Params, Radio};
 use cirrus_edge::sim::{Event, Scene, Simulator};
-use cirrus_protocol::capture::{CaptureDevice, CaptureReader, CaptureWriter, Header, Line, Record};
-use cirrus_protocol::{DeviceId, Name};
+use cirrus_protocol::capture::{CaptureReader, CaptureWriter, Line, Record};
+use cirrus_protocol::DeviceId;
 use clap::{Parser, Subcommand};
 
 #[derive(Parser)]
@@ -292,24 +292,7 @@ fn sim(scene: Scene, duration: f64, capture: &Path, truth: &Path) -> Result<()> 
         bail!("--duration must be a positive number of seconds");
     }
     let started = Instant::now();
-    let header = Header {
-        site: Name::new(scene.site.clone()).context("scene site")?,
-        radio: "dw1000".into(),
-        sample_period_ns: cirrus_protocol::DW1000_SAMPLE_PERIOD_NS,
-        preamble_symbols: scene.radio.preamble_symbols,
-        devices: scene
-            .devices
-            .iter()
-            .map(|d| CaptureDevice {
-                id: DeviceId(d.id),
-                pos: d.surveyed.then_some(d.pos),
-            })
-            .chain(scene.tags.iter().map(|t| CaptureDevice {
-                id: DeviceId(t.id),
-                pos: None,
-            }))
-            .collect(),
-    };
+    let header = scene.capture_header().context("scene")?;
     let positions: BTreeMap<String, [f64; 3]> = scene
         .devices
         .iter()

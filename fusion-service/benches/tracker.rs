@@ -10,6 +10,7 @@ use std::time::Instant;
 use cirrus_fusion::thesis_tracker::{
     excess_delay_ns, Area, Observation, ThesisParams, ThesisTracker,
 };
+use cirrus_protocol::DeviceId;
 use rand::SeedableRng;
 
 fn main() {
@@ -44,6 +45,10 @@ fn main() {
             let (a, b) = (k % 4, (k + 1 + k / 4 % 3) % 4);
             let o = Observation {
                 t,
+                channel: (
+                    DeviceId(u16::try_from(a).unwrap_or(u16::MAX)),
+                    DeviceId(u16::try_from(b).unwrap_or(u16::MAX)),
+                ),
                 tx: radios[a],
                 rx: radios[b],
                 delay_ns: excess_delay_ns(radios[a], radios[b], truth),

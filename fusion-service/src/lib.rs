@@ -1,8 +1,13 @@
-//! The fusion service's pure core. Today: `map`, self-localization of the radios from their
-//! pairwise ranges, and `thesis_tracker`, the person tracker of thesis P5 §5.2. The default
-//! multi-person tracker, state queries and the zenoh service are not built yet; `presence` (zones
-//! with hold time and counts) is ready for the tracker to feed.
+//! The fusion service's pure core: `map`, self-localization of the radios from their pairwise
+//! ranges; `thesis_tracker`, the person tracker of thesis P5 §5.2; `tracker`, the default
+//! multi-person tracker; `presence`, zones with hold time and counts; and `core`, which ties
+//! them into one state machine per site for the zenoh service and the offline evaluator.
 
+pub mod config;
+pub mod core;
+pub mod eval;
 pub mod map;
 pub mod presence;
 pub mod thesis_tracker;
+pub mod tracker;
+pub mod wire;

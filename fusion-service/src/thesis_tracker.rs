@@ -14,6 +14,7 @@
 //!
 //! Pure: the random generator and the measurement times are passed in.
 
+use cirrus_protocol::DeviceId;
 use rand::{Rng, RngExt};
 use rand_distr::{Distribution, Normal};
 
@@ -46,6 +47,8 @@ impl Default for ThesisParams {
 pub struct Observation {
     /// Time, seconds.
     pub t: f64,
+    /// The channel: (transmitter, receiver).
+    pub channel: (DeviceId, DeviceId),
     /// Transmitter position, metres.
     pub tx: [f64; 2],
     /// Receiver position, metres.
@@ -252,6 +255,10 @@ mod tests {
             let (a, b) = channels[k % channels.len()];
             let o = Observation {
                 t,
+                channel: (
+                    DeviceId(u16::try_from(a).unwrap_or(u16::MAX)),
+                    DeviceId(u16::try_from(b).unwrap_or(u16::MAX)),
+                ),
                 tx: radios[a],
                 rx: radios[b],
                 delay_ns: excess_delay_ns(radios[a], radios[b], truth),
@@ -279,6 +286,7 @@ mod tests {
             for k in 0..200 {
                 let o = Observation {
                     t: f64::from(k) * 0.01,
+                    channel: (DeviceId(1), DeviceId(2)),
                     tx: [0.0, 0.0],
                     rx: [4.0, 0.0],
                     delay_ns: 5.0,

@@ -5,3 +5,4 @@
 pub mod pipeline;
 pub mod reference_filter;
 pub mod synthetic;
+pub mod tracking;

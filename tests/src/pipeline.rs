@@ -186,6 +186,7 @@ pub fn track_thesis(scene: Scene, params: &Params, seconds: f64, seed: u64) -> T
                 let est = tracker.update(
                     &Observation {
                         t: r.t,
+                        channel: (r.tx, r.rx),
                         tx,
                         rx,
                         delay_ns: d.delay_ns,

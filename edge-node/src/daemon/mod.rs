@@ -22,7 +22,7 @@ use tracing::{info, warn};
 use zenoh::bytes::Encoding;
 
 use crate::cir_filter::Radio;
-use crate::config::{Config, Role, Source};
+use crate::config::{Config, Role, Source, Zenoh};
 use crate::node::{NodeCore, NodeSettings};
 use crate::sim::{Scene, SimRadio};
 use recorder::Recorder;
@@ -47,9 +47,8 @@ fn zerr(e: impl std::fmt::Display) -> DaemonError {
     DaemonError::Zenoh(e.to_string())
 }
 
-/// The zenoh configuration for `config`.
-pub fn zenoh_config(config: &Config) -> Result<zenoh::Config, DaemonError> {
-    let z = &config.zenoh;
+/// The zenoh configuration for the `[zenoh]` settings `z`.
+pub fn zenoh_config(z: &Zenoh) -> Result<zenoh::Config, DaemonError> {
     let mut c = zenoh::Config::default();
     let json = |v: &dyn erased::Json| v.json();
     c.insert_json5("mode", &json(&z.mode)).map_err(zerr)?;
@@ -161,7 +160,9 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> Result<(
         range_std_m: config.range_std_m as f32,
     })?;
 
-    let session = zenoh::open(zenoh_config(&config)?).await.map_err(zerr)?;
+    let session = zenoh::open(zenoh_config(&config.zenoh)?)
+        .await
+        .map_err(zerr)?;
     info!(site = %config.site, device = %config.device, mode = %config.zenoh.mode, "zenoh session open");
     // Status queries are answered by the main loop, so the answer is always current.
     let (query_tx, mut queries) =

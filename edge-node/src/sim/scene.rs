@@ -3,6 +3,8 @@
 //! Every field has a documented default where one makes sense; unknown keys are refused so a
 //! typo cannot silently fall back to a default. See `edge-node/scenes/` for examples.
 
+use cirrus_protocol::capture::{CaptureDevice, Header};
+use cirrus_protocol::{DeviceId, Name};
 use serde::{Deserialize, Serialize};
 
 /// A whole scene.
@@ -401,6 +403,29 @@ impl Scene {
     pub fn to_toml_string(&self) -> String {
         // Serialising plain data with string keys cannot fail.
         toml::to_string(self).unwrap_or_default()
+    }
+
+    /// The header of a capture of this scene: every device and tag, with the positions of the
+    /// devices marked `surveyed`.
+    pub fn capture_header(&self) -> Result<Header, SceneError> {
+        Ok(Header {
+            site: Name::new(self.site.clone()).map_err(|e| invalid("site", e.to_string()))?,
+            radio: "dw1000".into(),
+            sample_period_ns: cirrus_protocol::DW1000_SAMPLE_PERIOD_NS,
+            preamble_symbols: self.radio.preamble_symbols,
+            devices: self
+                .devices
+                .iter()
+                .map(|d| CaptureDevice {
+                    id: DeviceId(d.id),
+                    pos: d.surveyed.then_some(d.pos),
+                })
+                .chain(self.tags.iter().map(|t| CaptureDevice {
+                    id: DeviceId(t.id),
+                    pos: None,
+                }))
+                .collect(),
+        })
     }
 
     /// Check every value.

@@ -1,0 +1,422 @@
+//! fusion-service's configuration: a TOML file (every key optional but `site`), validated into
+//! a [`Config`] before anything is opened. Every error names the key and the file.
+//!
+//! ```toml
+//! site = "home"
+//! mode = "default"            # or "thesis"
+//! seed = 1                    # of the particle filters
+//! log = "info"
+//!
+//! [map]
+//! dims = 2                    # or 3
+//! period_s = 1.0
+//! # reference = { origin = 1, x_axis = 2 }
+//! # reference = { surveyed = { "1" = [0.4, 0.4, 1.2], "2" = [4.6, 0.4, 1.2], "3" = [4.6, 3.6, 1.2] } }
+//!
+//! [tracker]                   # default-mode tracker; any field of TrackerParams
+//! particles = 300
+//!
+//! [floor]                     # where people can be; default: the devices' box + 0.5 m
+//! min = [0.0, 0.0]
+//! max = [5.0, 4.0]
+//!
+//! [presence]
+//! hold_s = 60.0
+//! period_s = 10.0
+//!
+//! [[zone]]
+//! name = "living-room"
+//! polygon = [[0.0, 0.0], [5.0, 0.0], [5.0, 4.0], [0.0, 4.0]]
+//!
+//! [filter]                    # the edge filters `eval` runs (edge-node's [filter] keys)
+//! [zenoh]                     # as edge-node's
+//! ```
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use cirrus_edge::cir_filter::Params;
+use cirrus_edge::config::{toml_error, ConfigError, Zenoh, ZenohSection};
+use cirrus_protocol::{DeviceId, Name};
+use serde::Deserialize;
+
+use crate::core::{CoreParams, Mode};
+use crate::map::{Dims, Reference};
+use crate::presence::Zone;
+use crate::thesis_tracker::Area;
+use crate::tracker::TrackerParams;
+
+/// A validated configuration.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Config {
+    /// The fusion core's parameters (site, map, tracker, zones).
+    pub core: CoreParams,
+    /// Seed of the particle filters' random generator.
+    pub seed: u64,
+    /// The edge filters the offline evaluator runs.
+    pub filter: Params,
+    /// Log filter (`tracing` env-filter syntax).
+    pub log: String,
+    /// The zenoh session.
+    pub zenoh: Zenoh,
+}
+
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct Raw {
+    site: Option<String>,
+    mode: Option<String>,
+    seed: Option<u64>,
+    log: Option<String>,
+    #[serde(default)]
+    map: RawMap,
+    tracker: Option<toml::Table>,
+    thesis: Option<RawThesis>,
+    floor: Option<RawFloor>,
+    #[serde(default)]
+    presence: RawPresence,
+    #[serde(default)]
+    zone: Vec<RawZone>,
+    filter: Option<toml::Table>,
+    #[serde(default)]
+    zenoh: ZenohSection,
+}
+
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawMap {
+    dims: Option<u8>,
+    period_s: Option<f64>,
+    reference: Option<RawReference>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawReference {
+    origin: Option<u16>,
+    x_axis: Option<u16>,
+    surveyed: Option<BTreeMap<String, Vec<f64>>>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawThesis {
+    particles: Option<usize>,
+    sigma_eta: Option<f64>,
+    gamma_ns: Option<f64>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawFloor {
+    min: [f64; 2],
+    max: [f64; 2],
+}
+
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawPresence {
+    hold_s: Option<f64>,
+    period_s: Option<f64>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawZone {
+    name: String,
+    polygon: Vec<[f64; 2]>,
+}
+
+/// Command-line overrides.
+#[derive(Debug, Clone, Default)]
+pub struct Overrides {
+    /// `--site`.
+    pub site: Option<String>,
+    /// `--mode`.
+    pub mode: Option<String>,
+    /// `--listen`.
+    pub listen: Vec<String>,
+    /// `--connect`.
+    pub connect: Vec<String>,
+}
+
+impl Config {
+    /// Read `file` (or only defaults and flags when `None`).
+    pub fn load(file: Option<&Path>, flags: &Overrides) -> Result<Self, ConfigError> {
+        let text = match file {
+            None => String::new(),
+            Some(f) => std::fs::read_to_string(f).map_err(|e| ConfigError {
+                file: Some(f.to_path_buf()),
+                key: "(file)".into(),
+                reason: e.to_string(),
+            })?,
+        };
+        Self::from_toml_str(&text, file, flags)
+    }
+
+    /// Parse `text` as if read from `file`, apply `flags`, validate.
+    pub fn from_toml_str(
+        text: &str,
+        file: Option<&Path>,
+        flags: &Overrides,
+    ) -> Result<Self, ConfigError> {
+        let raw: Raw = toml::from_str(text).map_err(|e| toml_error(text, file, &e))?;
+        build(raw, file, flags)
+    }
+}
+
+fn positive(x: f64) -> bool {
+    x.is_finite() && x > 0.0
+}
+
+fn build(raw: Raw, file: Option<&Path>, flags: &Overrides) -> Result<Config, ConfigError> {
+    let in_file = |key: &str, reason: String| ConfigError {
+        file: file.map(Path::to_path_buf),
+        key: key.into(),
+        reason,
+    };
+    let site_text = flags.site.clone().or(raw.site).ok_or_else(|| ConfigError {
+        file: None,
+        key: "site".into(),
+        reason: "is required (in the file or --site)".into(),
+    })?;
+    let site = Name::new(site_text).map_err(|e| in_file("site", e.to_string()))?;
+    let mut core = CoreParams::new(site);
+    let mode = flags
+        .mode
+        .clone()
+        .or(raw.mode)
+        .unwrap_or_else(|| "default".into());
+    core.mode = match mode.as_str() {
+        "default" => Mode::Default,
+        "thesis" => Mode::Thesis,
+        other => {
+            return Err(in_file(
+                "mode",
+                format!("{other:?} is not default or thesis"),
+            ))
+        }
+    };
+    // Map.
+    core.map.dims = match raw.map.dims.unwrap_or(2) {
+        2 => Dims::Two,
+        3 => Dims::Three,
+        d => return Err(in_file("map.dims", format!("{d} is not 2 or 3"))),
+    };
+    if let Some(p) = raw.map.period_s {
+        if !positive(p) {
+            return Err(in_file("map.period_s", "must be positive".into()));
+        }
+        core.map_period_s = p;
+    }
+    if let Some(r) = raw.map.reference {
+        core.map.reference = match (r.origin, r.x_axis, r.surveyed) {
+            (Some(o), Some(x), None) if o != x => Reference::Anchored {
+                origin: DeviceId(o),
+                x_axis: DeviceId(x),
+            },
+            (None, None, Some(s)) => {
+                let mut surveyed = BTreeMap::new();
+                for (id, pos) in s {
+                    let key = format!("map.reference.surveyed.{id}");
+                    let d: u16 = id
+                        .parse()
+                        .map_err(|_| in_file(&key, "is not a device id".into()))?;
+                    let p = match pos.as_slice() {
+                        [x, y] => [*x, *y, 0.0],
+                        [x, y, z] => [*x, *y, *z],
+                        _ => return Err(in_file(&key, "must be [x, y] or [x, y, z]".into())),
+                    };
+                    if !p.iter().all(|v| v.is_finite()) {
+                        return Err(in_file(&key, "must be finite".into()));
+                    }
+                    surveyed.insert(DeviceId(d), p);
+                }
+                if surveyed.len() < 3 {
+                    return Err(in_file(
+                        "map.reference.surveyed",
+                        "needs at least 3 devices".into(),
+                    ));
+                }
+                Reference::Surveyed(surveyed)
+            }
+            _ => {
+                return Err(in_file(
+                    "map.reference",
+                    "give either origin and x_axis (two different devices) or surveyed".into(),
+                ))
+            }
+        };
+    }
+    // Trackers.
+    if let Some(t) = raw.tracker {
+        core.tracker = tracker_params(&t).map_err(|(k, r)| in_file(&format!("tracker.{k}"), r))?;
+    }
+    if let Some(t) = raw.thesis {
+        if let Some(n) = t.particles {
+            core.thesis.particles = n;
+        }
+        if let Some(x) = t.sigma_eta {
+            core.thesis.sigma_eta = x;
+        }
+        if let Some(x) = t.gamma_ns {
+            core.thesis.gamma_ns = x;
+        }
+        if core.thesis.particles == 0 || core.thesis.particles > 1_000_000 {
+            return Err(in_file(
+                "thesis.particles",
+                "must lie in 1..=1000000".into(),
+            ));
+        }
+        if !positive(core.thesis.sigma_eta) || !positive(core.thesis.gamma_ns) {
+            return Err(in_file(
+                "thesis",
+                "sigma_eta and gamma_ns must be positive".into(),
+            ));
+        }
+    }
+    if let Some(f) = raw.floor {
+        let ok = f.min.iter().chain(&f.max).all(|v| v.is_finite())
+            && f.min[0] < f.max[0]
+            && f.min[1] < f.max[1];
+        if !ok {
+            return Err(in_file("floor", "min must lie below max, finite".into()));
+        }
+        core.area = Some(Area {
+            min: f.min,
+            max: f.max,
+        });
+    }
+    // Presence.
+    if let Some(h) = raw.presence.hold_s {
+        if !(h.is_finite() && h >= 0.0) {
+            return Err(in_file("presence.hold_s", "must be 0 or more".into()));
+        }
+        core.hold_s = h;
+    }
+    if let Some(p) = raw.presence.period_s {
+        if !positive(p) {
+            return Err(in_file("presence.period_s", "must be positive".into()));
+        }
+        core.presence_period_s = p;
+    }
+    for (i, z) in raw.zone.into_iter().enumerate() {
+        let key = format!("zone[{i}]");
+        let name = Name::new(z.name).map_err(|e| in_file(&format!("{key}.name"), e.to_string()))?;
+        if core.zones.iter().any(|o| o.name == name) {
+            return Err(in_file(
+                &format!("{key}.name"),
+                format!("{name} appears twice"),
+            ));
+        }
+        if z.polygon.len() < 3 || !z.polygon.iter().flatten().all(|v| v.is_finite()) {
+            return Err(in_file(
+                &format!("{key}.polygon"),
+                "needs at least 3 finite corners".into(),
+            ));
+        }
+        core.zones.push(Zone {
+            name,
+            polygon: z.polygon,
+        });
+    }
+    let filter = match raw.filter {
+        None => Params::default(),
+        Some(table) => {
+            let text = toml::to_string(&table).unwrap_or_default();
+            Params::from_toml_str(&text).map_err(|e| {
+                let reason = e.to_string();
+                let key = match &e {
+                    cirrus_edge::cir_filter::ParamsError::Invalid { key, .. } => {
+                        format!("filter.{key}")
+                    }
+                    _ => format!("filter.{}", reason.split('`').nth(1).unwrap_or("")),
+                };
+                in_file(&key, reason)
+            })?
+        }
+    };
+    let zenoh = raw.zenoh.resolve(file, &flags.listen, &flags.connect)?;
+    Ok(Config {
+        core,
+        seed: raw.seed.unwrap_or(1),
+        filter,
+        log: raw.log.unwrap_or_else(|| "info".into()),
+        zenoh,
+    })
+}
+
+/// `[tracker]` keys onto the defaults: (key, reason) for the first bad one.
+fn tracker_params(t: &toml::Table) -> Result<TrackerParams, (String, String)> {
+    let mut p = TrackerParams::default();
+    for (k, v) in t {
+        let num = || -> Result<f64, (String, String)> {
+            let x = match v {
+                toml::Value::Float(x) => *x,
+                #[allow(clippy::cast_precision_loss)]
+                toml::Value::Integer(i) => *i as f64,
+                _ => return Err((k.clone(), "must be a number".into())),
+            };
+            if x.is_finite() && x >= 0.0 {
+                Ok(x)
+            } else {
+                Err((k.clone(), "must be a finite number, 0 or more".into()))
+            }
+        };
+        let count = || -> Result<usize, (String, String)> {
+            match v {
+                toml::Value::Integer(i) if (1..=1_000_000).contains(i) => {
+                    Ok(usize::try_from(*i).unwrap_or(1))
+                }
+                _ => Err((k.clone(), "must be a whole number in 1..=1000000".into())),
+            }
+        };
+        match k.as_str() {
+            "particles" => p.particles = count()?,
+            "searcher_particles" => p.searcher_particles = count()?,
+            "birth_support" => p.birth_support = count()?,
+            "birth_channels" => p.birth_channels = count()?,
+            "max_tracks" => p.max_tracks = count()?,
+            "gamma_ns" => p.gamma_ns = num()?,
+            "tempering" => p.tempering = num()?,
+            "clutter" => p.clutter = num()?,
+            "clutter_window_ns" => p.clutter_window_ns = num()?,
+            "sigma_v" => p.sigma_v = num()?,
+            "tau_v" => p.tau_v = num()?,
+            "sigma_pos" => p.sigma_pos = num()?,
+            "searcher_sigma" => p.searcher_sigma = num()?,
+            "searcher_reseed" => p.searcher_reseed = num()?,
+            "predict_step_s" => p.predict_step_s = num()?,
+            "assoc_ratio" => p.assoc_ratio = num()?,
+            "support_ns" => p.support_ns = num()?,
+            "birth_window_s" => p.birth_window_s = num()?,
+            "birth_spread_m" => p.birth_spread_m = num()?,
+            "min_separation_m" => p.min_separation_m = num()?,
+            "support_tau_s" => p.support_tau_s = num()?,
+            "present_rate" => p.present_rate = num()?,
+            "death_rate" => p.death_rate = num()?,
+            "merge_distance_m" => p.merge_distance_m = num()?,
+            "merge_s" => p.merge_s = num()?,
+            "offset_gain_ns" => p.offset_gain_ns = num()?,
+            "max_offset_ns" => p.max_offset_ns = num()?,
+            _ => return Err((k.clone(), "is not a tracker parameter".into())),
+        }
+    }
+    let positive_keys = [
+        ("gamma_ns", p.gamma_ns),
+        ("clutter_window_ns", p.clutter_window_ns),
+        ("tau_v", p.tau_v),
+        ("support_tau_s", p.support_tau_s),
+        ("predict_step_s", p.predict_step_s),
+    ];
+    if let Some((k, _)) = positive_keys.iter().find(|(_, v)| *v <= 0.0) {
+        return Err(((*k).into(), "must be positive".into()));
+    }
+    if p.clutter >= 1.0 || p.searcher_reseed >= 1.0 {
+        return Err((
+            "clutter".into(),
+            "clutter and searcher_reseed must be below 1".into(),
+        ));
+    }
+    Ok(p)
+}

@@ -1,0 +1,578 @@
+//! The fusion core: one site's measurements in, the network map, tracks and presence out.
+//!
+//! A plain state machine. The zenoh shell, the offline evaluator and the tests feed it the same
+//! [`Input`]s and get the same [`Output`]s; the random generator is passed in at construction
+//! and time comes only from the inputs: the core's clock is the latest measurement time seen,
+//! moved on by [`Input::Tick`] when the mesh falls silent.
+//!
+//! - **Ranges** go to the [`NetworkMap`]; it is solved every `map_period_s` when new ranges came,
+//!   and a [`DevicePositions`] goes out when the device set changes or a device moved more than
+//!   `map_move_m`.
+//! - **Target paths** of channels whose two devices are located go to the tracker (default or
+//!   thesis mode); before the first map they are counted and dropped.
+//! - Every `track_period_s` each live track goes out ([`Output::Track`]), and the present ones
+//!   feed [`Presence`]; zone changes go out at once, every zone again every
+//!   `presence_period_s`.
+//! - **Node status and liveliness** update the node table that `state/nodes` answers with.
+
+use std::collections::BTreeMap;
+
+use cirrus_protocol::mesh::{
+    self, DevicePosition, DevicePositions, NodeStatus, Occupancy, TargetPath, Track,
+};
+use cirrus_protocol::{DeviceId, Name};
+use rand::Rng;
+use serde_json::{json, Value};
+
+use crate::map::{MapParams, NetworkMap, Solution};
+use crate::presence::{Person, Presence, Zone};
+use crate::thesis_tracker::{Area, Observation, ThesisParams, ThesisTracker};
+use crate::tracker::{Tracker, TrackerParams};
+
+/// Which person tracker runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Mode {
+    /// The multi-person tracker of [`crate::tracker`].
+    Default,
+    /// Thesis P5 §5.2 exactly: one person, always reported.
+    Thesis,
+}
+
+/// Parameters of the core; `Default` is what the service uses.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CoreParams {
+    /// The site.
+    pub site: Name,
+    /// Self-localization.
+    pub map: MapParams,
+    /// Solve the map at most this often, s.
+    pub map_period_s: f64,
+    /// Publish a new map when a device moved more than this, m.
+    pub map_move_m: f64,
+    /// The tracker.
+    pub mode: Mode,
+    /// Default-mode tracker parameters.
+    pub tracker: TrackerParams,
+    /// Thesis-mode tracker parameters.
+    pub thesis: ThesisParams,
+    /// The floor the tracker searches; `None`: the devices' bounding box plus `margin_m`.
+    pub area: Option<Area>,
+    /// Margin around the devices when no area is given, m.
+    pub margin_m: f64,
+    /// Zones (rooms).
+    pub zones: Vec<Zone>,
+    /// A zone stays occupied this long after its last person left, s.
+    pub hold_s: f64,
+    /// Tracks are reported this often, s.
+    pub track_period_s: f64,
+    /// Every zone is reported this often, s.
+    pub presence_period_s: f64,
+}
+
+impl CoreParams {
+    /// Defaults for `site`.
+    pub fn new(site: Name) -> Self {
+        Self {
+            site,
+            map: MapParams::default(),
+            map_period_s: 1.0,
+            map_move_m: 0.01,
+            mode: Mode::Default,
+            tracker: TrackerParams::default(),
+            thesis: ThesisParams::default(),
+            area: None,
+            margin_m: 0.5,
+            zones: Vec::new(),
+            hold_s: 60.0,
+            track_period_s: 0.1,
+            presence_period_s: 10.0,
+        }
+    }
+}
+
+/// What the core is fed.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Input {
+    /// A target path from an edge node.
+    TargetPath(TargetPath),
+    /// A range between two devices.
+    Range(mesh::Range),
+    /// A node's status report.
+    Status(NodeStatus),
+    /// A node's liveliness token appeared (`true`) or vanished.
+    Alive {
+        /// The device.
+        device: DeviceId,
+        /// Whether it is online.
+        alive: bool,
+    },
+    /// Time passes without measurements (the shell's estimate of the site clock now).
+    Tick(f64),
+}
+
+/// What the core reports.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Output {
+    /// The network map changed.
+    Devices(DevicePositions),
+    /// A live track, every `track_period_s`; `present` says whether its evidence is current.
+    Track {
+        /// The estimate.
+        track: Track,
+        /// Whether a person is there now (the last report of a track that died says `false`).
+        present: bool,
+    },
+    /// A track died; its key should be deleted.
+    TrackEnded {
+        /// The track.
+        id: u32,
+        /// When.
+        t: f64,
+    },
+    /// A zone's occupancy changed, or its periodic report.
+    Presence(Occupancy),
+}
+
+/// Counters of what the core received and dropped.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct CoreCounts {
+    /// Target paths given to the tracker.
+    pub target_paths: u64,
+    /// Target paths dropped: no map yet, or a device the map does not have.
+    pub unlocated: u64,
+    /// Target paths dropped: older than the tracker's clock.
+    pub late: u64,
+    /// Target paths dropped: not finite or absurd.
+    pub invalid: u64,
+    /// Ranges given to the map.
+    pub ranges: u64,
+    /// Map solutions computed.
+    pub solves: u64,
+}
+
+/// One node as `state/nodes` reports it.
+#[derive(Debug, Clone, PartialEq, Default)]
+struct NodeInfo {
+    online: bool,
+    last_seen: Option<f64>,
+    status: Option<NodeStatus>,
+    target_paths: u64,
+    ranges: u64,
+}
+
+enum People {
+    Default(Box<Tracker>),
+    Thesis(
+        ThesisTracker,
+        Option<(f64, crate::thesis_tracker::Estimate)>,
+    ),
+}
+
+/// The fusion core of one site.
+pub struct Core<R: Rng> {
+    p: CoreParams,
+    rng: R,
+    map: NetworkMap,
+    solution: Option<Solution>,
+    published: Option<DevicePositions>,
+    new_ranges: bool,
+    next_solve: f64,
+    people: Option<People>,
+    presence: Presence,
+    nodes: BTreeMap<DeviceId, NodeInfo>,
+    now: f64,
+    next_track: f64,
+    next_presence: f64,
+    last_tracks: Vec<(Track, bool)>,
+    counts: CoreCounts,
+}
+
+impl<R: Rng> std::fmt::Debug for Core<R> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Core")
+            .field("site", &self.p.site)
+            .field("now", &self.now)
+            .field("counts", &self.counts)
+            .finish_non_exhaustive()
+    }
+}
+
+/// Target paths beyond this delay are not a person in a home, ns.
+const MAX_DELAY_NS: f64 = 200.0;
+
+impl<R: Rng> Core<R> {
+    /// A core with nothing known yet; `rng` drives the particle filters.
+    pub fn new(p: CoreParams, rng: R) -> Self {
+        Self {
+            map: NetworkMap::new(p.map.clone()),
+            presence: Presence::new(p.zones.clone(), p.hold_s, 0.0),
+            p,
+            rng,
+            solution: None,
+            published: None,
+            new_ranges: false,
+            next_solve: f64::NEG_INFINITY,
+            people: None,
+            nodes: BTreeMap::new(),
+            now: f64::NEG_INFINITY,
+            next_track: f64::NEG_INFINITY,
+            next_presence: f64::NEG_INFINITY,
+            last_tracks: Vec::new(),
+            counts: CoreCounts::default(),
+        }
+    }
+
+    /// The parameters.
+    pub fn params(&self) -> &CoreParams {
+        &self.p
+    }
+
+    /// What was received and dropped.
+    pub fn counts(&self) -> CoreCounts {
+        self.counts
+    }
+
+    /// The core's clock: the latest time seen, s.
+    pub fn now(&self) -> f64 {
+        self.now
+    }
+
+    /// The latest map solution.
+    pub fn solution(&self) -> Option<&Solution> {
+        self.solution.as_ref()
+    }
+
+    /// The default tracker's delay offset estimate, ns (`None` in thesis mode or before a map).
+    pub fn offset_ns(&self) -> Option<f64> {
+        match &self.people {
+            Some(People::Default(t)) => Some(t.offset_ns()),
+            _ => None,
+        }
+    }
+
+    /// Feed one input; what it caused is appended to `out`.
+    pub fn update(&mut self, input: Input, out: &mut Vec<Output>) {
+        match input {
+            Input::TargetPath(tp) => {
+                self.seen(tp.rx, tp.t, |n| n.target_paths += 1);
+                self.target_path(&tp, out);
+            }
+            Input::Range(r) => {
+                self.seen(r.a, r.t, |n| n.ranges += 1);
+                if r.range_m.is_finite() && r.range_m > 0.0 && r.range_m < 1000.0 {
+                    self.map.add_range(r.a, r.b, f64::from(r.range_m));
+                    self.counts.ranges += 1;
+                    self.new_ranges = true;
+                }
+                self.clock(r.t, out);
+            }
+            Input::Status(s) => {
+                let d = s.device;
+                let n = self.nodes.entry(d).or_default();
+                n.status = Some(s);
+                n.online = true;
+                if self.now.is_finite() {
+                    n.last_seen = Some(n.last_seen.map_or(self.now, |l| l.max(self.now)));
+                }
+            }
+            Input::Alive { device, alive } => {
+                let n = self.nodes.entry(device).or_default();
+                n.online = alive;
+            }
+            Input::Tick(t) => self.clock(t, out),
+        }
+    }
+
+    fn seen(&mut self, device: DeviceId, t: f64, f: impl FnOnce(&mut NodeInfo)) {
+        let n = self.nodes.entry(device).or_default();
+        if t.is_finite() {
+            n.last_seen = Some(n.last_seen.map_or(t, |l| l.max(t)));
+        }
+        n.online = true;
+        f(n);
+    }
+
+    fn position(&self, d: DeviceId) -> Option<[f64; 2]> {
+        self.solution
+            .as_ref()
+            .and_then(|s| s.positions.get(&d))
+            .map(|p| [p.x, p.y])
+    }
+
+    fn target_path(&mut self, tp: &TargetPath, out: &mut Vec<Output>) {
+        let delay = f64::from(tp.delay_ns);
+        if !tp.t.is_finite() || !delay.is_finite() || !(0.0..MAX_DELAY_NS).contains(&delay) {
+            self.counts.invalid += 1;
+            return;
+        }
+        self.clock(tp.t, out);
+        let (Some(tx), Some(rx)) = (self.position(tp.tx), self.position(tp.rx)) else {
+            self.counts.unlocated += 1;
+            return;
+        };
+        let o = Observation {
+            t: tp.t,
+            channel: (tp.tx, tp.rx),
+            tx,
+            rx,
+            delay_ns: delay,
+        };
+        match self.people.as_mut() {
+            Some(People::Default(t)) => {
+                let (a, dead) = t.update(&o, &mut self.rng);
+                if a == crate::tracker::Assignment::Late {
+                    self.counts.late += 1;
+                } else {
+                    self.counts.target_paths += 1;
+                }
+                for id in dead {
+                    out.push(Output::TrackEnded { id, t: tp.t });
+                }
+            }
+            Some(People::Thesis(t, last)) => {
+                *last = Some((tp.t, t.update(&o, &mut self.rng)));
+                self.counts.target_paths += 1;
+            }
+            _ => self.counts.unlocated += 1,
+        }
+    }
+
+    /// Move the clock to `t` and do what is due.
+    fn clock(&mut self, t: f64, out: &mut Vec<Output>) {
+        if !t.is_finite() || t <= self.now {
+            return;
+        }
+        self.now = t;
+        if self.new_ranges && t >= self.next_solve {
+            self.next_solve = t + self.p.map_period_s;
+            self.new_ranges = false;
+            self.solve(t, out);
+        }
+        if let Some(People::Default(tr)) = self.people.as_mut() {
+            for id in tr.advance(t, &mut self.rng) {
+                out.push(Output::TrackEnded { id, t });
+            }
+        }
+        if t >= self.next_track {
+            self.next_track = if self.next_track.is_finite() {
+                (self.next_track + self.p.track_period_s).max(t)
+            } else {
+                t + self.p.track_period_s
+            };
+            self.report_tracks(t, out);
+        }
+        if t >= self.next_presence {
+            self.next_presence = t + self.p.presence_period_s;
+            out.extend(self.presence.snapshot().into_iter().map(Output::Presence));
+        }
+    }
+
+    fn solve(&mut self, t: f64, out: &mut Vec<Output>) {
+        let Ok(s) = self.map.solve() else {
+            return;
+        };
+        self.counts.solves += 1;
+        let msg = DevicePositions {
+            t,
+            devices: s
+                .positions
+                .iter()
+                .map(|(d, p)| DevicePosition {
+                    id: *d,
+                    x: p.x,
+                    y: p.y,
+                    z: p.z,
+                    std_m: s.std_m.get(d).copied().unwrap_or(f64::NAN),
+                })
+                .collect(),
+        };
+        let changed = match &self.published {
+            None => true,
+            Some(old) => {
+                old.devices.len() != msg.devices.len()
+                    || old.devices.iter().zip(&msg.devices).any(|(a, b)| {
+                        a.id != b.id
+                            || ((a.x - b.x).powi(2) + (a.y - b.y).powi(2) + (a.z - b.z).powi(2))
+                                .sqrt()
+                                > self.p.map_move_m
+                    })
+            }
+        };
+        if self.people.is_none() {
+            let area = self.p.area.unwrap_or_else(|| {
+                let m = self.p.margin_m;
+                let xs = msg.devices.iter().map(|d| d.x);
+                let ys = msg.devices.iter().map(|d| d.y);
+                Area {
+                    min: [
+                        xs.clone().fold(f64::INFINITY, f64::min) - m,
+                        ys.clone().fold(f64::INFINITY, f64::min) - m,
+                    ],
+                    max: [
+                        xs.fold(f64::NEG_INFINITY, f64::max) + m,
+                        ys.fold(f64::NEG_INFINITY, f64::max) + m,
+                    ],
+                }
+            });
+            self.people = Some(match self.p.mode {
+                Mode::Default => {
+                    People::Default(Box::new(Tracker::new(self.p.tracker, area, &mut self.rng)))
+                }
+                Mode::Thesis => {
+                    People::Thesis(ThesisTracker::new(self.p.thesis, area, &mut self.rng), None)
+                }
+            });
+        }
+        self.solution = Some(s);
+        if changed {
+            self.published = Some(msg.clone());
+            out.push(Output::Devices(msg));
+        }
+    }
+
+    fn report_tracks(&mut self, t: f64, out: &mut Vec<Output>) {
+        self.last_tracks.clear();
+        match &self.people {
+            Some(People::Default(tr)) => {
+                for k in tr.tracks() {
+                    self.last_tracks.push((
+                        Track {
+                            id: k.id,
+                            t,
+                            x: k.pos[0],
+                            y: k.pos[1],
+                            vx: k.vel[0],
+                            vy: k.vel[1],
+                            cov: k.cov,
+                            confidence: k.confidence,
+                        },
+                        k.present,
+                    ));
+                }
+            }
+            Some(People::Thesis(_, Some((_, e)))) => {
+                // The thesis filter has one estimate, always reported, with no notion of
+                // confidence or absence.
+                self.last_tracks.push((
+                    Track {
+                        id: 1,
+                        t,
+                        x: e.pos[0],
+                        y: e.pos[1],
+                        vx: 0.0,
+                        vy: 0.0,
+                        cov: e.cov,
+                        confidence: 1.0,
+                    },
+                    true,
+                ));
+            }
+            _ => {}
+        }
+        let people: Vec<Person> = self
+            .last_tracks
+            .iter()
+            .filter(|(_, present)| *present)
+            .map(|(k, _)| Person { pos: [k.x, k.y] })
+            .collect();
+        for (track, present) in &self.last_tracks {
+            out.push(Output::Track {
+                track: *track,
+                present: *present,
+            });
+        }
+        out.extend(
+            self.presence
+                .update(t, &people)
+                .into_iter()
+                .map(Output::Presence),
+        );
+    }
+
+    /// `state/map`: the latest map with residuals and uncertainties.
+    pub fn state_map(&self) -> Value {
+        let Some(s) = &self.solution else {
+            return json!({"v": 1, "site": self.p.site.as_str(), "devices": [], "solved": false});
+        };
+        let devices: Vec<Value> = s
+            .positions
+            .iter()
+            .map(|(d, p)| {
+                json!({"id": d.0, "x": p.x, "y": p.y, "z": p.z,
+                       "std_m": s.std_m.get(d).copied().unwrap_or(f64::NAN)})
+            })
+            .collect();
+        let residuals: Vec<Value> = s
+            .residuals
+            .iter()
+            .map(|((a, b), r)| json!({"a": a.0, "b": b.0, "residual_m": r}))
+            .collect();
+        json!({"v": 1, "site": self.p.site.as_str(), "solved": true,
+               "t": self.published.as_ref().map(|p| p.t),
+               "devices": devices, "residuals": residuals, "rms_residual_m": s.rms_residual_m})
+    }
+
+    /// `state/tracks`: the live tracks as last reported.
+    pub fn state_tracks(&self) -> Value {
+        let tracks: Vec<Value> = self
+            .last_tracks
+            .iter()
+            .map(|(k, present)| {
+                json!({"id": k.id, "t": k.t, "x": k.x, "y": k.y, "vx": k.vx, "vy": k.vy,
+                       "cov": k.cov, "confidence": k.confidence, "present": present})
+            })
+            .collect();
+        json!({"v": 1, "site": self.p.site.as_str(),
+               "mode": match self.p.mode { Mode::Default => "default", Mode::Thesis => "thesis" },
+               "offset_ns": self.offset_ns(), "tracks": tracks})
+    }
+
+    /// `state/zones`: every zone's occupancy and outline.
+    pub fn state_zones(&self) -> Value {
+        let zones: Vec<Value> = self
+            .presence
+            .snapshot()
+            .into_iter()
+            .zip(self.presence.zones())
+            .map(|(o, z)| {
+                json!({"zone": o.zone.as_str(), "occupied": o.occupied, "count": o.count,
+                       "since": o.since, "polygon": z.polygon})
+            })
+            .collect();
+        json!({"v": 1, "site": self.p.site.as_str(), "hold_s": self.p.hold_s, "zones": zones})
+    }
+
+    /// `state/nodes`: every node heard of, online or not, with its last status.
+    pub fn state_nodes(&self) -> Value {
+        let nodes: Vec<Value> = self
+            .nodes
+            .iter()
+            .map(|(d, n)| {
+                let status = n.status.as_ref().map(|s| {
+                    json!({"uptime_s": s.uptime_s, "cir_rate_hz": s.cir_rate_hz, "cirs": s.cirs,
+                           "detections": s.detections, "link_errors": s.link.errors,
+                           "radio": s.radio.radio})
+                });
+                json!({"id": d.0, "online": n.online, "last_seen": n.last_seen,
+                       "target_paths": n.target_paths, "ranges": n.ranges, "status": status})
+            })
+            .collect();
+        let c = self.counts;
+        json!({"v": 1, "site": self.p.site.as_str(), "nodes": nodes,
+               "dropped": {"unlocated": c.unlocated, "late": c.late, "invalid": c.invalid}})
+    }
+
+    /// Answer `state/<what>`; `None` for an unknown part.
+    pub fn state(&self, what: &str) -> Option<Value> {
+        match what {
+            "map" => Some(self.state_map()),
+            "tracks" => Some(self.state_tracks()),
+            "zones" => Some(self.state_zones()),
+            "nodes" => Some(self.state_nodes()),
+            _ => None,
+        }
+    }
+}
+
+/// The parts of `state/` the core answers.
+pub const STATE_PARTS: [&str; 4] = ["map", "tracks", "zones", "nodes"];

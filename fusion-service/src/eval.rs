@@ -1,0 +1,233 @@
+//! The offline evaluator: a capture through the edge filters and the fusion core in one
+//! process, on the live code paths.
+//!
+//! Each record goes into one edge [`NodeCore`] that speaks for every device of the capture (as
+//! `edge-node run --all-devices` does); its publications are decoded from their keys and bytes
+//! exactly as the zenoh shell decodes them ([`crate::wire::decode`]) and fed to the fusion
+//! [`Core`]. Nothing depends on the wall clock or on thread timing, so the same capture and
+//! configuration give the same output, byte for byte.
+//!
+//! Output ([`EvalEvent`], one JSON object per line):
+//! - `{"type":"devices","t":…,"positions":{"<id>":[x,y] or [x,y,z],…}}` whenever the map
+//!   changes (the last is the final map);
+//! - `{"type":"track","t":…,"id":…,"x":…,"y":…,"present":…}` for each live track every
+//!   `track_period_s` (default 0.1 s), and once with `"present":false` when it ends;
+//! - `{"type":"presence","t":…,"zone":"…","occupied":…,"count":…}` when a zone changes.
+
+use std::collections::BTreeMap;
+
+use cirrus_edge::cir_filter::{ParamsError, Radio};
+use cirrus_edge::node::{NodeCore, NodeSettings, Publication};
+use cirrus_protocol::capture::{Header, Record};
+use rand_pcg::Pcg64Mcg;
+use serde_json::{json, Value};
+
+use crate::config::Config;
+use crate::core::{Core, Output};
+use crate::map::Dims;
+
+/// One line of the evaluator's output.
+#[derive(Debug, Clone, PartialEq)]
+pub enum EvalEvent {
+    /// The map changed.
+    Devices {
+        /// Time.
+        t: f64,
+        /// Device id → position (2 or 3 coordinates).
+        positions: BTreeMap<u16, Vec<f64>>,
+    },
+    /// A live track.
+    Track {
+        /// Time.
+        t: f64,
+        /// Track id.
+        id: u32,
+        /// Metres.
+        x: f64,
+        /// Metres.
+        y: f64,
+        /// Whether its evidence says a person is there now.
+        present: bool,
+    },
+    /// A zone changed.
+    Presence {
+        /// Time.
+        t: f64,
+        /// Zone name.
+        zone: String,
+        /// Occupied (within the hold time).
+        occupied: bool,
+        /// People in it now.
+        count: u32,
+    },
+}
+
+impl EvalEvent {
+    /// The JSON object of the output format.
+    pub fn to_json(&self) -> Value {
+        match self {
+            EvalEvent::Devices { t, positions } => {
+                let p: serde_json::Map<String, Value> = positions
+                    .iter()
+                    .map(|(id, v)| (id.to_string(), json!(v)))
+                    .collect();
+                json!({"type": "devices", "t": t, "positions": p})
+            }
+            EvalEvent::Track {
+                t,
+                id,
+                x,
+                y,
+                present,
+            } => json!({"type": "track", "t": t, "id": id, "x": x, "y": y, "present": present}),
+            EvalEvent::Presence {
+                t,
+                zone,
+                occupied,
+                count,
+            } => json!({"type": "presence", "t": t, "zone": zone, "occupied": occupied,
+                        "count": count}),
+        }
+    }
+}
+
+/// What went wrong before the run could start.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum EvalError {
+    /// The filter parameters do not suit the capture's radio.
+    #[error("filter parameters: {0}")]
+    Params(#[from] ParamsError),
+}
+
+/// The evaluator over one capture.
+#[derive(Debug)]
+pub struct Evaluator {
+    node: NodeCore,
+    core: Core<Pcg64Mcg>,
+    dims: Dims,
+    publications: Vec<Publication>,
+    outputs: Vec<Output>,
+    last_pos: BTreeMap<u32, (f64, f64)>,
+    zones: BTreeMap<String, (bool, u32)>,
+    /// Publications the fusion core could not decode (there should be none).
+    pub undecodable: u64,
+}
+
+impl Evaluator {
+    /// Ready for the records of a capture with `header`.
+    pub fn new(config: &Config, header: &Header) -> Result<Self, EvalError> {
+        let node = NodeCore::new(NodeSettings {
+            site: config.core.site.clone(),
+            tags: Default::default(),
+            radio: Radio {
+                sample_period_ns: header.sample_period_ns,
+                preamble_symbols: header.preamble_symbols,
+            },
+            params: config.filter.clone(),
+            range_std_m: 0.1,
+        })?;
+        let rng = <Pcg64Mcg as rand::SeedableRng>::seed_from_u64(config.seed);
+        Ok(Self {
+            node,
+            core: Core::new(config.core.clone(), rng),
+            dims: config.core.map.dims,
+            publications: Vec::new(),
+            outputs: Vec::new(),
+            last_pos: BTreeMap::new(),
+            zones: BTreeMap::new(),
+            undecodable: 0,
+        })
+    }
+
+    /// The fusion core (for its counters and state).
+    pub fn core(&self) -> &Core<Pcg64Mcg> {
+        &self.core
+    }
+
+    /// One capture record; the events it caused are appended to `out`.
+    pub fn update(&mut self, r: &Record, out: &mut Vec<EvalEvent>) {
+        self.publications.clear();
+        self.node.update_record(r, None, &mut self.publications);
+        let mut pubs = std::mem::take(&mut self.publications);
+        for p in &pubs {
+            match crate::wire::decode(&p.key, &p.payload) {
+                Ok(Some(input)) => self.core.update(input, &mut self.outputs),
+                Ok(None) => {}
+                Err(_) => self.undecodable += 1,
+            }
+        }
+        pubs.clear();
+        self.publications = pubs;
+        self.drain(out);
+    }
+
+    /// The end of the capture: every live track is reported ended.
+    pub fn finish(&mut self, out: &mut Vec<EvalEvent>) {
+        let t = self.core.now();
+        for (id, (x, y)) in std::mem::take(&mut self.last_pos) {
+            out.push(EvalEvent::Track {
+                t,
+                id,
+                x,
+                y,
+                present: false,
+            });
+        }
+    }
+
+    fn drain(&mut self, out: &mut Vec<EvalEvent>) {
+        for o in self.outputs.drain(..) {
+            match o {
+                Output::Devices(d) => out.push(EvalEvent::Devices {
+                    t: d.t,
+                    positions: d
+                        .devices
+                        .iter()
+                        .map(|p| {
+                            let v = match self.dims {
+                                Dims::Two => vec![p.x, p.y],
+                                Dims::Three => vec![p.x, p.y, p.z],
+                            };
+                            (p.id.0, v)
+                        })
+                        .collect(),
+                }),
+                Output::Track { track, present } => {
+                    self.last_pos.insert(track.id, (track.x, track.y));
+                    out.push(EvalEvent::Track {
+                        t: track.t,
+                        id: track.id,
+                        x: track.x,
+                        y: track.y,
+                        present,
+                    });
+                }
+                Output::TrackEnded { id, t } => {
+                    if let Some((x, y)) = self.last_pos.remove(&id) {
+                        out.push(EvalEvent::Track {
+                            t,
+                            id,
+                            x,
+                            y,
+                            present: false,
+                        });
+                    }
+                }
+                Output::Presence(o) => {
+                    let now = (o.occupied, o.count);
+                    let before = self.zones.insert(o.zone.as_str().to_string(), now);
+                    // The core also repeats every zone periodically; only changes are events.
+                    if before != Some(now) && (before.is_some() || o.occupied || o.count > 0) {
+                        out.push(EvalEvent::Presence {
+                            t: self.core.now(),
+                            zone: o.zone.as_str().to_string(),
+                            occupied: o.occupied,
+                            count: o.count,
+                        });
+                    }
+                }
+            }
+        }
+    }
+}

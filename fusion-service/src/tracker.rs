@@ -1,0 +1,612 @@
+//! The default person tracker: several people at once, with stable ids, births and deaths, an
+//! estimated delay offset and a confidence per track.
+//!
+//! It keeps the thesis' measurement model (P5 §5.2: a target path τ̂ on channel tx → rx is the
+//! person's excess delay plus heavy-tailed noise) and changes what the thesis names as its
+//! weaknesses (§6.2–§7):
+//!
+//! - **One particle filter per person** over (x, y, vx, vy) with a velocity that reverts to
+//!   zero (Ornstein–Uhlenbeck, stationary speed `sigma_v`, time constant `tau_v`) instead of a
+//!   10 m/s random walk: people walk smoothly and stop, and a track coasts in place.
+//! - **The delay offset is estimated, not assumed**: the thesis measured a 0.5–0.8 ns median
+//!   offset and suggests re-centring the likelihood; the offset `b` (one per site) follows the
+//!   median of the residuals τ̂ − τ(track) of confident tracks by stochastic approximation, and
+//!   every likelihood is centred on τ̂ − b.
+//! - **A clutter floor** in the likelihood, ℓ(r) = (1 − ε)·Cauchy(r; γ) + ε/W: a false
+//!   detection (W wide window) cannot annihilate a track's particles.
+//! - **Association**: each target path goes to the track that explains it best (predictive
+//!   likelihood Σ w·ℓ), if that beats the clutter density 1/W by `assoc_ratio`; otherwise it goes
+//!   to the *searcher*.
+//! - **Births**: the searcher is a thesis-style filter spread over the floor that sees only the
+//!   unexplained target paths. When its particles have gathered (spread < `birth_spread_m`) and
+//!   at least `birth_support` of the recent unexplained target paths, from at least
+//!   `birth_channels` channels, agree with its mean within `support_ns`, a track is born there
+//!   and the searcher starts again — a second person appears this way while the first is
+//!   tracked.
+//! - **Confidence and death**: a track's support is the rate of target paths it explains
+//!   (exponentially weighted, time constant `support_tau_s`); it is *present* above
+//!   `present_rate` and dies below `death_rate`. Two tracks that stay closer than
+//!   `merge_distance_m` for `merge_s` are one person: the weaker one is dropped.
+//! - **Resampling** only when the effective sample size falls below half, with a small
+//!   roughening jitter, so that hundreds of target paths per second do not collapse the cloud.
+//!
+//! Pure: the random generator and the measurement times are passed in.
+
+use std::collections::VecDeque;
+
+use cirrus_protocol::DeviceId;
+use rand::{Rng, RngExt};
+use rand_distr::{Distribution, StandardNormal};
+
+use crate::thesis_tracker::{cauchy, excess_delay_ns, systematic_resample, Area, Observation};
+
+/// Parameters; `Default` is what the service uses.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TrackerParams {
+    /// Particles per track.
+    pub particles: usize,
+    /// Particles of the searcher.
+    pub searcher_particles: usize,
+    /// Cauchy scale γ of the target-path error, ns.
+    pub gamma_ns: f64,
+    /// Exponent α of the likelihood in a track's update (ℓ^α): consecutive target paths of a
+    /// channel have correlated errors, so each carries less than independent evidence.
+    pub tempering: f64,
+    /// Share ε of target paths that are clutter.
+    pub clutter: f64,
+    /// Width W of the delays clutter spreads over, ns.
+    pub clutter_window_ns: f64,
+    /// Stationary walking speed per axis, m/s.
+    pub sigma_v: f64,
+    /// Time constant of the velocity's return to zero, s.
+    pub tau_v: f64,
+    /// Position diffusion, m/√s (what the velocity model misses).
+    pub sigma_pos: f64,
+    /// Random-walk speed of the searcher's particles, m/s per √s.
+    pub searcher_sigma: f64,
+    /// Share of the searcher's particles redrawn over the floor per target path.
+    pub searcher_reseed: f64,
+    /// Particles are moved at most this often, s.
+    pub predict_step_s: f64,
+    /// A target path joins a track whose predictive likelihood beats the clutter density by
+    /// this factor.
+    pub assoc_ratio: f64,
+    /// A target path "agrees" with a position within this many ns (after the offset).
+    pub support_ns: f64,
+    /// Unexplained target paths that must agree with the searcher for a birth.
+    pub birth_support: usize,
+    /// ... from at least this many channels.
+    pub birth_channels: usize,
+    /// ... within this window, s.
+    pub birth_window_s: f64,
+    /// The searcher's spread (largest standard deviation) must be below this, m.
+    pub birth_spread_m: f64,
+    /// No birth nearer than this to a live track, m.
+    pub min_separation_m: f64,
+    /// Time constant of a track's support rate, s.
+    pub support_tau_s: f64,
+    /// Support (target paths per second) above which a track is present.
+    pub present_rate: f64,
+    /// Support below which a track dies.
+    pub death_rate: f64,
+    /// Two tracks closer than this ...
+    pub merge_distance_m: f64,
+    /// ... for this long are merged, s.
+    pub merge_s: f64,
+    /// Most tracks at once.
+    pub max_tracks: usize,
+    /// Gain of the offset's stochastic approximation, ns per residual; 0 keeps the offset at 0.
+    pub offset_gain_ns: f64,
+    /// Largest offset the estimate may reach, ns.
+    pub max_offset_ns: f64,
+}
+
+impl Default for TrackerParams {
+    fn default() -> Self {
+        Self {
+            particles: 300,
+            searcher_particles: 500,
+            gamma_ns: 0.75,
+            tempering: 1.0,
+            clutter: 0.1,
+            clutter_window_ns: 40.0,
+            sigma_v: 0.8,
+            tau_v: 1.0,
+            sigma_pos: 0.15,
+            searcher_sigma: 3.0,
+            searcher_reseed: 0.02,
+            predict_step_s: 0.005,
+            assoc_ratio: 2.0,
+            support_ns: 1.5,
+            birth_support: 40,
+            birth_channels: 3,
+            birth_window_s: 0.5,
+            birth_spread_m: 0.4,
+            min_separation_m: 0.7,
+            support_tau_s: 1.0,
+            present_rate: 20.0,
+            death_rate: 3.0,
+            merge_distance_m: 0.4,
+            merge_s: 1.0,
+            max_tracks: 8,
+            offset_gain_ns: 0.002,
+            max_offset_ns: 3.0,
+        }
+    }
+}
+
+/// A track as the service reports it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TrackState {
+    /// Stable id, from 1 in order of birth.
+    pub id: u32,
+    /// Position (weighted particle mean), metres.
+    pub pos: [f64; 2],
+    /// Velocity, m/s.
+    pub vel: [f64; 2],
+    /// Position covariance, m².
+    pub cov: [[f64; 2]; 2],
+    /// Target paths per second it explains (exponentially weighted).
+    pub support: f64,
+    /// 0–1: support relative to what a walking person gives (`present_rate` maps to 0.5).
+    pub confidence: f64,
+    /// Whether its support says a person is there now.
+    pub present: bool,
+    /// Time of birth, s.
+    pub born: f64,
+}
+
+/// What became of one target path.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Assignment {
+    /// Explained by this track.
+    Track(u32),
+    /// Unexplained: given to the searcher.
+    Searcher,
+    /// Arrived before the tracker's time by more than a prediction step: ignored.
+    Late,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Particle {
+    x: f64,
+    y: f64,
+    vx: f64,
+    vy: f64,
+}
+
+#[derive(Debug, Clone)]
+struct Cloud {
+    particles: Vec<Particle>,
+    weights: Vec<f64>,
+    scratch: Vec<Particle>,
+    picks: Vec<usize>,
+}
+
+impl Cloud {
+    fn uniform(n: usize, area: &Area, rng: &mut impl Rng) -> Self {
+        let particles = (0..n).map(|_| uniform_particle(area, rng)).collect();
+        Self {
+            particles,
+            weights: vec![1.0 / n.max(1) as f64; n],
+            scratch: Vec::new(),
+            picks: Vec::new(),
+        }
+    }
+
+    fn mean(&self) -> Particle {
+        let mut m = Particle {
+            x: 0.0,
+            y: 0.0,
+            vx: 0.0,
+            vy: 0.0,
+        };
+        for (q, w) in self.particles.iter().zip(&self.weights) {
+            m.x += w * q.x;
+            m.y += w * q.y;
+            m.vx += w * q.vx;
+            m.vy += w * q.vy;
+        }
+        m
+    }
+
+    fn cov(&self, m: &Particle) -> [[f64; 2]; 2] {
+        let (mut xx, mut xy, mut yy) = (0.0, 0.0, 0.0);
+        for (q, w) in self.particles.iter().zip(&self.weights) {
+            let (dx, dy) = (q.x - m.x, q.y - m.y);
+            xx += w * dx * dx;
+            xy += w * dx * dy;
+            yy += w * dy * dy;
+        }
+        [[xx, xy], [xy, yy]]
+    }
+
+    /// Σ w·ℓ: the predictive likelihood of a target path.
+    fn likelihood(&self, o: &Observation, offset: f64, p: &TrackerParams) -> f64 {
+        self.particles
+            .iter()
+            .zip(&self.weights)
+            .map(|(q, w)| w * lik(o, offset, [q.x, q.y], p))
+            .sum()
+    }
+
+    /// Weight by the target path; normalise; resample if the effective size fell below half.
+    fn weigh(&mut self, o: &Observation, offset: f64, p: &TrackerParams, rng: &mut impl Rng) {
+        let mut total = 0.0;
+        for (q, w) in self.particles.iter().zip(self.weights.iter_mut()) {
+            let l = lik(o, offset, [q.x, q.y], p);
+            *w *= if p.tempering == 1.0 {
+                l
+            } else {
+                l.powf(p.tempering)
+            };
+            total += *w;
+        }
+        let n = self.particles.len();
+        if !(total > 0.0 && total.is_finite()) {
+            self.weights.fill(1.0 / n.max(1) as f64);
+            return;
+        }
+        let mut sq = 0.0;
+        for w in &mut self.weights {
+            *w /= total;
+            sq += *w * *w;
+        }
+        if 1.0 / sq < 0.5 * n as f64 {
+            self.resample(rng, 0.02, 0.05);
+        }
+    }
+
+    fn resample(&mut self, rng: &mut impl Rng, jitter_pos: f64, jitter_vel: f64) {
+        systematic_resample(&self.weights, rng.random::<f64>(), &mut self.picks);
+        self.scratch.clear();
+        for &i in &self.picks {
+            let mut q = self.particles[i];
+            q.x += jitter_pos * normal(rng);
+            q.y += jitter_pos * normal(rng);
+            q.vx += jitter_vel * normal(rng);
+            q.vy += jitter_vel * normal(rng);
+            self.scratch.push(q);
+        }
+        std::mem::swap(&mut self.particles, &mut self.scratch);
+        let n = self.particles.len();
+        self.weights.fill(1.0 / n.max(1) as f64);
+    }
+}
+
+fn normal(rng: &mut impl Rng) -> f64 {
+    StandardNormal.sample(rng)
+}
+
+fn uniform_particle(area: &Area, rng: &mut impl Rng) -> Particle {
+    Particle {
+        x: rng.random_range(area.min[0]..=area.max[0]),
+        y: rng.random_range(area.min[1]..=area.max[1]),
+        vx: 0.0,
+        vy: 0.0,
+    }
+}
+
+/// The likelihood of a target path at a position: Cauchy with a clutter floor.
+fn lik(o: &Observation, offset: f64, pos: [f64; 2], p: &TrackerParams) -> f64 {
+    let r = o.delay_ns - offset - excess_delay_ns(o.tx, o.rx, pos);
+    (1.0 - p.clutter) * cauchy(r, p.gamma_ns) + p.clutter / p.clutter_window_ns
+}
+
+#[derive(Debug, Clone)]
+struct Track {
+    id: u32,
+    cloud: Cloud,
+    support: f64,
+    support_t: f64,
+    born: f64,
+    close_since: Option<f64>,
+}
+
+impl Track {
+    /// The support rate decayed to `t`.
+    fn support_at(&self, t: f64, tau: f64) -> f64 {
+        self.support * (-(t - self.support_t).max(0.0) / tau).exp()
+    }
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Recent {
+    t: f64,
+    channel: (DeviceId, DeviceId),
+    tx: [f64; 2],
+    rx: [f64; 2],
+    delay_ns: f64,
+}
+
+/// The default tracker.
+#[derive(Debug, Clone)]
+pub struct Tracker {
+    p: TrackerParams,
+    area: Area,
+    tracks: Vec<Track>,
+    searcher: Cloud,
+    recent: VecDeque<Recent>,
+    next_id: u32,
+    offset_ns: f64,
+    /// Time the particles were last moved to.
+    moved_t: Option<f64>,
+    /// Latest time seen.
+    now: f64,
+}
+
+impl Tracker {
+    /// No tracks; the searcher spread over `area`.
+    pub fn new(p: TrackerParams, area: Area, rng: &mut impl Rng) -> Self {
+        Self {
+            searcher: Cloud::uniform(p.searcher_particles, &area, rng),
+            p,
+            area,
+            tracks: Vec::new(),
+            recent: VecDeque::new(),
+            next_id: 1,
+            offset_ns: 0.0,
+            moved_t: None,
+            now: f64::NEG_INFINITY,
+        }
+    }
+
+    /// The parameters.
+    pub fn params(&self) -> &TrackerParams {
+        &self.p
+    }
+
+    /// The estimated delay offset, ns.
+    pub fn offset_ns(&self) -> f64 {
+        self.offset_ns
+    }
+
+    /// The live tracks, oldest first.
+    pub fn tracks(&self) -> Vec<TrackState> {
+        self.tracks.iter().map(|k| self.state(k)).collect()
+    }
+
+    /// The searcher's particle positions (for display).
+    pub fn searcher_particles(&self) -> impl Iterator<Item = [f64; 2]> + '_ {
+        self.searcher.particles.iter().map(|q| [q.x, q.y])
+    }
+
+    /// A track's particle positions (for display).
+    pub fn track_particles(&self, id: u32) -> Option<Vec<[f64; 2]>> {
+        self.tracks
+            .iter()
+            .find(|k| k.id == id)
+            .map(|k| k.cloud.particles.iter().map(|q| [q.x, q.y]).collect())
+    }
+
+    fn state(&self, k: &Track) -> TrackState {
+        let m = k.cloud.mean();
+        let support = k.support_at(self.now, self.p.support_tau_s);
+        TrackState {
+            id: k.id,
+            pos: [m.x, m.y],
+            vel: [m.vx, m.vy],
+            cov: k.cloud.cov(&m),
+            support,
+            confidence: support / (support + self.p.present_rate),
+            present: support >= self.p.present_rate,
+            born: k.born,
+        }
+    }
+
+    /// Move time on to `t`: predict the particles, let tracks fade, die and merge. Returns the
+    /// ids of the tracks that died.
+    pub fn advance(&mut self, t: f64, rng: &mut impl Rng) -> Vec<u32> {
+        if t > self.now {
+            self.now = t;
+        }
+        let Some(from) = self.moved_t else {
+            self.moved_t = Some(t);
+            return Vec::new();
+        };
+        let dt = t - from;
+        if dt < self.p.predict_step_s {
+            return Vec::new();
+        }
+        self.moved_t = Some(t);
+        let a = (-dt / self.p.tau_v).exp();
+        let sv = self.p.sigma_v * (1.0 - a * a).sqrt();
+        let sp = self.p.sigma_pos * dt.sqrt();
+        for k in &mut self.tracks {
+            for q in &mut k.cloud.particles {
+                q.x += q.vx * dt + sp * normal(rng);
+                q.y += q.vy * dt + sp * normal(rng);
+                q.vx = a * q.vx + sv * normal(rng);
+                q.vy = a * q.vy + sv * normal(rng);
+            }
+        }
+        let ss = self.p.searcher_sigma * dt.sqrt();
+        for q in &mut self.searcher.particles {
+            q.x = (q.x + ss * normal(rng)).clamp(self.area.min[0], self.area.max[0]);
+            q.y = (q.y + ss * normal(rng)).clamp(self.area.min[1], self.area.max[1]);
+        }
+        self.cull(t)
+    }
+
+    fn cull(&mut self, t: f64) -> Vec<u32> {
+        let tau = self.p.support_tau_s;
+        let mut dead = Vec::new();
+        // Fading: a track lives a little while (one time constant) before it can die.
+        self.tracks.retain(|k| {
+            let alive = t - k.born < tau || k.support_at(t, tau) >= self.p.death_rate;
+            if !alive {
+                dead.push(k.id);
+            }
+            alive
+        });
+        // Merging: two tracks on one person.
+        let means: Vec<[f64; 2]> = self
+            .tracks
+            .iter()
+            .map(|k| {
+                let m = k.cloud.mean();
+                [m.x, m.y]
+            })
+            .collect();
+        let mut drop = Vec::new();
+        for i in 0..self.tracks.len() {
+            let near = (0..self.tracks.len()).find(|&j| {
+                j != i && dist(means[i], means[j]) < self.p.merge_distance_m && !drop.contains(&j)
+            });
+            match near {
+                Some(j) => {
+                    let since = *self.tracks[i].close_since.get_or_insert(t);
+                    let weaker =
+                        self.tracks[i].support_at(t, tau) < self.tracks[j].support_at(t, tau);
+                    if t - since >= self.p.merge_s && weaker {
+                        drop.push(i);
+                    }
+                }
+                None => self.tracks[i].close_since = None,
+            }
+        }
+        for &i in drop.iter().rev() {
+            dead.push(self.tracks.remove(i).id);
+        }
+        dead
+    }
+
+    /// One target path: predict to its time, associate it, update.
+    pub fn update(&mut self, o: &Observation, rng: &mut impl Rng) -> (Assignment, Vec<u32>) {
+        if o.t < self.now - self.p.predict_step_s {
+            return (Assignment::Late, Vec::new());
+        }
+        let dead = self.advance(o.t, rng);
+        let floor = 1.0 / self.p.clutter_window_ns;
+        let best = self
+            .tracks
+            .iter()
+            .enumerate()
+            .map(|(i, k)| (i, k.cloud.likelihood(o, self.offset_ns, &self.p)))
+            .max_by(|a, b| a.1.total_cmp(&b.1));
+        if let Some((i, l)) = best {
+            if l > self.p.assoc_ratio * floor {
+                let tau = self.p.support_tau_s;
+                let offset = self.offset_ns;
+                let p = self.p;
+                let k = &mut self.tracks[i];
+                k.support = k.support_at(o.t, tau) + 1.0 / tau;
+                k.support_t = o.t;
+                k.cloud.weigh(o, offset, &p, rng);
+                if p.offset_gain_ns > 0.0 && k.support >= p.present_rate {
+                    let m = k.cloud.mean();
+                    let r = o.delay_ns - offset - excess_delay_ns(o.tx, o.rx, [m.x, m.y]);
+                    if r.abs() < 3.0 * p.gamma_ns {
+                        self.offset_ns = (offset + p.offset_gain_ns * r.signum())
+                            .clamp(-p.max_offset_ns, p.max_offset_ns);
+                    }
+                }
+                return (Assignment::Track(self.tracks[i].id), dead);
+            }
+        }
+        self.search(o, rng);
+        (Assignment::Searcher, dead)
+    }
+
+    fn search(&mut self, o: &Observation, rng: &mut impl Rng) {
+        let p = self.p;
+        self.recent.push_back(Recent {
+            t: o.t,
+            channel: o.channel,
+            tx: o.tx,
+            rx: o.rx,
+            delay_ns: o.delay_ns,
+        });
+        while self
+            .recent
+            .front()
+            .is_some_and(|r| r.t < o.t - p.birth_window_s)
+        {
+            self.recent.pop_front();
+        }
+        // The searcher is the thesis filter: weigh and resample at every target path, and keep
+        // a few particles searching the whole floor.
+        for (q, w) in self
+            .searcher
+            .particles
+            .iter()
+            .zip(self.searcher.weights.iter_mut())
+        {
+            *w = lik(o, self.offset_ns, [q.x, q.y], &p);
+        }
+        self.searcher.resample(rng, 0.0, 0.0);
+        for q in &mut self.searcher.particles {
+            if rng.random::<f64>() < p.searcher_reseed {
+                *q = uniform_particle(&self.area, rng);
+            }
+        }
+        if self.tracks.len() >= p.max_tracks || self.recent.len() < p.birth_support {
+            return;
+        }
+        let m = self.searcher.mean();
+        let c = self.searcher.cov(&m);
+        let spread = largest_std(c);
+        if spread > p.birth_spread_m {
+            return;
+        }
+        let here = [m.x, m.y];
+        if self.tracks.iter().any(|k| {
+            let km = k.cloud.mean();
+            dist([km.x, km.y], here) < p.min_separation_m
+        }) {
+            // It found someone already tracked: search again elsewhere.
+            self.searcher = Cloud::uniform(p.searcher_particles, &self.area, rng);
+            return;
+        }
+        let mut channels: Vec<(DeviceId, DeviceId)> = Vec::new();
+        let mut agree = 0;
+        for r in &self.recent {
+            let res = r.delay_ns - self.offset_ns - excess_delay_ns(r.tx, r.rx, here);
+            if res.abs() <= p.support_ns {
+                agree += 1;
+                if !channels.contains(&r.channel) {
+                    channels.push(r.channel);
+                }
+            }
+        }
+        if agree < p.birth_support || channels.len() < p.birth_channels {
+            return;
+        }
+        // A birth: the track starts from the searcher's particles, at rest.
+        let mut cloud = Cloud::uniform(p.particles, &self.area, rng);
+        for q in &mut cloud.particles {
+            let i = rng.random_range(0..self.searcher.particles.len());
+            let s = self.searcher.particles[i];
+            *q = Particle {
+                x: s.x,
+                y: s.y,
+                vx: 0.0,
+                vy: 0.0,
+            };
+        }
+        let id = self.next_id;
+        self.next_id += 1;
+        self.tracks.push(Track {
+            id,
+            cloud,
+            support: agree as f64 / p.birth_window_s.max(p.support_tau_s),
+            support_t: o.t,
+            born: o.t,
+            close_since: None,
+        });
+        self.recent.clear();
+        self.searcher = Cloud::uniform(p.searcher_particles, &self.area, rng);
+    }
+}
+
+fn dist(a: [f64; 2], b: [f64; 2]) -> f64 {
+    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt()
+}
+
+/// √ of the larger eigenvalue of a 2×2 covariance.
+fn largest_std(c: [[f64; 2]; 2]) -> f64 {
+    let tr = c[0][0] + c[1][1];
+    let det = c[0][0] * c[1][1] - c[0][1] * c[1][0];
+    let l = 0.5 * tr + (0.25 * tr * tr - det).max(0.0).sqrt();
+    l.max(0.0).sqrt()
+}

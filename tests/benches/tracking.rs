@@ -1,0 +1,69 @@
+//! Tracking accuracy, thesis mode against default mode, over the simulated scenes: the table of
+//! the README. `cargo bench -p cirrus-tests --bench tracking` (optionally followed by `--`
+//! and scene file names of `edge-node/scenes/`).
+
+// Printing the table is this program's purpose.
+#![allow(clippy::print_stdout)]
+
+use cirrus_tests::pipeline::scene;
+use cirrus_tests::tracking::{config_for, evaluate};
+
+const SCENES: [&str; 8] = [
+    "three-devices.toml",
+    "four-devices-walker.toml",
+    "five-devices.toml",
+    "six-devices.toml",
+    "long-pauses.toml",
+    "two-people.toml",
+    "cluttered.toml",
+    "empty-room.toml",
+];
+
+fn main() {
+    let picked: Vec<String> = std::env::args()
+        .skip(1)
+        .filter(|a| a.ends_with(".toml"))
+        .collect();
+    let seconds = 60.0;
+    let converge = 10.0;
+    println!("{seconds} s per scene, scored at 10 Hz after {converge} s; errors in metres");
+    println!(
+        "| scene | mode | RMSE | median | max | coverage (worst person) | tracks | false occupancy | map error |"
+    );
+    println!("|---|---|---|---|---|---|---|---|---|");
+    for name in SCENES
+        .iter()
+        .map(|s| s.to_string())
+        .filter(|s| picked.is_empty() || picked.contains(s))
+    {
+        let sc = scene(&name);
+        for mode in ["thesis", "default"] {
+            let started = std::time::Instant::now();
+            // CIRRUS_TRACKER: extra TOML for the default mode's configuration (tuning runs).
+            let extra = match mode {
+                "default" => std::env::var("CIRRUS_TRACKER").unwrap_or_default(),
+                _ => String::new(),
+            };
+            let s = evaluate(&sc, &config_for(&sc, mode, &extra), seconds, converge);
+            let fo = if sc.people.is_empty() {
+                format!(
+                    "{:.1} %",
+                    100.0 * s.false_occupied_samples as f64 / s.empty_samples.max(1) as f64
+                )
+            } else {
+                "–".into()
+            };
+            println!(
+                "| {} | {mode} | {:.3} | {:.3} | {:.2} | {:.1} % | {} | {fo} | {:.3} | ({:.1} s)",
+                name.trim_end_matches(".toml"),
+                s.rmse(),
+                s.median(),
+                s.max(),
+                100.0 * s.min_coverage(),
+                s.track_ids,
+                s.map_error_m,
+                started.elapsed().as_secs_f64(),
+            );
+        }
+    }
+}

@@ -1,0 +1,246 @@
+//! Tracking accuracy of the whole pipeline (simulated radio → edge filters → fusion core), scored
+//! against the simulator's ground truth. The fusion side is `cirrus_fusion::eval::Evaluator`,
+//! the code path of `fusion-service eval`.
+
+use std::collections::BTreeMap;
+
+use cirrus_edge::sim::{Event, Scene, Simulator};
+use cirrus_fusion::config::{Config, Overrides};
+use cirrus_fusion::eval::{EvalEvent, Evaluator};
+
+/// The configuration a user of `scene`'s home would write: its site, a map frame surveyed from
+/// three devices (so that errors compare with the scene's coordinates), the room's bounding box
+/// as the floor and the room as one zone. `extra` is appended (TOML).
+pub fn config_for(scene: &Scene, mode: &str, extra: &str) -> Config {
+    let corners = scene.room.corners();
+    let lo = |i: usize| corners.iter().map(|c| c[i]).fold(f64::INFINITY, f64::min);
+    let hi = |i: usize| {
+        corners
+            .iter()
+            .map(|c| c[i])
+            .fold(f64::NEG_INFINITY, f64::max)
+    };
+    let surveyed: Vec<String> = scene
+        .devices
+        .iter()
+        .take(3)
+        .map(|d| format!("\"{}\" = [{}, {}, 0.0]", d.id, d.pos[0], d.pos[1]))
+        .collect();
+    let polygon: Vec<String> = corners
+        .iter()
+        .map(|c| format!("[{}, {}]", c[0], c[1]))
+        .collect();
+    let text = format!(
+        "site = \"{site}\"\nmode = \"{mode}\"\n\
+         [map]\nreference = {{ surveyed = {{ {surveyed} }} }}\n\
+         [floor]\nmin = [{x0}, {y0}]\nmax = [{x1}, {y1}]\n\
+         [[zone]]\nname = \"room\"\npolygon = [{polygon}]\n{extra}\n",
+        site = scene.site,
+        surveyed = surveyed.join(", "),
+        x0 = lo(0),
+        y0 = lo(1),
+        x1 = hi(0),
+        y1 = hi(1),
+        polygon = polygon.join(", "),
+    );
+    Config::from_toml_str(&text, None, &Overrides::default())
+        .unwrap_or_else(|e| panic!("{e}\n{text}"))
+}
+
+/// Scores of one run.
+#[derive(Debug, Clone, Default)]
+pub struct Score {
+    /// Error of each (sample, person) with a matched present track after convergence, metres.
+    pub errors: Vec<f64>,
+    /// Per person: share of samples after convergence with a present track within 1 m.
+    pub coverage: BTreeMap<String, f64>,
+    /// Samples (10 Hz) after convergence with a zone occupied while nobody is in the scene.
+    pub false_occupied_samples: usize,
+    /// Samples after convergence with nobody in the scene.
+    pub empty_samples: usize,
+    /// Distinct track ids seen.
+    pub track_ids: usize,
+    /// Worst device position error of the final map, metres.
+    pub map_error_m: f64,
+    /// Every event, in order.
+    pub events: Vec<EvalEvent>,
+}
+
+impl Score {
+    /// Root-mean-square error, m.
+    pub fn rmse(&self) -> f64 {
+        (self.errors.iter().map(|e| e * e).sum::<f64>() / self.errors.len().max(1) as f64).sqrt()
+    }
+
+    /// Median error, m.
+    pub fn median(&self) -> f64 {
+        crate::pipeline::median(self.errors.clone())
+    }
+
+    /// Largest error, m.
+    pub fn max(&self) -> f64 {
+        self.errors.iter().copied().fold(0.0, f64::max)
+    }
+
+    /// The smallest coverage over the people (1 with nobody).
+    pub fn min_coverage(&self) -> f64 {
+        self.coverage.values().copied().fold(1.0, f64::min)
+    }
+}
+
+/// The least total distance matching of people to tracks (brute force: a home holds few
+/// people): for each person, the index of its track or `None`.
+fn assign(people: &[[f64; 2]], tracks: &[[f64; 2]]) -> Vec<Option<usize>> {
+    fn go(
+        i: usize,
+        people: &[[f64; 2]],
+        tracks: &[[f64; 2]],
+        used: &mut Vec<bool>,
+        cur: &mut Vec<Option<usize>>,
+        best: &mut (f64, Vec<Option<usize>>),
+        cost: f64,
+    ) {
+        if cost >= best.0 {
+            return;
+        }
+        if i == people.len() {
+            *best = (cost, cur.clone());
+            return;
+        }
+        // A person with no track costs a fixed 1 m (the coverage gate).
+        cur[i] = None;
+        go(i + 1, people, tracks, used, cur, best, cost + 1.0);
+        for j in 0..tracks.len() {
+            if !used[j] {
+                let d = dist(people[i], tracks[j]);
+                used[j] = true;
+                cur[i] = Some(j);
+                go(i + 1, people, tracks, used, cur, best, cost + d.min(1.0));
+                used[j] = false;
+            }
+        }
+        cur[i] = None;
+    }
+    let mut best = (f64::INFINITY, vec![None; people.len()]);
+    go(
+        0,
+        people,
+        tracks,
+        &mut vec![false; tracks.len()],
+        &mut vec![None; people.len()],
+        &mut best,
+        0.0,
+    );
+    best.1
+}
+
+fn dist(a: [f64; 2], b: [f64; 2]) -> f64 {
+    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt()
+}
+
+/// Run `scene` for `seconds` through the evaluator with `config`; score after `converge_s`.
+pub fn evaluate(scene: &Scene, config: &Config, seconds: f64, converge_s: f64) -> Score {
+    let header = scene.capture_header().expect("a valid scene");
+    let truth_devices: BTreeMap<u16, [f64; 2]> = scene
+        .devices
+        .iter()
+        .map(|d| (d.id, [d.pos[0], d.pos[1]]))
+        .collect();
+    let mut ev = Evaluator::new(config, &header).expect("valid parameters");
+    let mut sim = Simulator::new(scene.clone()).expect("a valid scene");
+    let mut people: BTreeMap<String, [f64; 2]> = BTreeMap::new();
+    let mut tracks: BTreeMap<u32, ([f64; 2], bool, f64)> = BTreeMap::new();
+    let mut occupied: BTreeMap<String, bool> = BTreeMap::new();
+    let mut events = Vec::new();
+    let mut score = Score::default();
+    let mut covered: BTreeMap<String, (usize, usize)> = scene
+        .people
+        .iter()
+        .map(|p| (p.id.clone(), (0, 0)))
+        .collect();
+    let mut next_sample = converge_s;
+    let mut ids = std::collections::BTreeSet::new();
+    let mut fed = 0;
+    sim.run_until(seconds, &mut |e| {
+        let t = e.t();
+        if let Event::Person(p) = &e {
+            people.insert(p.id.clone(), [p.x, p.y]);
+        }
+        if let Some(r) = e.into_record() {
+            ev.update(&r, &mut events);
+        }
+        for x in &events[fed..] {
+            match x {
+                EvalEvent::Track {
+                    t,
+                    id,
+                    x,
+                    y,
+                    present,
+                } => {
+                    ids.insert(*id);
+                    tracks.insert(*id, ([*x, *y], *present, *t));
+                }
+                EvalEvent::Presence {
+                    zone, occupied: o, ..
+                } => {
+                    occupied.insert(zone.clone(), *o);
+                }
+                EvalEvent::Devices { .. } => {}
+            }
+        }
+        fed = events.len();
+        while t >= next_sample {
+            let live: Vec<[f64; 2]> = tracks
+                .values()
+                .filter(|(_, present, seen)| *present && *seen > next_sample - 0.25)
+                .map(|(p, _, _)| *p)
+                .collect();
+            let names: Vec<&String> = people.keys().collect();
+            let pos: Vec<[f64; 2]> = people.values().copied().collect();
+            for (i, m) in assign(&pos, &live).into_iter().enumerate() {
+                let c = covered.entry(names[i].clone()).or_default();
+                c.1 += 1;
+                if let Some(j) = m {
+                    let d = dist(pos[i], live[j]);
+                    score.errors.push(d);
+                    if d <= 1.0 {
+                        c.0 += 1;
+                    }
+                }
+            }
+            if scene.people.is_empty() {
+                score.empty_samples += 1;
+                if occupied.values().any(|o| *o) {
+                    score.false_occupied_samples += 1;
+                }
+            }
+            next_sample += 0.1;
+        }
+    });
+    ev.finish(&mut events);
+    score.coverage = covered
+        .into_iter()
+        .map(|(k, (hit, n))| (k, hit as f64 / n.max(1) as f64))
+        .collect();
+    score.track_ids = ids.len();
+    score.map_error_m = events
+        .iter()
+        .rev()
+        .find_map(|e| match e {
+            EvalEvent::Devices { positions, .. } => Some(
+                truth_devices
+                    .iter()
+                    .map(|(id, t)| {
+                        positions
+                            .get(id)
+                            .map_or(f64::INFINITY, |p| dist([p[0], p[1]], *t))
+                    })
+                    .fold(0.0, f64::max),
+            ),
+            _ => None,
+        })
+        .unwrap_or(f64::INFINITY);
+    score.events = events;
+    score
+}
