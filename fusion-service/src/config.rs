@@ -379,6 +379,7 @@ fn tracker_params(t: &toml::Table) -> Result<TrackerParams, (String, String)> {
             "max_tracks" => p.max_tracks = count()?,
             "gamma_ns" => p.gamma_ns = num()?,
             "tempering" => p.tempering = num()?,
+            "occlusion_weight" => p.occlusion_weight = num()?,
             "clutter" => p.clutter = num()?,
             "clutter_window_ns" => p.clutter_window_ns = num()?,
             "sigma_v" => p.sigma_v = num()?,

@@ -27,6 +27,10 @@
 //!   (exponentially weighted, time constant `support_tau_s`); it is *present* above
 //!   `present_rate` and dies below `death_rate`. Two tracks that stay closer than
 //!   `merge_distance_m` for `merge_s` are one person: the weaker one is dropped.
+//! - **Tempered updates** (ℓ^α, α = `tempering`): the errors of consecutive target paths of a
+//!   channel are strongly correlated (lag-10 autocorrelation 0.3–0.7 on the simulated radio,
+//!   the body's limbs swing through the gait), so treating each as independent evidence makes
+//!   the cloud overconfident; α = 0.1 counts about ten of them as one.
 //! - **Resampling** only when the effective sample size falls below half, with a small
 //!   roughening jitter, so that hundreds of target paths per second do not collapse the cloud.
 //!
@@ -52,6 +56,11 @@ pub struct TrackerParams {
     /// Exponent α of the likelihood in a track's update (ℓ^α): consecutive target paths of a
     /// channel have correlated errors, so each carries less than independent evidence.
     pub tempering: f64,
+    /// Negative evidence: a target path explained by one track says that no other person was
+    /// nearer its ellipse (the filter reports the first echo); another track's particles with
+    /// an excess delay more than `support_ns` below it are down-weighted by this factor (before
+    /// tempering). 1 turns it off.
+    pub occlusion_weight: f64,
     /// Share ε of target paths that are clutter.
     pub clutter: f64,
     /// Width W of the delays clutter spreads over, ns.
@@ -107,7 +116,8 @@ impl Default for TrackerParams {
             particles: 300,
             searcher_particles: 500,
             gamma_ns: 0.75,
-            tempering: 1.0,
+            tempering: 0.1,
+            occlusion_weight: 0.3,
             clutter: 0.1,
             clutter_window_ns: 40.0,
             sigma_v: 0.8,
@@ -116,7 +126,7 @@ impl Default for TrackerParams {
             searcher_sigma: 3.0,
             searcher_reseed: 0.02,
             predict_step_s: 0.005,
-            assoc_ratio: 2.0,
+            assoc_ratio: 0.7,
             support_ns: 1.5,
             birth_support: 40,
             birth_channels: 3,
@@ -257,6 +267,30 @@ impl Cloud {
         }
     }
 
+    /// Down-weight by `w` the particles whose excess delay on the channel is below `cut`.
+    fn occlude(&mut self, o: &Observation, cut: f64, w: f64, rng: &mut impl Rng) {
+        let mut any = false;
+        for (q, wt) in self.particles.iter().zip(self.weights.iter_mut()) {
+            if excess_delay_ns(o.tx, o.rx, [q.x, q.y]) < cut {
+                *wt *= w;
+                any = true;
+            }
+        }
+        if any {
+            let total: f64 = self.weights.iter().sum();
+            if total > 0.0 && total.is_finite() {
+                let mut sq = 0.0;
+                for wt in &mut self.weights {
+                    *wt /= total;
+                    sq += *wt * *wt;
+                }
+                if 1.0 / sq < 0.5 * self.particles.len() as f64 {
+                    self.resample(rng, 0.02, 0.05);
+                }
+            }
+        }
+    }
+
     fn resample(&mut self, rng: &mut impl Rng, jitter_pos: f64, jitter_vel: f64) {
         systematic_resample(&self.weights, rng.random::<f64>(), &mut self.picks);
         self.scratch.clear();
@@ -356,7 +390,7 @@ impl Tracker {
         &self.p
     }
 
-    /// The estimated delay offset, ns.
+    /// The estimated delay offset of the site, ns.
     pub fn offset_ns(&self) -> f64 {
         self.offset_ns
     }
@@ -478,16 +512,16 @@ impl Tracker {
         }
         let dead = self.advance(o.t, rng);
         let floor = 1.0 / self.p.clutter_window_ns;
+        let offset = self.offset_ns;
         let best = self
             .tracks
             .iter()
             .enumerate()
-            .map(|(i, k)| (i, k.cloud.likelihood(o, self.offset_ns, &self.p)))
+            .map(|(i, k)| (i, k.cloud.likelihood(o, offset, &self.p)))
             .max_by(|a, b| a.1.total_cmp(&b.1));
         if let Some((i, l)) = best {
             if l > self.p.assoc_ratio * floor {
                 let tau = self.p.support_tau_s;
-                let offset = self.offset_ns;
                 let p = self.p;
                 let k = &mut self.tracks[i];
                 k.support = k.support_at(o.t, tau) + 1.0 / tau;
@@ -497,8 +531,17 @@ impl Tracker {
                     let m = k.cloud.mean();
                     let r = o.delay_ns - offset - excess_delay_ns(o.tx, o.rx, [m.x, m.y]);
                     if r.abs() < 3.0 * p.gamma_ns {
-                        self.offset_ns = (offset + p.offset_gain_ns * r.signum())
+                        self.offset_ns = (self.offset_ns + p.offset_gain_ns * r.signum())
                             .clamp(-p.max_offset_ns, p.max_offset_ns);
+                    }
+                }
+                if p.occlusion_weight < 1.0 {
+                    let cut = o.delay_ns - offset - p.support_ns;
+                    let w = p.occlusion_weight.powf(p.tempering);
+                    for (j, other) in self.tracks.iter_mut().enumerate() {
+                        if j != i {
+                            other.cloud.occlude(o, cut, w, rng);
+                        }
                     }
                 }
                 return (Assignment::Track(self.tracks[i].id), dead);
@@ -526,13 +569,14 @@ impl Tracker {
         }
         // The searcher is the thesis filter: weigh and resample at every target path, and keep
         // a few particles searching the whole floor.
+        let offset = self.offset_ns;
         for (q, w) in self
             .searcher
             .particles
             .iter()
             .zip(self.searcher.weights.iter_mut())
         {
-            *w = lik(o, self.offset_ns, [q.x, q.y], &p);
+            *w = lik(o, offset, [q.x, q.y], &p);
         }
         self.searcher.resample(rng, 0.0, 0.0);
         for q in &mut self.searcher.particles {
@@ -609,4 +653,181 @@ fn largest_std(c: [[f64; 2]; 2]) -> f64 {
     let det = c[0][0] * c[1][1] - c[0][1] * c[1][0];
     let l = 0.5 * tr + (0.25 * tr * tr - det).max(0.0).sqrt();
     l.max(0.0).sqrt()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+    use rand_pcg::Pcg64Mcg;
+
+    const RADIOS: [[f64; 2]; 4] = [[0.4, 0.4], [4.6, 0.4], [4.6, 3.6], [0.4, 3.6]];
+    const AREA: Area = Area {
+        min: [0.0, 0.0],
+        max: [5.0, 4.0],
+    };
+
+    fn channels() -> Vec<(usize, usize)> {
+        (0..4)
+            .flat_map(|a| (0..4).filter(move |&b| b != a).map(move |b| (a, b)))
+            .collect()
+    }
+
+    /// The target path the edge filter would report for `people` on channel k: the first
+    /// leading edge, i.e. the smallest excess delay, plus a little Gaussian noise; `None` when
+    /// nobody is there.
+    fn observe(k: usize, t: f64, people: &[[f64; 2]], rng: &mut Pcg64Mcg) -> Option<Observation> {
+        let (a, b) = channels()[k % 12];
+        let delay = people
+            .iter()
+            .map(|p| excess_delay_ns(RADIOS[a], RADIOS[b], *p))
+            .min_by(f64::total_cmp)?;
+        let id = |i: usize| DeviceId(u16::try_from(i).unwrap_or(0));
+        Some(Observation {
+            t,
+            channel: (id(a), id(b)),
+            tx: RADIOS[a],
+            rx: RADIOS[b],
+            delay_ns: delay + 0.3 * normal(rng),
+        })
+    }
+
+    fn near(tracks: &[TrackState], p: [f64; 2], within: f64) -> Option<u32> {
+        tracks
+            .iter()
+            .filter(|k| k.present && dist(k.pos, p) < within)
+            .min_by(|a, b| dist(a.pos, p).total_cmp(&dist(b.pos, p)))
+            .map(|k| k.id)
+    }
+
+    #[test]
+    fn a_walker_is_born_tracked_and_dies_when_the_evidence_stops() {
+        let mut rng = Pcg64Mcg::seed_from_u64(1);
+        let mut tr = Tracker::new(TrackerParams::default(), AREA, &mut rng);
+        let walk = |t: f64| [2.5 + 1.2 * (t / 1.2).cos(), 2.0 + 1.2 * (t / 1.2).sin()];
+        let mut born = None;
+        let mut errors = Vec::new();
+        // 600 target paths per second for 10 s.
+        for k in 0..6000 {
+            let t = f64::from(k) / 600.0;
+            let o = observe(k as usize, t, &[walk(t)], &mut rng).unwrap();
+            tr.update(&o, &mut rng);
+            let tracks = tr.tracks();
+            if born.is_none() && !tracks.is_empty() {
+                born = Some(t);
+            }
+            if t > 3.0 {
+                assert_eq!(tracks.len(), 1, "one person, one track at {t:.2} s");
+                errors.push(dist(tracks[0].pos, walk(t)));
+            }
+        }
+        let born = born.expect("a track was born");
+        assert!(born < 1.0, "born after {born:.2} s");
+        let rmse = (errors.iter().map(|e| e * e).sum::<f64>() / errors.len() as f64).sqrt();
+        assert!(rmse < 0.15, "RMSE {rmse:.3} m");
+        assert_eq!(tr.tracks()[0].id, 1);
+        assert!(tr.tracks()[0].present);
+        // Silence: the support decays with a 1 s time constant from about 600/s; present
+        // until it falls below 20/s (ln 30 ≈ 3.4 s), dead below 3/s (ln 200 ≈ 5.3 s).
+        let mut gone_present = None;
+        let mut died = None;
+        for k in 1..=100 {
+            let t = 10.0 + f64::from(k) * 0.1;
+            let dead = tr.advance(t, &mut rng);
+            if gone_present.is_none() && tr.tracks().iter().all(|k| !k.present) {
+                gone_present = Some(t - 10.0);
+            }
+            if !dead.is_empty() {
+                assert_eq!(dead, vec![1]);
+                died = Some(t - 10.0);
+                break;
+            }
+        }
+        let (gone, died) = (gone_present.unwrap(), died.expect("the track died"));
+        assert!((2.8..4.0).contains(&gone), "not present after {gone:.1} s");
+        assert!((4.8..6.0).contains(&died), "died after {died:.1} s");
+        assert!(tr.tracks().is_empty());
+    }
+
+    #[test]
+    fn clutter_alone_gives_no_track() {
+        // 60 false target paths per second at uniform delays over 0–30 ns, for 30 s.
+        let mut rng = Pcg64Mcg::seed_from_u64(2);
+        let mut tr = Tracker::new(TrackerParams::default(), AREA, &mut rng);
+        for k in 0..1800 {
+            let t = f64::from(k) / 60.0;
+            let mut o = observe(k as usize, t, &[[2.0, 2.0]], &mut rng).unwrap();
+            o.delay_ns = rng.random_range(0.0..30.0);
+            tr.update(&o, &mut rng);
+            assert!(tr.tracks().is_empty(), "a track from clutter at {t:.1} s");
+        }
+    }
+
+    #[test]
+    fn two_people_walking_in_two_corners_keep_their_ids() {
+        // Alice circles in the lower left, Bob in the upper right, never nearer than 1.6 m;
+        // each channel reports only the nearer one. (People who pass within about 1.5 m can
+        // exchange coordinates — each track keeps its line but takes the other's position
+        // along it — which is open work, see docs/fusion.md.)
+        let mut rng = Pcg64Mcg::seed_from_u64(3);
+        let mut tr = Tracker::new(TrackerParams::default(), AREA, &mut rng);
+        let alice = |t: f64| [1.4 + 0.6 * (t * 1.2).cos(), 1.3 + 0.6 * (t * 1.2).sin()];
+        let bob = |t: f64| [3.7 + 0.5 * (t * 0.9).sin(), 2.7 + 0.5 * (t * 0.9).cos()];
+        let mut ids: Option<(u32, u32)> = None;
+        let (mut both, mut n) = (0, 0);
+        for k in 0..12_000 {
+            let t = f64::from(k) / 600.0;
+            let o = observe(k as usize, t, &[alice(t), bob(t)], &mut rng).unwrap();
+            tr.update(&o, &mut rng);
+            if t < 4.0 || k % 60 != 0 {
+                continue;
+            }
+            let tracks = tr.tracks();
+            n += 1;
+            if let (Some(a), Some(b)) = (near(&tracks, alice(t), 0.5), near(&tracks, bob(t), 0.5)) {
+                assert_ne!(a, b);
+                both += 1;
+                match ids {
+                    None => ids = Some((a, b)),
+                    Some(first) => assert_eq!((a, b), first, "ids swapped at {t:.1} s"),
+                }
+            }
+        }
+        let share = f64::from(both) / f64::from(n);
+        assert!(
+            share > 0.9,
+            "both tracked {:.0} % of the time",
+            100.0 * share
+        );
+    }
+
+    #[test]
+    fn the_offset_is_estimated() {
+        // Every target path arrives 0.6 ns early (the thesis' median offset, sign as measured):
+        // the offset converges near −0.6 ns and the track stays on the person.
+        let mut rng = Pcg64Mcg::seed_from_u64(4);
+        let mut tr = Tracker::new(TrackerParams::default(), AREA, &mut rng);
+        let walk = |t: f64| [2.5 + 1.2 * (t / 1.2).cos(), 2.0 + 1.2 * (t / 1.2).sin()];
+        for k in 0..24_000 {
+            let t = f64::from(k) / 600.0;
+            let mut o = observe(k as usize, t, &[walk(t)], &mut rng).unwrap();
+            o.delay_ns -= 0.6;
+            tr.update(&o, &mut rng);
+        }
+        assert!(
+            (tr.offset_ns() + 0.6).abs() < 0.15,
+            "offset {:.3} ns",
+            tr.offset_ns()
+        );
+        let e = dist(tr.tracks()[0].pos, walk(40.0));
+        assert!(e < 0.25, "error {e:.3} m");
+    }
+
+    #[test]
+    fn largest_std_by_hand() {
+        // Diagonal: the larger standard deviation. Rotated 45°: eigenvalues of
+        // [[2.5, 1.5], [1.5, 2.5]] are 4 and 1.
+        assert!((largest_std([[4.0, 0.0], [0.0, 1.0]]) - 2.0).abs() < 1e-12);
+        assert!((largest_std([[2.5, 1.5], [1.5, 2.5]]) - 2.0).abs() < 1e-12);
+    }
 }

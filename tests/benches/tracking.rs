@@ -39,9 +39,13 @@ fn main() {
         let sc = scene(&name);
         for mode in ["thesis", "default"] {
             let started = std::time::Instant::now();
-            // CIRRUS_TRACKER: extra TOML for the default mode's configuration (tuning runs).
+            // The default mode runs with the edge filter's CFAR extension (what deploy/ sets up);
+            // CIRRUS_TRACKER appends TOML to its configuration (tuning runs).
             let extra = match mode {
-                "default" => std::env::var("CIRRUS_TRACKER").unwrap_or_default(),
+                "default" => format!(
+                    "{}\n[filter.extensions.cfar]\nenabled = true\n",
+                    std::env::var("CIRRUS_TRACKER").unwrap_or_default()
+                ),
                 _ => String::new(),
             };
             let s = evaluate(&sc, &config_for(&sc, mode, &extra), seconds, converge);
