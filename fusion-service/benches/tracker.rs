@@ -5,11 +5,12 @@
 #![allow(clippy::print_stdout)]
 
 use std::hint::black_box;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use cirrus_fusion::thesis_tracker::{
     excess_delay_ns, Area, Observation, ThesisParams, ThesisTracker,
 };
+use cirrus_fusion::tracker::{Tracker, TrackerParams};
 use cirrus_protocol::DeviceId;
 use rand::SeedableRng;
 
@@ -58,6 +59,54 @@ fn main() {
         let rate = n as f64 / start.elapsed().as_secs_f64();
         println!(
             "  N_p = {particles:>4}: {:>9.0} updates/s ({:.1} µs each)",
+            rate,
+            1e6 / rate
+        );
+    }
+    println!("default tracker (one person tracked, the searcher idle), same stream:");
+    for particles in [200usize, 2000] {
+        let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(1);
+        let mut tracker = Tracker::new(
+            TrackerParams {
+                particles,
+                ..TrackerParams::default()
+            },
+            area,
+            &mut rng,
+        );
+        let n = if quick {
+            2_000
+        } else {
+            200_000 / (particles / 200)
+        };
+        let mut timed = Duration::ZERO;
+        let mut counted = 0usize;
+        for k in 0..n + 5_000 {
+            let t = k as f64 / 564.0;
+            let truth = [2.5 + 1.2 * (t / 1.2).cos(), 2.0 + 1.2 * (t / 1.2).sin()];
+            let (a, b) = (k % 4, (k + 1 + k / 4 % 3) % 4);
+            let o = Observation {
+                t,
+                channel: (
+                    DeviceId(u16::try_from(a).unwrap_or(u16::MAX)),
+                    DeviceId(u16::try_from(b).unwrap_or(u16::MAX)),
+                ),
+                tx: radios[a],
+                rx: radios[b],
+                delay_ns: excess_delay_ns(radios[a], radios[b], truth),
+            };
+            // The first 5000 target paths find the person (searcher and birth), untimed.
+            let start = Instant::now();
+            black_box(tracker.update(&o, &mut rng));
+            if k >= 5_000 {
+                timed += start.elapsed();
+                counted += 1;
+            }
+        }
+        let tracks = tracker.tracks().len();
+        let rate = counted as f64 / timed.as_secs_f64();
+        println!(
+            "  N_p = {particles:>4}: {:>9.0} updates/s ({:.1} µs each), {tracks} track(s)",
             rate,
             1e6 / rate
         );

@@ -57,13 +57,24 @@ fn main() {
             } else {
                 "–".into()
             };
+            let m = |x: f64| {
+                if s.errors.is_empty() {
+                    "–".to_string()
+                } else {
+                    format!("{x:.2}")
+                }
+            };
+            let coverage = if sc.people.is_empty() {
+                "–".to_string()
+            } else {
+                format!("{:.1} %", 100.0 * s.min_coverage())
+            };
             println!(
-                "| {} | {mode} | {:.3} | {:.3} | {:.2} | {:.1} % | {} | {fo} | {:.3} | ({:.1} s)",
+                "| {} | {mode} | {} | {} | {} | {coverage} | {} | {fo} | {:.3} | ({:.1} s)",
                 name.trim_end_matches(".toml"),
-                s.rmse(),
-                s.median(),
-                s.max(),
-                100.0 * s.min_coverage(),
+                m(s.rmse()),
+                m(s.median()),
+                m(s.max()),
                 s.track_ids,
                 s.map_error_m,
                 started.elapsed().as_secs_f64(),
