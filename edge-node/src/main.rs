@@ -1,8 +1,8 @@
 //! `edge-node`: the process beside each UWB radio.
 //!
-//! Commands: `filter` runs the CIR target-path filter over a capture file as fast as it can;
-//! `sim` runs a simulated scene and writes its capture and ground truth. The daemon (`run`:
-//! serial, replay and simulated radios → zenoh) is not built yet.
+//! Commands: `run` is the daemon (serial, replayed or simulated radio → zenoh); `filter` runs
+//! the CIR target-path filter over a capture file as fast as it can; `sim` runs a simulated
+//! scene and writes its capture and ground truth.
 
 use std::collections::BTreeMap;
 use std::fs::File;
@@ -14,6 +14,8 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context, Result};
 use cirrus_edge::bank::Receivers;
 use cirrus_edge::cir_filter::{Cir, Outcome, Params, Radio};
+// Bad configuration, parameters or scenes exit 64 before anything is opened.
+use cirrus_edge::daemon::process::{self, EXIT_CONFIG};
 use cirrus_edge::sim::{Event, Scene, Simulator};
 use cirrus_protocol::capture::{CaptureReader, CaptureWriter, Line, Record};
 use cirrus_protocol::DeviceId;
@@ -97,10 +99,6 @@ struct RunArgs {
     #[arg(long)]
     all_devices: bool,
 }
-
-/// Exit status for bad configuration, parameters or scenes (sysexits EX_USAGE), before
-/// anything is opened.
-const EXIT_CONFIG: u8 = 64;
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
@@ -400,59 +398,10 @@ fn run(args: RunArgs) -> ExitCode {
         connect: args.connect,
         all_devices: args.all_devices,
     };
-    let config = match cirrus_edge::config::Config::load(args.config.as_deref(), &flags) {
-        Ok(c) => c,
-        Err(e) => {
-            eprintln!("edge-node: bad configuration: {e}");
-            return ExitCode::from(EXIT_CONFIG);
-        }
-    };
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .or_else(|_| tracing_subscriber::EnvFilter::try_new(&config.log))
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
-    let ansi = std::io::IsTerminal::is_terminal(&std::io::stderr());
-    tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_ansi(ansi)
-        .with_writer(std::io::stderr)
-        .init();
-    let runtime = match tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .build()
-    {
-        Ok(r) => r,
-        Err(e) => {
-            eprintln!("edge-node: cannot start the runtime: {e}");
-            return ExitCode::FAILURE;
-        }
-    };
-    let result = runtime.block_on(async {
-        let shutdown = async {
-            #[cfg(unix)]
-            {
-                let mut term =
-                    match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
-                    {
-                        Ok(s) => s,
-                        Err(_) => {
-                            let _ = tokio::signal::ctrl_c().await;
-                            return;
-                        }
-                    };
-                tokio::select! {
-                    _ = term.recv() => {}
-                    _ = tokio::signal::ctrl_c() => {}
-                }
-            }
-            #[cfg(not(unix))]
-            {
-                let _ = tokio::signal::ctrl_c().await;
-            }
-        };
-        cirrus_edge::daemon::run(config, shutdown).await
-    });
-    // Do not wait for zenoh's background tasks beyond a moment.
-    runtime.shutdown_timeout(std::time::Duration::from_millis(300));
-    exit(result.map_err(anyhow::Error::from))
+    process::run(
+        "edge-node",
+        cirrus_edge::config::Config::load(args.config.as_deref(), &flags),
+        |c| c.log.clone(),
+        cirrus_edge::daemon::run,
+    )
 }

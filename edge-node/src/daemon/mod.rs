@@ -5,6 +5,7 @@
 //! seconds, answers status queries, holds a liveliness token per device, and on shutdown stops
 //! the source, flushes the recording, undeclares everything and closes the session.
 
+pub mod process;
 pub mod recorder;
 pub mod sources;
 
