@@ -1,10 +1,12 @@
 //! The fusion service's pure core: `map`, self-localization of the radios from their pairwise
 //! ranges; `thesis_tracker`, the person tracker of thesis P5 §5.2; `tracker`, the default
 //! multi-person tracker; `presence`, zones with hold time and counts; and `core`, which ties
-//! them into one state machine per site for the zenoh service and the offline evaluator.
+//! them into one state machine per site for the zenoh service and the offline evaluator;
+//! `daemon`, the zenoh shell around the core (`fusion-service run`).
 
 pub mod config;
 pub mod core;
+pub mod daemon;
 pub mod eval;
 pub mod map;
 pub mod presence;

@@ -1,7 +1,9 @@
 //! `fusion-service`: the mesh's knowledge — network map, tracks, presence, state queries.
 //!
-//! Commands: `eval` runs a capture through the edge filters and the fusion core as fast as it
-//! can and writes what the service would publish as JSON Lines.
+//! Commands: `run` is the service on zenoh (the site's node samples in; map, tracks, presence
+//! and state queries out) until SIGTERM or SIGINT; `eval` runs a capture through the edge
+//! filters and the fusion core as fast as it can and writes what the service would publish as
+//! JSON Lines.
 
 use std::fs::File;
 use std::io::{BufRead, BufReader, BufWriter, Write};
@@ -10,6 +12,7 @@ use std::process::ExitCode;
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
+use cirrus_edge::daemon::process::{self, EXIT_CONFIG};
 use cirrus_fusion::config::{Config, Overrides};
 use cirrus_fusion::eval::Evaluator;
 use cirrus_protocol::capture::{CaptureReader, Line};
@@ -28,6 +31,9 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Run the service: read the site's nodes from zenoh, publish the network map, tracks and
+    /// presence, answer state queries, until SIGTERM or SIGINT.
+    Run(RunArgs),
     /// Run the edge filters and the fusion core over a capture, deterministically; write the
     /// map, tracks and presence changes as JSON Lines.
     Eval {
@@ -48,12 +54,29 @@ enum Command {
     },
 }
 
-/// Exit status for bad configuration (sysexits EX_USAGE), before anything is opened.
-const EXIT_CONFIG: u8 = 64;
+#[derive(clap::Args)]
+struct RunArgs {
+    /// Configuration file (TOML); see deploy/fusion-service.toml.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Site name.
+    #[arg(long)]
+    site: Option<String>,
+    /// Tracker: default or thesis.
+    #[arg(long)]
+    mode: Option<String>,
+    /// zenoh endpoint to listen on (repeatable), e.g. tcp/0.0.0.0:7447.
+    #[arg(long)]
+    listen: Vec<String>,
+    /// zenoh endpoint to connect to (repeatable), e.g. an edge node's tcp/192.168.1.21:7447.
+    #[arg(long)]
+    connect: Vec<String>,
+}
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
     match cli.command {
+        Command::Run(args) => run(args),
         Command::Eval {
             capture,
             config,
@@ -74,6 +97,21 @@ fn main() -> ExitCode {
             }
         }
     }
+}
+
+fn run(args: RunArgs) -> ExitCode {
+    let flags = Overrides {
+        site: args.site,
+        mode: args.mode,
+        listen: args.listen,
+        connect: args.connect,
+    };
+    process::run(
+        "fusion-service",
+        Config::load(args.config.as_deref(), &flags),
+        |c| c.log.clone(),
+        cirrus_fusion::daemon::run,
+    )
 }
 
 /// The configuration; without a file, the site is the capture's.

@@ -1,0 +1,437 @@
+//! The `fusion-service run` daemon: a thin zenoh shell around the fusion [`Core`].
+//!
+//! zenoh callbacks only hand over what arrives — node samples, liveliness changes, state
+//! queries — to one loop that owns the core. The loop decodes samples ([`crate::wire::decode`])
+//! into the core, moves the core's clock on while the mesh is silent, puts the core's outputs
+//! on their keys and answers `state/…` queries from the core's current state. On shutdown it
+//! undeclares everything and closes the session.
+//!
+//! The core's clock is message time. Every [`TICK`] the loop feeds [`Input::Tick`] with the
+//! latest message time plus the wall time since that message arrived, so tracks fade and
+//! presence holds expire when no measurements come.
+
+use std::future::Future;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use cirrus_protocol::keyspace::{selector, Key};
+use cirrus_protocol::mesh::{self, MeshError};
+use cirrus_protocol::Name;
+use rand::SeedableRng;
+use rand_pcg::Pcg64Mcg;
+use tokio::sync::mpsc;
+use tracing::{debug, info, warn};
+use zenoh::bytes::Encoding;
+use zenoh::key_expr::KeyExpr;
+use zenoh::query::Query;
+use zenoh::sample::{Sample, SampleKind};
+
+use crate::config::Config;
+use crate::core::{Core, Input, Output, STATE_PARTS};
+
+/// How often the core's clock is moved on without measurements.
+pub const TICK: Duration = Duration::from_millis(100);
+
+/// Node samples waiting for the loop; beyond this they are dropped and counted (a zenoh
+/// callback must not block: a full channel would stall the whole session).
+const SAMPLE_QUEUE: usize = 8192;
+
+/// At most one log line per this interval for each kind of bad or dropped sample.
+const LOG_EVERY: Duration = Duration::from_secs(10);
+
+/// Why the daemon could not run.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum DaemonError {
+    /// The zenoh configuration could not be built.
+    #[error(transparent)]
+    Config(#[from] cirrus_edge::daemon::DaemonError),
+    /// The zenoh session could not be opened or a declaration failed.
+    #[error("zenoh: {0}")]
+    Zenoh(String),
+}
+
+fn zerr(e: impl std::fmt::Display) -> DaemonError {
+    DaemonError::Zenoh(e.to_string())
+}
+
+/// Run the service until `shutdown` resolves.
+pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> Result<(), DaemonError> {
+    let zenoh_config = cirrus_edge::daemon::zenoh_config(&config.zenoh)?;
+    let site = config.core.site.clone();
+    let mut shell = Shell::new(&config);
+    let session = zenoh::open(zenoh_config).await.map_err(zerr)?;
+    info!(site = %site, mode = %config.zenoh.mode, "zenoh session open");
+
+    let dropped = Arc::new(AtomicU64::new(0));
+    let (sample_tx, mut samples) = mpsc::channel::<(Sample, Instant)>(SAMPLE_QUEUE);
+    let subscriber = {
+        let dropped = dropped.clone();
+        session
+            .declare_subscriber(selector::nodes(&site))
+            .callback(move |s| {
+                if let Err(mpsc::error::TrySendError::Full(_)) =
+                    sample_tx.try_send((s, Instant::now()))
+                {
+                    dropped.fetch_add(1, Ordering::Relaxed);
+                }
+            })
+            .await
+            .map_err(zerr)?
+    };
+    // Liveliness changes and queries are rare: unbounded, so none is lost.
+    let (alive_tx, mut alive) = mpsc::unbounded_channel::<Sample>();
+    let liveliness = session
+        .liveliness()
+        .declare_subscriber(selector::alive(&site))
+        .history(true)
+        .callback(move |s| {
+            let _ = alive_tx.send(s);
+        })
+        .await
+        .map_err(zerr)?;
+    // Queries are answered by this loop, which owns the core, so answers are always current.
+    // Declared last: a client that can query can also publish to the subscriber above.
+    let (query_tx, mut queries) = mpsc::unbounded_channel::<Query>();
+    let queryable = session
+        .declare_queryable(selector::state(&site))
+        .callback(move |q| {
+            let _ = query_tx.send(q);
+        })
+        .await
+        .map_err(zerr)?;
+
+    let mut tick = tokio::time::interval(TICK);
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    let mut dropped_log = Throttle::new(LOG_EVERY);
+    let mut dropped_seen = 0;
+    tokio::pin!(shutdown);
+    loop {
+        tokio::select! {
+            () = &mut shutdown => break,
+            Some((s, at)) = samples.recv() => {
+                shell.sample(s.key_expr().as_str(), &s.payload().to_bytes(), at);
+            }
+            Some(s) = alive.recv() => shell.alive(s.key_expr().as_str(), s.kind() == SampleKind::Put),
+            Some(query) = queries.recv() => {
+                for (key, json) in shell.state(query.key_expr()) {
+                    if let Err(e) = query.reply(key, json).encoding(Encoding::APPLICATION_JSON).await {
+                        warn!(error = %e, "state reply failed");
+                    }
+                }
+            }
+            _ = tick.tick() => {
+                shell.tick(Instant::now());
+                let n = dropped.load(Ordering::Relaxed);
+                if n > dropped_seen && dropped_log.ready(Instant::now()) {
+                    warn!(dropped = n, "node samples dropped: the fusion core falls behind");
+                    dropped_seen = n;
+                }
+            }
+        }
+        publish(&session, &site, &mut shell.out).await;
+    }
+
+    let c = shell.core.counts();
+    info!(
+        ranges = c.ranges,
+        target_paths = c.target_paths,
+        undecodable = shell.undecodable,
+        dropped = dropped.load(Ordering::Relaxed),
+        "shutting down"
+    );
+    let _ = queryable.undeclare().await;
+    let _ = liveliness.undeclare().await;
+    let _ = subscriber.undeclare().await;
+    session.close().await.map_err(zerr)?;
+    Ok(())
+}
+
+/// Put the core's outputs on zenoh (emptying `outputs`).
+async fn publish(session: &zenoh::Session, site: &Name, outputs: &mut Vec<Output>) {
+    for o in outputs.drain(..) {
+        let result = match action(site, &o) {
+            Ok(Action::Put(key, json)) => session
+                .put(key.to_string(), json)
+                .encoding(Encoding::APPLICATION_JSON)
+                .await
+                .map_err(|e| e.to_string()),
+            Ok(Action::Delete(key)) => session
+                .delete(key.to_string())
+                .await
+                .map_err(|e| e.to_string()),
+            // The core's messages are finite by construction; say so if one is not.
+            Err(e) => Err(e.to_string()),
+        };
+        if let Err(e) = result {
+            warn!(error = %e, "publish failed");
+        }
+    }
+}
+
+/// What one core output does on zenoh.
+#[derive(Debug, PartialEq)]
+enum Action {
+    /// Put this JSON on the key.
+    Put(Key, Vec<u8>),
+    /// Delete the key (a track ended).
+    Delete(Key),
+}
+
+fn action(site: &Name, o: &Output) -> Result<Action, MeshError> {
+    let site = site.clone();
+    Ok(match o {
+        Output::Devices(d) => Action::Put(Key::DeviceMap { site }, mesh::to_json(d)?),
+        Output::Track { track, .. } => {
+            Action::Put(Key::Track { site, id: track.id }, mesh::to_json(track)?)
+        }
+        Output::TrackEnded { id, .. } => Action::Delete(Key::Track { site, id: *id }),
+        Output::Presence(p) => Action::Put(
+            Key::Presence {
+                site,
+                zone: p.zone.clone(),
+            },
+            mesh::to_json(p)?,
+        ),
+    })
+}
+
+/// The loop's state: the core and what the shell keeps around it.
+struct Shell {
+    core: Core<Pcg64Mcg>,
+    /// `cirrus/<site>/state/<part>` for each part the core answers.
+    parts: Vec<(&'static str, KeyExpr<'static>)>,
+    /// The latest message time and when its message arrived.
+    anchor: Option<(f64, Instant)>,
+    /// Samples that were not a Cirrus key or did not decode as their key's message.
+    undecodable: u64,
+    undecodable_log: Throttle,
+    /// What the core produced and the loop has not yet published.
+    out: Vec<Output>,
+}
+
+impl Shell {
+    fn new(config: &Config) -> Self {
+        let site = &config.core.site;
+        let parts = STATE_PARTS
+            .iter()
+            .filter_map(|&part| {
+                let key = Key::State {
+                    site: site.clone(),
+                    path: vec![Name::new(part).ok()?],
+                };
+                Some((part, KeyExpr::try_from(key.to_string()).ok()?))
+            })
+            .collect();
+        Self {
+            core: Core::new(config.core.clone(), Pcg64Mcg::seed_from_u64(config.seed)),
+            parts,
+            anchor: None,
+            undecodable: 0,
+            undecodable_log: Throttle::new(LOG_EVERY),
+            out: Vec::new(),
+        }
+    }
+
+    /// A sample of `cirrus/<site>/node/**` that arrived at `at`.
+    fn sample(&mut self, key: &str, payload: &[u8], at: Instant) {
+        let parsed = match key.parse::<Key>() {
+            Ok(k) => k,
+            Err(e) => return self.undecodable(key, &e),
+        };
+        match crate::wire::decode(&parsed, payload) {
+            Ok(Some(input)) => {
+                let t = match &input {
+                    Input::TargetPath(tp) => Some(tp.t),
+                    Input::Range(r) => Some(r.t),
+                    _ => None,
+                };
+                if let Some(t) = t.filter(|t| t.is_finite()) {
+                    if self.anchor.is_none_or(|(latest, _)| t > latest) {
+                        self.anchor = Some((t, at));
+                    }
+                }
+                self.core.update(input, &mut self.out);
+            }
+            Ok(None) => {}
+            Err(e) => self.undecodable(key, &e),
+        }
+    }
+
+    fn undecodable(&mut self, key: &str, error: &dyn std::fmt::Display) {
+        self.undecodable += 1;
+        if self.undecodable_log.ready(Instant::now()) {
+            debug!(key, error = %error, total = self.undecodable, "undecodable sample");
+        }
+    }
+
+    /// A liveliness token of the site appeared (`alive`) or vanished.
+    fn alive(&mut self, key: &str, alive: bool) {
+        if let Ok(Key::Alive { device, .. }) = key.parse::<Key>() {
+            self.core
+                .update(Input::Alive { device, alive }, &mut self.out);
+        }
+    }
+
+    /// Move the core's clock to the site time at the wall time `now`.
+    fn tick(&mut self, now: Instant) {
+        if let Some((t, at)) = self.anchor {
+            let t = t + now.saturating_duration_since(at).as_secs_f64();
+            self.core.update(Input::Tick(t), &mut self.out);
+        }
+    }
+
+    /// The replies to a state query on `query`: each part whose key it intersects, with the
+    /// part's JSON.
+    fn state(&self, query: &KeyExpr<'_>) -> Vec<(KeyExpr<'static>, Vec<u8>)> {
+        self.parts
+            .iter()
+            .filter(|(_, key)| query.intersects(key))
+            .filter_map(|(part, key)| {
+                let json = serde_json::to_vec(&self.core.state(part)?).ok()?;
+                Some((key.clone(), json))
+            })
+            .collect()
+    }
+}
+
+/// Lets one event through per period.
+#[derive(Debug)]
+struct Throttle {
+    period: Duration,
+    next: Option<Instant>,
+}
+
+impl Throttle {
+    fn new(period: Duration) -> Self {
+        Self { period, next: None }
+    }
+
+    /// Whether an event at `now` may be logged.
+    fn ready(&mut self, now: Instant) -> bool {
+        if self.next.is_some_and(|next| now < next) {
+            return false;
+        }
+        self.next = Some(now + self.period);
+        true
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::Overrides;
+    use cirrus_protocol::mesh::Range;
+    use cirrus_protocol::DeviceId;
+    use serde_json::Value;
+
+    fn shell() -> Shell {
+        Shell::new(&Config::from_toml_str("site = \"home\"", None, &Overrides::default()).unwrap())
+    }
+
+    fn replies(shell: &Shell, query: &str) -> Vec<String> {
+        shell
+            .state(&KeyExpr::try_from(query).unwrap())
+            .into_iter()
+            .map(|(k, json)| {
+                let v: Value = serde_json::from_slice(&json).unwrap();
+                assert_eq!(v["v"], 1, "{k}");
+                k.to_string()
+            })
+            .collect()
+    }
+
+    #[test]
+    fn state_queries_get_the_parts_their_key_expression_intersects() {
+        let s = shell();
+        assert_eq!(
+            replies(&s, "cirrus/home/state/**"),
+            [
+                "cirrus/home/state/map",
+                "cirrus/home/state/tracks",
+                "cirrus/home/state/zones",
+                "cirrus/home/state/nodes"
+            ]
+        );
+        assert_eq!(replies(&s, "cirrus/home/state/*").len(), 4);
+        assert_eq!(replies(&s, "cirrus/home/**").len(), 4);
+        assert_eq!(
+            replies(&s, "cirrus/home/state/nodes"),
+            ["cirrus/home/state/nodes"]
+        );
+        assert!(replies(&s, "cirrus/home/state/nodes/7").is_empty());
+        assert!(replies(&s, "cirrus/other/state/**").is_empty());
+    }
+
+    #[test]
+    fn ticks_run_from_the_latest_message_time_plus_wall_time_since() {
+        let mut s = shell();
+        let t0 = Instant::now();
+        // No message yet: no site time to tick from.
+        s.tick(t0 + Duration::from_secs(5));
+        assert_eq!(s.core.now(), f64::NEG_INFINITY);
+        let range = |t: f64| {
+            mesh::encode(&Range {
+                t,
+                a: DeviceId(1),
+                b: DeviceId(2),
+                range_m: 3.0,
+                std_m: 0.1,
+            })
+            .unwrap()
+        };
+        s.sample("cirrus/home/node/1/range/2", &range(1000.0), t0);
+        // An older message (another node's clock behind) does not move the anchor.
+        s.sample(
+            "cirrus/home/node/1/range/2",
+            &range(999.0),
+            t0 + Duration::from_secs(1),
+        );
+        s.tick(t0 + Duration::from_millis(2500));
+        assert!((s.core.now() - 1002.5).abs() < 1e-9, "{}", s.core.now());
+    }
+
+    #[test]
+    fn bad_samples_are_counted_not_fatal() {
+        let mut s = shell();
+        let t = Instant::now();
+        s.sample("cirrus/home/node/1/range/2", b"\x01garbage", t);
+        s.sample("cirrus/home/node/01/range/2", b"", t);
+        s.sample("cirrus/home/node/1/cir/2", b"not decoded at all", t);
+        s.alive("cirrus/home/node/x/alive", true);
+        assert_eq!(s.undecodable, 2);
+        assert!(s.out.is_empty());
+    }
+
+    #[test]
+    fn outputs_map_to_their_keys() {
+        let site = Name::new("home").unwrap();
+        let track = mesh::Track {
+            id: 7,
+            t: 1.0,
+            x: 1.0,
+            y: 2.0,
+            vx: 0.0,
+            vy: 0.0,
+            cov: [[0.1, 0.0], [0.0, 0.1]],
+            confidence: 0.5,
+        };
+        let Action::Put(key, json) = action(
+            &site,
+            &Output::Track {
+                track,
+                present: true,
+            },
+        )
+        .unwrap() else {
+            panic!("a track is put")
+        };
+        assert_eq!(key.to_string(), "cirrus/home/track/7");
+        assert_eq!(mesh::from_json::<mesh::Track>(&json).unwrap(), track);
+        assert_eq!(
+            action(&site, &Output::TrackEnded { id: 7, t: 2.0 }).unwrap(),
+            Action::Delete(Key::Track { site, id: 7 })
+        );
+    }
+}

@@ -1,0 +1,569 @@
+//! The `fusion-service run` daemon end to end, on loopback with scouting off: the binary answers
+//! state queries and exits 0 on SIGTERM; ranges of a known square published over zenoh become
+//! the network map; liveliness tokens say which nodes are online; target paths of a person
+//! become a track near the person; bad configuration exits 64; the example configuration in
+//! `deploy/` parses.
+
+use std::net::TcpListener;
+use std::path::PathBuf;
+use std::process::{Child, Command};
+use std::time::{Duration, Instant};
+
+use cirrus_fusion::config::{Config, Overrides};
+use cirrus_fusion::core::Mode;
+use cirrus_fusion::daemon::DaemonError;
+use cirrus_fusion::map::Reference;
+use cirrus_fusion::thesis_tracker::excess_delay_ns;
+use cirrus_protocol::keyspace::Key;
+use cirrus_protocol::mesh::{self, DevicePositions, TargetPath, TpQuality, Track};
+use cirrus_protocol::{DeviceId, Name};
+use serde_json::Value;
+
+fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("cirrus-fusion-daemon-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    dir.join(name)
+}
+
+fn free_port() -> u16 {
+    TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+fn site() -> Name {
+    Name::new("home").unwrap()
+}
+
+fn runtime() -> tokio::runtime::Runtime {
+    tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap()
+}
+
+/// The devices of the test site: a 3 m square, ids 1…4 counter-clockwise from the origin, so the
+/// map's canonical frame (1 at the origin, 2 on +x, 3 at +y) is the square's own.
+const SQUARE: [(u16, [f64; 2]); 4] = [
+    (1, [0.0, 0.0]),
+    (2, [3.0, 0.0]),
+    (3, [3.0, 3.0]),
+    (4, [0.0, 3.0]),
+];
+
+fn dist(a: [f64; 2], b: [f64; 2]) -> f64 {
+    (a[0] - b[0]).hypot(a[1] - b[1])
+}
+
+/// Wait until something accepts TCP connections on `port`, at most 10 s.
+async fn listening(port: u16) {
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while tokio::net::TcpStream::connect(("127.0.0.1", port))
+        .await
+        .is_err()
+    {
+        assert!(Instant::now() < deadline, "nothing listens on {port}");
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+}
+
+fn client_config(port: u16) -> zenoh::Config {
+    let mut c = zenoh::Config::default();
+    c.insert_json5("mode", r#""peer""#).unwrap();
+    c.insert_json5("listen/endpoints", "[]").unwrap();
+    c.insert_json5("connect/endpoints", &format!(r#"["tcp/127.0.0.1:{port}"]"#))
+        .unwrap();
+    c.insert_json5("scouting/multicast/enabled", "false")
+        .unwrap();
+    c.insert_json5("scouting/gossip/enabled", "false").unwrap();
+    c
+}
+
+/// The service running in-process.
+struct Service {
+    stop: tokio::sync::oneshot::Sender<()>,
+    task: tokio::task::JoinHandle<Result<(), DaemonError>>,
+}
+
+impl Service {
+    /// Start the service from `toml` (listening on `port`) and wait until it listens.
+    async fn start(toml: &str, port: u16) -> Service {
+        let config = Config::from_toml_str(toml, None, &Overrides::default()).unwrap();
+        let (stop, stop_rx) = tokio::sync::oneshot::channel::<()>();
+        let task = tokio::spawn(cirrus_fusion::daemon::run(config, async {
+            let _ = stop_rx.await;
+        }));
+        listening(port).await;
+        Service { stop, task }
+    }
+
+    async fn stop(self) {
+        self.stop.send(()).unwrap();
+        tokio::time::timeout(Duration::from_secs(2), self.task)
+            .await
+            .expect("the service stops within 2 s")
+            .unwrap()
+            .unwrap();
+    }
+}
+
+fn toml(port: u16, extra: &str) -> String {
+    format!("site = \"home\"\n{extra}\n[zenoh]\nlisten = [\"tcp/127.0.0.1:{port}\"]\n")
+}
+
+/// One round of `get(selector)`: the replies' keys and JSON.
+async fn get(session: &zenoh::Session, selector: &str) -> Vec<(String, Value)> {
+    let replies = session.get(selector).await.unwrap();
+    let mut got = Vec::new();
+    while let Ok(Ok(reply)) =
+        tokio::time::timeout(Duration::from_secs(5), replies.recv_async()).await
+    {
+        let sample = reply.result().expect("an Ok reply");
+        assert_eq!(sample.encoding().to_string(), "application/json");
+        let json: Value =
+            serde_json::from_slice(&sample.payload().to_bytes()).expect("replies are valid JSON");
+        got.push((sample.key_expr().to_string(), json));
+    }
+    got
+}
+
+/// Query `selector` until `done` accepts the replies (the queryable's declaration reaches a new
+/// client a moment after it connects), at most `within`.
+async fn get_until(
+    session: &zenoh::Session,
+    selector: &str,
+    within: Duration,
+    done: impl Fn(&[(String, Value)]) -> bool,
+) -> Vec<(String, Value)> {
+    let deadline = Instant::now() + within;
+    loop {
+        let got = get(session, selector).await;
+        if done(&got) {
+            return got;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "{selector}: no satisfying answer within {within:?}; last {got:?}"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+}
+
+/// Wait until the service's subscriber on the nodes' keys is known to `session`.
+async fn subscribed(session: &zenoh::Session) {
+    let publisher = session
+        .declare_publisher("cirrus/home/node/1/range/2")
+        .await
+        .unwrap();
+    let listener = publisher.matching_listener().await.unwrap();
+    if !publisher.matching_status().await.unwrap().matching() {
+        let status = tokio::time::timeout(Duration::from_secs(10), listener.recv_async())
+            .await
+            .expect("the service subscribes within 10 s")
+            .unwrap();
+        assert!(status.matching());
+    }
+}
+
+/// Publish `payload` on `key`, as an edge node does.
+async fn put(session: &zenoh::Session, key: &Key, payload: Vec<u8>) {
+    session.put(key.to_string(), payload).await.unwrap();
+}
+
+/// Publish ranges of [`SQUARE`] from both ends of every pair, 10 rounds 0.2 s apart in message
+/// time from `t0`, with ±1 cm of deterministic noise; wait for a map of all four devices.
+/// Returns the map and the last message time sent.
+async fn square_map(session: &zenoh::Session, t0: f64) -> (DevicePositions, f64) {
+    let (tx, mut maps) = tokio::sync::mpsc::unbounded_channel();
+    let _sub = session
+        .declare_subscriber(Key::DeviceMap { site: site() }.to_string())
+        .callback(move |s| {
+            let _ = tx.send(s.payload().to_bytes().to_vec());
+        })
+        .await
+        .unwrap();
+    subscribed(session).await;
+    let mut t = t0;
+    for round in 0..10 {
+        for (i, &(a, pa)) in SQUARE.iter().enumerate() {
+            for &(b, pb) in &SQUARE[i + 1..] {
+                for (me, peer) in [(a, b), (b, a)] {
+                    let noise = 0.01 * f64::from((round + me + peer) % 3) - 0.01;
+                    #[allow(clippy::cast_possible_truncation)]
+                    let range = mesh::Range {
+                        t,
+                        a: DeviceId(me),
+                        b: DeviceId(peer),
+                        range_m: (dist(pa, pb) + noise) as f32,
+                        std_m: 0.05,
+                    };
+                    let key = Key::Range {
+                        site: site(),
+                        device: DeviceId(me),
+                        peer: DeviceId(peer),
+                    };
+                    put(session, &key, mesh::encode(&range).unwrap()).await;
+                    t += 0.2 / 12.0;
+                }
+            }
+        }
+    }
+    let deadline = Instant::now() + Duration::from_secs(10);
+    loop {
+        let json = tokio::time::timeout_at(deadline.into(), maps.recv())
+            .await
+            .expect("a map of four devices within 10 s")
+            .unwrap();
+        let map: DevicePositions = mesh::from_json(&json).expect("map/devices is a v1 message");
+        if map.devices.len() == 4 {
+            return (map, t);
+        }
+    }
+}
+
+/// A child process that is killed if the test fails before it ends.
+struct Running(Child);
+
+impl Drop for Running {
+    fn drop(&mut self) {
+        if matches!(self.0.try_wait(), Ok(None)) {
+            let _ = self.0.kill();
+            let _ = self.0.wait();
+        }
+    }
+}
+
+#[test]
+fn the_binary_answers_state_queries_and_exits_0_on_sigterm() {
+    let port = free_port();
+    let cfg = scratch("state.toml");
+    std::fs::write(
+        &cfg,
+        "site = \"home\"\n[[zone]]\nname = \"hall\"\npolygon = [[0, 0], [1, 0], [1, 1]]\n",
+    )
+    .unwrap();
+    let mut child = Running(
+        Command::new(env!("CARGO_BIN_EXE_fusion-service"))
+            .args(["run", "--config", cfg.to_str().unwrap()])
+            .args(["--listen", &format!("tcp/127.0.0.1:{port}")])
+            .env("RUST_LOG", "warn")
+            .spawn()
+            .unwrap(),
+    );
+    runtime().block_on(async {
+        listening(port).await;
+        let session = zenoh::open(client_config(port)).await.unwrap();
+        let replies = get_until(
+            &session,
+            "cirrus/home/state/**",
+            Duration::from_secs(10),
+            |r| !r.is_empty(),
+        )
+        .await;
+        let mut keys: Vec<&str> = replies.iter().map(|(k, _)| k.as_str()).collect();
+        keys.sort_unstable();
+        assert_eq!(
+            keys,
+            [
+                "cirrus/home/state/map",
+                "cirrus/home/state/nodes",
+                "cirrus/home/state/tracks",
+                "cirrus/home/state/zones"
+            ]
+        );
+        for (key, json) in &replies {
+            assert_eq!(json["v"], 1, "{key}: {json}");
+            assert_eq!(json["site"], "home", "{key}: {json}");
+        }
+        let zones = &replies
+            .iter()
+            .find(|(k, _)| k.ends_with("/zones"))
+            .unwrap()
+            .1;
+        assert_eq!(zones["zones"][0]["zone"], "hall");
+        // One part alone.
+        let nodes = get(&session, "cirrus/home/state/nodes").await;
+        assert_eq!(nodes.len(), 1);
+        session.close().await.unwrap();
+    });
+    let t0 = Instant::now();
+    let status = Command::new("kill")
+        .args(["-TERM", &child.0.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let code = loop {
+        if let Some(s) = child.0.try_wait().unwrap() {
+            break s;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(3),
+            "still running after SIGTERM"
+        );
+        std::thread::sleep(Duration::from_millis(10));
+    };
+    assert_eq!(code.code(), Some(0));
+    assert!(t0.elapsed() < Duration::from_secs(1), "{:?}", t0.elapsed());
+}
+
+#[test]
+fn ranges_of_a_square_become_the_map_and_liveliness_says_who_is_online() {
+    let port = free_port();
+    runtime().block_on(async {
+        let service = Service::start(&toml(port, ""), port).await;
+        let session = zenoh::open(client_config(port)).await.unwrap();
+        // Each node's liveliness token, as the edge daemon holds one.
+        let mut tokens = Vec::new();
+        for (d, _) in SQUARE {
+            let key = Key::Alive {
+                site: site(),
+                device: DeviceId(d),
+            };
+            tokens.push(
+                session
+                    .liveliness()
+                    .declare_token(key.to_string())
+                    .await
+                    .unwrap(),
+            );
+        }
+        let (map, _) = square_map(&session, 1000.0).await;
+        // The map's geometry is the square's: every pairwise distance within 5 cm.
+        let at = |id: u16| {
+            let p = map.devices.iter().find(|d| d.id == DeviceId(id)).unwrap();
+            assert_eq!(p.z, 0.0);
+            [p.x, p.y]
+        };
+        for (i, &(a, pa)) in SQUARE.iter().enumerate() {
+            for &(b, pb) in &SQUARE[i + 1..] {
+                let (want, got) = (dist(pa, pb), dist(at(a), at(b)));
+                assert!((got - want).abs() < 0.05, "{a}–{b}: {got} m, not {want} m");
+            }
+        }
+        // state/nodes lists all four online, once the service has taken every range (each
+        // node measured 3 pairs 10 times; a range also marks its node online, so the
+        // liveliness check below must come after the last).
+        let nodes_field = |nodes: &[(String, Value)], field: &str| -> Vec<(u64, Value)> {
+            nodes.first().map_or_else(Vec::new, |(_, j)| {
+                j["nodes"]
+                    .as_array()
+                    .unwrap()
+                    .iter()
+                    .map(|n| (n["id"].as_u64().unwrap(), n[field].clone()))
+                    .collect()
+            })
+        };
+        let online = |nodes: &[(String, Value)]| -> Vec<(u64, bool)> {
+            nodes_field(nodes, "online")
+                .into_iter()
+                .map(|(d, v)| (d, v.as_bool().unwrap()))
+                .collect()
+        };
+        let nodes = get_until(
+            &session,
+            "cirrus/home/state/nodes",
+            Duration::from_secs(5),
+            |n| nodes_field(n, "ranges").iter().all(|(_, r)| r == 30),
+        )
+        .await;
+        assert_eq!(
+            online(&nodes),
+            vec![(1, true), (2, true), (3, true), (4, true)]
+        );
+        // Node 4 goes away: offline within 3 s, the others stay online.
+        let t0 = Instant::now();
+        tokens.pop().unwrap().undeclare().await.unwrap();
+        let nodes = get_until(
+            &session,
+            "cirrus/home/state/nodes",
+            Duration::from_secs(3),
+            |n| online(n).contains(&(4, false)),
+        )
+        .await;
+        assert!(t0.elapsed() < Duration::from_secs(3));
+        assert_eq!(
+            online(&nodes),
+            vec![(1, true), (2, true), (3, true), (4, false)]
+        );
+        // state/map has the solved map.
+        let m = get(&session, "cirrus/home/state/map").await;
+        assert_eq!(m[0].1["solved"], true);
+        assert_eq!(m[0].1["devices"].as_array().unwrap().len(), 4);
+        drop(tokens);
+        session.close().await.unwrap();
+        service.stop().await;
+    });
+}
+
+#[test]
+fn target_paths_of_a_person_become_a_track_near_the_person() {
+    let port = free_port();
+    let person = [1.2, 1.9];
+    runtime().block_on(async {
+        let service = Service::start(&toml(port, ""), port).await;
+        let session = zenoh::open(client_config(port)).await.unwrap();
+        let (tx, mut tracks) = tokio::sync::mpsc::unbounded_channel();
+        let _sub = session
+            .declare_subscriber("cirrus/home/track/*")
+            .callback(move |s| {
+                let _ = tx.send((s.key_expr().to_string(), s.payload().to_bytes().to_vec()));
+            })
+            .await
+            .unwrap();
+        let sent = Instant::now();
+        let (_, t_last) = square_map(&session, 1000.0).await;
+        // Target paths run on from the ranges' clock (the service's clock moved on with the
+        // wall time meanwhile): 20 per second on each of the 12 channels for 4 s, the exact
+        // excess delays of the person (thesis eq. 5.1).
+        let mut t = t_last + sent.elapsed().as_secs_f64() + 0.5;
+        let quality = TpQuality {
+            segments: 5,
+            peak: 10.0,
+        };
+        for _ in 0..80 {
+            for &(rx, prx) in &SQUARE {
+                for &(txd, ptx) in &SQUARE {
+                    if rx == txd {
+                        continue;
+                    }
+                    #[allow(clippy::cast_possible_truncation)]
+                    let tp = TargetPath {
+                        t,
+                        rx: DeviceId(rx),
+                        tx: DeviceId(txd),
+                        delay_ns: excess_delay_ns(ptx, prx, person) as f32,
+                        quality,
+                    };
+                    let key = Key::TargetPath {
+                        site: site(),
+                        device: DeviceId(rx),
+                        tx: DeviceId(txd),
+                    };
+                    put(&session, &key, mesh::encode(&tp).unwrap()).await;
+                    t += 0.05 / 12.0;
+                }
+            }
+        }
+        let deadline = Instant::now() + Duration::from_secs(10);
+        let mut nearest = f64::INFINITY;
+        while nearest > 0.2 {
+            let Ok(Some((key, json))) =
+                tokio::time::timeout_at(deadline.into(), tracks.recv()).await
+            else {
+                panic!("no track within 0.2 m of {person:?} in 10 s (nearest {nearest} m)");
+            };
+            let track: Track = mesh::from_json(&json).expect("track/<id> is a v1 message");
+            assert_eq!(
+                key,
+                Key::Track {
+                    site: site(),
+                    id: track.id
+                }
+                .to_string()
+            );
+            nearest = nearest.min(dist([track.x, track.y], person));
+        }
+        session.close().await.unwrap();
+        service.stop().await;
+    });
+}
+
+#[test]
+fn bad_configuration_exits_64_naming_key_and_file() {
+    for (name, text, key) in [
+        (
+            "bad-mode.toml",
+            "site = \"home\"\nmode = \"fast\"\n",
+            "mode",
+        ),
+        (
+            "bad-zenoh.toml",
+            "site = \"home\"\n[zenoh]\nmode = \"router\"\n",
+            "zenoh.mode",
+        ),
+        (
+            "bad-zone.toml",
+            "site = \"home\"\n[[zone]]\nname = \"hall\"\npolygon = [[0, 0], [1, 0]]\n",
+            "zone[0].polygon",
+        ),
+    ] {
+        let cfg = scratch(name);
+        std::fs::write(&cfg, text).unwrap();
+        let out = Command::new(env!("CARGO_BIN_EXE_fusion-service"))
+            .args(["run", "--config", cfg.to_str().unwrap()])
+            .output()
+            .unwrap();
+        assert_eq!(out.status.code(), Some(64), "{name}");
+        let e = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            e.contains(&format!("`{key}`")) && e.contains(name),
+            "{name}: {e}"
+        );
+    }
+    // No site at all, neither in a file nor as a flag.
+    let out = Command::new(env!("CARGO_BIN_EXE_fusion-service"))
+        .args(["run", "--listen", "tcp/127.0.0.1:1"])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(64));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("`site`"));
+}
+
+#[test]
+fn the_commented_example_configuration_parses() {
+    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../deploy/fusion-service.toml");
+    let c = Config::load(Some(&path), &Overrides::default()).unwrap();
+    assert_eq!(c.core.site.as_str(), "home");
+    assert_eq!(c.core.mode, Mode::Default);
+    assert_eq!(c.core.map.reference, Reference::Canonical);
+    assert!(c.core.zones.is_empty() && c.core.area.is_none());
+    assert_eq!(c.zenoh.listen, vec!["tcp/0.0.0.0:7448".to_string()]);
+    assert!(c.zenoh.connect.is_empty() && !c.zenoh.multicast_scouting);
+    let defaults = Config::from_toml_str("site = \"home\"", None, &Overrides::default()).unwrap();
+    assert_eq!(c.core, defaults.core);
+    // Every commented-out key is a real key: uncommenting them all still parses (indented
+    // lines are alternatives and stay comments).
+    let text = std::fs::read_to_string(&path).unwrap();
+    let uncommented: String = text
+        .lines()
+        .map(|l| match l.strip_prefix("# ") {
+            Some(rest)
+                if !rest.starts_with(' ') && (rest.contains(" = ") || rest.starts_with('[')) =>
+            {
+                rest.to_string()
+            }
+            _ => l.to_string(),
+        })
+        .collect::<Vec<_>>()
+        .join("\n");
+    let c = Config::from_toml_str(&uncommented, Some(&path), &Overrides::default()).unwrap();
+    // The values the file shows for the trackers and filters are the defaults.
+    assert_eq!(c.core.tracker, defaults.core.tracker);
+    assert_eq!(c.core.thesis, defaults.core.thesis);
+    assert_eq!(c.filter, defaults.filter);
+    assert_eq!(
+        c.core.map.reference,
+        Reference::Anchored {
+            origin: DeviceId(1),
+            x_axis: DeviceId(2)
+        }
+    );
+    assert_eq!(c.core.zones.len(), 2);
+    assert!(c.core.area.is_some() && c.zenoh.tls.is_some());
+    assert_eq!(c.zenoh.connect.len(), 3);
+    // The surveyed alternative is a valid reference too.
+    let surveyed = text
+        .lines()
+        .find_map(|l| l.strip_prefix("#   reference = "))
+        .expect("the surveyed alternative");
+    let c = Config::from_toml_str(
+        &format!("site = \"home\"\n[map]\nreference = {surveyed}\n"),
+        Some(&path),
+        &Overrides::default(),
+    )
+    .unwrap();
+    assert!(matches!(c.core.map.reference, Reference::Surveyed(s) if s.len() == 3));
+}
