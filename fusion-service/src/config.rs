@@ -388,6 +388,7 @@ fn tracker_params(t: &toml::Table) -> Result<TrackerParams, (String, String)> {
             "searcher_sigma" => p.searcher_sigma = num()?,
             "searcher_reseed" => p.searcher_reseed = num()?,
             "predict_step_s" => p.predict_step_s = num()?,
+            "late_s" => p.late_s = num()?,
             "assoc_ratio" => p.assoc_ratio = num()?,
             "support_ns" => p.support_ns = num()?,
             "birth_window_s" => p.birth_window_s = num()?,

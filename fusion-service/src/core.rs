@@ -382,7 +382,13 @@ impl<R: Rng> Core<R> {
                     x: p.x,
                     y: p.y,
                     z: p.z,
-                    std_m: s.std_m.get(d).copied().unwrap_or(f64::NAN),
+                    // A device without an uncertainty is one the frame fixes (0 by definition).
+                    std_m: s
+                        .std_m
+                        .get(d)
+                        .copied()
+                        .filter(|v| v.is_finite())
+                        .unwrap_or(0.0),
                 })
                 .collect(),
         };
@@ -499,7 +505,7 @@ impl<R: Rng> Core<R> {
             .iter()
             .map(|(d, p)| {
                 json!({"id": d.0, "x": p.x, "y": p.y, "z": p.z,
-                       "std_m": s.std_m.get(d).copied().unwrap_or(f64::NAN)})
+                       "std_m": s.std_m.get(d).copied().filter(|v| v.is_finite())})
             })
             .collect();
         let residuals: Vec<Value> = s

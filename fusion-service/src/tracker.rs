@@ -77,6 +77,9 @@ pub struct TrackerParams {
     pub searcher_reseed: f64,
     /// Particles are moved at most this often, s.
     pub predict_step_s: f64,
+    /// Target paths up to this much older than the newest one still count (nodes publish
+    /// independently, so their messages interleave out of order), s.
+    pub late_s: f64,
     /// A target path joins a track whose predictive likelihood beats the clutter density by
     /// this factor.
     pub assoc_ratio: f64,
@@ -126,6 +129,7 @@ impl Default for TrackerParams {
             searcher_sigma: 3.0,
             searcher_reseed: 0.02,
             predict_step_s: 0.005,
+            late_s: 0.25,
             assoc_ratio: 0.7,
             support_ns: 1.5,
             birth_support: 40,
@@ -173,7 +177,7 @@ pub enum Assignment {
     Track(u32),
     /// Unexplained: given to the searcher.
     Searcher,
-    /// Arrived before the tracker's time by more than a prediction step: ignored.
+    /// Older than the tracker's time by more than `late_s`: ignored.
     Late,
 }
 
@@ -507,7 +511,7 @@ impl Tracker {
 
     /// One target path: predict to its time, associate it, update.
     pub fn update(&mut self, o: &Observation, rng: &mut impl Rng) -> (Assignment, Vec<u32>) {
-        if o.t < self.now - self.p.predict_step_s {
+        if o.t < self.now - self.p.late_s {
             return (Assignment::Late, Vec::new());
         }
         let dead = self.advance(o.t, rng);
