@@ -442,22 +442,7 @@ impl Config {
                 "must lie in 1..=4096".into(),
             ));
         }
-        let filter = match raw.filter {
-            None => Params::default(),
-            Some(table) => {
-                let text = toml::to_string(&table).unwrap_or_default();
-                Params::from_toml_str(&text).map_err(|e| {
-                    let reason = e.to_string();
-                    let key = match &e {
-                        crate::cir_filter::ParamsError::Invalid { key, .. } => {
-                            format!("filter.{key}")
-                        }
-                        _ => format!("filter.{}", reason.split('`').nth(1).unwrap_or("")),
-                    };
-                    err(true, &key, reason)
-                })?
-            }
-        };
+        let filter = filter_section(raw.filter, file)?;
         let range_std_m = raw.ranging.std_m.unwrap_or(0.1);
         if !(range_std_m.is_finite() && range_std_m > 0.0) {
             return Err(err(true, "ranging.std_m", "must be positive".into()));
@@ -503,6 +488,30 @@ impl Config {
             record,
         })
     }
+}
+
+/// A `[filter]` table (edge-node's, and the one fusion-service's evaluator runs) as filter
+/// parameters; `None` gives the defaults (thesis P5 Table 1).
+pub fn filter_section(
+    table: Option<toml::Table>,
+    file: Option<&Path>,
+) -> Result<Params, ConfigError> {
+    let Some(table) = table else {
+        return Ok(Params::default());
+    };
+    let text = toml::to_string(&table).unwrap_or_default();
+    Params::from_toml_str(&text).map_err(|e| {
+        let reason = e.to_string();
+        let key = match &e {
+            crate::cir_filter::ParamsError::Invalid { key, .. } => format!("filter.{key}"),
+            _ => format!("filter.{}", reason.split('`').nth(1).unwrap_or("")),
+        };
+        ConfigError {
+            file: file.map(Path::to_path_buf),
+            key,
+            reason,
+        }
+    })
 }
 
 /// A TOML parse or type error of `text` (read from `file`) as a [`ConfigError`] naming the key.

@@ -14,9 +14,35 @@ use cirrus_fusion::tracker::{Tracker, TrackerParams};
 use cirrus_protocol::DeviceId;
 use rand::SeedableRng;
 
+const RADIOS: [[f64; 2]; 4] = [[0.4, 0.4], [4.6, 0.4], [4.6, 3.6], [0.4, 3.6]];
+
+/// The k-th target path: 564 per second (thesis P5: 3 peers × 188 Hz) from a person walking a
+/// circle, exact delays, the channels in turn.
+fn observation(k: usize) -> Observation {
+    let t = k as f64 / 564.0;
+    let truth = [2.5 + 1.2 * (t / 1.2).cos(), 2.0 + 1.2 * (t / 1.2).sin()];
+    let (a, b) = (k % 4, (k + 1 + k / 4 % 3) % 4);
+    let id = |i: usize| DeviceId(u16::try_from(i).unwrap_or(u16::MAX));
+    Observation {
+        t,
+        channel: (id(a), id(b)),
+        tx: RADIOS[a],
+        rx: RADIOS[b],
+        delay_ns: excess_delay_ns(RADIOS[a], RADIOS[b], truth),
+    }
+}
+
+/// Updates to time: fewer under `cargo test`'s quick run, fewer at more particles.
+fn updates(quick: bool, particles: usize) -> usize {
+    if quick {
+        2_000
+    } else {
+        200_000 / (particles / 200)
+    }
+}
+
 fn main() {
     let quick = !std::env::args().any(|a| a == "--bench");
-    let radios = [[0.4, 0.4], [4.6, 0.4], [4.6, 3.6], [0.4, 3.6]];
     let area = Area {
         min: [0.0, 0.0],
         max: [5.0, 4.0],
@@ -34,26 +60,10 @@ fn main() {
             area,
             &mut rng,
         );
-        let n = if quick {
-            2_000
-        } else {
-            200_000 / (particles / 200)
-        };
+        let n = updates(quick, particles);
         let start = Instant::now();
         for k in 0..n {
-            let t = k as f64 / 564.0;
-            let truth = [2.5 + 1.2 * (t / 1.2).cos(), 2.0 + 1.2 * (t / 1.2).sin()];
-            let (a, b) = (k % 4, (k + 1 + k / 4 % 3) % 4);
-            let o = Observation {
-                t,
-                channel: (
-                    DeviceId(u16::try_from(a).unwrap_or(u16::MAX)),
-                    DeviceId(u16::try_from(b).unwrap_or(u16::MAX)),
-                ),
-                tx: radios[a],
-                rx: radios[b],
-                delay_ns: excess_delay_ns(radios[a], radios[b], truth),
-            };
+            let o = observation(k);
             black_box(tracker.update(&o, &mut rng));
         }
         let rate = n as f64 / start.elapsed().as_secs_f64();
@@ -74,27 +84,11 @@ fn main() {
             area,
             &mut rng,
         );
-        let n = if quick {
-            2_000
-        } else {
-            200_000 / (particles / 200)
-        };
+        let n = updates(quick, particles);
         let mut timed = Duration::ZERO;
         let mut counted = 0usize;
         for k in 0..n + 5_000 {
-            let t = k as f64 / 564.0;
-            let truth = [2.5 + 1.2 * (t / 1.2).cos(), 2.0 + 1.2 * (t / 1.2).sin()];
-            let (a, b) = (k % 4, (k + 1 + k / 4 % 3) % 4);
-            let o = Observation {
-                t,
-                channel: (
-                    DeviceId(u16::try_from(a).unwrap_or(u16::MAX)),
-                    DeviceId(u16::try_from(b).unwrap_or(u16::MAX)),
-                ),
-                tx: radios[a],
-                rx: radios[b],
-                delay_ns: excess_delay_ns(radios[a], radios[b], truth),
-            };
+            let o = observation(k);
             // The first 5000 target paths find the person (searcher and birth), untimed.
             let start = Instant::now();
             black_box(tracker.update(&o, &mut rng));

@@ -36,7 +36,7 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 use cirrus_edge::cir_filter::Params;
-use cirrus_edge::config::{toml_error, ConfigError, Zenoh, ZenohSection};
+use cirrus_edge::config::{filter_section, toml_error, ConfigError, Zenoh, ZenohSection};
 use cirrus_protocol::{DeviceId, Name};
 use serde::Deserialize;
 
@@ -320,22 +320,7 @@ fn build(raw: Raw, file: Option<&Path>, flags: &Overrides) -> Result<Config, Con
             polygon: z.polygon,
         });
     }
-    let filter = match raw.filter {
-        None => Params::default(),
-        Some(table) => {
-            let text = toml::to_string(&table).unwrap_or_default();
-            Params::from_toml_str(&text).map_err(|e| {
-                let reason = e.to_string();
-                let key = match &e {
-                    cirrus_edge::cir_filter::ParamsError::Invalid { key, .. } => {
-                        format!("filter.{key}")
-                    }
-                    _ => format!("filter.{}", reason.split('`').nth(1).unwrap_or("")),
-                };
-                in_file(&key, reason)
-            })?
-        }
-    };
+    let filter = filter_section(raw.filter, file)?;
     let zenoh = raw.zenoh.resolve(file, &flags.listen, &flags.connect)?;
     Ok(Config {
         core,
