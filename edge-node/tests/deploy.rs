@@ -19,8 +19,8 @@ fn the_commented_example_configuration_parses() {
             baud: 115_200
         }
     );
-    // Its [filter] section leaves the thesis' parameters in force.
-    assert_eq!(c.filter, Params::default());
+    // Its [filter] section puts the tracking profile in force.
+    assert_eq!(c.filter, Params::tracking());
     assert_eq!(c.zenoh.listen, vec!["tcp/0.0.0.0:7447".to_string()]);
     assert!(!c.zenoh.multicast_scouting);
     assert!(c.record.is_none());

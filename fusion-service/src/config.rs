@@ -28,7 +28,9 @@
 //! name = "living-room"
 //! polygon = [[0.0, 0.0], [5.0, 0.0], [5.0, 4.0], [0.0, 4.0]]
 //!
-//! [filter]                    # the edge filters `eval` runs (edge-node's [filter] keys)
+//! [filter]                    # the edge filters `eval` runs (edge-node's [filter] keys);
+//!                             # `profile` defaults to "tracking" in default mode, "thesis"
+//!                             # (Table 1) in thesis mode
 //! [zenoh]                     # as edge-node's
 //! ```
 
@@ -320,7 +322,17 @@ fn build(raw: Raw, file: Option<&Path>, flags: &Overrides) -> Result<Config, Con
             polygon: z.polygon,
         });
     }
-    let filter = filter_section(raw.filter, file)?;
+    // The edge filters `eval` runs: as configured, or the profile each tracker was measured
+    // with.
+    let mut table = raw.filter.unwrap_or_default();
+    if !table.contains_key("profile") {
+        let profile = match core.mode {
+            Mode::Default => "tracking",
+            Mode::Thesis => "thesis",
+        };
+        table.insert("profile".into(), toml::Value::String(profile.into()));
+    }
+    let filter = filter_section(Some(table), file)?;
     let zenoh = raw.zenoh.resolve(file, &flags.listen, &flags.connect)?;
     Ok(Config {
         core,
@@ -374,6 +386,7 @@ fn tracker_params(t: &toml::Table) -> Result<TrackerParams, (String, String)> {
             "searcher_reseed" => p.searcher_reseed = num()?,
             "predict_step_s" => p.predict_step_s = num()?,
             "late_s" => p.late_s = num()?,
+            "measurement_lag_s" => p.measurement_lag_s = num()?,
             "assoc_ratio" => p.assoc_ratio = num()?,
             "support_ns" => p.support_ns = num()?,
             "birth_window_s" => p.birth_window_s = num()?,
@@ -384,6 +397,7 @@ fn tracker_params(t: &toml::Table) -> Result<TrackerParams, (String, String)> {
             "death_rate" => p.death_rate = num()?,
             "merge_distance_m" => p.merge_distance_m = num()?,
             "merge_s" => p.merge_s = num()?,
+            "lost_spread_m" => p.lost_spread_m = num()?,
             "offset_gain_ns" => p.offset_gain_ns = num()?,
             "max_offset_ns" => p.max_offset_ns = num()?,
             _ => return Err((k.clone(), "is not a tracker parameter".into())),

@@ -30,7 +30,7 @@
 //! - **Tempered updates** (ℓ^α, α = `tempering`): the errors of consecutive target paths of a
 //!   channel are strongly correlated (lag-10 autocorrelation 0.3–0.7 on the simulated radio,
 //!   the body's limbs swing through the gait), so treating each as independent evidence makes
-//!   the cloud overconfident; α = 0.1 counts about ten of them as one.
+//!   the cloud overconfident; α = 0.2 counts about five of them as one.
 //! - **Resampling** only when the effective sample size falls below half, with a small
 //!   roughening jitter, so that hundreds of target paths per second do not collapse the cloud.
 //!
@@ -75,6 +75,11 @@ pub struct TrackerParams {
     pub searcher_sigma: f64,
     /// Share of the searcher's particles redrawn over the floor per target path.
     pub searcher_reseed: f64,
+    /// How far behind the person the tracks are, s: the edge filter detects the change against
+    /// a recursive mean through a variance metric, both exponential averages, and the
+    /// tempered filter averages again; a track is reported at its mean position plus its mean
+    /// velocity times this lag.
+    pub measurement_lag_s: f64,
     /// Particles are moved at most this often, s.
     pub predict_step_s: f64,
     /// Target paths up to this much older than the newest one still count (nodes publish
@@ -87,7 +92,7 @@ pub struct TrackerParams {
     pub support_ns: f64,
     /// Unexplained target paths that must agree with the searcher for a birth.
     pub birth_support: usize,
-    /// ... from at least this many channels.
+    /// ... on at least this many distinct ellipses (device pairs).
     pub birth_channels: usize,
     /// ... within this window, s.
     pub birth_window_s: f64,
@@ -101,6 +106,8 @@ pub struct TrackerParams {
     pub present_rate: f64,
     /// Support below which a track dies.
     pub death_rate: f64,
+    /// A track whose largest position standard deviation exceeds this is lost, m.
+    pub lost_spread_m: f64,
     /// Two tracks closer than this ...
     pub merge_distance_m: f64,
     /// ... for this long are merged, s.
@@ -119,7 +126,7 @@ impl Default for TrackerParams {
             particles: 300,
             searcher_particles: 500,
             gamma_ns: 0.75,
-            tempering: 0.1,
+            tempering: 0.2,
             occlusion_weight: 0.3,
             clutter: 0.1,
             clutter_window_ns: 40.0,
@@ -128,6 +135,7 @@ impl Default for TrackerParams {
             sigma_pos: 0.15,
             searcher_sigma: 3.0,
             searcher_reseed: 0.02,
+            measurement_lag_s: 0.2,
             predict_step_s: 0.005,
             late_s: 0.25,
             assoc_ratio: 0.7,
@@ -140,6 +148,7 @@ impl Default for TrackerParams {
             support_tau_s: 1.0,
             present_rate: 20.0,
             death_rate: 3.0,
+            lost_spread_m: 1.5,
             merge_distance_m: 0.4,
             merge_s: 1.0,
             max_tracks: 8,
@@ -420,9 +429,10 @@ impl Tracker {
     fn state(&self, k: &Track) -> TrackState {
         let m = k.cloud.mean();
         let support = k.support_at(self.now, self.p.support_tau_s);
+        let lag = self.p.measurement_lag_s;
         TrackState {
             id: k.id,
-            pos: [m.x, m.y],
+            pos: [m.x + m.vx * lag, m.y + m.vy * lag],
             vel: [m.vx, m.vy],
             cov: k.cloud.cov(&m),
             support,
@@ -450,12 +460,22 @@ impl Tracker {
         let a = (-dt / self.p.tau_v).exp();
         let sv = self.p.sigma_v * (1.0 - a * a).sqrt();
         let sp = self.p.sigma_pos * dt.sqrt();
+        let area = self.area;
         for k in &mut self.tracks {
             for q in &mut k.cloud.particles {
                 q.x += q.vx * dt + sp * normal(rng);
                 q.y += q.vy * dt + sp * normal(rng);
                 q.vx = a * q.vx + sv * normal(rng);
                 q.vy = a * q.vy + sv * normal(rng);
+                // People stay on the floor: a particle that walks into a wall stops there.
+                if q.x < area.min[0] || q.x > area.max[0] {
+                    q.x = q.x.clamp(area.min[0], area.max[0]);
+                    q.vx = 0.0;
+                }
+                if q.y < area.min[1] || q.y > area.max[1] {
+                    q.y = q.y.clamp(area.min[1], area.max[1]);
+                    q.vy = 0.0;
+                }
             }
         }
         let ss = self.p.searcher_sigma * dt.sqrt();
@@ -469,9 +489,12 @@ impl Tracker {
     fn cull(&mut self, t: f64) -> Vec<u32> {
         let tau = self.p.support_tau_s;
         let mut dead = Vec::new();
-        // Fading: a track lives a little while (one time constant) before it can die.
+        // Fading: a track lives a little while (one time constant) before it can die; a track
+        // whose cloud has spread over more than `lost_spread_m` is lost.
         self.tracks.retain(|k| {
-            let alive = t - k.born < tau || k.support_at(t, tau) >= self.p.death_rate;
+            let spread = largest_std(k.cloud.cov(&k.cloud.mean()));
+            let alive = (t - k.born < tau || k.support_at(t, tau) >= self.p.death_rate)
+                && spread <= self.p.lost_spread_m;
             if !alive {
                 dead.push(k.id);
             }
@@ -528,7 +551,14 @@ impl Tracker {
                 let tau = self.p.support_tau_s;
                 let p = self.p;
                 let k = &mut self.tracks[i];
-                k.support = k.support_at(o.t, tau) + 1.0 / tau;
+                // Support counts only target paths that agree with the track's position: a
+                // lost track that still wins stray target paths fades.
+                let m = k.cloud.mean();
+                let r = o.delay_ns - offset - excess_delay_ns(o.tx, o.rx, [m.x, m.y]);
+                k.support = k.support_at(o.t, tau);
+                if r.abs() <= p.support_ns {
+                    k.support += 1.0 / tau;
+                }
                 k.support_t = o.t;
                 k.cloud.weigh(o, offset, &p, rng);
                 if p.offset_gain_ns > 0.0 && k.support >= p.present_rate {
@@ -572,8 +602,17 @@ impl Tracker {
             self.recent.pop_front();
         }
         // The searcher is the thesis filter: weigh and resample at every target path, and keep
-        // a few particles searching the whole floor.
+        // a few particles searching the whole floor. It looks for someone not tracked yet, so
+        // the floor around every track is nearly closed to it.
         let offset = self.offset_ns;
+        let tracked: Vec<[f64; 2]> = self
+            .tracks
+            .iter()
+            .map(|k| {
+                let m = k.cloud.mean();
+                [m.x, m.y]
+            })
+            .collect();
         for (q, w) in self
             .searcher
             .particles
@@ -581,6 +620,12 @@ impl Tracker {
             .zip(self.searcher.weights.iter_mut())
         {
             *w = lik(o, offset, [q.x, q.y], &p);
+            if tracked
+                .iter()
+                .any(|t| dist(*t, [q.x, q.y]) < p.min_separation_m)
+            {
+                *w *= 0.05;
+            }
         }
         self.searcher.resample(rng, 0.0, 0.0);
         for q in &mut self.searcher.particles {
@@ -612,8 +657,11 @@ impl Tracker {
             let res = r.delay_ns - self.offset_ns - excess_delay_ns(r.tx, r.rx, here);
             if res.abs() <= p.support_ns {
                 agree += 1;
-                if !channels.contains(&r.channel) {
-                    channels.push(r.channel);
+                // tx → rx and rx → tx are one ellipse: count ellipses, not directions.
+                let (a, b) = r.channel;
+                let ellipse = if a < b { (a, b) } else { (b, a) };
+                if !channels.contains(&ellipse) {
+                    channels.push(ellipse);
                 }
             }
         }
@@ -665,15 +713,24 @@ mod tests {
     use rand::SeedableRng;
     use rand_pcg::Pcg64Mcg;
 
-    const RADIOS: [[f64; 2]; 4] = [[0.4, 0.4], [4.6, 0.4], [4.6, 3.6], [0.4, 3.6]];
+    /// Six radios around a 5 m × 4 m room: corners and the middles of the long walls.
+    const RADIOS: [[f64; 2]; 6] = [
+        [0.4, 0.4],
+        [2.5, 0.4],
+        [4.6, 0.4],
+        [4.6, 3.6],
+        [2.5, 3.6],
+        [0.4, 3.6],
+    ];
     const AREA: Area = Area {
         min: [0.0, 0.0],
         max: [5.0, 4.0],
     };
 
     fn channels() -> Vec<(usize, usize)> {
-        (0..4)
-            .flat_map(|a| (0..4).filter(move |&b| b != a).map(move |b| (a, b)))
+        let n = RADIOS.len();
+        (0..n)
+            .flat_map(|a| (0..n).filter(move |&b| b != a).map(move |b| (a, b)))
             .collect()
     }
 
@@ -681,7 +738,8 @@ mod tests {
     /// leading edge, i.e. the smallest excess delay, plus a little Gaussian noise; `None` when
     /// nobody is there.
     fn observe(k: usize, t: f64, people: &[[f64; 2]], rng: &mut Pcg64Mcg) -> Option<Observation> {
-        let (a, b) = channels()[k % 12];
+        let c = channels();
+        let (a, b) = c[k % c.len()];
         let delay = people
             .iter()
             .map(|p| excess_delay_ns(RADIOS[a], RADIOS[b], *p))

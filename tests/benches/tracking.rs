@@ -6,7 +6,7 @@
 #![allow(clippy::print_stdout)]
 
 use cirrus_tests::pipeline::scene;
-use cirrus_tests::tracking::{config_for, evaluate};
+use cirrus_tests::tracking::{config_for, evaluate_seeds};
 
 const SCENES: [&str; 8] = [
     "three-devices.toml",
@@ -26,7 +26,9 @@ fn main() {
         .collect();
     let seconds = 60.0;
     let converge = 10.0;
-    println!("{seconds} s per scene, scored at 10 Hz after {converge} s; errors in metres");
+    println!(
+        "{seconds} s per scene and seed, 3 seeds, scored at 10 Hz after {converge} s; errors in metres; tracks = distinct ids over the 3 runs"
+    );
     println!(
         "| scene | mode | RMSE | median | max | coverage (worst person) | tracks | false occupancy | map error |"
     );
@@ -39,16 +41,21 @@ fn main() {
         let sc = scene(&name);
         for mode in ["thesis", "default"] {
             let started = std::time::Instant::now();
-            // The default mode runs with the edge filter's CFAR extension (what deploy/ sets up);
-            // CIRRUS_TRACKER appends TOML to its configuration (tuning runs).
+            // Each mode runs the edge filters it was measured with (thesis: Table 1; default:
+            // profile "tracking"); CIRRUS_TRACKER appends TOML to the default mode's
+            // configuration (tuning runs).
             let extra = match mode {
-                "default" => format!(
-                    "{}\n[filter.extensions.cfar]\nenabled = true\n",
-                    std::env::var("CIRRUS_TRACKER").unwrap_or_default()
-                ),
+                "default" => std::env::var("CIRRUS_TRACKER").unwrap_or_default(),
                 _ => String::new(),
             };
-            let s = evaluate(&sc, &config_for(&sc, mode, &extra), seconds, converge);
+            let seeds: Vec<u64> = (0..3).map(|k| sc.seed + k).collect();
+            let s = evaluate_seeds(
+                &sc,
+                &config_for(&sc, mode, &extra),
+                seconds,
+                converge,
+                &seeds,
+            );
             let fo = if sc.people.is_empty() {
                 format!(
                     "{:.1} %",

@@ -47,6 +47,43 @@ pub fn config_for(scene: &Scene, mode: &str, extra: &str) -> Config {
         .unwrap_or_else(|e| panic!("{e}\n{text}"))
 }
 
+/// `scene` with each of `seeds` (people walk other ways, noise differs), scored together:
+/// errors pooled, coverage per person averaged, counts summed, the worst map error.
+pub fn evaluate_seeds(
+    scene: &Scene,
+    config: &Config,
+    seconds: f64,
+    converge_s: f64,
+    seeds: &[u64],
+) -> Score {
+    let mut all = Score::default();
+    let mut coverage: BTreeMap<String, Vec<f64>> = BTreeMap::new();
+    for &seed in seeds {
+        let s = evaluate(
+            &Scene {
+                seed,
+                ..scene.clone()
+            },
+            config,
+            seconds,
+            converge_s,
+        );
+        all.errors.extend(s.errors);
+        for (k, c) in s.coverage {
+            coverage.entry(k).or_default().push(c);
+        }
+        all.false_occupied_samples += s.false_occupied_samples;
+        all.empty_samples += s.empty_samples;
+        all.track_ids += s.track_ids;
+        all.map_error_m = all.map_error_m.max(s.map_error_m);
+    }
+    all.coverage = coverage
+        .into_iter()
+        .map(|(k, v)| (k, v.iter().sum::<f64>() / v.len() as f64))
+        .collect();
+    all
+}
+
 /// Scores of one run.
 #[derive(Debug, Clone, Default)]
 pub struct Score {

@@ -26,7 +26,9 @@ mod params;
 
 use cirrus_protocol::link::{Complex16, FpIndex};
 
-pub use params::{Cfar, Extensions, Params, ParamsError, RxpaccRelative, StillPerson};
+pub use params::{
+    Cfar, Extensions, Params, ParamsError, RxpaccRelative, StillPerson, TRACKING_PROFILE,
+};
 
 /// What the filter needs to know about the radio.
 #[derive(Debug, Clone, Copy, PartialEq)]

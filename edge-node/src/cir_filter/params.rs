@@ -132,6 +132,33 @@ impl Default for RxpaccRelative {
     }
 }
 
+/// The parameters the default person tracker of fusion-service was measured with
+/// (docs/fusion.md): Table 1 with recursive-mean and variance gains doubled (the target path
+/// then lags the person by about half as much: 0.1 s instead of 0.2 s), the CFAR threshold (no
+/// false tracks in an empty room) and the still-person mode (a standing person stays
+/// visible).
+pub const TRACKING_PROFILE: &str = "alpha = 0.1
+alpha_var = 0.2
+
+[extensions.cfar]
+enabled = true
+
+[extensions.still_person]
+enabled = true
+";
+
+/// `over` onto `base`, tables merged key by key.
+fn merge(base: &mut toml::Table, over: toml::Table) {
+    for (k, v) in over {
+        match (base.get_mut(&k), v) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge(b, o),
+            (_, v) => {
+                base.insert(k, v);
+            }
+        }
+    }
+}
+
 impl Default for Params {
     /// Thesis P5 Table 1.
     fn default() -> Self {
@@ -176,11 +203,36 @@ pub enum ParamsError {
 }
 
 impl Params {
-    /// Parse a TOML document (every key optional) and validate it.
+    /// Parse a TOML document (every key optional) and validate it. The key `profile` picks
+    /// the base the other keys change: `"thesis"` (the default: Table 1) or `"tracking"`
+    /// ([`TRACKING_PROFILE`]).
     pub fn from_toml_str(text: &str) -> Result<Self, ParamsError> {
-        let p: Params = toml::from_str(text).map_err(|e| ParamsError::Toml(e.to_string()))?;
+        let mut table: toml::Table =
+            toml::from_str(text).map_err(|e| ParamsError::Toml(e.to_string()))?;
+        let mut base = match table.remove("profile") {
+            None => toml::Table::new(),
+            Some(toml::Value::String(p)) if p == "thesis" => toml::Table::new(),
+            Some(toml::Value::String(p)) if p == "tracking" => {
+                toml::from_str(TRACKING_PROFILE).map_err(|e| ParamsError::Toml(e.to_string()))?
+            }
+            Some(_) => {
+                return Err(ParamsError::Invalid {
+                    key: "profile",
+                    reason: "must be \"thesis\" or \"tracking\"",
+                })
+            }
+        };
+        merge(&mut base, table);
+        let p: Params = toml::Value::Table(base)
+            .try_into()
+            .map_err(|e: toml::de::Error| ParamsError::Toml(e.to_string()))?;
         p.validate()?;
         Ok(p)
+    }
+
+    /// The `tracking` profile ([`TRACKING_PROFILE`]).
+    pub fn tracking() -> Self {
+        Self::from_toml_str("profile = \"tracking\"").unwrap_or_default()
     }
 
     /// Check every value against its range.
@@ -312,6 +364,37 @@ mod tests {
                 key: "extensions.cfar.factor",
                 ..
             }
+        ));
+    }
+
+    #[test]
+    fn the_tracking_profile_is_table_1_with_four_changes() {
+        let t = Params::tracking();
+        let table1 = Params::default();
+        assert_eq!((t.alpha, t.alpha_var), (0.1, 0.2));
+        assert!(t.extensions.cfar.enabled && t.extensions.still_person.enabled);
+        let undo = Params {
+            alpha: table1.alpha,
+            alpha_var: table1.alpha_var,
+            extensions: Extensions::default(),
+            ..t.clone()
+        };
+        assert_eq!(undo, table1, "nothing else differs");
+        // Keys change the profile, nested tables key by key.
+        let p = Params::from_toml_str(
+            "profile = \"tracking\"\nbeta = 1.5\n[extensions.cfar]\nfactor = 2.0\n",
+        )
+        .unwrap();
+        assert_eq!((p.beta, p.alpha), (1.5, 0.1));
+        assert!(p.extensions.cfar.enabled);
+        assert_eq!(p.extensions.cfar.factor, 2.0);
+        assert_eq!(
+            Params::from_toml_str("profile = \"thesis\"").unwrap(),
+            table1
+        );
+        assert!(matches!(
+            Params::from_toml_str("profile = \"fast\""),
+            Err(ParamsError::Invalid { key: "profile", .. })
         ));
     }
 }
