@@ -1,6 +1,7 @@
 //! End-to-end tests of the Cirrus workspace, one module per area. Test data lives in
 //! `tests/data/`, each set with its source and licence.
 
+mod default_tracking;
 mod filter_agreement;
 mod filter_behaviour;
 mod real_captures;

@@ -1,0 +1,50 @@
+//! The default tracker on the simulated radio, through the edge filters' tracking profile and
+//! the fusion core (the path of `fusion-service eval`): better than the thesis mode on the same
+//! scene, and silent in an empty room. `cargo bench -p cirrus-tests --bench tracking` prints
+//! the figures for every scene.
+
+use cirrus_tests::pipeline::scene;
+use cirrus_tests::tracking::{config_for, evaluate};
+
+#[test]
+fn the_default_mode_tracks_a_walker_better_than_the_thesis_mode() {
+    let sc = scene("four-devices-walker.toml");
+    let thesis = evaluate(&sc, &config_for(&sc, "thesis", ""), 40.0, 10.0);
+    let default = evaluate(&sc, &config_for(&sc, "default", ""), 40.0, 10.0);
+    // 30 s scored at 10 Hz: about 300 samples each.
+    assert!(
+        default.errors.len() > 250,
+        "{} samples",
+        default.errors.len()
+    );
+    assert!(default.rmse() < 0.3, "default RMSE {:.3} m", default.rmse());
+    assert!(
+        default.rmse() < 0.8 * thesis.rmse(),
+        "default {:.3} m vs thesis {:.3} m",
+        default.rmse(),
+        thesis.rmse()
+    );
+    assert!(
+        default.min_coverage() > 0.9,
+        "coverage {:.2}",
+        default.min_coverage()
+    );
+}
+
+#[test]
+fn an_empty_room_gets_no_track_and_no_occupancy() {
+    let sc = scene("empty-room.toml");
+    let s = evaluate(&sc, &config_for(&sc, "default", ""), 40.0, 5.0);
+    assert!(s.empty_samples > 300);
+    assert_eq!(s.track_ids, 0, "tracks born in an empty room");
+    assert_eq!(s.false_occupied_samples, 0);
+    // The thesis tracker, by construction, reports someone from its first target path on
+    // (after the filters' 1000-CIR warm-up, about 5.3 s).
+    let t = evaluate(&sc, &config_for(&sc, "thesis", ""), 40.0, 6.0);
+    assert!(
+        t.false_occupied_samples * 10 > t.empty_samples * 9,
+        "{} of {}",
+        t.false_occupied_samples,
+        t.empty_samples
+    );
+}
