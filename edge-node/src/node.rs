@@ -18,7 +18,7 @@ use cirrus_protocol::mesh::{
 use cirrus_protocol::{DeviceId, Name};
 
 use crate::bank::Receivers;
-use crate::cir_filter::{Cir, Outcome, Params, ParamsError, Radio, Stats};
+use crate::cir_filter::{Cir, Detection, Outcome, Params, ParamsError, Radio, Stats};
 
 /// What a radio source delivers.
 #[derive(Debug, Clone, Copy)]
@@ -194,28 +194,38 @@ impl NodeCore {
                     self.cir_window(t, rx, tx, &cir, out);
                     return;
                 }
-                if let Outcome::Target(d) = self.receivers.update(rx, tx, &cir) {
-                    #[allow(clippy::cast_possible_truncation)]
-                    let tp = mesh::TargetPath {
-                        t,
-                        rx,
-                        tx,
-                        delay_ns: d.delay_ns as f32,
-                        quality: TpQuality {
-                            segments: d.segments,
-                            peak: d.peak as f32,
-                        },
-                    };
-                    if self.push(
-                        Key::TargetPath {
-                            site: self.s.site.clone(),
-                            device: rx,
+                if let Outcome::Target(first) = self.receivers.update(rx, tx, &cir) {
+                    // The first leading edge, then any later ones (multi-target extension),
+                    // in delay order: consumers take the first of an instant as the nearest.
+                    let mut later = [None::<Detection>; 3];
+                    if let Some(f) = self.receivers.bank(rx).and_then(|b| b.channel(tx)) {
+                        for (slot, d) in later.iter_mut().zip(f.later_targets()) {
+                            *slot = Some(d);
+                        }
+                    }
+                    for d in core::iter::once(first).chain(later.into_iter().flatten()) {
+                        #[allow(clippy::cast_possible_truncation)]
+                        let tp = mesh::TargetPath {
+                            t,
+                            rx,
                             tx,
-                        },
-                        &tp,
-                        out,
-                    ) {
-                        self.counts.target_paths += 1;
+                            delay_ns: d.delay_ns as f32,
+                            quality: TpQuality {
+                                segments: d.segments,
+                                peak: d.peak as f32,
+                            },
+                        };
+                        if self.push(
+                            Key::TargetPath {
+                                site: self.s.site.clone(),
+                                device: rx,
+                                tx,
+                            },
+                            &tp,
+                            out,
+                        ) {
+                            self.counts.target_paths += 1;
+                        }
                     }
                 }
             }

@@ -395,6 +395,7 @@ fn tracker_params(t: &toml::Table) -> Result<TrackerParams, (String, String)> {
             "support_tau_s" => p.support_tau_s = num()?,
             "present_rate" => p.present_rate = num()?,
             "death_rate" => p.death_rate = num()?,
+            "ellipse_rate" => p.ellipse_rate = num()?,
             "merge_distance_m" => p.merge_distance_m = num()?,
             "merge_s" => p.merge_s = num()?,
             "lost_spread_m" => p.lost_spread_m = num()?,

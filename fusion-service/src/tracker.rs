@@ -17,6 +17,9 @@
 //! - **Association**: each target path goes to the track that explains it best (predictive
 //!   likelihood Σ w·ℓ), if that beats the clutter density 1/W by `assoc_ratio`; otherwise it goes
 //!   to the *searcher*.
+//! - **Later leading edges**: with the edge filter's multi-target extension a CIR can yield
+//!   several target paths (the same time and channel, in delay order); the later ones are
+//!   associated like any other but carry no negative evidence.
 //! - **Births**: the searcher is a thesis-style filter spread over the floor that sees only the
 //!   unexplained target paths. When its particles have gathered (spread < `birth_spread_m`) and
 //!   at least `birth_support` of the recent unexplained target paths, from at least
@@ -104,6 +107,10 @@ pub struct TrackerParams {
     pub support_tau_s: f64,
     /// Support (target paths per second) above which a track is present.
     pub present_rate: f64,
+    /// A track is present only while at least `birth_channels` ellipses each support it at
+    /// this rate (target paths per second): a ghost that a real person's echoes feed on one or
+    /// two ellipses is not a person.
+    pub ellipse_rate: f64,
     /// Support below which a track dies.
     pub death_rate: f64,
     /// A track whose largest position standard deviation exceeds this is lost, m.
@@ -147,6 +154,7 @@ impl Default for TrackerParams {
             min_separation_m: 0.7,
             support_tau_s: 1.0,
             present_rate: 20.0,
+            ellipse_rate: 3.0,
             death_rate: 3.0,
             lost_spread_m: 1.5,
             merge_distance_m: 0.4,
@@ -186,6 +194,8 @@ pub enum Assignment {
     Track(u32),
     /// Unexplained: given to the searcher.
     Searcher,
+    /// A later leading edge that no track explains: dropped.
+    Unexplained,
     /// Older than the tracker's time by more than `late_s`: ignored.
     Late,
 }
@@ -346,11 +356,31 @@ struct Track {
     cloud: Cloud,
     support: f64,
     support_t: f64,
+    /// Per ellipse (device pair, lower id first): support rate and its time.
+    ellipses: Vec<((DeviceId, DeviceId), f64, f64)>,
     born: f64,
     close_since: Option<f64>,
 }
 
+/// The ellipse of a channel: its device pair, lower id first.
+fn ellipse(channel: (DeviceId, DeviceId)) -> (DeviceId, DeviceId) {
+    let (a, b) = channel;
+    if a < b {
+        (a, b)
+    } else {
+        (b, a)
+    }
+}
+
 impl Track {
+    /// Ellipses whose support rate at `t` is at least `rate`.
+    fn ellipses_at(&self, t: f64, tau: f64, rate: f64) -> usize {
+        self.ellipses
+            .iter()
+            .filter(|(_, r, at)| r * (-(t - at).max(0.0) / tau).exp() >= rate)
+            .count()
+    }
+
     /// The support rate decayed to `t`.
     fn support_at(&self, t: f64, tau: f64) -> f64 {
         self.support * (-(t - self.support_t).max(0.0) / tau).exp()
@@ -376,6 +406,9 @@ pub struct Tracker {
     recent: VecDeque<Recent>,
     next_id: u32,
     offset_ns: f64,
+    /// The instant and channel of the last target path: a later one of the same pair is a later
+    /// leading edge of the same CIR (the edge filter's multi-target extension).
+    last_cir: Option<(u64, (DeviceId, DeviceId))>,
     /// Time the particles were last moved to.
     moved_t: Option<f64>,
     /// Latest time seen.
@@ -393,6 +426,7 @@ impl Tracker {
             recent: VecDeque::new(),
             next_id: 1,
             offset_ns: 0.0,
+            last_cir: None,
             moved_t: None,
             now: f64::NEG_INFINITY,
         }
@@ -437,7 +471,9 @@ impl Tracker {
             cov: k.cloud.cov(&m),
             support,
             confidence: support / (support + self.p.present_rate),
-            present: support >= self.p.present_rate,
+            present: support >= self.p.present_rate
+                && k.ellipses_at(self.now, self.p.support_tau_s, self.p.ellipse_rate)
+                    >= self.p.birth_channels,
             born: k.born,
         }
     }
@@ -538,6 +574,9 @@ impl Tracker {
             return (Assignment::Late, Vec::new());
         }
         let dead = self.advance(o.t, rng);
+        let cir = Some((o.t.to_bits(), o.channel));
+        let later_edge = self.last_cir == cir;
+        self.last_cir = cir;
         let floor = 1.0 / self.p.clutter_window_ns;
         let offset = self.offset_ns;
         let best = self
@@ -550,14 +589,33 @@ impl Tracker {
             if l > self.p.assoc_ratio * floor {
                 let tau = self.p.support_tau_s;
                 let p = self.p;
+                // Support counts only target paths that agree with the track's position (a
+                // lost track that still wins stray target paths fades) and that no older track
+                // explains as well (a ghost living on a tracked person's echoes fades).
+                let agrees = |k: &Track| {
+                    let m = k.cloud.mean();
+                    (o.delay_ns - offset - excess_delay_ns(o.tx, o.rx, [m.x, m.y])).abs()
+                        <= p.support_ns
+                };
+                let born = self.tracks[i].born;
+                let shared = self
+                    .tracks
+                    .iter()
+                    .enumerate()
+                    .any(|(j, other)| j != i && other.born < born && agrees(other));
                 let k = &mut self.tracks[i];
-                // Support counts only target paths that agree with the track's position: a
-                // lost track that still wins stray target paths fades.
-                let m = k.cloud.mean();
-                let r = o.delay_ns - offset - excess_delay_ns(o.tx, o.rx, [m.x, m.y]);
+                let agree = agrees(k);
                 k.support = k.support_at(o.t, tau);
-                if r.abs() <= p.support_ns {
+                if agree && !shared {
                     k.support += 1.0 / tau;
+                    let e = ellipse(o.channel);
+                    match k.ellipses.iter_mut().find(|x| x.0 == e) {
+                        Some(x) => {
+                            x.1 = x.1 * (-(o.t - x.2).max(0.0) / tau).exp() + 1.0 / tau;
+                            x.2 = o.t;
+                        }
+                        None => k.ellipses.push((e, 1.0 / tau, o.t)),
+                    }
                 }
                 k.support_t = o.t;
                 k.cloud.weigh(o, offset, &p, rng);
@@ -569,7 +627,8 @@ impl Tracker {
                             .clamp(-p.max_offset_ns, p.max_offset_ns);
                     }
                 }
-                if p.occlusion_weight < 1.0 {
+                // Only the first leading edge of a CIR says that nobody was nearer.
+                if p.occlusion_weight < 1.0 && !later_edge {
                     let cut = o.delay_ns - offset - p.support_ns;
                     let w = p.occlusion_weight.powf(p.tempering);
                     for (j, other) in self.tracks.iter_mut().enumerate() {
@@ -580,6 +639,11 @@ impl Tracker {
                 }
                 return (Assignment::Track(self.tracks[i].id), dead);
             }
+        }
+        if later_edge {
+            // A later edge nobody explains is more often the body's own later echo than a new
+            // person: it does not feed the searcher.
+            return (Assignment::Unexplained, dead);
         }
         self.search(o, rng);
         (Assignment::Searcher, dead)
@@ -658,10 +722,9 @@ impl Tracker {
             if res.abs() <= p.support_ns {
                 agree += 1;
                 // tx → rx and rx → tx are one ellipse: count ellipses, not directions.
-                let (a, b) = r.channel;
-                let ellipse = if a < b { (a, b) } else { (b, a) };
-                if !channels.contains(&ellipse) {
-                    channels.push(ellipse);
+                let e = ellipse(r.channel);
+                if !channels.contains(&e) {
+                    channels.push(e);
                 }
             }
         }
@@ -687,6 +750,7 @@ impl Tracker {
             cloud,
             support: agree as f64 / p.birth_window_s.max(p.support_tau_s),
             support_t: o.t,
+            ellipses: channels.iter().map(|&e| (e, p.ellipse_rate, o.t)).collect(),
             born: o.t,
             close_since: None,
         });
@@ -789,8 +853,10 @@ mod tests {
         assert!(rmse < 0.15, "RMSE {rmse:.3} m");
         assert_eq!(tr.tracks()[0].id, 1);
         assert!(tr.tracks()[0].present);
-        // Silence: the support decays with a 1 s time constant from about 600/s; present
-        // until it falls below 20/s (ln 30 ≈ 3.4 s), dead below 3/s (ln 200 ≈ 5.3 s).
+        // Silence: the supports decay with a 1 s time constant. Present while the total (about
+        // 600/s) stays above 20/s (ln 30 ≈ 3.4 s) and three ellipses each above 3/s: spread
+        // over the 15 ellipses of six radios that is 40/s each, ln(40/3) ≈ 2.6 s. Dead when the
+        // total falls below 3/s (ln 200 ≈ 5.3 s).
         let mut gone_present = None;
         let mut died = None;
         for k in 1..=100 {
@@ -806,7 +872,7 @@ mod tests {
             }
         }
         let (gone, died) = (gone_present.unwrap(), died.expect("the track died"));
-        assert!((2.8..4.0).contains(&gone), "not present after {gone:.1} s");
+        assert!((2.3..3.0).contains(&gone), "not present after {gone:.1} s");
         assert!((4.8..6.0).contains(&died), "died after {died:.1} s");
         assert!(tr.tracks().is_empty());
     }
@@ -883,6 +949,23 @@ mod tests {
         );
         let e = dist(tr.tracks()[0].pos, walk(40.0));
         assert!(e < 0.25, "error {e:.3} m");
+    }
+
+    #[test]
+    fn a_later_edge_of_a_cir_never_starts_a_search() {
+        let mut rng = Pcg64Mcg::seed_from_u64(5);
+        let mut tr = Tracker::new(TrackerParams::default(), AREA, &mut rng);
+        let first = observe(0, 1.0, &[[2.0, 2.0]], &mut rng).unwrap();
+        assert_eq!(tr.update(&first, &mut rng).0, Assignment::Searcher);
+        // The same CIR (time and channel) again, farther: a later leading edge.
+        let later = Observation {
+            delay_ns: first.delay_ns + 8.0,
+            ..first
+        };
+        assert_eq!(tr.update(&later, &mut rng).0, Assignment::Unexplained);
+        // The next CIR of that channel is a first edge again.
+        let next = Observation { t: 1.01, ..later };
+        assert_eq!(tr.update(&next, &mut rng).0, Assignment::Searcher);
     }
 
     #[test]

@@ -30,9 +30,9 @@ fn main() {
         "{seconds} s per scene and seed, 3 seeds, scored at 10 Hz after {converge} s; errors in metres; tracks = distinct ids over the 3 runs"
     );
     println!(
-        "| scene | mode | RMSE | median | max | coverage (worst person) | tracks | false occupancy | map error |"
+        "| scene | mode | RMSE | median | max | coverage (worst person) | ghost tracks | tracks | false occupancy | map error |"
     );
-    println!("|---|---|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|---|---|");
     for name in SCENES
         .iter()
         .map(|s| s.to_string())
@@ -68,7 +68,7 @@ fn main() {
                 if s.errors.is_empty() {
                     "–".to_string()
                 } else {
-                    format!("{x:.2}")
+                    format!("{x:.3}")
                 }
             };
             let coverage = if sc.people.is_empty() {
@@ -77,11 +77,12 @@ fn main() {
                 format!("{:.1} %", 100.0 * s.min_coverage())
             };
             println!(
-                "| {} | {mode} | {} | {} | {} | {coverage} | {} | {fo} | {:.3} | ({:.1} s)",
+                "| {} | {mode} | {} | {} | {} | {coverage} | {:.2} | {} | {fo} | {:.3} | ({:.1} s)",
                 name.trim_end_matches(".toml"),
                 m(s.rmse()),
                 m(s.median()),
                 m(s.max()),
+                s.ghosts_per_sample(),
                 s.track_ids,
                 s.map_error_m,
                 started.elapsed().as_secs_f64(),

@@ -75,6 +75,8 @@ pub fn evaluate_seeds(
         all.false_occupied_samples += s.false_occupied_samples;
         all.empty_samples += s.empty_samples;
         all.track_ids += s.track_ids;
+        all.samples += s.samples;
+        all.ghosts += s.ghosts;
         all.map_error_m = all.map_error_m.max(s.map_error_m);
     }
     all.coverage = coverage
@@ -97,6 +99,10 @@ pub struct Score {
     pub empty_samples: usize,
     /// Distinct track ids seen.
     pub track_ids: usize,
+    /// Samples scored (10 Hz after convergence).
+    pub samples: usize,
+    /// Present tracks matched to nobody, summed over the samples.
+    pub ghosts: usize,
     /// Worst device position error of the final map, metres.
     pub map_error_m: f64,
     /// Every event, in order.
@@ -117,6 +123,11 @@ impl Score {
     /// Largest error, m.
     pub fn max(&self) -> f64 {
         self.errors.iter().copied().fold(0.0, f64::max)
+    }
+
+    /// Present tracks matched to nobody, per sample.
+    pub fn ghosts_per_sample(&self) -> f64 {
+        self.ghosts as f64 / self.samples.max(1) as f64
     }
 
     /// The smallest coverage over the people (1 with nobody).
@@ -235,7 +246,11 @@ pub fn evaluate(scene: &Scene, config: &Config, seconds: f64, converge_s: f64) -
                 .collect();
             let names: Vec<&String> = people.keys().collect();
             let pos: Vec<[f64; 2]> = people.values().copied().collect();
-            for (i, m) in assign(&pos, &live).into_iter().enumerate() {
+            let matching = assign(&pos, &live);
+            let matched = matching.iter().flatten().count();
+            score.samples += 1;
+            score.ghosts += live.len() - matched;
+            for (i, m) in matching.into_iter().enumerate() {
                 let c = covered.entry(names[i].clone()).or_default();
                 c.1 += 1;
                 if let Some(j) = m {

@@ -27,7 +27,8 @@ mod params;
 use cirrus_protocol::link::{Complex16, FpIndex};
 
 pub use params::{
-    Cfar, Extensions, Params, ParamsError, RxpaccRelative, StillPerson, TRACKING_PROFILE,
+    Cfar, Extensions, MultiTarget, Params, ParamsError, RxpaccRelative, StillPerson,
+    TRACKING_PROFILE,
 };
 
 /// What the filter needs to know about the radio.
@@ -193,6 +194,8 @@ pub struct ChannelFilter {
     rxpacc_typical: f64,
     /// Accepted CIRs so far.
     accepted: u64,
+    /// Leading edges after the first of the last update (multi-target extension).
+    later: [Option<Detection>; 3],
     stats: Stats,
 }
 
@@ -271,6 +274,7 @@ impl ChannelFilter {
             },
             rxpacc_typical: 0.0,
             accepted: 0,
+            later: [None; 3],
             stats: Stats::default(),
             p: params,
             radio,
@@ -322,6 +326,12 @@ impl ChannelFilter {
             + self.ratio.len()
             + self.ratio_sorted.len();
         core::mem::size_of::<Self>() + floats * core::mem::size_of::<f64>() + self.flags.len()
+    }
+
+    /// The leading edges after the first that the last update found (multi-target extension;
+    /// empty otherwise), in delay order.
+    pub fn later_targets(&self) -> impl Iterator<Item = Detection> + '_ {
+        self.later.iter().map_while(|d| *d)
     }
 
     /// Feed one CIR.
@@ -542,6 +552,7 @@ impl ChannelFilter {
 
     /// Eq. 5.14: the first segment l with s̃_l > 0 and ≥ N_seg positive segments in l ..= l + N_win.
     fn detect(&mut self) -> Option<Detection> {
+        self.later = [None; 3];
         let segments = self.n_knots - 1;
         let x = &self.p.extensions;
         let mut median_ratio = 0.0;
@@ -577,29 +588,66 @@ impl ChannelFilter {
                 *f = u8::from(v - beta * b > 0.0);
             }
         }
+        // Fewer positive segments in all than one window needs: no target (the common case).
+        if self.flags.iter().map(|&f| usize::from(f)).sum::<usize>() < self.p.n_seg {
+            return None;
+        }
+        let first = self.leading_edge(0, median_ratio)?;
+        let x = &self.p.extensions.multi_target;
+        if x.enabled {
+            // Later changes: past the first window, after `gap_ns` of quiet.
+            let gap = (x.gap_ns / self.knot_ns).ceil().max(1.0);
+            #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
+            let gap = gap as usize;
+            let (max, n_win) = (x.max, self.p.n_win);
+            let mut from = first.1 + n_win + 1;
+            let mut k = 0;
+            while k + 1 < max && from < segments {
+                let mut quiet = 0;
+                while from < segments && quiet < gap {
+                    quiet = if self.flags[from] == 0 { quiet + 1 } else { 0 };
+                    from += 1;
+                }
+                let Some(next) = self.leading_edge(from, median_ratio) else {
+                    break;
+                };
+                self.later[k] = Some(next.0);
+                k += 1;
+                from = next.1 + n_win + 1;
+            }
+        }
+        Some(first.0)
+    }
+
+    /// The first segment l ≥ `from` with a positive flag and ≥ N_seg positive segments in
+    /// l ..= l + N_win (eq. 5.14 from `from` on): its detection and l.
+    fn leading_edge(&self, from: usize, median_ratio: f64) -> Option<(Detection, usize)> {
+        let segments = self.n_knots - 1;
         let (n_win, n_seg) = (self.p.n_win, self.p.n_seg);
         let flags = &self.flags;
-        // Fewer positive segments in all than one window needs: no target (the common case).
-        if flags.iter().map(|&f| usize::from(f)).sum::<usize>() < n_seg {
+        if from >= segments {
             return None;
         }
         // Sliding count of positive segments over l ..= min(l + n_win, last).
-        let mut count: usize = flags[..=n_win.min(segments - 1)]
+        let mut count: usize = flags[from..=(from + n_win).min(segments - 1)]
             .iter()
             .map(|&f| usize::from(f))
             .sum();
-        for l in 0..segments {
+        for l in from..segments {
             if flags[l] == 1 && count >= n_seg {
                 let end = (l + n_win).min(segments - 1);
                 let peak = (l..=end)
                     .map(|n| self.statistic(n, median_ratio))
                     .fold(f64::NEG_INFINITY, f64::max);
-                return Some(Detection {
-                    delay_ns: -self.p.before_fp_ns + l as f64 * self.knot_ns,
-                    // At most n_win + 1 segments; saturate for absurd windows.
-                    segments: u8::try_from(count).unwrap_or(u8::MAX),
-                    peak,
-                });
+                return Some((
+                    Detection {
+                        delay_ns: -self.p.before_fp_ns + l as f64 * self.knot_ns,
+                        // At most n_win + 1 segments; saturate for absurd windows.
+                        segments: u8::try_from(count).unwrap_or(u8::MAX),
+                        peak,
+                    },
+                    l,
+                ));
             }
             // Slide the window: drop l, take in l + n_win + 1.
             count -= usize::from(flags[l]);

@@ -64,6 +64,32 @@ pub struct Extensions {
     pub cfar: Cfar,
     /// Judge RXPACC against this channel's typical value instead of the preamble length.
     pub rxpacc_relative: RxpaccRelative,
+    /// Report the leading edges of later changes too (a second person farther along the
+    /// channel), not only the first.
+    pub multi_target: MultiTarget,
+}
+
+/// See [`Extensions::multi_target`].
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct MultiTarget {
+    /// On or off.
+    pub enabled: bool,
+    /// Most target paths per CIR, the first included (at most 4).
+    pub max: usize,
+    /// A later leading edge counts only after this many ns without a positive segment after
+    /// the previous detection window.
+    pub gap_ns: f64,
+}
+
+impl Default for MultiTarget {
+    fn default() -> Self {
+        Self {
+            enabled: false,
+            max: 2,
+            gap_ns: 1.0,
+        }
+    }
 }
 
 /// See [`Extensions::still_person`].
@@ -309,6 +335,12 @@ impl Params {
             && (0.0..=1.0).contains(&x.rxpacc_relative.fraction))
         {
             return bad("extensions.rxpacc_relative.fraction", "must lie in [0, 1]");
+        }
+        if !(1..=4).contains(&x.multi_target.max) {
+            return bad("extensions.multi_target.max", "must lie in 1..=4");
+        }
+        if !(x.multi_target.gap_ns.is_finite() && x.multi_target.gap_ns >= 0.0) {
+            return bad("extensions.multi_target.gap_ns", "must be 0 or more ns");
         }
         if !gain(x.rxpacc_relative.alpha) {
             return bad("extensions.rxpacc_relative.alpha", "must lie in (0, 1]");

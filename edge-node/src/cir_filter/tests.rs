@@ -259,6 +259,59 @@ fn leading_edge_at_the_n_seg_boundary() {
 }
 
 #[test]
+fn multi_target_reports_later_leading_edges_after_a_quiet_gap() {
+    // Knots 0.25 ns apart. Two changes: segments 40..=47 and 90..=97 (12.5 ns further).
+    let two = |l: usize| {
+        if (40..48).contains(&l) || (90..98).contains(&l) {
+            2.0
+        } else {
+            1.0
+        }
+    };
+    // Off (the thesis): the first only.
+    let mut f = detector(two);
+    assert_eq!(f.detect().unwrap().delay_ns, 6.0);
+    assert_eq!(f.later_targets().count(), 0);
+    // On: the second too, at −4 + 90·0.25 = 18.5 ns.
+    let mut f = detector(two);
+    f.p.extensions.multi_target.enabled = true;
+    assert_eq!(f.detect().unwrap().delay_ns, 6.0);
+    let later: Vec<f64> = f.later_targets().map(|d| d.delay_ns).collect();
+    assert_eq!(later, vec![18.5]);
+    // A second change that starts before the first window ends plus 1 ns (4 knots) of quiet is
+    // the same echo: 40..=47 then 51..=58 (the window of 40 ends at 48; 49, 50 quiet only).
+    let close = |l: usize| {
+        if (40..48).contains(&l) || (51..59).contains(&l) {
+            2.0
+        } else {
+            1.0
+        }
+    };
+    let mut f = detector(close);
+    f.p.extensions.multi_target.enabled = true;
+    f.detect().unwrap();
+    assert_eq!(f.later_targets().count(), 0);
+    // `max` bounds the count: three changes, max 2 → one later edge.
+    let three = |l: usize| {
+        if (20..28).contains(&l) || (60..68).contains(&l) || (100..108).contains(&l) {
+            2.0
+        } else {
+            1.0
+        }
+    };
+    let mut f = detector(three);
+    f.p.extensions.multi_target.enabled = true;
+    f.detect().unwrap();
+    assert_eq!(f.later_targets().count(), 1);
+    f.p.extensions.multi_target.max = 3;
+    f.detect().unwrap();
+    assert_eq!(
+        f.later_targets().map(|d| d.delay_ns).collect::<Vec<_>>(),
+        vec![-4.0 + 60.0 * 0.25, -4.0 + 100.0 * 0.25]
+    );
+}
+
+#[test]
 fn leading_edge_window_is_truncated_at_the_last_segment() {
     // Segments 155..=159 positive: 155's window would reach 163 but stops at 159; five count.
     let tail = |l: usize| if l >= 155 { 2.0 } else { 1.0 };

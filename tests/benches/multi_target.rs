@@ -1,0 +1,81 @@
+//! What the edge filter's multi-target extension finds on the simulated two-person flat:
+//! `cargo bench -p cirrus-tests --bench multi_target`. For every CIR with a target path
+//! (tracking profile, 40 s, after 8 s), the later leading edges are compared with the excess
+//! delays of the two people: near the person the first edge did not match ("the other
+//! person"), near the same person, or neither (within 1.5 ns).
+
+// Printing the figures is this program's purpose.
+#![allow(clippy::print_stdout)]
+
+use std::collections::BTreeMap;
+
+use cirrus_edge::bank::Receivers;
+use cirrus_edge::cir_filter::{Cir, Outcome, Params, Radio};
+use cirrus_edge::sim::{Event, Simulator};
+use cirrus_protocol::DeviceId;
+use cirrus_tests::pipeline::scene;
+
+fn main() {
+    let sc = scene("two-people.toml");
+    let pos: BTreeMap<DeviceId, [f64; 3]> =
+        sc.devices.iter().map(|d| (DeviceId(d.id), d.pos)).collect();
+    let radio = Radio::dw1000(sc.radio.preamble_symbols);
+    let c = cirrus_protocol::SPEED_OF_LIGHT * 1e-9;
+    let d = |u: [f64; 3], v: [f64; 3]| {
+        ((u[0] - v[0]).powi(2) + (u[1] - v[1]).powi(2) + (u[2] - v[2]).powi(2)).sqrt()
+    };
+    println!("two-person flat, 40 s, tracking profile + multi_target:");
+    for gap in [0.5, 1.0, 2.0] {
+        let params = Params::from_toml_str(&format!(
+            "profile = \"tracking\"\n[extensions.multi_target]\nenabled = true\ngap_ns = {gap}\n"
+        ))
+        .expect("valid parameters");
+        let mut receivers = Receivers::new(params, radio).expect("valid parameters");
+        let mut sim = Simulator::new(sc.clone()).expect("a valid scene");
+        let mut people: BTreeMap<String, [f64; 3]> = BTreeMap::new();
+        let (mut firsts, mut unseen, mut later, mut other, mut same) = (0, 0, 0, 0, 0);
+        sim.run_until(40.0, &mut |e| match e {
+            Event::Person(p) => {
+                people.insert(p.id, [p.x, p.y, 1.25]);
+            }
+            Event::Cir(r) => {
+                let (a, b) = (pos[&r.tx], pos[&r.rx]);
+                let Outcome::Target(first) = receivers.update(r.rx, r.tx, &Cir::from(&r)) else {
+                    return;
+                };
+                if r.t < 8.0 || people.len() < 2 {
+                    return;
+                }
+                firsts += 1;
+                let ex: Vec<f64> = people
+                    .values()
+                    .map(|p| (d(a, *p) + d(*p, b) - d(a, b)) / c)
+                    .collect();
+                let near =
+                    usize::from((first.delay_ns - ex[1]).abs() < (first.delay_ns - ex[0]).abs());
+                if (ex[1 - near] - first.delay_ns).abs() > 1.5 {
+                    unseen += 1;
+                }
+                if let Some(f) = receivers.bank(r.rx).and_then(|b| b.channel(r.tx)) {
+                    for l in f.later_targets() {
+                        later += 1;
+                        if (l.delay_ns - ex[1 - near]).abs() <= 1.5 {
+                            other += 1;
+                        } else if (l.delay_ns - ex[near]).abs() <= 1.5 {
+                            same += 1;
+                        }
+                    }
+                }
+            }
+            _ => {}
+        });
+        let pct = |x: usize| 100.0 * x as f64 / later.max(1) as f64;
+        println!(
+            "  gap {gap} ns: {firsts} first edges, {unseen} of them not the other person; \
+             {later} later edges: {:.0} % the other person, {:.0} % the same, {:.0} % neither",
+            pct(other),
+            pct(same),
+            pct(later - other - same)
+        );
+    }
+}
