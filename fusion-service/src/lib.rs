@@ -7,6 +7,7 @@
 pub mod config;
 pub mod core;
 pub mod daemon;
+pub mod demo;
 pub mod eval;
 pub mod map;
 pub mod presence;

@@ -14,6 +14,7 @@ use std::time::Instant;
 use anyhow::{bail, Context, Result};
 use cirrus_edge::daemon::process::{self, EXIT_CONFIG};
 use cirrus_fusion::config::{Config, Overrides};
+use cirrus_fusion::demo::{DemoEvent, DemoOptions};
 use cirrus_fusion::eval::Evaluator;
 use cirrus_protocol::capture::{CaptureReader, Line};
 use clap::{Parser, Subcommand};
@@ -52,6 +53,22 @@ enum Command {
         #[arg(long)]
         strict: bool,
     },
+    /// A simulated home in one process: an edge node per radio, the fusion service, presence
+    /// printed as it changes; Ctrl-C stops it.
+    Demo {
+        /// Scene file (see edge-node/scenes/); default: the built-in two-room home.
+        #[arg(long)]
+        scene: Option<PathBuf>,
+        /// People walking about.
+        #[arg(long, default_value_t = 1)]
+        people: usize,
+        /// Loopback port of the fusion service; default: a free one.
+        #[arg(long)]
+        port: Option<u16>,
+        /// Stop after this many seconds (default: at Ctrl-C).
+        #[arg(long)]
+        duration: Option<f64>,
+    },
 }
 
 #[derive(clap::Args)]
@@ -77,6 +94,12 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     match cli.command {
         Command::Run(args) => run(args),
+        Command::Demo {
+            scene,
+            people,
+            port,
+            duration,
+        } => demo(scene, people, port, duration),
         Command::Eval {
             capture,
             config,
@@ -112,6 +135,100 @@ fn run(args: RunArgs) -> ExitCode {
         |c| c.log.clone(),
         cirrus_fusion::daemon::run,
     )
+}
+
+fn demo(
+    scene: Option<PathBuf>,
+    people: usize,
+    port: Option<u16>,
+    duration: Option<f64>,
+) -> ExitCode {
+    if let Some(d) = duration {
+        if !(d.is_finite() && d > 0.0) {
+            eprintln!("fusion-service: --duration must be a positive number of seconds");
+            return ExitCode::from(EXIT_CONFIG);
+        }
+    }
+    if people == 0 || people > 8 {
+        eprintln!("fusion-service: --people must lie in 1..=8");
+        return ExitCode::from(EXIT_CONFIG);
+    }
+    let port = match port {
+        Some(p) => p,
+        None => match std::net::TcpListener::bind("127.0.0.1:0").and_then(|l| l.local_addr()) {
+            Ok(a) => a.port(),
+            Err(e) => {
+                eprintln!("fusion-service: no free loopback port: {e}");
+                return ExitCode::FAILURE;
+            }
+        },
+    };
+    let options = DemoOptions {
+        scene,
+        people,
+        port,
+    };
+    process::run(
+        "fusion-service",
+        Ok::<_, cirrus_edge::config::ConfigError>(options),
+        |_| "warn".to_string(),
+        move |options, shutdown| async move {
+            let stop = async move {
+                match duration {
+                    Some(d) => {
+                        tokio::select! {
+                            () = shutdown => {}
+                            () = tokio::time::sleep(std::time::Duration::from_secs_f64(d)) => {}
+                        }
+                    }
+                    None => shutdown.await,
+                }
+            };
+            cirrus_fusion::demo::run(options, stop, print_demo_event).await
+        },
+    )
+}
+
+/// One line per event on stdout, for people watching the demo.
+#[allow(clippy::print_stdout)]
+fn print_demo_event(e: DemoEvent) {
+    let now = cirrus_edge::daemon::sources::unix_now();
+    #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
+    let secs = now as u64 % 86_400;
+    let clock = format!("{:02}:{:02}:{:02}", secs / 3600, secs / 60 % 60, secs % 60);
+    match e {
+        DemoEvent::Started {
+            endpoint,
+            nodes,
+            site,
+        } => {
+            println!(
+                "{clock} site {site}: {nodes} simulated edge nodes and the fusion service \
+                 on {endpoint} (zenoh; query cirrus/{site}/state/**). Ctrl-C stops."
+            );
+            println!("{clock} the radios warm up (about 6 s) and locate themselves …");
+        }
+        DemoEvent::Map(m) => {
+            let devices: Vec<String> = m
+                .devices
+                .iter()
+                .map(|d| format!("{} ({:.2}, {:.2})", d.id, d.x, d.y))
+                .collect();
+            println!("{clock} map: {}", devices.join(", "));
+        }
+        DemoEvent::NewTrack(t) => {
+            println!(
+                "{clock} track {} appeared at ({:.1}, {:.1})",
+                t.id, t.x, t.y
+            );
+        }
+        DemoEvent::Presence(o) => {
+            let people = if o.count == 1 { "person" } else { "people" };
+            let state = if o.occupied { "occupied" } else { "vacant" };
+            println!("{clock} {}: {state}, {} {people}", o.zone, o.count);
+        }
+    }
+    let _ = std::io::Write::flush(&mut std::io::stdout());
 }
 
 /// The configuration; without a file, the site is the capture's.

@@ -1,0 +1,324 @@
+//! `fusion-service demo`: a simulated home in one process — an edge-node daemon per radio of
+//! the scene (each a zenoh peer simulating its own radio, `edge-node run --source sim`), the
+//! fusion daemon they connect to on loopback (multicast scouting off), and a subscriber that
+//! reports what home automation would see. No router, broker or hardware.
+//!
+//! The scene is `edge-node/scenes/demo-home.toml` (built in) or one given; with the built-in
+//! scene the zones are its living room and kitchen, with another the whole room is one zone.
+//! `people` walkers wander the scene (the first is the scene's, the others copies of it that
+//! start elsewhere).
+
+use std::future::Future;
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use cirrus_edge::sim::scene::{PersonKind, PersonSpec};
+use cirrus_edge::sim::Scene;
+use cirrus_protocol::keyspace::{selector, Key};
+use cirrus_protocol::mesh::{self, DevicePositions, Occupancy, Track};
+use cirrus_protocol::Name;
+
+use crate::config::{Config, Overrides};
+
+/// The built-in scene.
+pub const DEMO_SCENE: &str = include_str!("../../edge-node/scenes/demo-home.toml");
+
+/// The built-in scene's zones: TOML `[[zone]]` tables.
+const DEMO_ZONES: &str = "[[zone]]\nname = \"living-room\"\n\
+    polygon = [[0.0, 0.0], [5.0, 0.0], [5.0, 4.0], [0.0, 4.0]]\n\
+    [[zone]]\nname = \"kitchen\"\n\
+    polygon = [[5.0, 0.0], [8.0, 0.0], [8.0, 4.0], [5.0, 4.0]]\n";
+
+/// What the demo runs.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DemoOptions {
+    /// A scene file instead of the built-in home.
+    pub scene: Option<PathBuf>,
+    /// Walkers in the scene (at least 1).
+    pub people: usize,
+    /// The fusion service's loopback port (the nodes connect to it).
+    pub port: u16,
+}
+
+/// What the demo reports, as it happens.
+#[derive(Debug, Clone, PartialEq)]
+pub enum DemoEvent {
+    /// Everything is running.
+    Started {
+        /// Where the fusion service listens.
+        endpoint: String,
+        /// The nodes started.
+        nodes: usize,
+        /// The site.
+        site: Name,
+    },
+    /// The radios located themselves (reported again only when the number of devices changes).
+    Map(DevicePositions),
+    /// A track appeared (the first report of a new id).
+    NewTrack(Track),
+    /// A zone's occupancy or count changed.
+    Presence(Occupancy),
+}
+
+/// Why the demo could not run.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum DemoError {
+    /// The scene cannot be read or is invalid.
+    #[error("scene: {0}")]
+    Scene(String),
+    /// A generated configuration was refused (a bug).
+    #[error("configuration: {0}")]
+    Config(String),
+    /// A daemon failed.
+    #[error("{0}")]
+    Daemon(String),
+    /// zenoh failed.
+    #[error("zenoh: {0}")]
+    Zenoh(String),
+    /// The scratch scene file could not be written.
+    #[error("cannot write {path}: {error}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// What happened.
+        error: std::io::Error,
+    },
+}
+
+fn zerr(e: impl std::fmt::Display) -> DemoError {
+    DemoError::Zenoh(e.to_string())
+}
+
+/// The scene with `people` walkers.
+pub fn demo_scene(text: &str, people: usize) -> Result<Scene, DemoError> {
+    let mut scene = Scene::from_toml_str(text).map_err(|e| DemoError::Scene(e.to_string()))?;
+    let template = scene.people.first().cloned().unwrap_or(PersonSpec {
+        id: "person-1".into(),
+        kind: PersonKind::Walker,
+        speed: 1.0,
+        pause_s: [0.5, 3.0],
+        start: None,
+        waypoints: Vec::new(),
+        pos: None,
+        posture: Default::default(),
+    });
+    scene.people.truncate(people.max(1));
+    while scene.people.len() < people.max(1) {
+        let n = scene.people.len() + 1;
+        scene.people.push(PersonSpec {
+            id: format!("person-{n}"),
+            // A random start (the simulator draws it from the scene's seed and the index).
+            start: None,
+            ..template.clone()
+        });
+    }
+    scene
+        .validate()
+        .map_err(|e| DemoError::Scene(e.to_string()))?;
+    Ok(scene)
+}
+
+/// The fusion service's configuration for `scene`: its site, the surveyed devices as the
+/// map's frame, the room as the floor, zones.
+fn fusion_config(scene: &Scene, zones: &str, port: u16) -> Result<Config, DemoError> {
+    let surveyed: Vec<String> = scene
+        .devices
+        .iter()
+        .map(|d| format!("\"{}\" = [{}, {}, {}]", d.id, d.pos[0], d.pos[1], d.pos[2]))
+        .collect();
+    let corners = scene.room.corners();
+    let lo = |i: usize| corners.iter().map(|c| c[i]).fold(f64::INFINITY, f64::min);
+    let hi = |i: usize| {
+        corners
+            .iter()
+            .map(|c| c[i])
+            .fold(f64::NEG_INFINITY, f64::max)
+    };
+    let text = format!(
+        "site = \"{site}\"\nlog = \"warn\"\n\
+         [map]\nreference = {{ surveyed = {{ {surveyed} }} }}\n\
+         [floor]\nmin = [{x0}, {y0}]\nmax = [{x1}, {y1}]\n\
+         [presence]\nhold_s = 10.0\n\
+         {zones}\n\
+         [zenoh]\nlisten = [\"tcp/127.0.0.1:{port}\"]\n",
+        site = scene.site,
+        surveyed = surveyed.join(", "),
+        x0 = lo(0),
+        y0 = lo(1),
+        x1 = hi(0),
+        y1 = hi(1),
+    );
+    Config::from_toml_str(&text, None, &Overrides::default())
+        .map_err(|e| DemoError::Config(e.to_string()))
+}
+
+/// An edge node's configuration: device `id` of the scene in `scene_file`, started at `start`
+/// (Unix seconds), connecting to the fusion service.
+fn node_config(
+    site: &Name,
+    id: u16,
+    scene_file: &Path,
+    start: f64,
+    port: u16,
+) -> Result<cirrus_edge::config::Config, DemoError> {
+    let text = format!(
+        "site = \"{site}\"\ndevice = {id}\nlog = \"warn\"\n\
+         [source]\nkind = \"sim\"\nscene = {scene:?}\nstart = {start}\n\
+         [filter]\nprofile = \"tracking\"\n\
+         [zenoh]\nconnect = [\"tcp/127.0.0.1:{port}\"]\n",
+        scene = scene_file.display().to_string(),
+    );
+    cirrus_edge::config::Config::from_toml_str(
+        &text,
+        None,
+        &cirrus_edge::config::Overrides::default(),
+    )
+    .map_err(|e| DemoError::Config(e.to_string()))
+}
+
+/// Run the demo until `shutdown` resolves; `report` hears what happens.
+pub async fn run(
+    options: DemoOptions,
+    shutdown: impl Future<Output = ()>,
+    mut report: impl FnMut(DemoEvent) + Send + 'static,
+) -> Result<(), DemoError> {
+    let (text, zones) = match &options.scene {
+        None => (DEMO_SCENE.to_string(), DEMO_ZONES.to_string()),
+        Some(path) => {
+            let text = std::fs::read_to_string(path)
+                .map_err(|e| DemoError::Scene(format!("{}: {e}", path.display())))?;
+            let scene = Scene::from_toml_str(&text)
+                .map_err(|e| DemoError::Scene(format!("{}: {e}", path.display())))?;
+            let polygon: Vec<String> = scene
+                .room
+                .corners()
+                .iter()
+                .map(|c| format!("[{}, {}]", c[0], c[1]))
+                .collect();
+            let zones = format!(
+                "[[zone]]\nname = \"home\"\npolygon = [{}]\n",
+                polygon.join(", ")
+            );
+            (text, zones)
+        }
+    };
+    let scene = demo_scene(&text, options.people)?;
+    let site = Name::new(scene.site.clone()).map_err(|e| DemoError::Scene(e.to_string()))?;
+    // The nodes read their scene from a file: the demo's, with its people.
+    let scene_file = std::env::temp_dir().join(format!("cirrus-demo-{}.toml", std::process::id()));
+    std::fs::write(&scene_file, scene.to_toml_string()).map_err(|error| DemoError::Io {
+        path: scene_file.clone(),
+        error,
+    })?;
+    let port = options.port;
+    let fusion = fusion_config(&scene, &zones, port)?;
+    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+    let stopped = |mut rx: tokio::sync::watch::Receiver<bool>| async move {
+        let _ = rx.wait_for(|s| *s).await;
+    };
+    let service = tokio::spawn(crate::daemon::run(fusion, stopped(stop_rx.clone())));
+    // A session of our own, to report what home automation sees; it waits for the service.
+    let mut zc = zenoh::Config::default();
+    for (k, v) in [
+        ("mode", r#""peer""#.to_string()),
+        ("listen/endpoints", "[]".to_string()),
+        ("connect/endpoints", format!(r#"["tcp/127.0.0.1:{port}"]"#)),
+        ("scouting/multicast/enabled", "false".to_string()),
+    ] {
+        zc.insert_json5(k, &v).map_err(zerr)?;
+    }
+    let session = loop {
+        match zenoh::open(zc.clone()).await {
+            Ok(s) => break s,
+            Err(_) if !service.is_finished() => {
+                tokio::time::sleep(Duration::from_millis(50)).await;
+            }
+            Err(e) => return Err(zerr(e)),
+        }
+    };
+    let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel::<DemoEvent>();
+    let mut subscribers = Vec::new();
+    for (key, kind) in [
+        (Key::DeviceMap { site: site.clone() }.to_string(), 0u8),
+        (selector::tracks(&site), 1),
+        (selector::presence(&site), 2),
+    ] {
+        let tx = tx.clone();
+        subscribers.push(
+            session
+                .declare_subscriber(key)
+                .callback(move |s| {
+                    let bytes = s.payload().to_bytes();
+                    let event = match kind {
+                        0 => mesh::from_json::<DevicePositions>(&bytes)
+                            .ok()
+                            .map(DemoEvent::Map),
+                        1 => mesh::from_json::<Track>(&bytes)
+                            .ok()
+                            .map(DemoEvent::NewTrack),
+                        _ => mesh::from_json::<Occupancy>(&bytes)
+                            .ok()
+                            .map(DemoEvent::Presence),
+                    };
+                    if let Some(e) = event {
+                        let _ = tx.send(e);
+                    }
+                })
+                .await
+                .map_err(zerr)?,
+        );
+    }
+    // The nodes share one start, a moment ahead, so that their simulated radios agree.
+    let start = cirrus_edge::daemon::sources::unix_now() + 0.5;
+    let mut nodes = Vec::new();
+    for d in &scene.devices {
+        let config = node_config(&site, d.id, &scene_file, start, port)?;
+        nodes.push(tokio::spawn(cirrus_edge::daemon::run(
+            config,
+            stopped(stop_rx.clone()),
+        )));
+    }
+    report(DemoEvent::Started {
+        endpoint: format!("tcp/127.0.0.1:{port}"),
+        nodes: nodes.len(),
+        site,
+    });
+    tokio::pin!(shutdown);
+    let mut tracks = std::collections::BTreeSet::new();
+    let mut zones = std::collections::BTreeMap::new();
+    let mut located = 0;
+    loop {
+        tokio::select! {
+            () = &mut shutdown => break,
+            Some(e) = rx.recv() => match e {
+                // Tracks come ten times a second, every zone every 10 s, the map whenever a
+                // radio's estimate moves a centimetre: report what is new.
+                DemoEvent::NewTrack(t) if !tracks.insert(t.id) => {}
+                DemoEvent::Presence(o)
+                    if zones.insert(o.zone.clone(), (o.occupied, o.count))
+                        == Some((o.occupied, o.count)) => {}
+                DemoEvent::Map(m) if m.devices.len() == located => {}
+                DemoEvent::Map(m) => {
+                    located = m.devices.len();
+                    report(DemoEvent::Map(m));
+                }
+                e => report(e),
+            },
+        }
+    }
+    let _ = stop_tx.send(true);
+    let mut failure = None;
+    for n in nodes {
+        if let Ok(Err(e)) = n.await {
+            failure.get_or_insert(DemoError::Daemon(format!("edge node: {e}")));
+        }
+    }
+    if let Ok(Err(e)) = service.await {
+        failure.get_or_insert(DemoError::Daemon(format!("fusion service: {e}")));
+    }
+    drop(subscribers);
+    let _ = session.close().await;
+    let _ = std::fs::remove_file(&scene_file);
+    failure.map_or(Ok(()), Err)
+}
