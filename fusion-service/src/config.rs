@@ -32,6 +32,8 @@
 //!                             # `profile` defaults to "tracking" in default mode, "thesis"
 //!                             # (Table 1) in thesis mode
 //! [zenoh]                     # as edge-node's
+//! [web]                       # the live map; absent: not served
+//! listen = "127.0.0.1:8480"
 //! ```
 
 use std::collections::BTreeMap;
@@ -48,6 +50,9 @@ use crate::presence::Zone;
 use crate::thesis_tracker::Area;
 use crate::tracker::TrackerParams;
 
+/// The web map's address when `[web]` gives none: this machine only.
+pub const DEFAULT_WEB: &str = "127.0.0.1:8480";
+
 /// A validated configuration.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Config {
@@ -61,6 +66,8 @@ pub struct Config {
     pub log: String,
     /// The zenoh session.
     pub zenoh: Zenoh,
+    /// Where the web map is served (`[web]`); `None`: not served.
+    pub web: Option<std::net::SocketAddr>,
 }
 
 #[derive(Debug, Default, Deserialize)]
@@ -82,6 +89,13 @@ struct Raw {
     filter: Option<toml::Table>,
     #[serde(default)]
     zenoh: ZenohSection,
+    web: Option<RawWeb>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawWeb {
+    listen: Option<String>,
 }
 
 #[derive(Debug, Default, Deserialize)]
@@ -334,12 +348,25 @@ fn build(raw: Raw, file: Option<&Path>, flags: &Overrides) -> Result<Config, Con
     }
     let filter = filter_section(Some(table), file)?;
     let zenoh = raw.zenoh.resolve(file, &flags.listen, &flags.connect)?;
+    let web = match raw.web {
+        None => None,
+        Some(w) => {
+            let text = w.listen.unwrap_or_else(|| DEFAULT_WEB.into());
+            Some(text.parse().map_err(|_| {
+                in_file(
+                    "web.listen",
+                    format!("{text:?} is not an address like 127.0.0.1:8480"),
+                )
+            })?)
+        }
+    };
     Ok(Config {
         core,
         seed: raw.seed.unwrap_or(1),
         filter,
         log: raw.log.unwrap_or_else(|| "info".into()),
         zenoh,
+        web,
     })
 }
 

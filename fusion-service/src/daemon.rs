@@ -50,6 +50,14 @@ pub enum DaemonError {
     /// The zenoh session could not be opened or a declaration failed.
     #[error("zenoh: {0}")]
     Zenoh(String),
+    /// The web map's address could not be bound.
+    #[error("web map on {addr}: {error}")]
+    Web {
+        /// The configured address.
+        addr: std::net::SocketAddr,
+        /// What happened.
+        error: std::io::Error,
+    },
 }
 
 fn zerr(e: impl std::fmt::Display) -> DaemonError {
@@ -102,6 +110,22 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> Result<(
         .await
         .map_err(zerr)?;
 
+    // The web map, when configured: frames of the core's state every tick.
+    let (frame_tx, frame_rx) = tokio::sync::watch::channel(shell.frame());
+    let (web_stop, web_stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let web = match config.web {
+        None => None,
+        Some(addr) => {
+            let listener = tokio::net::TcpListener::bind(addr)
+                .await
+                .map_err(|error| DaemonError::Web { addr, error })?;
+            info!(address = %addr, "web map at http://{addr}/");
+            Some(tokio::spawn(crate::web::serve(listener, frame_rx, async {
+                let _ = web_stop_rx.await;
+            })))
+        }
+    };
+
     let mut tick = tokio::time::interval(TICK);
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     let mut dropped_log = Throttle::new(LOG_EVERY);
@@ -123,6 +147,9 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> Result<(
             }
             _ = tick.tick() => {
                 shell.tick(Instant::now());
+                if web.is_some() {
+                    frame_tx.send_replace(shell.frame());
+                }
                 let n = dropped.load(Ordering::Relaxed);
                 if n > dropped_seen && dropped_log.ready(Instant::now()) {
                     warn!(dropped = n, "node samples dropped: the fusion core falls behind");
@@ -141,6 +168,12 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> Result<(
         dropped = dropped.load(Ordering::Relaxed),
         "shutting down"
     );
+    // Dropping the frames ends the browsers' event streams, so the server can stop.
+    drop(frame_tx);
+    let _ = web_stop.send(());
+    if let Some(w) = web {
+        let _ = w.await;
+    }
     let _ = queryable.undeclare().await;
     let _ = liveliness.undeclare().await;
     let _ = subscriber.undeclare().await;
@@ -275,6 +308,17 @@ impl Shell {
     }
 
     /// Move the core's clock to the site time at the wall time `now`.
+    /// The web map's frame: every state part, as one JSON object.
+    fn frame(&self) -> String {
+        serde_json::json!({
+            "map": self.core.state_map(),
+            "tracks": self.core.state_tracks(),
+            "zones": self.core.state_zones(),
+            "nodes": self.core.state_nodes(),
+        })
+        .to_string()
+    }
+
     fn tick(&mut self, now: Instant) {
         if let Some((t, at)) = self.anchor {
             let t = t + now.saturating_duration_since(at).as_secs_f64();

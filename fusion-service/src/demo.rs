@@ -1,7 +1,7 @@
 //! `fusion-service demo`: a simulated home in one process — an edge-node daemon per radio of
 //! the scene (each a zenoh peer simulating its own radio, `edge-node run --source sim`), the
-//! fusion daemon they connect to on loopback (multicast scouting off), and a subscriber that
-//! reports what home automation would see. No router, broker or hardware.
+//! fusion daemon they connect to on loopback (multicast scouting off) serving the web map, and a
+//! subscriber that reports what home automation would see. No router, broker or hardware.
 //!
 //! The scene is `edge-node/scenes/demo-home.toml` (built in) or one given; with the built-in
 //! scene the zones are its living room and kitchen, with another the whole room is one zone.
@@ -38,6 +38,8 @@ pub struct DemoOptions {
     pub people: usize,
     /// The fusion service's loopback port (the nodes connect to it).
     pub port: u16,
+    /// The web map's loopback port.
+    pub web_port: u16,
 }
 
 /// What the demo reports, as it happens.
@@ -47,6 +49,8 @@ pub enum DemoEvent {
     Started {
         /// Where the fusion service listens.
         endpoint: String,
+        /// The web map.
+        url: String,
         /// The nodes started.
         nodes: usize,
         /// The site.
@@ -121,7 +125,12 @@ pub fn demo_scene(text: &str, people: usize) -> Result<Scene, DemoError> {
 
 /// The fusion service's configuration for `scene`: its site, the surveyed devices as the
 /// map's frame, the room as the floor, zones.
-fn fusion_config(scene: &Scene, zones: &str, port: u16) -> Result<Config, DemoError> {
+fn fusion_config(
+    scene: &Scene,
+    zones: &str,
+    port: u16,
+    web_port: u16,
+) -> Result<Config, DemoError> {
     let surveyed: Vec<String> = scene
         .devices
         .iter()
@@ -141,7 +150,8 @@ fn fusion_config(scene: &Scene, zones: &str, port: u16) -> Result<Config, DemoEr
          [floor]\nmin = [{x0}, {y0}]\nmax = [{x1}, {y1}]\n\
          [presence]\nhold_s = 10.0\n\
          {zones}\n\
-         [zenoh]\nlisten = [\"tcp/127.0.0.1:{port}\"]\n",
+         [zenoh]\nlisten = [\"tcp/127.0.0.1:{port}\"]\n\
+         [web]\nlisten = \"127.0.0.1:{web_port}\"\n",
         site = scene.site,
         surveyed = surveyed.join(", "),
         x0 = lo(0),
@@ -212,7 +222,7 @@ pub async fn run(
         error,
     })?;
     let port = options.port;
-    let fusion = fusion_config(&scene, &zones, port)?;
+    let fusion = fusion_config(&scene, &zones, port, options.web_port)?;
     let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
     let stopped = |mut rx: tokio::sync::watch::Receiver<bool>| async move {
         let _ = rx.wait_for(|s| *s).await;
@@ -281,6 +291,7 @@ pub async fn run(
     }
     report(DemoEvent::Started {
         endpoint: format!("tcp/127.0.0.1:{port}"),
+        url: format!("http://127.0.0.1:{}/", options.web_port),
         nodes: nodes.len(),
         site,
     });

@@ -13,4 +13,5 @@ pub mod map;
 pub mod presence;
 pub mod thesis_tracker;
 pub mod tracker;
+pub mod web;
 pub mod wire;

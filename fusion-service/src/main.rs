@@ -65,6 +65,9 @@ enum Command {
         /// Loopback port of the fusion service; default: a free one.
         #[arg(long)]
         port: Option<u16>,
+        /// Loopback port of the web map; default: a free one.
+        #[arg(long)]
+        web_port: Option<u16>,
         /// Stop after this many seconds (default: at Ctrl-C).
         #[arg(long)]
         duration: Option<f64>,
@@ -98,8 +101,9 @@ fn main() -> ExitCode {
             scene,
             people,
             port,
+            web_port,
             duration,
-        } => demo(scene, people, port, duration),
+        } => demo(scene, people, [port, web_port], duration),
         Command::Eval {
             capture,
             config,
@@ -140,7 +144,7 @@ fn run(args: RunArgs) -> ExitCode {
 fn demo(
     scene: Option<PathBuf>,
     people: usize,
-    port: Option<u16>,
+    ports: [Option<u16>; 2],
     duration: Option<f64>,
 ) -> ExitCode {
     if let Some(d) = duration {
@@ -153,20 +157,25 @@ fn demo(
         eprintln!("fusion-service: --people must lie in 1..=8");
         return ExitCode::from(EXIT_CONFIG);
     }
-    let port = match port {
-        Some(p) => p,
-        None => match std::net::TcpListener::bind("127.0.0.1:0").and_then(|l| l.local_addr()) {
-            Ok(a) => a.port(),
-            Err(e) => {
-                eprintln!("fusion-service: no free loopback port: {e}");
-                return ExitCode::FAILURE;
-            }
-        },
-    };
+    let mut free = [0u16; 2];
+    for (slot, port) in free.iter_mut().zip(ports) {
+        *slot = match port {
+            Some(p) => p,
+            None => match std::net::TcpListener::bind("127.0.0.1:0").and_then(|l| l.local_addr()) {
+                Ok(a) => a.port(),
+                Err(e) => {
+                    eprintln!("fusion-service: no free loopback port: {e}");
+                    return ExitCode::FAILURE;
+                }
+            },
+        };
+    }
+    let [port, web_port] = free;
     let options = DemoOptions {
         scene,
         people,
         port,
+        web_port,
     };
     process::run(
         "fusion-service",
@@ -199,6 +208,7 @@ fn print_demo_event(e: DemoEvent) {
     match e {
         DemoEvent::Started {
             endpoint,
+            url,
             nodes,
             site,
         } => {
@@ -206,6 +216,7 @@ fn print_demo_event(e: DemoEvent) {
                 "{clock} site {site}: {nodes} simulated edge nodes and the fusion service \
                  on {endpoint} (zenoh; query cirrus/{site}/state/**). Ctrl-C stops."
             );
+            println!("{clock} live map: {url}");
             println!("{clock} the radios warm up (about 6 s) and locate themselves …");
         }
         DemoEvent::Map(m) => {

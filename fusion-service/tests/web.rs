@@ -1,0 +1,231 @@
+//! The live web map as a person sees it: `fusion-service demo` serves it, headless Chromium
+//! (Debian's `chromium`, installed by `.ci/run`) loads it, and the DOM shows the zone turning
+//! occupied and the track moving. A screenshot is kept as a test artefact in
+//! `$CARGO_TARGET_TMPDIR/web-map.png`.
+
+use std::io::{BufRead, BufReader, Read, Write};
+use std::net::{TcpListener, TcpStream};
+use std::path::PathBuf;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+fn free_port() -> u16 {
+    TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+/// The demo, started, and its stdout line by line.
+fn demo(web_port: u16) -> (Child, std::sync::mpsc::Receiver<String>) {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_fusion-service"))
+        .args(["demo", "--web-port", &web_port.to_string()])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let stdout = child.stdout.take().unwrap();
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        for line in BufReader::new(stdout).lines().map_while(Result::ok) {
+            if tx.send(line).is_err() {
+                break;
+            }
+        }
+    });
+    (child, rx)
+}
+
+/// Wait (at most 40 s) for a line of the demo containing `want`.
+fn wait_for(child: &mut Child, lines: &std::sync::mpsc::Receiver<String>, want: &str) {
+    let deadline = Instant::now() + Duration::from_secs(40);
+    let mut seen = Vec::new();
+    loop {
+        let left = deadline.saturating_duration_since(Instant::now());
+        match lines.recv_timeout(left) {
+            Ok(line) if line.contains(want) => return,
+            Ok(line) => seen.push(line),
+            Err(_) => {
+                let _ = child.kill();
+                panic!(
+                    "no {want:?} within 40 s; the demo said:\n{}",
+                    seen.join("\n")
+                );
+            }
+        }
+    }
+}
+
+fn stop(mut child: Child) {
+    assert!(Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .unwrap()
+        .success());
+    let t = Instant::now();
+    while child.try_wait().unwrap().is_none() {
+        assert!(
+            t.elapsed() < Duration::from_secs(5),
+            "demo still running after SIGINT"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+fn chromium() -> &'static str {
+    for c in ["/usr/bin/chromium", "/usr/bin/chromium-browser"] {
+        if std::path::Path::new(c).exists() {
+            return c;
+        }
+    }
+    panic!("headless Chromium is needed: `apt-get install chromium` (.ci/run does it)");
+}
+
+/// Chromium's DOM of `url` once it has loaded (the page draws the state it fetches at load;
+/// the event stream is tested over HTTP below), or a screenshot.
+fn dump(url: &str, screenshot: Option<&PathBuf>) -> String {
+    let mut cmd = Command::new(chromium());
+    cmd.args([
+        "--headless",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--hide-scrollbars",
+        "--window-size=1100,650",
+        "--timeout=5000",
+    ]);
+    match screenshot {
+        Some(p) => cmd.arg(format!("--screenshot={}", p.display())),
+        None => cmd.arg("--dump-dom"),
+    };
+    let out = cmd.arg(url).output().unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8(out.stdout).unwrap()
+}
+
+/// The value of `attr` on each element of `class` in the dumped DOM.
+fn attrs(dom: &str, class: &str, attr: &str) -> Vec<String> {
+    dom.split("<")
+        .filter(|tag| tag.contains(&format!("class=\"{class}\"")))
+        .filter_map(|tag| {
+            let key = format!("{attr}=\"");
+            let start = tag.find(&key)? + key.len();
+            Some(tag[start..].split('"').next()?.to_string())
+        })
+        .collect()
+}
+
+/// `GET path` on the web map: the status line and the body (read until `until` is in it, or
+/// the connection closes).
+fn get(port: u16, path: &str, until: impl Fn(&str) -> bool) -> (String, String) {
+    let mut s = TcpStream::connect(("127.0.0.1", port)).unwrap();
+    s.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+    write!(
+        s,
+        "GET {path} HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n"
+    )
+    .unwrap();
+    let mut text = String::new();
+    let mut buf = [0u8; 4096];
+    while let Ok(n) = s.read(&mut buf) {
+        if n == 0 {
+            break;
+        }
+        text.push_str(&String::from_utf8_lossy(&buf[..n]));
+        if until(&text) {
+            break;
+        }
+    }
+    let (head, body) = text.split_once("\r\n\r\n").unwrap();
+    (head.lines().next().unwrap().to_string(), body.to_string())
+}
+
+fn body_attr(dom: &str, attr: &str) -> u32 {
+    dom.split(&format!("{attr}=\""))
+        .nth(1)
+        .and_then(|s| s.split('"').next())
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(0)
+}
+
+#[test]
+fn the_map_shows_the_room_turn_occupied_and_the_track_move() {
+    let port = free_port();
+    let (mut child, lines) = demo(port);
+    wait_for(&mut child, &lines, "live map: ");
+    let url = format!("http://127.0.0.1:{port}/");
+    // Before anyone is seen (the filters warm up for about 6 s): both rooms vacant.
+    let early = dump(&url, None);
+    let zones = attrs(&early, "zone", "data-occupied");
+    assert!(zones.iter().all(|o| o == "false"), "{zones:?}");
+
+    wait_for(&mut child, &lines, ": occupied, 1 person");
+    let first = dump(&url, None);
+    assert!(
+        body_attr(&first, "data-frames") >= 1,
+        "the page drew the state"
+    );
+    let occupied = attrs(&first, "zone", "data-occupied");
+    assert_eq!(occupied.len(), 2, "two zones drawn: {first}");
+    assert!(
+        occupied.iter().any(|o| o == "true"),
+        "a zone turned occupied"
+    );
+    assert_eq!(
+        attrs(&first, "device", "data-device"),
+        vec!["1", "2", "3", "4"]
+    );
+    let p1 = (
+        attrs(&first, "track", "data-x"),
+        attrs(&first, "track", "data-y"),
+    );
+    assert!(!p1.0.is_empty(), "a track is drawn");
+    // A while later the track is elsewhere: the walker walks.
+    std::thread::sleep(Duration::from_secs(2));
+    let second = dump(&url, None);
+    let p2 = (
+        attrs(&second, "track", "data-x"),
+        attrs(&second, "track", "data-y"),
+    );
+    assert_ne!(p1, p2, "the track did not move");
+
+    // The pushed updates: the event stream delivers new frames, ten a second.
+    let (status, events) = get(port, "/events", |t| t.matches("event: state").count() >= 5);
+    assert!(status.contains("200"), "{status}");
+    let frames: Vec<serde_json::Value> = events
+        .lines()
+        .filter_map(|l| l.strip_prefix("data: "))
+        .map(|d| serde_json::from_str(d).unwrap())
+        .collect();
+    assert!(frames.len() >= 4, "{events}");
+    for f in &frames {
+        for part in ["map", "tracks", "zones", "nodes"] {
+            assert_eq!(f[part]["v"], 1, "{part}: {f}");
+        }
+    }
+    let t = |f: &serde_json::Value| f["tracks"]["tracks"][0]["t"].as_f64();
+    assert!(
+        t(&frames[frames.len() - 1]) > t(&frames[0]),
+        "frames move on in time"
+    );
+    // The state behind the page, as plain JSON.
+    let (status, body) = get(port, "/state", |_| false);
+    assert!(status.contains("200"), "{status}");
+    let state: serde_json::Value = serde_json::from_str(&body).unwrap();
+    assert_eq!(state["map"]["devices"].as_array().unwrap().len(), 4);
+
+    let png = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("web-map.png");
+    let _ = std::fs::remove_file(&png);
+    dump(&url, Some(&png));
+    let size = std::fs::metadata(&png).map(|m| m.len()).unwrap_or(0);
+    assert!(
+        size > 10_000,
+        "screenshot {} has {size} bytes",
+        png.display()
+    );
+    stop(child);
+}
