@@ -39,8 +39,13 @@ fn the_demo_shows_a_person_in_a_room_and_stops_on_ctrl_c() {
         lines.push(line);
     }
     assert!(lines[0].contains("4 simulated edge nodes"), "{}", lines[0]);
+    assert!(
+        lines[1].contains("live map: http://127.0.0.1:"),
+        "{}",
+        lines[1]
+    );
     // The map: device 2 where the scene put it, (7.7, 0.3), within 5 cm.
-    let m = lines.iter().find(|l| l.contains("map: ")).unwrap();
+    let m = lines.iter().find(|l| l.contains("map: 1 (")).unwrap();
     assert!(m.contains("2 (7.7") || m.contains("2 (7.6"), "{m}");
     let status = Command::new("kill")
         .args(["-INT", &child.id().to_string()])
