@@ -2,6 +2,7 @@
 //! `tests/data/`, each set with its source and licence.
 
 mod default_tracking;
+mod deploy_units;
 mod filter_agreement;
 mod filter_behaviour;
 mod real_captures;
