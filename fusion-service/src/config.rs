@@ -32,6 +32,8 @@
 //!                             # `profile` defaults to "tracking" in default mode, "thesis"
 //!                             # (Table 1) in thesis mode
 //! [zenoh]                     # as edge-node's
+//! [mqtt]                      # a broker for home automation; absent: no MQTT
+//! host = "127.0.0.1"          # port = 1883, username/password, discovery_prefix
 //! [web]                       # the live map; absent: not served
 //! listen = "127.0.0.1:8480"
 //! ```
@@ -68,6 +70,8 @@ pub struct Config {
     pub zenoh: Zenoh,
     /// Where the web map is served (`[web]`); `None`: not served.
     pub web: Option<std::net::SocketAddr>,
+    /// The MQTT broker (`[mqtt]`); `None`: no MQTT.
+    pub mqtt: Option<crate::mqtt::MqttSettings>,
 }
 
 #[derive(Debug, Default, Deserialize)]
@@ -90,6 +94,18 @@ struct Raw {
     #[serde(default)]
     zenoh: ZenohSection,
     web: Option<RawWeb>,
+    mqtt: Option<RawMqtt>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawMqtt {
+    host: String,
+    port: Option<u16>,
+    username: Option<String>,
+    password: Option<String>,
+    client_id: Option<String>,
+    discovery_prefix: Option<String>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -360,6 +376,40 @@ fn build(raw: Raw, file: Option<&Path>, flags: &Overrides) -> Result<Config, Con
             })?)
         }
     };
+    let mqtt = match raw.mqtt {
+        None => None,
+        Some(m) => {
+            if m.host.trim().is_empty() {
+                return Err(in_file("mqtt.host", "must name the broker".into()));
+            }
+            let credentials = match (m.username, m.password) {
+                (Some(u), Some(p)) => Some((u, p)),
+                (None, None) => None,
+                _ => {
+                    return Err(in_file(
+                        "mqtt.password",
+                        "give username and password together".into(),
+                    ))
+                }
+            };
+            let prefix = m.discovery_prefix.unwrap_or_else(|| "homeassistant".into());
+            if prefix.is_empty() || prefix.contains(['#', '+']) {
+                return Err(in_file(
+                    "mqtt.discovery_prefix",
+                    "must be a topic level without # or +".into(),
+                ));
+            }
+            Some(crate::mqtt::MqttSettings {
+                host: m.host,
+                port: m.port.unwrap_or(1883),
+                credentials,
+                client_id: m
+                    .client_id
+                    .unwrap_or_else(|| format!("cirrus-{}", core.site)),
+                discovery_prefix: prefix,
+            })
+        }
+    };
     Ok(Config {
         core,
         seed: raw.seed.unwrap_or(1),
@@ -367,6 +417,7 @@ fn build(raw: Raw, file: Option<&Path>, flags: &Overrides) -> Result<Config, Con
         log: raw.log.unwrap_or_else(|| "info".into()),
         zenoh,
         web,
+        mqtt,
     })
 }
 

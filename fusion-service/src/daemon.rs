@@ -110,6 +110,14 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> Result<(
         .await
         .map_err(zerr)?;
 
+    // MQTT, when configured: it connects in the background and keeps retrying.
+    let mut mqtt = config.mqtt.as_ref().map(|m| {
+        crate::mqtt::Mqtt::start(
+            m,
+            &site,
+            config.core.zones.iter().map(|z| z.name.clone()).collect(),
+        )
+    });
     // The web map, when configured: frames of the core's state every tick.
     let (frame_tx, frame_rx) = tokio::sync::watch::channel(shell.frame());
     let (web_stop, web_stop_rx) = tokio::sync::oneshot::channel::<()>();
@@ -157,7 +165,7 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> Result<(
                 }
             }
         }
-        publish(&session, &site, &mut shell.out).await;
+        publish(&session, &site, &mut shell.out, &mut mqtt).await;
     }
 
     let c = shell.core.counts();
@@ -168,6 +176,15 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> Result<(
         dropped = dropped.load(Ordering::Relaxed),
         "shutting down"
     );
+    if let Some(m) = mqtt.take() {
+        if m.dropped > 0 {
+            warn!(
+                dropped = m.dropped,
+                "MQTT messages dropped while the broker was away"
+            );
+        }
+        m.stop().await;
+    }
     // Dropping the frames ends the browsers' event streams, so the server can stop.
     drop(frame_tx);
     let _ = web_stop.send(());
@@ -181,15 +198,27 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> Result<(
     Ok(())
 }
 
-/// Put the core's outputs on zenoh (emptying `outputs`).
-async fn publish(session: &zenoh::Session, site: &Name, outputs: &mut Vec<Output>) {
+/// Put the core's outputs on zenoh, and on MQTT when configured (emptying `outputs`).
+async fn publish(
+    session: &zenoh::Session,
+    site: &Name,
+    outputs: &mut Vec<Output>,
+    mqtt: &mut Option<crate::mqtt::Mqtt>,
+) {
     for o in outputs.drain(..) {
         let result = match action(site, &o) {
-            Ok(Action::Put(key, json)) => session
-                .put(key.to_string(), json)
-                .encoding(Encoding::APPLICATION_JSON)
-                .await
-                .map_err(|e| e.to_string()),
+            Ok(Action::Put(key, json)) => {
+                if let Some(m) = mqtt.as_mut() {
+                    // Presence and the map are state: retained. Tracks are a stream.
+                    let retain = !matches!(o, Output::Track { .. });
+                    m.publish(&key.to_string(), json.clone(), retain);
+                }
+                session
+                    .put(key.to_string(), json)
+                    .encoding(Encoding::APPLICATION_JSON)
+                    .await
+                    .map_err(|e| e.to_string())
+            }
             Ok(Action::Delete(key)) => session
                 .delete(key.to_string())
                 .await

@@ -40,6 +40,8 @@ pub struct DemoOptions {
     pub port: u16,
     /// The web map's loopback port.
     pub web_port: u16,
+    /// An MQTT broker to publish to, `host:port`.
+    pub mqtt: Option<String>,
 }
 
 /// What the demo reports, as it happens.
@@ -130,7 +132,15 @@ fn fusion_config(
     zones: &str,
     port: u16,
     web_port: u16,
+    mqtt: Option<&str>,
 ) -> Result<Config, DemoError> {
+    let mqtt = match mqtt {
+        None => String::new(),
+        Some(broker) => {
+            let (host, port) = broker.rsplit_once(':').unwrap_or((broker, "1883"));
+            format!("[mqtt]\nhost = {host:?}\nport = {port}\n")
+        }
+    };
     let surveyed: Vec<String> = scene
         .devices
         .iter()
@@ -151,7 +161,7 @@ fn fusion_config(
          [presence]\nhold_s = 10.0\n\
          {zones}\n\
          [zenoh]\nlisten = [\"tcp/127.0.0.1:{port}\"]\n\
-         [web]\nlisten = \"127.0.0.1:{web_port}\"\n",
+         [web]\nlisten = \"127.0.0.1:{web_port}\"\n{mqtt}",
         site = scene.site,
         surveyed = surveyed.join(", "),
         x0 = lo(0),
@@ -222,7 +232,13 @@ pub async fn run(
         error,
     })?;
     let port = options.port;
-    let fusion = fusion_config(&scene, &zones, port, options.web_port)?;
+    let fusion = fusion_config(
+        &scene,
+        &zones,
+        port,
+        options.web_port,
+        options.mqtt.as_deref(),
+    )?;
     let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
     let stopped = |mut rx: tokio::sync::watch::Receiver<bool>| async move {
         let _ = rx.wait_for(|s| *s).await;

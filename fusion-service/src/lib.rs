@@ -10,6 +10,7 @@ pub mod daemon;
 pub mod demo;
 pub mod eval;
 pub mod map;
+pub mod mqtt;
 pub mod presence;
 pub mod thesis_tracker;
 pub mod tracker;

@@ -68,6 +68,9 @@ enum Command {
         /// Loopback port of the web map; default: a free one.
         #[arg(long)]
         web_port: Option<u16>,
+        /// Publish to this MQTT broker too (host:port), with Home Assistant discovery.
+        #[arg(long)]
+        mqtt: Option<String>,
         /// Stop after this many seconds (default: at Ctrl-C).
         #[arg(long)]
         duration: Option<f64>,
@@ -102,8 +105,9 @@ fn main() -> ExitCode {
             people,
             port,
             web_port,
+            mqtt,
             duration,
-        } => demo(scene, people, [port, web_port], duration),
+        } => demo(scene, people, [port, web_port], mqtt, duration),
         Command::Eval {
             capture,
             config,
@@ -145,6 +149,7 @@ fn demo(
     scene: Option<PathBuf>,
     people: usize,
     ports: [Option<u16>; 2],
+    mqtt: Option<String>,
     duration: Option<f64>,
 ) -> ExitCode {
     if let Some(d) = duration {
@@ -176,6 +181,7 @@ fn demo(
         people,
         port,
         web_port,
+        mqtt,
     };
     process::run(
         "fusion-service",
