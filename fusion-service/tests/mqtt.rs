@@ -3,21 +3,15 @@
 //! availability `online`, presence state; when the fusion process is killed, the broker
 //! publishes its last will, `offline`.
 
+mod common;
+
 use std::collections::BTreeMap;
-use std::io::{BufRead, BufReader};
-use std::net::TcpListener;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use rumqttc::{Client, Event, MqttOptions, Packet, QoS};
+use common::{free_port, Demo};
 
-fn free_port() -> u16 {
-    TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
+use rumqttc::{Client, Event, MqttOptions, Packet, QoS};
 
 struct Killed(Child);
 impl Drop for Killed {
@@ -54,15 +48,7 @@ fn mosquitto(port: u16) -> Killed {
 fn discovery_state_and_availability_reach_the_broker() {
     let port = free_port();
     let _broker = mosquitto(port);
-    let mut demo = Command::new(env!("CARGO_BIN_EXE_fusion-service"))
-        .args(["demo", "--mqtt", &format!("127.0.0.1:{port}")])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    let stdout = demo.stdout.take().unwrap();
-    std::thread::spawn(move || for _ in BufReader::new(stdout).lines() {});
-    let demo = Killed(demo);
+    let demo = Demo::start(&["--mqtt", &format!("127.0.0.1:{port}")]);
 
     let mut opts = MqttOptions::new("cirrus-test", "127.0.0.1", port);
     opts.set_keep_alive(Duration::from_secs(5));
@@ -105,7 +91,9 @@ fn discovery_state_and_availability_reach_the_broker() {
                 .contains_key("homeassistant/binary_sensor/cirrus_home_kitchen_occupancy/config")
             && seen.contains_key("homeassistant/sensor/cirrus_home_living-room_people/config");
         if ready && killed_at.is_none() {
-            drop(demo.take()); // SIGKILL: no clean shutdown, the will must speak.
+            if let Some(d) = demo.take() {
+                d.kill(); // SIGKILL: no clean shutdown, the will must speak.
+            }
             killed_at = Some(Instant::now());
         }
     }

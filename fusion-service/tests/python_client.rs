@@ -2,11 +2,12 @@
 //! from PyPI, installed by `.ci/run`) against a running service: it gets the four state parts
 //! and presence changes.
 
-use std::io::{BufRead, BufReader};
-use std::net::TcpListener;
+mod common;
+
 use std::path::PathBuf;
-use std::process::{Command, Stdio};
-use std::time::{Duration, Instant};
+use std::process::Command;
+
+use common::{free_port, Demo};
 
 #[test]
 fn the_python_client_queries_the_state_and_hears_presence() {
@@ -18,40 +19,10 @@ fn the_python_client_queries_the_state_and_hears_presence() {
         python_ok,
         "python3 with eclipse-zenoh is needed: `pip install eclipse-zenoh==1.10.2` (.ci/run does it)"
     );
-    let port = TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port();
-    let mut demo = Command::new(env!("CARGO_BIN_EXE_fusion-service"))
-        .args(["demo", "--port", &port.to_string(), "--duration", "60"])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
+    let port = free_port();
+    let mut demo = Demo::start(&["--port", &port.to_string()]);
     // Wait until a room is occupied, so that every part has something to say.
-    let stdout = demo.stdout.take().unwrap();
-    let (tx, rx) = std::sync::mpsc::channel();
-    std::thread::spawn(move || {
-        for line in BufReader::new(stdout).lines().map_while(Result::ok) {
-            if tx.send(line).is_err() {
-                break;
-            }
-        }
-    });
-    let deadline = Instant::now() + Duration::from_secs(40);
-    loop {
-        let left = deadline.saturating_duration_since(Instant::now());
-        match rx.recv_timeout(left) {
-            Ok(l) if l.contains(": occupied, 1 person") => break,
-            Ok(_) => {}
-            Err(_) => {
-                let _ = demo.kill();
-                panic!("the demo found nobody within 40 s");
-            }
-        }
-    }
-    std::thread::spawn(move || while rx.recv().is_ok() {});
+    demo.wait_for(": occupied, 1 person");
     let script =
         PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../docs/examples/cirrus_client.py");
     // Zones are reported at least every 10 s: 11 s hears each at least once.
@@ -67,8 +38,7 @@ fn the_python_client_queries_the_state_and_hears_presence() {
         ])
         .output()
         .unwrap();
-    let _ = demo.kill();
-    let _ = demo.wait();
+    demo.kill();
     assert!(
         out.status.success(),
         "{}",

@@ -3,75 +3,15 @@
 //! occupied and the track moving. A screenshot is kept as a test artefact in
 //! `$CARGO_TARGET_TMPDIR/web-map.png`.
 
-use std::io::{BufRead, BufReader, Read, Write};
-use std::net::{TcpListener, TcpStream};
+mod common;
+
+use std::io::{Read, Write};
+use std::net::TcpStream;
 use std::path::PathBuf;
-use std::process::{Child, Command, Stdio};
-use std::time::{Duration, Instant};
+use std::process::Command;
+use std::time::Duration;
 
-fn free_port() -> u16 {
-    TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
-
-/// The demo, started, and its stdout line by line.
-fn demo(web_port: u16) -> (Child, std::sync::mpsc::Receiver<String>) {
-    let mut child = Command::new(env!("CARGO_BIN_EXE_fusion-service"))
-        .args(["demo", "--web-port", &web_port.to_string()])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    let stdout = child.stdout.take().unwrap();
-    let (tx, rx) = std::sync::mpsc::channel();
-    std::thread::spawn(move || {
-        for line in BufReader::new(stdout).lines().map_while(Result::ok) {
-            if tx.send(line).is_err() {
-                break;
-            }
-        }
-    });
-    (child, rx)
-}
-
-/// Wait (at most 40 s) for a line of the demo containing `want`.
-fn wait_for(child: &mut Child, lines: &std::sync::mpsc::Receiver<String>, want: &str) {
-    let deadline = Instant::now() + Duration::from_secs(40);
-    let mut seen = Vec::new();
-    loop {
-        let left = deadline.saturating_duration_since(Instant::now());
-        match lines.recv_timeout(left) {
-            Ok(line) if line.contains(want) => return,
-            Ok(line) => seen.push(line),
-            Err(_) => {
-                let _ = child.kill();
-                panic!(
-                    "no {want:?} within 40 s; the demo said:\n{}",
-                    seen.join("\n")
-                );
-            }
-        }
-    }
-}
-
-fn stop(mut child: Child) {
-    assert!(Command::new("kill")
-        .args(["-INT", &child.id().to_string()])
-        .status()
-        .unwrap()
-        .success());
-    let t = Instant::now();
-    while child.try_wait().unwrap().is_none() {
-        assert!(
-            t.elapsed() < Duration::from_secs(5),
-            "demo still running after SIGINT"
-        );
-        std::thread::sleep(Duration::from_millis(20));
-    }
-}
+use common::{free_port, Demo};
 
 fn chromium() -> &'static str {
     for c in ["/usr/bin/chromium", "/usr/bin/chromium-browser"] {
@@ -155,15 +95,15 @@ fn body_attr(dom: &str, attr: &str) -> u32 {
 #[test]
 fn the_map_shows_the_room_turn_occupied_and_the_track_move() {
     let port = free_port();
-    let (mut child, lines) = demo(port);
-    wait_for(&mut child, &lines, "live map: ");
+    let mut demo = Demo::start(&["--web-port", &port.to_string()]);
+    demo.wait_for("live map: ");
     let url = format!("http://127.0.0.1:{port}/");
     // Before anyone is seen (the filters warm up for about 6 s): both rooms vacant.
     let early = dump(&url, None);
     let zones = attrs(&early, "zone", "data-occupied");
     assert!(zones.iter().all(|o| o == "false"), "{zones:?}");
 
-    wait_for(&mut child, &lines, ": occupied, 1 person");
+    demo.wait_for(": occupied, 1 person");
     let first = dump(&url, None);
     assert!(
         body_attr(&first, "data-frames") >= 1,
@@ -227,5 +167,5 @@ fn the_map_shows_the_room_turn_occupied_and_the_track_move() {
         "screenshot {} has {size} bytes",
         png.display()
     );
-    stop(child);
+    demo.interrupt();
 }
