@@ -55,6 +55,20 @@ pub struct Zenoh {
     pub tls: Option<Tls>,
 }
 
+impl Zenoh {
+    /// A peer that connects to `endpoint` only: no listening, no scouting (a local client of
+    /// one service, as the demo and the benchmarks use).
+    pub fn peer_of(endpoint: String) -> Self {
+        Zenoh {
+            mode: "peer".into(),
+            listen: Vec::new(),
+            connect: vec![endpoint],
+            multicast_scouting: false,
+            tls: None,
+        }
+    }
+}
+
 /// TLS files.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]

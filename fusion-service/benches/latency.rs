@@ -20,6 +20,7 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use cirrus_edge::cir_filter::{Params, Radio};
+use cirrus_edge::config::Zenoh;
 use cirrus_edge::node::{NodeCore, NodeSettings};
 use cirrus_edge::sim::{Scene, Simulator};
 use cirrus_fusion::config::{Config, Overrides};
@@ -85,15 +86,9 @@ fn main() {
         let service = tokio::spawn(cirrus_fusion::daemon::run(config, async {
             let _ = stop_rx.await;
         }));
-        let mut zc = zenoh::Config::default();
-        for (k, v) in [
-            ("mode", r#""peer""#.to_string()),
-            ("listen/endpoints", "[]".to_string()),
-            ("connect/endpoints", format!(r#"["tcp/127.0.0.1:{port}"]"#)),
-            ("scouting/multicast/enabled", "false".to_string()),
-        ] {
-            zc.insert_json5(k, &v).expect("a zenoh setting");
-        }
+        let zc =
+            cirrus_edge::daemon::zenoh_config(&Zenoh::peer_of(format!("tcp/127.0.0.1:{port}")))
+                .expect("a zenoh configuration");
         // The service may need a moment to listen.
         let session = loop {
             match zenoh::open(zc.clone()).await {

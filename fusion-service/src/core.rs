@@ -404,30 +404,23 @@ impl<R: Rng> Core<R> {
                     })
             }
         };
+        // The tracker starts with the first map: on the configured floor, or the box around the
+        // devices (a solved map has at least three).
         if self.people.is_none() {
-            let area = self.p.area.unwrap_or_else(|| {
-                let m = self.p.margin_m;
-                let xs = msg.devices.iter().map(|d| d.x);
-                let ys = msg.devices.iter().map(|d| d.y);
-                Area {
-                    min: [
-                        xs.clone().fold(f64::INFINITY, f64::min) - m,
-                        ys.clone().fold(f64::INFINITY, f64::min) - m,
-                    ],
-                    max: [
-                        xs.fold(f64::NEG_INFINITY, f64::max) + m,
-                        ys.fold(f64::NEG_INFINITY, f64::max) + m,
-                    ],
-                }
-            });
-            self.people = Some(match self.p.mode {
-                Mode::Default => {
-                    People::Default(Box::new(Tracker::new(self.p.tracker, area, &mut self.rng)))
-                }
-                Mode::Thesis => {
-                    People::Thesis(ThesisTracker::new(self.p.thesis, area, &mut self.rng), None)
-                }
-            });
+            let area = self
+                .p
+                .area
+                .or_else(|| Area::around(msg.devices.iter().map(|d| [d.x, d.y]), self.p.margin_m));
+            if let Some(area) = area {
+                self.people = Some(match self.p.mode {
+                    Mode::Default => {
+                        People::Default(Box::new(Tracker::new(self.p.tracker, area, &mut self.rng)))
+                    }
+                    Mode::Thesis => {
+                        People::Thesis(ThesisTracker::new(self.p.thesis, area, &mut self.rng), None)
+                    }
+                });
+            }
         }
         self.solution = Some(s);
         if changed {

@@ -18,7 +18,10 @@ use cirrus_protocol::keyspace::{selector, Key};
 use cirrus_protocol::mesh::{self, DevicePositions, Occupancy, Track};
 use cirrus_protocol::Name;
 
+use cirrus_edge::config::Zenoh;
+
 use crate::config::{Config, Overrides};
+use crate::thesis_tracker::Area;
 
 /// The built-in scene.
 pub const DEMO_SCENE: &str = include_str!("../../edge-node/scenes/demo-home.toml");
@@ -147,13 +150,8 @@ fn fusion_config(
         .map(|d| format!("\"{}\" = [{}, {}, {}]", d.id, d.pos[0], d.pos[1], d.pos[2]))
         .collect();
     let corners = scene.room.corners();
-    let lo = |i: usize| corners.iter().map(|c| c[i]).fold(f64::INFINITY, f64::min);
-    let hi = |i: usize| {
-        corners
-            .iter()
-            .map(|c| c[i])
-            .fold(f64::NEG_INFINITY, f64::max)
-    };
+    let floor = Area::around(corners.iter().copied(), 0.0)
+        .ok_or_else(|| DemoError::Scene("the room has no corners".into()))?;
     let text = format!(
         "site = \"{site}\"\nlog = \"warn\"\n\
          [map]\nreference = {{ surveyed = {{ {surveyed} }} }}\n\
@@ -164,10 +162,10 @@ fn fusion_config(
          [web]\nlisten = \"127.0.0.1:{web_port}\"\n{mqtt}",
         site = scene.site,
         surveyed = surveyed.join(", "),
-        x0 = lo(0),
-        y0 = lo(1),
-        x1 = hi(0),
-        y1 = hi(1),
+        x0 = floor.min[0],
+        y0 = floor.min[1],
+        x1 = floor.max[0],
+        y1 = floor.max[1],
     );
     Config::from_toml_str(&text, None, &Overrides::default())
         .map_err(|e| DemoError::Config(e.to_string()))
@@ -245,15 +243,8 @@ pub async fn run(
     };
     let service = tokio::spawn(crate::daemon::run(fusion, stopped(stop_rx.clone())));
     // A session of our own, to report what home automation sees; it waits for the service.
-    let mut zc = zenoh::Config::default();
-    for (k, v) in [
-        ("mode", r#""peer""#.to_string()),
-        ("listen/endpoints", "[]".to_string()),
-        ("connect/endpoints", format!(r#"["tcp/127.0.0.1:{port}"]"#)),
-        ("scouting/multicast/enabled", "false".to_string()),
-    ] {
-        zc.insert_json5(k, &v).map_err(zerr)?;
-    }
+    let zc = cirrus_edge::daemon::zenoh_config(&Zenoh::peer_of(format!("tcp/127.0.0.1:{port}")))
+        .map_err(zerr)?;
     let session = loop {
         match zenoh::open(zc.clone()).await {
             Ok(s) => break s,

@@ -66,6 +66,25 @@ pub struct Area {
     pub max: [f64; 2],
 }
 
+impl Area {
+    /// The bounding box of `points` grown by `margin` on every side; `None` without points.
+    pub fn around(points: impl IntoIterator<Item = [f64; 2]>, margin: f64) -> Option<Area> {
+        let mut it = points.into_iter();
+        let first = it.next()?;
+        let (mut min, mut max) = (first, first);
+        for p in it {
+            for i in 0..2 {
+                min[i] = min[i].min(p[i]);
+                max[i] = max[i].max(p[i]);
+            }
+        }
+        Some(Area {
+            min: [min[0] - margin, min[1] - margin],
+            max: [max[0] + margin, max[1] + margin],
+        })
+    }
+}
+
 /// The tracker's estimate.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Estimate {

@@ -522,6 +522,17 @@ impl Tracker {
         self.cull(t)
     }
 
+    /// Each track's mean position, in track order.
+    fn track_means(&self) -> Vec<[f64; 2]> {
+        self.tracks
+            .iter()
+            .map(|k| {
+                let m = k.cloud.mean();
+                [m.x, m.y]
+            })
+            .collect()
+    }
+
     fn cull(&mut self, t: f64) -> Vec<u32> {
         let tau = self.p.support_tau_s;
         let mut dead = Vec::new();
@@ -537,14 +548,7 @@ impl Tracker {
             alive
         });
         // Merging: two tracks on one person.
-        let means: Vec<[f64; 2]> = self
-            .tracks
-            .iter()
-            .map(|k| {
-                let m = k.cloud.mean();
-                [m.x, m.y]
-            })
-            .collect();
+        let means = self.track_means();
         let mut drop = Vec::new();
         for i in 0..self.tracks.len() {
             let near = (0..self.tracks.len()).find(|&j| {
@@ -669,14 +673,7 @@ impl Tracker {
         // a few particles searching the whole floor. It looks for someone not tracked yet, so
         // the floor around every track is nearly closed to it.
         let offset = self.offset_ns;
-        let tracked: Vec<[f64; 2]> = self
-            .tracks
-            .iter()
-            .map(|k| {
-                let m = k.cloud.mean();
-                [m.x, m.y]
-            })
-            .collect();
+        let tracked = self.track_means();
         for (q, w) in self
             .searcher
             .particles
@@ -707,10 +704,7 @@ impl Tracker {
             return;
         }
         let here = [m.x, m.y];
-        if self.tracks.iter().any(|k| {
-            let km = k.cloud.mean();
-            dist([km.x, km.y], here) < p.min_separation_m
-        }) {
+        if tracked.iter().any(|t| dist(*t, here) < p.min_separation_m) {
             // It found someone already tracked: search again elsewhere.
             self.searcher = Cloud::uniform(p.searcher_particles, &self.area, rng);
             return;

@@ -123,23 +123,7 @@ pub fn track_thesis(scene: Scene, params: &Params, seconds: f64, seed: u64) -> T
         .take(3)
         .map(|d| (DeviceId(d.id), [d.pos[0], d.pos[1], 0.0]))
         .collect();
-    let corners = scene.room.corners();
-    let area = Area {
-        min: [
-            corners.iter().map(|c| c[0]).fold(f64::INFINITY, f64::min),
-            corners.iter().map(|c| c[1]).fold(f64::INFINITY, f64::min),
-        ],
-        max: [
-            corners
-                .iter()
-                .map(|c| c[0])
-                .fold(f64::NEG_INFINITY, f64::max),
-            corners
-                .iter()
-                .map(|c| c[1])
-                .fold(f64::NEG_INFINITY, f64::max),
-        ],
-    };
+    let area = Area::around(scene.room.corners(), 0.0).expect("a room with corners");
     let radio = Radio::dw1000(scene.radio.preamble_symbols);
     // First the map, from the first 5 s of ranges (the devices do not move).
     let mut map = NetworkMap::new(MapParams {

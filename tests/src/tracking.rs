@@ -7,19 +7,14 @@ use std::collections::BTreeMap;
 use cirrus_edge::sim::{Event, Scene, Simulator};
 use cirrus_fusion::config::{Config, Overrides};
 use cirrus_fusion::eval::{EvalEvent, Evaluator};
+use cirrus_fusion::thesis_tracker::Area;
 
 /// The configuration a user of `scene`'s home would write: its site, a map frame surveyed from
 /// three devices (so that errors compare with the scene's coordinates), the room's bounding box
 /// as the floor and the room as one zone. `extra` is appended (TOML).
 pub fn config_for(scene: &Scene, mode: &str, extra: &str) -> Config {
     let corners = scene.room.corners();
-    let lo = |i: usize| corners.iter().map(|c| c[i]).fold(f64::INFINITY, f64::min);
-    let hi = |i: usize| {
-        corners
-            .iter()
-            .map(|c| c[i])
-            .fold(f64::NEG_INFINITY, f64::max)
-    };
+    let floor = Area::around(corners.iter().copied(), 0.0).expect("a room with corners");
     let surveyed: Vec<String> = scene
         .devices
         .iter()
@@ -37,10 +32,10 @@ pub fn config_for(scene: &Scene, mode: &str, extra: &str) -> Config {
          [[zone]]\nname = \"room\"\npolygon = [{polygon}]\n{extra}\n",
         site = scene.site,
         surveyed = surveyed.join(", "),
-        x0 = lo(0),
-        y0 = lo(1),
-        x1 = hi(0),
-        y1 = hi(1),
+        x0 = floor.min[0],
+        y0 = floor.min[1],
+        x1 = floor.max[0],
+        y1 = floor.max[1],
         polygon = polygon.join(", "),
     );
     Config::from_toml_str(&text, None, &Overrides::default())
