@@ -33,7 +33,12 @@
 //!                             # (Table 1) in thesis mode
 //! [zenoh]                     # as edge-node's
 //! [mqtt]                      # a broker for home automation; absent: no MQTT
-//! host = "127.0.0.1"          # port = 1883, username/password, discovery_prefix
+//! host = "127.0.0.1"          # port = 1883 (8883 with TLS), username/password,
+//!                             # client_id, discovery_prefix
+//! # [mqtt.tls]                # TLS to the broker; paths relative to this file
+//! # root_ca = "ca.pem"        # default: the system's bundle /etc/ssl/certs/ca-certificates.crt
+//! # cert = "client.pem"       # client certificate and key, for brokers that ask
+//! # key = "client-key.pem"
 //! [web]                       # the live map; absent: not served
 //! listen = "127.0.0.1:8480"
 //! ```
@@ -106,7 +111,20 @@ struct RawMqtt {
     password: Option<String>,
     client_id: Option<String>,
     discovery_prefix: Option<String>,
+    tls: Option<RawMqttTls>,
 }
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawMqttTls {
+    root_ca: Option<std::path::PathBuf>,
+    cert: Option<std::path::PathBuf>,
+    key: Option<std::path::PathBuf>,
+}
+
+/// The certificate bundle of Debian and Raspberry Pi OS (package `ca-certificates`): the MQTT
+/// client trusts it when `[mqtt.tls]` names no `root_ca`.
+pub const SYSTEM_ROOTS: &str = "/etc/ssl/certs/ca-certificates.crt";
 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -399,9 +417,15 @@ fn build(raw: Raw, file: Option<&Path>, flags: &Overrides) -> Result<Config, Con
                     "must be a topic level without # or +".into(),
                 ));
             }
+            let tls = match m.tls {
+                None => None,
+                Some(t) => Some(mqtt_tls(t, file)?),
+            };
+            let default_port = if tls.is_some() { 8883 } else { 1883 };
             Some(crate::mqtt::MqttSettings {
                 host: m.host,
-                port: m.port.unwrap_or(1883),
+                port: m.port.unwrap_or(default_port),
+                tls,
                 credentials,
                 client_id: m
                     .client_id
@@ -419,6 +443,57 @@ fn build(raw: Raw, file: Option<&Path>, flags: &Overrides) -> Result<Config, Con
         web,
         mqtt,
     })
+}
+
+/// `[mqtt.tls]`: read the PEM files now, so that a wrong path or a file that holds no
+/// certificate (or no key) stops the start with the key's name, not a retry loop later.
+fn mqtt_tls(t: RawMqttTls, file: Option<&Path>) -> Result<crate::mqtt::MqttTls, ConfigError> {
+    let rel = |p: std::path::PathBuf| match (file.and_then(Path::parent), p.is_relative()) {
+        (Some(dir), true) if !dir.as_os_str().is_empty() => dir.join(p),
+        _ => p,
+    };
+    let read = |key: &str, path: std::path::PathBuf, marker: &str| {
+        let err = |reason: String| ConfigError {
+            file: file.map(Path::to_path_buf),
+            key: key.into(),
+            reason,
+        };
+        let bytes = std::fs::read(&path)
+            .map_err(|e| err(format!("cannot read {}: {e}", path.display())))?;
+        let text = String::from_utf8_lossy(&bytes);
+        if !text.contains("-----BEGIN ") || !text.contains(marker) {
+            return Err(err(format!(
+                "{} holds no PEM {}",
+                path.display(),
+                marker.trim_matches('-').trim()
+            )));
+        }
+        Ok(bytes)
+    };
+    let root_ca = t.root_ca.map(rel).unwrap_or_else(|| SYSTEM_ROOTS.into());
+    let ca = read("mqtt.tls.root_ca", root_ca, "CERTIFICATE-----")?;
+    let client_auth = match (t.cert, t.key) {
+        (None, None) => None,
+        (Some(c), Some(k)) => Some((
+            read("mqtt.tls.cert", rel(c), "CERTIFICATE-----")?,
+            read("mqtt.tls.key", rel(k), "PRIVATE KEY-----")?,
+        )),
+        (Some(_), None) => {
+            return Err(ConfigError {
+                file: file.map(Path::to_path_buf),
+                key: "mqtt.tls.key".into(),
+                reason: "a client certificate needs its key".into(),
+            })
+        }
+        (None, Some(_)) => {
+            return Err(ConfigError {
+                file: file.map(Path::to_path_buf),
+                key: "mqtt.tls.cert".into(),
+                reason: "a client key needs its certificate".into(),
+            })
+        }
+    };
+    Ok(crate::mqtt::MqttTls { ca, client_auth })
 }
 
 /// `[tracker]` keys onto the defaults: (key, reason) for the first bad one.

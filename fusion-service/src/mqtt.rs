@@ -12,6 +12,10 @@
 //!   one device per site; published again whenever `<prefix>/status` says `online` (Home
 //!   Assistant restarted) and on every reconnection.
 //!
+//! The connection is plain TCP, or TLS (rustls) with `[mqtt.tls]`: the broker's certificate
+//! is checked against the configured roots (the system's by default), and a client
+//! certificate is presented when configured.
+//!
 //! Publishing never waits for the broker: messages go into the client's bounded queue, and
 //! when it is full (the broker is away) they are dropped and counted; the retained ones are
 //! published again on reconnection by their next change or periodic report.
@@ -19,7 +23,9 @@
 use std::time::Duration;
 
 use cirrus_protocol::Name;
-use rumqttc::{AsyncClient, Event, LastWill, MqttOptions, Packet, QoS};
+use rumqttc::{
+    AsyncClient, Event, LastWill, MqttOptions, Packet, QoS, TlsConfiguration, Transport,
+};
 use serde_json::json;
 use tracing::{info, warn};
 
@@ -36,6 +42,27 @@ pub struct MqttSettings {
     pub client_id: String,
     /// Home Assistant's discovery prefix.
     pub discovery_prefix: String,
+    /// TLS to the broker (`[mqtt.tls]`); `None`: plain TCP.
+    pub tls: Option<MqttTls>,
+}
+
+/// TLS to the broker: the PEM bytes, read when the configuration was loaded.
+#[derive(Clone, PartialEq)]
+pub struct MqttTls {
+    /// The certificates the broker's must chain to.
+    pub ca: Vec<u8>,
+    /// Client certificate chain and private key, for brokers that authenticate clients.
+    pub client_auth: Option<(Vec<u8>, Vec<u8>)>,
+}
+
+impl std::fmt::Debug for MqttTls {
+    // Never print the private key (configurations are logged at debug level).
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("MqttTls")
+            .field("ca_bytes", &self.ca.len())
+            .field("client_auth", &self.client_auth.is_some())
+            .finish()
+    }
 }
 
 /// The client: hand it the service's messages; it keeps the connection.
@@ -104,6 +131,14 @@ impl Mqtt {
         opts.set_keep_alive(Duration::from_secs(10));
         if let Some((user, password)) = &settings.credentials {
             opts.set_credentials(user, password);
+        }
+        if let Some(tls) = &settings.tls {
+            // rustls with ring, the provider zenoh's TLS already brings.
+            opts.set_transport(Transport::tls_with_config(TlsConfiguration::Simple {
+                ca: tls.ca.clone(),
+                alpn: None,
+                client_auth: tls.client_auth.clone(),
+            }));
         }
         let availability = availability_topic(site);
         opts.set_last_will(LastWill::new(

@@ -489,7 +489,31 @@ fn bad_configuration_exits_64_naming_key_and_file() {
             "site = \"home\"\n[[zone]]\nname = \"hall\"\npolygon = [[0, 0], [1, 0]]\n",
             "zone[0].polygon",
         ),
+        (
+            "bad-mqtt-ca.toml",
+            "site = \"home\"\n[mqtt]\nhost = \"b\"\n[mqtt.tls]\nroot_ca = \"no-such-ca.pem\"\n",
+            "mqtt.tls.root_ca",
+        ),
+        (
+            // A certificate where the key should be.
+            "bad-mqtt-key.toml",
+            "site = \"home\"\n[mqtt]\nhost = \"b\"\n[mqtt.tls]\nroot_ca = \"ca.pem\"\n\
+             cert = \"ca.pem\"\nkey = \"ca.pem\"\n",
+            "mqtt.tls.key",
+        ),
+        (
+            "bad-mqtt-cert.toml",
+            "site = \"home\"\n[mqtt]\nhost = \"b\"\n[mqtt.tls]\nroot_ca = \"ca.pem\"\n\
+             key = \"ca.pem\"\n",
+            "mqtt.tls.cert",
+        ),
     ] {
+        // Paths in [mqtt.tls] are relative to the configuration file.
+        std::fs::write(
+            scratch("ca.pem"),
+            "-----BEGIN CERTIFICATE-----\nMIIB\n-----END CERTIFICATE-----\n",
+        )
+        .unwrap();
         let cfg = scratch(name);
         std::fs::write(&cfg, text).unwrap();
         let out = Command::new(env!("CARGO_BIN_EXE_fusion-service"))
@@ -539,7 +563,26 @@ fn the_commented_example_configuration_parses() {
         })
         .collect::<Vec<_>>()
         .join("\n");
+    // [mqtt.tls] reads its PEM files when loaded: stand-ins in a scratch directory.
+    let pki = scratch("pki");
+    std::fs::create_dir_all(&pki).unwrap();
+    let pem = |kind: &str| format!("-----BEGIN {kind}-----\nMIIB\n-----END {kind}-----\n");
+    for (file, kind) in [
+        ("ca.pem", "CERTIFICATE"),
+        ("fusion.pem", "CERTIFICATE"),
+        ("fusion-key.pem", "PRIVATE KEY"),
+    ] {
+        std::fs::write(pki.join(file), pem(kind)).unwrap();
+    }
+    let uncommented = uncommented.replace("/etc/cirrus/pki", pki.to_str().unwrap());
     let c = Config::from_toml_str(&uncommented, Some(&path), &Overrides::default()).unwrap();
+    let tls = c.mqtt.as_ref().and_then(|m| m.tls.as_ref()).unwrap();
+    assert_eq!(
+        c.mqtt.as_ref().unwrap().port,
+        1883,
+        "the file names the port"
+    );
+    assert!(tls.client_auth.is_some());
     // The values the file shows for the trackers and filters are the defaults.
     assert_eq!(c.core.tracker, defaults.core.tracker);
     assert_eq!(c.core.thesis, defaults.core.thesis);

@@ -1,17 +1,20 @@
-//! MQTT and Home Assistant against a real mosquitto (Debian's, installed by `.ci/run`; this
-//! test starts it on a loopback port): the demo publishes retained discovery for its zones,
+//! MQTT and Home Assistant against a real mosquitto (Debian's, installed by `.ci/run`; these
+//! tests start it on a loopback port): the demo publishes retained discovery for its zones,
 //! availability `online`, presence state; when the fusion process is killed, the broker
-//! publishes its last will, `offline`.
+//! publishes its last will, `offline`. Over TLS with client certificates (made by
+//! `deploy/make-certs.sh`), the service connects and publishes; a client without a certificate
+//! is turned away, and the service refuses a broker its roots do not vouch for.
 
 mod common;
 
 use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use common::{free_port, Demo};
 
-use rumqttc::{Client, Event, MqttOptions, Packet, QoS};
+use rumqttc::{Client, Event, MqttOptions, Packet, QoS, TlsConfiguration, Transport};
 
 struct Killed(Child);
 impl Drop for Killed {
@@ -22,12 +25,16 @@ impl Drop for Killed {
 }
 
 fn mosquitto(port: u16) -> Killed {
+    mosquitto_with(port, &["-p", &port.to_string()])
+}
+
+fn mosquitto_with(port: u16, args: &[&str]) -> Killed {
     let bin = ["/usr/sbin/mosquitto", "/usr/bin/mosquitto"]
         .into_iter()
         .find(|p| std::path::Path::new(p).exists())
         .expect("mosquitto is needed: `apt-get install mosquitto` (.ci/run does it)");
     let child = Command::new(bin)
-        .args(["-p", &port.to_string()])
+        .args(args)
         .stdout(Stdio::null())
         .stderr(Stdio::null())
         .spawn()
@@ -108,4 +115,154 @@ fn discovery_state_and_availability_reach_the_broker() {
     let (map, _) = &seen["cirrus/home/map/devices"];
     let m: serde_json::Value = serde_json::from_str(map).unwrap();
     assert_eq!(m["devices"].as_array().unwrap().len(), 4);
+}
+
+fn scratch() -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("cirrus-mqtt-tls-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+/// `deploy/make-certs.sh DIR NAMES…`.
+fn make_certs(dir: &Path, names: &[&str]) {
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/make-certs.sh");
+    let out = Command::new("bash")
+        .arg(script)
+        .arg(dir)
+        .args(names)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "make-certs.sh: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+/// A TLS client of the broker on `port`; `identity`: the certificate it presents.
+fn tls_client(
+    pki: &Path,
+    port: u16,
+    id: &str,
+    identity: Option<&str>,
+) -> (Client, rumqttc::Connection) {
+    let read = |f: &str| std::fs::read(pki.join(f)).unwrap();
+    let mut opts = MqttOptions::new(id, "127.0.0.1", port);
+    opts.set_keep_alive(Duration::from_secs(5));
+    opts.set_transport(Transport::tls_with_config(TlsConfiguration::Simple {
+        ca: read("ca.pem"),
+        alpn: None,
+        client_auth: identity.map(|n| (read(&format!("{n}.pem")), read(&format!("{n}-key.pem")))),
+    }));
+    Client::new(opts, 64)
+}
+
+/// `fusion-service run` with MQTT over TLS to `port`, trusting `root_ca`; stderr captured.
+fn service_over_tls(dir: &Path, port: u16, root_ca: &Path) -> (Child, PathBuf) {
+    let config = dir.join(format!("fusion-{port}.toml"));
+    std::fs::write(
+        &config,
+        format!(
+            "site = \"home\"\n\
+             [[zone]]\nname = \"kitchen\"\npolygon = [[0.0, 0.0], [3.0, 0.0], [3.0, 3.0], [0.0, 3.0]]\n\
+             [zenoh]\nlisten = [\"tcp/127.0.0.1:{zport}\"]\n\
+             [mqtt]\nhost = \"127.0.0.1\"\nport = {port}\n\
+             [mqtt.tls]\nroot_ca = {root_ca:?}\ncert = \"pki/fusion.pem\"\nkey = \"pki/fusion-key.pem\"\n",
+            zport = free_port(),
+        ),
+    )
+    .unwrap();
+    let log = dir.join(format!("fusion-{port}.log"));
+    let child = Command::new(env!("CARGO_BIN_EXE_fusion-service"))
+        .args(["run", "--config"])
+        .arg(&config)
+        .stdout(Stdio::null())
+        .stderr(std::fs::File::create(&log).unwrap())
+        .spawn()
+        .unwrap();
+    (child, log)
+}
+
+#[test]
+fn tls_with_client_certificates() {
+    let dir = scratch();
+    let pki = dir.join("pki");
+    make_certs(
+        &pki,
+        &["broker=IP:127.0.0.1,DNS:localhost", "fusion", "tester"],
+    );
+    let port = free_port();
+    let conf = dir.join("mosquitto.conf");
+    std::fs::write(
+        &conf,
+        format!(
+            "listener {port} 127.0.0.1\ncafile {ca}\ncertfile {cert}\nkeyfile {key}\n\
+             require_certificate true\nallow_anonymous true\n\
+             # Run as root, mosquitto would switch to its own user, who cannot read the keys.\n\
+             user root\n",
+            ca = pki.join("ca.pem").display(),
+            cert = pki.join("broker.pem").display(),
+            key = pki.join("broker-key.pem").display(),
+        ),
+    )
+    .unwrap();
+    let _broker = mosquitto_with(port, &["-c", conf.to_str().unwrap()]);
+
+    // Without a client certificate the broker turns the connection away.
+    let (_anon, mut anon_events) = tls_client(&pki, port, "cirrus-anon", None);
+    let first = anon_events
+        .iter()
+        .next()
+        .expect("the connection yields an event");
+    assert!(
+        first.is_err(),
+        "a client without certificate was accepted: {first:?}"
+    );
+
+    let (service, _log) = service_over_tls(&dir, port, Path::new("pki/ca.pem"));
+    let _service = Killed(service);
+    let (client, mut connection) = tls_client(&pki, port, "cirrus-tester", Some("tester"));
+    client
+        .subscribe("homeassistant/#", QoS::AtLeastOnce)
+        .unwrap();
+    client.subscribe("cirrus/#", QoS::AtLeastOnce).unwrap();
+    let deadline = Instant::now() + Duration::from_secs(30);
+    let (mut online, mut discovery) = (false, false);
+    for event in connection.iter() {
+        assert!(
+            Instant::now() < deadline,
+            "within 30 s: online {online}, discovery {discovery}"
+        );
+        let event = event.expect("the tester's TLS connection holds");
+        let Event::Incoming(Packet::Publish(p)) = event else {
+            continue;
+        };
+        online |= p.topic == "cirrus/home/status" && p.payload.as_ref() == b"online";
+        discovery |= p.topic == "homeassistant/binary_sensor/cirrus_home_kitchen_occupancy/config";
+        if online && discovery {
+            break;
+        }
+    }
+
+    // A broker whose certificate chains to another authority is refused, and the log says why.
+    let other = dir.join("other");
+    make_certs(&other, &["nobody"]);
+    let (refusing, log) = service_over_tls(&dir, port, &other.join("ca.pem"));
+    let _refusing = Killed(refusing);
+    let deadline = Instant::now() + Duration::from_secs(15);
+    loop {
+        let text = std::fs::read_to_string(&log).unwrap_or_default();
+        if text.contains("MQTT connection lost") {
+            assert!(
+                text.to_lowercase().contains("certificate"),
+                "the log names no certificate problem:\n{text}"
+            );
+            assert!(!text.contains("MQTT connected"), "{text}");
+            break;
+        }
+        assert!(Instant::now() < deadline, "no TLS refusal logged:\n{text}");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let _ = std::fs::remove_dir_all(&dir);
 }
