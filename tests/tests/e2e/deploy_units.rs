@@ -56,23 +56,31 @@ fn the_systemd_units_verify_cleanly() {
         .map(|e| e.unwrap().path())
         .filter(|p| p.extension().is_some_and(|e| e == "service"))
         .collect();
-    assert_eq!(units.len(), 2, "{units:?}");
+    assert_eq!(units.len(), 3, "{units:?}");
     for unit in &units {
         let complaints = verify(unit, &exe, &dir).unwrap();
         assert!(complaints.is_empty(), "{}: {complaints}", unit.display());
         // The hardening the deploy kit promises.
         let text = std::fs::read_to_string(unit).unwrap();
         for key in [
-            "RestartPreventExitStatus=64",
             "ProtectSystem=strict",
             "NoNewPrivileges=true",
+            "User=cirrus",
         ] {
             assert!(text.contains(key), "{}: no {key}", unit.display());
+        }
+        // Cirrus' own daemons exit 64 on bad configuration (zenohd does not).
+        if !text.contains("zenohd") {
+            assert!(
+                text.contains("RestartPreventExitStatus=64"),
+                "{}: no RestartPreventExitStatus=64",
+                unit.display()
+            );
         }
     }
     // The check can fail: a bad value is a complaint.
     let bad = dir.join("bad.service");
-    let text = std::fs::read_to_string(&units[0]).unwrap();
+    let text = std::fs::read_to_string(deploy().join("cirrus-edge-node.service")).unwrap();
     std::fs::write(
         &bad,
         text.replace("ProtectSystem=strict", "ProtectSystem=bogus"),
