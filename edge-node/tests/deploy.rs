@@ -40,3 +40,38 @@ fn the_commented_example_configuration_parses() {
     let c = e.unwrap();
     assert!(c.record.is_some() && c.zenoh.tls.is_some());
 }
+
+#[test]
+fn install_sh_installs_the_node_under_a_root() {
+    use std::os::unix::fs::PermissionsExt;
+    let deploy = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../deploy");
+    let root = std::env::temp_dir().join(format!("cirrus-install-edge-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&root);
+    let out = std::process::Command::new("bash")
+        .arg(deploy.join("install.sh"))
+        .arg("--root")
+        .arg(&root)
+        .arg("edge-node")
+        .arg(env!("CARGO_BIN_EXE_edge-node"))
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{out:?}");
+    let bin = root.join("usr/local/bin/edge-node");
+    assert_eq!(
+        std::fs::metadata(&bin).unwrap().permissions().mode() & 0o777,
+        0o755
+    );
+    assert!(std::process::Command::new(&bin)
+        .arg("--help")
+        .output()
+        .unwrap()
+        .status
+        .success());
+    assert!(root
+        .join("etc/systemd/system/cirrus-edge-node.service")
+        .exists());
+    let config = root.join("etc/cirrus/edge-node.toml");
+    let c = Config::load(Some(&config), &Overrides::default()).unwrap();
+    assert_eq!(c.device, DeviceId(1));
+    let _ = std::fs::remove_dir_all(&root);
+}
