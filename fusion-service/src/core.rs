@@ -185,6 +185,8 @@ pub struct Core<R: Rng> {
     next_presence: f64,
     last_tracks: Vec<(Track, bool)>,
     counts: CoreCounts,
+    /// The latest target path per channel (tx, rx): its time and delay, ns (first edge).
+    latest_paths: BTreeMap<(DeviceId, DeviceId), (f64, f64)>,
 }
 
 impl<R: Rng> std::fmt::Debug for Core<R> {
@@ -219,6 +221,7 @@ impl<R: Rng> Core<R> {
             next_presence: f64::NEG_INFINITY,
             last_tracks: Vec::new(),
             counts: CoreCounts::default(),
+            latest_paths: BTreeMap::new(),
         }
     }
 
@@ -310,6 +313,14 @@ impl<R: Rng> Core<R> {
             self.counts.unlocated += 1;
             return;
         };
+        // For display: the first edge of each CIR (later edges share its time).
+        let latest = self
+            .latest_paths
+            .entry((tp.tx, tp.rx))
+            .or_insert((tp.t, delay));
+        if tp.t > latest.0 {
+            *latest = (tp.t, delay);
+        }
         let o = Observation {
             t: tp.t,
             channel: (tp.tx, tp.rx),
@@ -561,6 +572,53 @@ impl<R: Rng> Core<R> {
                "dropped": {"unlocated": c.unlocated, "late": c.late, "invalid": c.invalid}})
     }
 
+    /// What the filters see, for the web map's detail view: each particle cloud (at most
+    /// `max_particles` points each, evenly strided) and the ellipse of each channel's latest
+    /// target path heard within `max_age_s`. An ellipse is given by its foci `a` (transmitter)
+    /// and `b` (receiver) and the path length `sum_m` = |a b| + c·(delay − offset): the points
+    /// whose distances to the foci add up to it are where the echo could come from.
+    pub fn state_detail(&self, max_particles: usize, max_age_s: f64) -> Value {
+        let stride = |n: usize| n.div_ceil(max_particles.max(1)).max(1);
+        let sample = |pts: Vec<[f64; 2]>| -> Vec<[f64; 2]> {
+            let k = stride(pts.len());
+            pts.into_iter().step_by(k).collect()
+        };
+        let clouds: Vec<Value> = match &self.people {
+            Some(People::Default(t)) => {
+                let mut v: Vec<Value> = t
+                    .tracks()
+                    .iter()
+                    .filter_map(|k| {
+                        let pts = t.track_particles(k.id)?;
+                        Some(json!({"track": k.id, "points": sample(pts)}))
+                    })
+                    .collect();
+                v.push(json!({"track": null, "points": sample(t.searcher_particles().collect())}));
+                v
+            }
+            Some(People::Thesis(t, _)) => {
+                vec![json!({"track": 1, "points": sample(t.particles().to_vec())})]
+            }
+            None => Vec::new(),
+        };
+        let offset = self.offset_ns().unwrap_or(0.0);
+        let c = cirrus_protocol::SPEED_OF_LIGHT * 1e-9;
+        let ellipses: Vec<Value> = self
+            .latest_paths
+            .iter()
+            .filter(|(_, (t, _))| self.now - t <= max_age_s)
+            .filter_map(|((tx, rx), (t, delay))| {
+                let (a, b) = (self.position(*tx)?, self.position(*rx)?);
+                let d = (a[0] - b[0]).hypot(a[1] - b[1]);
+                let sum = d + c * (delay - offset).max(0.0);
+                Some(json!({"tx": tx.0, "rx": rx.0, "a": a, "b": b, "sum_m": sum,
+                            "age_s": self.now - t}))
+            })
+            .collect();
+        json!({"v": 1, "site": self.p.site.as_str(), "t": self.now.is_finite().then_some(self.now),
+               "offset_ns": offset, "particles": clouds, "ellipses": ellipses})
+    }
+
     /// Answer `state/<what>`; `None` for an unknown part.
     pub fn state(&self, what: &str) -> Option<Value> {
         match what {
@@ -575,3 +633,102 @@ impl<R: Rng> Core<R> {
 
 /// The parts of `state/` the core answers.
 pub const STATE_PARTS: [&str; 4] = ["map", "tracks", "zones", "nodes"];
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::thesis_tracker::excess_delay_ns;
+    use cirrus_protocol::mesh::{Range, TpQuality};
+    use rand::SeedableRng;
+    use rand_pcg::Pcg64Mcg;
+
+    const C_M_PER_NS: f64 = cirrus_protocol::SPEED_OF_LIGHT * 1e-9;
+
+    fn dist(a: [f64; 2], b: [f64; 2]) -> f64 {
+        (a[0] - b[0]).hypot(a[1] - b[1])
+    }
+
+    #[test]
+    #[allow(clippy::cast_possible_truncation)] // f32 on the wire
+    fn the_detail_view_draws_each_channels_ellipse_through_the_person_and_bounded_clouds() {
+        let mut core = Core::new(
+            CoreParams::new(Name::new("home").unwrap()),
+            Pcg64Mcg::seed_from_u64(3),
+        );
+        let mut out = Vec::new();
+        // Four radios on a 4 m × 3 m rectangle, 1 at the origin and 2 on +x: the map's
+        // canonical frame is the rectangle's own.
+        let radios = [
+            (1, [0.0, 0.0]),
+            (2, [4.0, 0.0]),
+            (3, [4.0, 3.0]),
+            (4, [0.0, 3.0]),
+        ];
+        for k in 0..20 {
+            for (i, &(a, pa)) in radios.iter().enumerate() {
+                for &(b, pb) in &radios[i + 1..] {
+                    let r = Range {
+                        t: f64::from(k) * 0.1,
+                        a: DeviceId(a),
+                        b: DeviceId(b),
+                        range_m: dist(pa, pb) as f32,
+                        std_m: 0.05,
+                    };
+                    core.update(Input::Range(r), &mut out);
+                }
+            }
+        }
+        let solved = |d: u16| core.position(DeviceId(d)).expect("solved");
+        let at: Vec<(u16, [f64; 2])> = radios.iter().map(|&(d, _)| (d, solved(d))).collect();
+        let person = [1.5, 1.2];
+        let quality = TpQuality {
+            segments: 5,
+            peak: 10.0,
+        };
+        let mut t = 2.0;
+        for _ in 0..200 {
+            t += 0.02;
+            for &(tx, ptx) in &at {
+                for &(rx, prx) in &at {
+                    if tx != rx {
+                        let tp = TargetPath {
+                            t,
+                            rx: DeviceId(rx),
+                            tx: DeviceId(tx),
+                            delay_ns: excess_delay_ns(ptx, prx, person) as f32,
+                            quality,
+                        };
+                        core.update(Input::TargetPath(tp), &mut out);
+                    }
+                }
+            }
+        }
+        let d = core.state_detail(50, 0.5);
+        let offset = d["offset_ns"].as_f64().unwrap();
+        let ellipses = d["ellipses"].as_array().unwrap();
+        assert_eq!(ellipses.len(), 12, "one per channel");
+        for e in ellipses {
+            let p = |k: &str| [e[k][0].as_f64().unwrap(), e[k][1].as_f64().unwrap()];
+            let sum = e["sum_m"].as_f64().unwrap();
+            // The person is on the ellipse, up to the estimated offset (and f32 delays).
+            let off = (dist(person, p("a")) + dist(person, p("b")) - sum).abs();
+            assert!(off <= C_M_PER_NS * offset.abs() + 1e-3, "{e}: {off} m off");
+        }
+        let clouds = d["particles"].as_array().unwrap();
+        let tracked: Vec<&Value> = clouds.iter().filter(|c| !c["track"].is_null()).collect();
+        assert_eq!(tracked.len(), 1, "one person, one track: {d}");
+        for c in clouds {
+            assert!(c["points"].as_array().unwrap().len() <= 50);
+        }
+        let pts = tracked[0]["points"].as_array().unwrap();
+        let n = pts.len() as f64;
+        let mean = [0, 1].map(|i| pts.iter().map(|q| q[i].as_f64().unwrap()).sum::<f64>() / n);
+        assert!(dist(mean, person) < 0.3, "cloud at {mean:?}");
+        // Old target paths are not drawn.
+        core.update(Input::Tick(t + 1.0), &mut out);
+        assert!(core.state_detail(50, 0.5)["ellipses"]
+            .as_array()
+            .unwrap()
+            .is_empty());
+    }
+}

@@ -120,6 +120,8 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> Result<(
     });
     // The web map, when configured: frames of the core's state every tick.
     let (frame_tx, frame_rx) = tokio::sync::watch::channel(shell.frame());
+    let (detail_tx, detail_rx) = tokio::sync::watch::channel(String::new());
+    let detail_viewers = std::sync::Arc::new(std::sync::atomic::AtomicUsize::new(0));
     let (web_stop, web_stop_rx) = tokio::sync::oneshot::channel::<()>();
     let web = match config.web {
         None => None,
@@ -128,7 +130,12 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> Result<(
                 .await
                 .map_err(|error| DaemonError::Web { addr, error })?;
             info!(address = %addr, "web map at http://{addr}/");
-            Some(tokio::spawn(crate::web::serve(listener, frame_rx, async {
+            let frames = crate::web::Frames {
+                state: frame_rx,
+                detail: detail_rx,
+                detail_viewers: detail_viewers.clone(),
+            };
+            Some(tokio::spawn(crate::web::serve(listener, frames, async {
                 let _ = web_stop_rx.await;
             })))
         }
@@ -157,6 +164,9 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> Result<(
                 shell.tick(Instant::now());
                 if web.is_some() {
                     frame_tx.send_replace(shell.frame());
+                    if detail_viewers.load(Ordering::Relaxed) > 0 {
+                        detail_tx.send_replace(shell.detail_frame());
+                    }
                 }
                 let n = dropped.load(Ordering::Relaxed);
                 if n > dropped_seen && dropped_log.ready(Instant::now()) {
@@ -187,6 +197,7 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> Result<(
     }
     // Dropping the frames ends the browsers' event streams, so the server can stop.
     drop(frame_tx);
+    drop(detail_tx);
     let _ = web_stop.send(());
     if let Some(w) = web {
         let _ = w.await;
@@ -344,6 +355,19 @@ impl Shell {
             "tracks": self.core.state_tracks(),
             "zones": self.core.state_zones(),
             "nodes": self.core.state_nodes(),
+        })
+        .to_string()
+    }
+
+    /// The frame with the filters' detail: particle clouds (at most 100 points each) and the
+    /// ellipses of the target paths of the last half second.
+    fn detail_frame(&self) -> String {
+        serde_json::json!({
+            "map": self.core.state_map(),
+            "tracks": self.core.state_tracks(),
+            "zones": self.core.state_zones(),
+            "nodes": self.core.state_nodes(),
+            "detail": self.core.state_detail(100, 0.5),
         })
         .to_string()
     }

@@ -6,12 +6,18 @@
 //!   JSON of the matching `state/…` answer (docs/mesh-messages.md).
 //! - `GET /events` — server-sent events: an `event: state` with each new frame (the daemon makes
 //!   one every 100 ms).
+//! - `GET /events/detail` — the same frames with a `detail` part: the particle clouds and the
+//!   ellipses of the latest target paths ([`crate::core::Core::state_detail`]). The daemon
+//!   builds it only while someone watches (the page's "particles and ellipses" switch, or
+//!   `/?detail=1`).
 //!
-//! The daemon loop owns the core; it hands frames to the server through a watch channel, so a
+//! The daemon loop owns the core; it hands frames to the server through watch channels, so a
 //! slow browser never holds the loop up and a new one gets the current frame at once.
 
 use std::convert::Infallible;
 use std::future::Future;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Arc;
 
 use axum::http::header;
 use axum::response::sse::{Event, KeepAlive, Sse};
@@ -29,12 +35,58 @@ pub fn page(frame: &str) -> String {
     INDEX_HTML.replacen("/*STATE*/null", &frame.replace("</", "<\\/"), 1)
 }
 
-/// Serve the map on `listener` until `shutdown` resolves; `frames` carries the state JSON.
+/// What the daemon hands the server.
+#[derive(Debug, Clone)]
+pub struct Frames {
+    /// The state JSON, every tick.
+    pub state: watch::Receiver<String>,
+    /// The state JSON with its `detail` part, every tick while `detail_viewers` > 0.
+    pub detail: watch::Receiver<String>,
+    /// How many event streams want the detail now.
+    pub detail_viewers: Arc<AtomicUsize>,
+}
+
+/// Counts a detail stream while it lives.
+struct Viewer(Arc<AtomicUsize>);
+impl Viewer {
+    fn new(count: &Arc<AtomicUsize>) -> Self {
+        count.fetch_add(1, Ordering::Relaxed);
+        Self(count.clone())
+    }
+}
+impl Drop for Viewer {
+    fn drop(&mut self) {
+        self.0.fetch_sub(1, Ordering::Relaxed);
+    }
+}
+
+/// Server-sent `state` events, one per change of `rx`; `viewer` lives as long as the stream.
+fn events(
+    rx: watch::Receiver<String>,
+    viewer: Option<Viewer>,
+) -> Sse<impl futures_util::Stream<Item = Result<Event, Infallible>>> {
+    let stream = futures_util::stream::unfold((rx, viewer), |(mut rx, viewer)| async move {
+        rx.changed().await.ok()?;
+        let frame = rx.borrow_and_update().clone();
+        Some((
+            Ok::<_, Infallible>(Event::default().event("state").data(frame)),
+            (rx, viewer),
+        ))
+    });
+    Sse::new(stream).keep_alive(KeepAlive::default())
+}
+
+/// Serve the map on `listener` until `shutdown` resolves.
 pub async fn serve(
     listener: tokio::net::TcpListener,
-    frames: watch::Receiver<String>,
+    frames: Frames,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> std::io::Result<()> {
+    let Frames {
+        state: frames,
+        detail,
+        detail_viewers,
+    } = frames;
     let state_frames = frames.clone();
     let page_frames = frames.clone();
     let app = Router::new()
@@ -56,17 +108,15 @@ pub async fn serve(
             "/events",
             get(move || {
                 let rx = frames.clone();
-                async move {
-                    let stream = futures_util::stream::unfold(rx, |mut rx| async move {
-                        rx.changed().await.ok()?;
-                        let frame = rx.borrow_and_update().clone();
-                        Some((
-                            Ok::<_, Infallible>(Event::default().event("state").data(frame)),
-                            rx,
-                        ))
-                    });
-                    Sse::new(stream).keep_alive(KeepAlive::default())
-                }
+                async move { events(rx, None) }
+            }),
+        )
+        .route(
+            "/events/detail",
+            get(move || {
+                let rx = detail.clone();
+                let viewer = Viewer::new(&detail_viewers);
+                async move { events(rx, Some(viewer)) }
             }),
         );
     axum::serve(listener, app)

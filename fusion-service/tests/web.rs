@@ -1,7 +1,8 @@
 //! The live web map as a person sees it: `fusion-service demo` serves it, headless Chromium
 //! (Debian's `chromium`, installed by `.ci/run`) loads it, and the DOM shows the zone turning
-//! occupied and the track moving. A screenshot is kept as a test artefact in
-//! `$CARGO_TARGET_TMPDIR/web-map.png`.
+//! occupied and the track moving; on request (`/?detail=1`) it draws the particle clouds and
+//! the target paths' ellipses. Screenshots are kept as test artefacts in
+//! `$CARGO_TARGET_TMPDIR/web-map.png` and `web-map-detail.png`.
 
 mod common;
 
@@ -136,10 +137,11 @@ fn the_map_shows_the_room_turn_occupied_and_the_track_move() {
     // The pushed updates: the event stream delivers new frames, ten a second.
     let (status, events) = get(port, "/events", |t| t.matches("event: state").count() >= 5);
     assert!(status.contains("200"), "{status}");
+    // The last frame read may be cut short: the complete ones.
     let frames: Vec<serde_json::Value> = events
         .lines()
         .filter_map(|l| l.strip_prefix("data: "))
-        .map(|d| serde_json::from_str(d).unwrap())
+        .filter_map(|d| serde_json::from_str(d).ok())
         .collect();
     assert!(frames.len() >= 4, "{events}");
     for f in &frames {
@@ -157,6 +159,63 @@ fn the_map_shows_the_room_turn_occupied_and_the_track_move() {
     assert!(status.contains("200"), "{status}");
     let state: serde_json::Value = serde_json::from_str(&body).unwrap();
     assert_eq!(state["map"]["devices"].as_array().unwrap().len(), 4);
+
+    // On request, what the filters see: the detail stream carries the particle clouds and the
+    // ellipses of the latest target paths, and the page draws them.
+    let (status, events) = get(port, "/events/detail", |t| {
+        t.matches("event: state").count() >= 3
+    });
+    assert!(status.contains("200"), "{status}");
+    // The last frame read may be cut short: the complete ones.
+    let detail: Vec<serde_json::Value> = events
+        .lines()
+        .filter_map(|l| l.strip_prefix("data: "))
+        .filter_map(|d| serde_json::from_str(d).ok())
+        .collect();
+    assert!(detail.len() >= 2, "{events}");
+    let last = &detail[detail.len() - 1]["detail"];
+    assert_eq!(last["v"], 1, "{last}");
+    let ellipses = last["ellipses"].as_array().unwrap();
+    assert!(ellipses.len() >= 3, "{last}");
+    let clouds = last["particles"].as_array().unwrap();
+    assert!(clouds.iter().any(|c| !c["track"].is_null()), "{last}");
+    // Every ellipse has its foci at two radios of the map.
+    let radios: Vec<[f64; 2]> = state["map"]["devices"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|d| [d["x"].as_f64().unwrap(), d["y"].as_f64().unwrap()])
+        .collect();
+    let at_radio = |p: &serde_json::Value| {
+        let p = [p[0].as_f64().unwrap(), p[1].as_f64().unwrap()];
+        radios
+            .iter()
+            .any(|r| (r[0] - p[0]).hypot(r[1] - p[1]) < 0.2)
+    };
+    assert!(ellipses
+        .iter()
+        .all(|e| at_radio(&e["a"]) && at_radio(&e["b"])));
+    // The detail arrives by the event stream, after the page loaded: on a loaded machine
+    // Chromium's 5 s may pass first, so a few tries.
+    let mut drawn = (0, 0);
+    for _ in 0..3 {
+        let detailed = dump(&format!("{url}?detail=1"), None);
+        drawn = (
+            body_attr(&detailed, "data-ellipses"),
+            body_attr(&detailed, "data-particles"),
+        );
+        if drawn.0 >= 3 && drawn.1 >= 10 {
+            break;
+        }
+    }
+    assert!(
+        drawn.0 >= 3 && drawn.1 >= 10,
+        "the page drew {} ellipses and {} particles",
+        drawn.0,
+        drawn.1
+    );
+    let png = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("web-map-detail.png");
+    dump(&format!("{url}?detail=1"), Some(&png));
 
     let png = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("web-map.png");
     let _ = std::fs::remove_file(&png);
