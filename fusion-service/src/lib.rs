@@ -2,8 +2,11 @@
 //! ranges; `thesis_tracker`, the person tracker of thesis P5 §5.2; `tracker`, the default
 //! multi-person tracker; `presence`, zones with hold time and counts; and `core`, which ties
 //! them into one state machine per site for the zenoh service and the offline evaluator;
-//! `daemon`, the zenoh shell around the core (`fusion-service run`).
+//! `daemon`, the zenoh shell around the core (`fusion-service run`); `aoa`, angle of arrival
+//! from one antenna (thesis P3/P4), and `tag_tracker`, the tag particle filter that fuses it
+//! with ranges and odometry.
 
+pub mod aoa;
 pub mod config;
 pub mod core;
 pub mod daemon;
@@ -12,6 +15,7 @@ pub mod eval;
 pub mod map;
 pub mod mqtt;
 pub mod presence;
+pub mod tag_tracker;
 pub mod thesis_tracker;
 pub mod tracker;
 pub mod web;

@@ -1,0 +1,549 @@
+//! The tag particle filter of thesis P4 §6.2: the pose (x, y, θ) of a tag — a robot vacuum, a
+//! hand-held device — from angle-of-arrival distributions, ranges to anchors and wheel
+//! odometry.
+//!
+//! - **Process** (at the 15 ms odometry period): a random walk (eq. 4.14–4.17,
+//!   Σ = diag((12 mm)², (12 mm)², (5.4°)²) per step), or the odometry model (eq. 4.18–4.21:
+//!   x += cos θ·Δp, y += sin θ·Δp, θ += Δθ, Σ = diag((2 mm)², (2 mm)², (1.5°)²) per step).
+//!   A gap of k steps adds k steps' noise.
+//! - **AOA update** (eq. 4.23–4.24): each particle is weighted by the network's probability
+//!   of the angle at which it would see the anchor, atan2(y_A − y, x_A − x) − θ.
+//! - **Range update** (eq. 4.25–4.26): N(‖p − p_A‖ | r_meas, σ²).
+//! - After every update the particles are resampled (systematic); the estimate is the mean
+//!   position and the circular mean heading.
+//!
+//! A plain state machine: measurements and the random generator come in, nothing else.
+
+use std::f64::consts::{PI, TAU};
+
+use rand::{Rng, RngExt};
+use rand_distr::{Distribution, StandardNormal};
+
+use crate::aoa::dist::bin_of;
+use crate::thesis_tracker::{systematic_resample, Area};
+
+/// How particles move between measurements.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Process {
+    /// Eq. 4.14–4.17: noise only; odometry is ignored.
+    RandomWalk,
+    /// Eq. 4.18–4.21: pushed by wheel odometry.
+    Odometry,
+}
+
+/// Parameters, defaults from thesis P4 §6.2.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TagParams {
+    /// Particles (thesis: 1000).
+    pub particles: usize,
+    /// The process model.
+    pub process: Process,
+    /// Process step, s (thesis: 15 ms, the wheel encoders' period).
+    pub step_s: f64,
+    /// Random-walk noise per step: x, y (m), θ (rad) (eq. 4.17).
+    pub walk_sigma: [f64; 3],
+    /// Odometry-model noise per step (eq. 4.21).
+    pub odometry_sigma: [f64; 3],
+    /// Use angle-of-arrival updates.
+    pub use_aoa: bool,
+    /// Use range updates.
+    pub use_range: bool,
+}
+
+impl Default for TagParams {
+    fn default() -> Self {
+        let deg = PI / 180.0;
+        Self {
+            particles: 1000,
+            process: Process::Odometry,
+            step_s: 0.015,
+            walk_sigma: [0.012, 0.012, 5.4 * deg],
+            odometry_sigma: [0.002, 0.002, 1.5 * deg],
+            use_aoa: true,
+            use_range: true,
+        }
+    }
+}
+
+/// A measurement or input of the filter.
+#[derive(Debug, Clone, Copy)]
+pub enum TagInput<'a> {
+    /// Wheel odometry over the `dt_s` ending at `t`.
+    Odometry {
+        /// End of the interval, s.
+        t: f64,
+        /// Distance travelled, m.
+        dp_m: f64,
+        /// Heading change, rad.
+        dtheta_rad: f64,
+        /// Interval length, s.
+        dt_s: f64,
+    },
+    /// The network's distribution of the angle of arrival of a signal from `anchor`.
+    Aoa {
+        /// Reception time, s.
+        t: f64,
+        /// The transmitting anchor's position.
+        anchor: [f64; 2],
+        /// Probabilities over [0, 2π), summing to 1.
+        dist: &'a [f32],
+    },
+    /// A range to `anchor`.
+    Range {
+        /// Measurement time, s.
+        t: f64,
+        /// The anchor's position.
+        anchor: [f64; 2],
+        /// Measured range, m.
+        range_m: f64,
+        /// Its standard deviation, m.
+        std_m: f64,
+    },
+}
+
+/// The filter's estimate.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TagEstimate {
+    /// Time of the latest input, s.
+    pub t: f64,
+    /// Mean position, m.
+    pub x: f64,
+    /// Mean position, m.
+    pub y: f64,
+    /// Circular mean heading, rad in (−π, π].
+    pub heading: f64,
+    /// Standard deviation of the position (root of the covariance's trace), m.
+    pub pos_std_m: f64,
+    /// Circular standard deviation of the heading, rad.
+    pub heading_std_rad: f64,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Pose {
+    x: f64,
+    y: f64,
+    th: f64,
+}
+
+/// The tag filter.
+#[derive(Debug, Clone)]
+pub struct TagTracker {
+    p: TagParams,
+    area: Area,
+    particles: Vec<Pose>,
+    weights: Vec<f64>,
+    scratch: Vec<usize>,
+    /// Time up to which the process has run.
+    t: Option<f64>,
+    /// Updates skipped because no particle had any likelihood.
+    pub degenerate: u64,
+}
+
+impl TagTracker {
+    /// Particles uniform over `area` with uniform headings (thesis P4 §6.2.4, step 1).
+    pub fn new(p: TagParams, area: Area, rng: &mut impl Rng) -> Self {
+        let particles = (0..p.particles)
+            .map(|_| Pose {
+                x: rng.random_range(area.min[0]..=area.max[0]),
+                y: rng.random_range(area.min[1]..=area.max[1]),
+                th: rng.random_range(-PI..PI),
+            })
+            .collect();
+        Self {
+            weights: vec![1.0; p.particles],
+            p,
+            area,
+            particles,
+            scratch: Vec::new(),
+            t: None,
+            degenerate: 0,
+        }
+    }
+
+    /// The parameters.
+    pub fn params(&self) -> &TagParams {
+        &self.p
+    }
+
+    /// Particle poses (x, y, θ), for display.
+    pub fn particles(&self) -> impl Iterator<Item = [f64; 3]> + '_ {
+        self.particles.iter().map(|q| [q.x, q.y, q.th])
+    }
+
+    /// Feed one input; the estimate after it.
+    pub fn update(&mut self, input: TagInput<'_>, rng: &mut impl Rng) -> TagEstimate {
+        match input {
+            TagInput::Odometry {
+                t,
+                dp_m,
+                dtheta_rad,
+                dt_s,
+            } => {
+                if self.p.process == Process::Odometry && dp_m.is_finite() && dtheta_rad.is_finite()
+                {
+                    let steps = (dt_s / self.p.step_s).max(1.0);
+                    let s = self.p.odometry_sigma.map(|v| v * steps.sqrt());
+                    for q in &mut self.particles {
+                        q.x += q.th.cos() * dp_m + s[0] * n(rng);
+                        q.y += q.th.sin() * dp_m + s[1] * n(rng);
+                        q.th = wrap_pi(q.th + dtheta_rad + s[2] * n(rng));
+                    }
+                    self.t = Some(self.t.map_or(t, |t0| t0.max(t)));
+                } else {
+                    self.advance(t, rng);
+                }
+            }
+            TagInput::Aoa { t, anchor, dist } => {
+                self.advance(t, rng);
+                if self.p.use_aoa && !dist.is_empty() {
+                    let nb = dist.len();
+                    self.weigh(rng, |q| {
+                        let alpha = (anchor[1] - q.y).atan2(anchor[0] - q.x) - q.th;
+                        f64::from(dist[bin_of(alpha, nb)])
+                    });
+                }
+            }
+            TagInput::Range {
+                t,
+                anchor,
+                range_m,
+                std_m,
+            } => {
+                self.advance(t, rng);
+                if self.p.use_range && range_m.is_finite() && std_m > 0.0 {
+                    let inv = 1.0 / (2.0 * std_m * std_m);
+                    self.weigh(rng, |q| {
+                        let r = (q.x - anchor[0]).hypot(q.y - anchor[1]);
+                        (-(r - range_m).powi(2) * inv).exp()
+                    });
+                }
+            }
+        }
+        self.estimate()
+    }
+
+    /// Run the process up to `t`: the random walk adds its noise per elapsed step; the
+    /// odometry model waits for odometry (between two odometry records nothing moves).
+    fn advance(&mut self, t: f64, rng: &mut impl Rng) {
+        if !t.is_finite() {
+            return;
+        }
+        let Some(t0) = self.t else {
+            self.t = Some(t);
+            return;
+        };
+        if t <= t0 {
+            return;
+        }
+        if self.p.process == Process::RandomWalk {
+            let steps = ((t - t0) / self.p.step_s).floor();
+            if steps < 1.0 {
+                return;
+            }
+            let s = self.p.walk_sigma.map(|v| v * steps.sqrt());
+            for q in &mut self.particles {
+                q.x += s[0] * n(rng);
+                q.y += s[1] * n(rng);
+                q.th = wrap_pi(q.th + s[2] * n(rng));
+            }
+            self.t = Some(t0 + steps * self.p.step_s);
+        } else {
+            self.t = Some(t);
+        }
+    }
+
+    /// Weight every particle by `lik`, then resample; skipped (and counted) when no particle
+    /// has any likelihood.
+    fn weigh(&mut self, rng: &mut impl Rng, lik: impl Fn(&Pose) -> f64) {
+        let mut total = 0.0;
+        for (q, w) in self.particles.iter().zip(self.weights.iter_mut()) {
+            let l = lik(q);
+            *w = if l.is_finite() && l > 0.0 { l } else { 0.0 };
+            total += *w;
+        }
+        if !(total.is_finite() && total > 0.0) {
+            self.degenerate += 1;
+            self.weights.fill(1.0);
+            return;
+        }
+        systematic_resample(&self.weights, rng.random::<f64>(), &mut self.scratch);
+        let old = self.particles.clone();
+        for (dst, &i) in self.particles.iter_mut().zip(&self.scratch) {
+            *dst = old[i];
+        }
+        self.weights.fill(1.0);
+    }
+
+    /// Mean position and circular mean heading of the (equally weighted) particles.
+    pub fn estimate(&self) -> TagEstimate {
+        let n = self.particles.len().max(1) as f64;
+        let (mut sx, mut sy, mut sc, mut ss) = (0.0, 0.0, 0.0, 0.0);
+        for q in &self.particles {
+            sx += q.x;
+            sy += q.y;
+            sc += q.th.cos();
+            ss += q.th.sin();
+        }
+        let (x, y) = (sx / n, sy / n);
+        let var: f64 = self
+            .particles
+            .iter()
+            .map(|q| (q.x - x).powi(2) + (q.y - y).powi(2))
+            .sum::<f64>()
+            / n;
+        let r = (sc / n).hypot(ss / n).clamp(1e-12, 1.0);
+        TagEstimate {
+            t: self.t.unwrap_or(f64::NAN),
+            x,
+            y,
+            heading: ss.atan2(sc),
+            pos_std_m: var.sqrt(),
+            heading_std_rad: (-2.0 * r.ln()).sqrt(),
+        }
+    }
+
+    /// The area the particles started in.
+    pub fn area(&self) -> Area {
+        self.area
+    }
+}
+
+fn n(rng: &mut impl Rng) -> f64 {
+    StandardNormal.sample(rng)
+}
+
+/// `a` wrapped into (−π, π].
+pub fn wrap_pi(a: f64) -> f64 {
+    let w = a.rem_euclid(TAU);
+    if w > PI {
+        w - TAU
+    } else {
+        w
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::aoa::dist::{bin_centre, N_BINS};
+    use rand::SeedableRng;
+    use rand_pcg::Pcg64Mcg;
+
+    const ROOM: Area = Area {
+        min: [0.0, 0.0],
+        max: [4.2, 4.3],
+    };
+    const ANCHORS: [[f64; 2]; 5] = [[0.2, 0.2], [4.0, 0.2], [4.0, 4.1], [0.2, 4.1], [2.1, 4.1]];
+
+    /// A sharp AOA distribution around `alpha` (a von Mises-like bump, κ large).
+    #[allow(clippy::cast_possible_truncation)] // the network's distributions are f32
+    fn bump(alpha: f64, width: f64) -> Vec<f32> {
+        let mut p: Vec<f32> = (0..N_BINS)
+            .map(|i| {
+                let d = crate::aoa::dist::angle_error(bin_centre(i, N_BINS), alpha);
+                (-(d / width).powi(2) / 2.0).exp() as f32 + 1e-4
+            })
+            .collect();
+        let s: f32 = p.iter().sum();
+        p.iter_mut().for_each(|x| *x /= s);
+        p
+    }
+
+    /// A robot driving a square loop at 0.25 m/s: poses every 15 ms for `seconds`.
+    fn drive(seconds: f64) -> Vec<(f64, [f64; 3])> {
+        let mut out = Vec::new();
+        let (mut x, mut y, mut th) = (1.0f64, 1.0f64, 0.0f64);
+        let mut leg = 0.0;
+        let mut t = 0.0;
+        while t < seconds {
+            out.push((t, [x, y, th]));
+            t += 0.015;
+            if leg < 2.0 {
+                x += th.cos() * 0.25 * 0.015;
+                y += th.sin() * 0.25 * 0.015;
+                leg += 0.25 * 0.015;
+            } else {
+                th = wrap_pi(th + 0.015 * PI); // 90° in 0.5 s
+                leg += 0.25 * 0.015;
+                if leg >= 2.0 + 0.125 {
+                    leg = 0.0;
+                }
+            }
+        }
+        out
+    }
+
+    fn run(p: TagParams, aoa: bool, range: bool, seed: u64) -> (f64, f64) {
+        let mut rng = Pcg64Mcg::seed_from_u64(seed);
+        let mut f = TagTracker::new(p, ROOM, &mut rng);
+        let path = drive(40.0);
+        let (mut se_pos, mut se_th, mut n) = (0.0, 0.0, 0);
+        for (k, w) in path.windows(2).enumerate() {
+            let ((_, a), (t, b)) = (w[0], w[1]);
+            let dp = (b[0] - a[0]).hypot(b[1] - a[1]);
+            f.update(
+                TagInput::Odometry {
+                    t,
+                    dp_m: dp,
+                    dtheta_rad: wrap_pi(b[2] - a[2]),
+                    dt_s: 0.015,
+                },
+                &mut rng,
+            );
+            // One anchor in turn every 3 steps (≈ 22 Hz).
+            if k % 3 == 0 {
+                let anchor = ANCHORS[(k / 3) % ANCHORS.len()];
+                if aoa {
+                    let alpha = (anchor[1] - b[1]).atan2(anchor[0] - b[0]) - b[2];
+                    let d = bump(alpha, 0.1);
+                    f.update(
+                        TagInput::Aoa {
+                            t,
+                            anchor,
+                            dist: &d,
+                        },
+                        &mut rng,
+                    );
+                }
+                if range {
+                    let r = (anchor[0] - b[0]).hypot(anchor[1] - b[1]);
+                    f.update(
+                        TagInput::Range {
+                            t,
+                            anchor,
+                            range_m: r,
+                            std_m: 0.05,
+                        },
+                        &mut rng,
+                    );
+                }
+            }
+            if t > 10.0 {
+                let e = f.estimate();
+                se_pos += (e.x - b[0]).powi(2) + (e.y - b[1]).powi(2);
+                se_th += wrap_pi(e.heading - b[2]).powi(2);
+                n += 1;
+            }
+        }
+        ((se_pos / n as f64).sqrt(), (se_th / n as f64).sqrt())
+    }
+
+    #[test]
+    fn expected_angle_by_hand() {
+        // A particle at (1, 1) facing +y sees an anchor at (2, 1) at −90°, i.e. bin of 270°.
+        let mut rng = Pcg64Mcg::seed_from_u64(1);
+        let mut f = TagTracker::new(
+            TagParams {
+                particles: 2,
+                ..TagParams::default()
+            },
+            ROOM,
+            &mut rng,
+        );
+        f.particles = vec![
+            Pose {
+                x: 1.0,
+                y: 1.0,
+                th: PI / 2.0,
+            },
+            Pose {
+                x: 3.0,
+                y: 3.0,
+                th: 0.0,
+            },
+        ];
+        let mut d = vec![0.0f32; N_BINS];
+        d[bin_of(1.5 * PI, N_BINS)] = 1.0;
+        let e = f.update(
+            TagInput::Aoa {
+                t: 0.0,
+                anchor: [2.0, 1.0],
+                dist: &d,
+            },
+            &mut rng,
+        );
+        // Only the first particle had likelihood: both are it after resampling.
+        assert_eq!((e.x, e.y), (1.0, 1.0));
+        assert!((e.heading - PI / 2.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn odometry_moves_particles_along_their_heading() {
+        let mut rng = Pcg64Mcg::seed_from_u64(2);
+        let p = TagParams {
+            particles: 500,
+            odometry_sigma: [0.0; 3],
+            ..TagParams::default()
+        };
+        let mut f = TagTracker::new(p, ROOM, &mut rng);
+        let before: Vec<[f64; 3]> = f.particles().collect();
+        f.update(
+            TagInput::Odometry {
+                t: 0.015,
+                dp_m: 0.1,
+                dtheta_rad: 0.2,
+                dt_s: 0.015,
+            },
+            &mut rng,
+        );
+        for (a, b) in before.iter().zip(f.particles()) {
+            assert!((b[0] - (a[0] + a[2].cos() * 0.1)).abs() < 1e-12);
+            assert!((b[1] - (a[1] + a[2].sin() * 0.1)).abs() < 1e-12);
+            assert!(wrap_pi(b[2] - a[2] - 0.2).abs() < 1e-12);
+        }
+    }
+
+    #[test]
+    fn range_update_concentrates_on_the_circle() {
+        let mut rng = Pcg64Mcg::seed_from_u64(3);
+        let mut f = TagTracker::new(TagParams::default(), ROOM, &mut rng);
+        f.update(
+            TagInput::Range {
+                t: 0.0,
+                anchor: [0.2, 0.2],
+                range_m: 2.0,
+                std_m: 0.05,
+            },
+            &mut rng,
+        );
+        let off: Vec<f64> = f
+            .particles()
+            .map(|q| ((q[0] - 0.2).hypot(q[1] - 0.2) - 2.0).abs())
+            .collect();
+        let within = off.iter().filter(|d| **d < 0.15).count();
+        assert!(within > 950, "{within} of 1000 within 3σ");
+    }
+
+    #[test]
+    fn tracks_a_driving_robot_with_each_combination() {
+        let odo = TagParams::default();
+        let walk = TagParams {
+            process: Process::RandomWalk,
+            ..TagParams::default()
+        };
+        let deg = 180.0 / PI;
+        // Odometry + AOA + range: tight in position and heading.
+        let (pos, th) = run(odo, true, true, 1);
+        assert!(
+            pos < 0.1 && th * deg < 5.0,
+            "odometry AOA+range: {pos:.3} m {:.1}°",
+            th * deg
+        );
+        // AOA alone observes position and heading (the thesis' point), less tightly (thesis
+        // P3 with a random walk: 0.37 m, 3.6°).
+        let (pos, th) = run(walk, true, false, 2);
+        assert!(
+            pos < 0.45 && th * deg < 10.0,
+            "walk AOA: {pos:.3} m {:.1}°",
+            th * deg
+        );
+        // Range alone with a random walk locates the robot but cannot see its heading.
+        let (pos, th) = run(walk, false, true, 3);
+        assert!(pos < 0.15, "walk range: {pos:.3} m");
+        assert!(
+            th * deg > 30.0,
+            "heading unobservable, yet {:.1}°",
+            th * deg
+        );
+    }
+}
