@@ -3,7 +3,7 @@
 //! Commands: `run` is the service on zenoh (the site's node samples in; map, tracks, presence
 //! and state queries out) until SIGTERM or SIGINT; `eval` runs a capture through the edge
 //! filters and the fusion core as fast as it can and writes what the service would publish as
-//! JSON Lines.
+//! JSON Lines; `train-aoa` and `eval-aoa` train and score the angle-of-arrival network.
 
 use std::fs::File;
 use std::io::{BufRead, BufReader, BufWriter, Write};
@@ -18,6 +18,8 @@ use cirrus_fusion::demo::{DemoEvent, DemoOptions};
 use cirrus_fusion::eval::Evaluator;
 use cirrus_protocol::capture::{CaptureReader, Line};
 use clap::{Parser, Subcommand};
+
+mod aoa_cli;
 
 #[derive(Parser)]
 #[command(
@@ -75,6 +77,66 @@ enum Command {
         #[arg(long)]
         duration: Option<f64>,
     },
+    /// Train the angle-of-arrival network (thesis P4) on the tag CIRs of captures, labelled
+    /// from ground truth or, without motion capture, from a range + odometry filter.
+    TrainAoa {
+        /// Capture files (uwb-capture v1).
+        #[arg(required = true)]
+        captures: Vec<PathBuf>,
+        /// Ground truth per capture, in order (`edge-node sim --truth`).
+        #[arg(long, conflicts_with = "fused")]
+        truth: Vec<PathBuf>,
+        /// Label from the tag filter's range + odometry estimates instead (P4 §6.3).
+        #[arg(long)]
+        fused: bool,
+        /// The model to write: weights (safetensors); its metadata goes beside it (.json).
+        #[arg(long)]
+        out: PathBuf,
+        #[command(flatten)]
+        train: TrainArgs,
+    },
+    /// Score an angle-of-arrival model on captures with ground truth: MAP errors below 15°
+    /// from one and from ten CIRs, calibration; or train and score leaving each capture out.
+    EvalAoa {
+        /// MODEL then captures; with --leave-one-out, captures only.
+        #[arg(required = true)]
+        inputs: Vec<PathBuf>,
+        /// Ground truth per capture, in order.
+        #[arg(long, required = true)]
+        truth: Vec<PathBuf>,
+        /// Train on all captures but one and score on that one, for each.
+        #[arg(long)]
+        leave_one_out: bool,
+        #[command(flatten)]
+        train: TrainArgs,
+    },
+}
+
+#[derive(clap::Args)]
+struct TrainArgs {
+    /// Hidden layer widths, comma-separated (thesis: 800,400,400).
+    #[arg(long, default_value = "800,400,400", value_delimiter = ',')]
+    hidden: Vec<usize>,
+    /// Epochs at most (training stops earlier when the validation loss stops falling).
+    #[arg(long, default_value_t = 200)]
+    max_epochs: usize,
+    /// Seed of the validation split, initial weights, batch order and dropout.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// The tag's antenna, recorded in the model's metadata.
+    #[arg(long, default_value = "unnamed")]
+    antenna: String,
+}
+
+impl TrainArgs {
+    fn options(self) -> aoa_cli::TrainOptions {
+        aoa_cli::TrainOptions {
+            hidden: self.hidden,
+            max_epochs: self.max_epochs,
+            seed: self.seed,
+            antenna: self.antenna,
+        }
+    }
 }
 
 #[derive(clap::Args)]
@@ -108,6 +170,46 @@ fn main() -> ExitCode {
             mqtt,
             duration,
         } => demo(scene, people, [port, web_port], mqtt, duration),
+        Command::TrainAoa {
+            captures,
+            truth,
+            fused,
+            out,
+            train,
+        } => {
+            let labels = if fused {
+                aoa_cli::Labels::Fused
+            } else if truth.is_empty() {
+                eprintln!("fusion-service: give --truth (one per capture) or --fused");
+                return ExitCode::from(EXIT_CONFIG);
+            } else {
+                aoa_cli::Labels::Truth(truth)
+            };
+            exit(aoa_cli::train_aoa(
+                &captures,
+                labels,
+                &out,
+                &train.options(),
+            ))
+        }
+        Command::EvalAoa {
+            inputs,
+            truth,
+            leave_one_out,
+            train,
+        } => {
+            let r = if leave_one_out {
+                aoa_cli::eval_aoa(None, &inputs, truth, Some(&train.options()))
+            } else {
+                match inputs.split_first() {
+                    Some((model, captures)) if !captures.is_empty() => {
+                        aoa_cli::eval_aoa(Some(model), captures, truth, None)
+                    }
+                    _ => Err(anyhow::anyhow!("give MODEL and at least one capture")),
+                }
+            };
+            exit(r)
+        }
         Command::Eval {
             capture,
             config,

@@ -18,9 +18,17 @@ use rand_pcg::Pcg64Mcg;
 
 /// `seconds` of the vacuum scene: its capture and the tags' true poses.
 fn simulate(seconds: f64) -> (Capture, BTreeMap<DeviceId, PoseTrack>) {
+    simulate_seed(seconds, None)
+}
+
+/// The same with another seed of the scene (its noise, clocks and medium access).
+fn simulate_seed(seconds: f64, seed: Option<u64>) -> (Capture, BTreeMap<DeviceId, PoseTrack>) {
     let path =
         PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../edge-node/scenes/vacuum-tag.toml");
-    let scene = Scene::from_toml_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+    let mut scene = Scene::from_toml_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+    if let Some(s) = seed {
+        scene.seed = s;
+    }
     let header = scene.capture_header().unwrap();
     let mut sim = Simulator::new(scene).unwrap();
     let mut records = Vec::new();
@@ -165,4 +173,146 @@ fn training_is_deterministic_for_a_seed() {
     };
     assert_eq!(run(7), run(7));
     assert_ne!(run(7), run(8));
+}
+
+/// A capture file and its truth file of `seconds` of the vacuum scene with `seed`.
+fn write_capture(dir: &std::path::Path, seconds: f64, seed: u64) -> (PathBuf, PathBuf) {
+    use cirrus_protocol::capture::CaptureWriter;
+    let (capture, truth) = simulate_seed(seconds, Some(seed));
+    let (mut w, head) = CaptureWriter::new(&capture.header).unwrap();
+    let mut text = head + "\n";
+    for r in &capture.records {
+        text.push_str(&w.record(r).unwrap());
+        text.push('\n');
+    }
+    let c = dir.join(format!("vacuum-{seed}.jsonl"));
+    std::fs::write(&c, text).unwrap();
+    let mut t = String::new();
+    for (id, track) in &truth {
+        for (time, p) in &track.poses {
+            t.push_str(&format!(
+                "{{\"type\":\"tag\",\"t\":{time},\"id\":\"{}\",\"x\":{},\"y\":{},\"heading\":{}}}\n",
+                id.0, p[0], p[1], p[2]
+            ));
+        }
+    }
+    let tp = dir.join(format!("vacuum-{seed}.truth.jsonl"));
+    std::fs::write(&tp, t).unwrap();
+    (c, tp)
+}
+
+fn os<'a>(v: &[&'a str]) -> Vec<&'a std::ffi::OsStr> {
+    v.iter().map(|s| std::ffi::OsStr::new(*s)).collect()
+}
+
+fn fusion(args: &[&std::ffi::OsStr]) -> (bool, String, String) {
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_fusion-service"))
+        .args(args)
+        .output()
+        .unwrap();
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+#[test]
+fn the_commands_train_with_truth_or_fused_labels_and_score() {
+    let dir = std::env::temp_dir().join(format!("cirrus-aoa-cli-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let (c1, t1) = write_capture(&dir, 25.0, 11);
+    let (c2, t2) = write_capture(&dir, 10.0, 12);
+    let model = dir.join("m.safetensors");
+    let small = ["--hidden", "64,64", "--max-epochs", "6"];
+    let mut args = os(&["train-aoa"]);
+    args.extend([
+        c1.as_os_str(),
+        "--truth".as_ref(),
+        t1.as_os_str(),
+        "--out".as_ref(),
+        model.as_os_str(),
+    ]);
+    args.extend(os(&small));
+    let (ok, _, err) = fusion(&args);
+    assert!(ok, "{err}");
+    assert!(
+        err.contains("epoch   1: train loss"),
+        "progress is shown: {err}"
+    );
+    let meta: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("m.json")).unwrap()).unwrap();
+    assert_eq!(meta["training"]["labels"], "truth");
+    assert_eq!(meta["hidden"], serde_json::json!([64, 64]));
+
+    // Scored on the other capture.
+    let mut args = os(&["eval-aoa"]);
+    args.extend([
+        model.as_os_str(),
+        c2.as_os_str(),
+        "--truth".as_ref(),
+        t2.as_os_str(),
+    ]);
+    let (ok, out, err) = fusion(&args);
+    assert!(ok, "{err}");
+    let share = |out: &str, key: &str| -> f64 {
+        let at = out.find(key).unwrap_or_else(|| panic!("{key:?} in {out}"));
+        out[at + key.len()..]
+            .trim_start()
+            .split(' ')
+            .next()
+            .unwrap()
+            .parse()
+            .unwrap()
+    };
+    let single = share(&out, "MAP error < 15°:");
+    // Chance is 8.3 %; six epochs of a small network on 25 s do better.
+    assert!(single > 15.0 && single <= 100.0, "{out}");
+    assert!(out.contains("calibration error"), "{out}");
+
+    // Without motion capture: labels from the range + odometry filter.
+    let fused = dir.join("fused.safetensors");
+    let mut args = os(&["train-aoa"]);
+    args.extend([
+        c1.as_os_str(),
+        "--fused".as_ref(),
+        "--out".as_ref(),
+        fused.as_os_str(),
+    ]);
+    args.extend(os(&small));
+    let (ok, _, err) = fusion(&args);
+    assert!(ok, "{err}");
+    let meta: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("fused.json")).unwrap()).unwrap();
+    assert_eq!(meta["training"]["labels"], "fused");
+
+    // Leave one capture out: a line per fold and the mean.
+    let mut args = os(&["eval-aoa", "--leave-one-out"]);
+    args.extend([
+        c1.as_os_str(),
+        c2.as_os_str(),
+        "--truth".as_ref(),
+        t1.as_os_str(),
+        "--truth".as_ref(),
+        t2.as_os_str(),
+    ]);
+    args.extend(os(&["--hidden", "32", "--max-epochs", "2"]));
+    let (ok, out, err) = fusion(&args);
+    assert!(ok, "{err}");
+    assert_eq!(out.matches("held out").count(), 2, "{out}");
+    assert!(out.contains("mean over folds"), "{out}");
+
+    // Mistakes are named.
+    let mut args = os(&["train-aoa"]);
+    args.extend([
+        c1.as_os_str(),
+        c2.as_os_str(),
+        "--truth".as_ref(),
+        t1.as_os_str(),
+        "--out".as_ref(),
+        model.as_os_str(),
+    ]);
+    let (ok, _, err) = fusion(&args);
+    assert!(!ok && err.contains("2 captures but 1 truth files"), "{err}");
+    let _ = std::fs::remove_dir_all(&dir);
 }

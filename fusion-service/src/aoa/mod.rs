@@ -3,6 +3,8 @@
 
 pub mod data;
 pub mod dist;
+pub mod eval;
 pub mod features;
+pub mod fused;
 pub mod model;
 pub mod train;
