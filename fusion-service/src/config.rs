@@ -39,6 +39,11 @@
 //! # root_ca = "ca.pem"        # default: the system's bundle /etc/ssl/certs/ca-certificates.crt
 //! # cert = "client.pem"       # client certificate and key, for brokers that ask
 //! # key = "client-key.pem"
+//! [tags]                      # tags (robot vacuums, …) tracked by thesis P4's filter
+//! ids = [9]                   # their ranges stay out of the map
+//! # model = "vacuum.safetensors"  # angle-of-arrival network (train-aoa); absent: no AOA
+//! # process = "odometry"      # or "random-walk"; particles = 1000, aoa/ranges = true,
+//! #                           # range_std_m = 0.1 for ranges that carry none
 //! [web]                       # the live map; absent: not served
 //! listen = "127.0.0.1:8480"
 //! ```
@@ -77,6 +82,23 @@ pub struct Config {
     pub web: Option<std::net::SocketAddr>,
     /// The MQTT broker (`[mqtt]`); `None`: no MQTT.
     pub mqtt: Option<crate::mqtt::MqttSettings>,
+    /// The tags' angle-of-arrival model (`[tags] model`), loaded and checked.
+    pub aoa: Option<AoaModel>,
+}
+
+/// A loaded angle-of-arrival model and where it came from.
+#[derive(Debug, Clone)]
+pub struct AoaModel {
+    /// The weights file.
+    pub path: std::path::PathBuf,
+    /// The network.
+    pub net: std::sync::Arc<crate::aoa::model::AoaNet>,
+}
+
+impl PartialEq for AoaModel {
+    fn eq(&self, other: &Self) -> bool {
+        self.path == other.path
+    }
 }
 
 #[derive(Debug, Default, Deserialize)]
@@ -100,6 +122,22 @@ struct Raw {
     zenoh: ZenohSection,
     web: Option<RawWeb>,
     mqtt: Option<RawMqtt>,
+    tags: Option<RawTags>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawTags {
+    ids: Vec<u16>,
+    model: Option<std::path::PathBuf>,
+    process: Option<String>,
+    particles: Option<usize>,
+    aoa: Option<bool>,
+    ranges: Option<bool>,
+    range_std_m: Option<f64>,
+    resample_below: Option<f64>,
+    aoa_floor: Option<f64>,
+    aoa_tempering: Option<f64>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -350,6 +388,70 @@ fn build(raw: Raw, file: Option<&Path>, flags: &Overrides) -> Result<Config, Con
         }
         core.presence_period_s = p;
     }
+    // Tags.
+    let mut aoa = None;
+    if let Some(t) = raw.tags {
+        if t.ids.is_empty() {
+            return Err(in_file("tags.ids", "name at least one tag".into()));
+        }
+        core.tags.ids = t.ids.iter().map(|&d| DeviceId(d)).collect();
+        let f = &mut core.tags.filter;
+        match t.process.as_deref() {
+            None | Some("odometry") => f.process = crate::tag_tracker::Process::Odometry,
+            Some("random-walk") => f.process = crate::tag_tracker::Process::RandomWalk,
+            Some(other) => {
+                return Err(in_file(
+                    "tags.process",
+                    format!("{other:?} is not odometry or random-walk"),
+                ))
+            }
+        }
+        if let Some(n) = t.particles {
+            if !(10..=100_000).contains(&n) {
+                return Err(in_file("tags.particles", "must lie in 10..=100000".into()));
+            }
+            f.particles = n;
+        }
+        for (key, v, slot) in [
+            (
+                "tags.resample_below",
+                t.resample_below,
+                &mut f.resample_below,
+            ),
+            ("tags.aoa_floor", t.aoa_floor, &mut f.aoa_floor),
+            ("tags.aoa_tempering", t.aoa_tempering, &mut f.aoa_tempering),
+        ] {
+            if let Some(v) = v {
+                if !(v.is_finite() && (0.0..=1.0).contains(&v)) {
+                    return Err(in_file(key, "must lie in [0, 1]".into()));
+                }
+                *slot = v;
+            }
+        }
+        f.use_aoa = t.aoa.unwrap_or(true);
+        f.use_range = t.ranges.unwrap_or(true);
+        if let Some(r) = t.range_std_m {
+            if !positive(r) {
+                return Err(in_file("tags.range_std_m", "must be positive".into()));
+            }
+            core.tags.range_std_m = r;
+        }
+        if let Some(m) = t.model {
+            let path = match (file.and_then(Path::parent), m.is_relative()) {
+                (Some(dir), true) if !dir.as_os_str().is_empty() => dir.join(m),
+                _ => m,
+            };
+            let net = crate::aoa::model::AoaNet::load(&path)
+                .map_err(|e| in_file("tags.model", e.to_string()))?;
+            aoa = Some(AoaModel {
+                path,
+                net: std::sync::Arc::new(net),
+            });
+        } else if f.use_aoa {
+            // Without a model there is no angle of arrival: ranges and odometry only.
+            f.use_aoa = false;
+        }
+    }
     for (i, z) in raw.zone.into_iter().enumerate() {
         let key = format!("zone[{i}]");
         let name = Name::new(z.name).map_err(|e| in_file(&format!("{key}.name"), e.to_string()))?;
@@ -442,6 +544,7 @@ fn build(raw: Raw, file: Option<&Path>, flags: &Overrides) -> Result<Config, Con
         zenoh,
         web,
         mqtt,
+        aoa,
     })
 }
 

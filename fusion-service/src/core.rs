@@ -18,14 +18,17 @@
 use std::collections::BTreeMap;
 
 use cirrus_protocol::mesh::{
-    self, DevicePosition, DevicePositions, NodeStatus, Occupancy, TargetPath, Track,
+    self, CirWindow, DevicePosition, DevicePositions, NodeStatus, Occupancy, Odometry, TagPose,
+    TargetPath, Track,
 };
 use cirrus_protocol::{DeviceId, Name};
 use rand::Rng;
 use serde_json::{json, Value};
 
+use crate::aoa::model::AoaNet;
 use crate::map::{MapParams, NetworkMap, Solution};
 use crate::presence::{Person, Presence, Zone};
+use crate::tags::{Tags, TagsParams};
 use crate::thesis_tracker::{Area, Observation, ThesisParams, ThesisTracker};
 use crate::tracker::{Tracker, TrackerParams};
 
@@ -67,6 +70,8 @@ pub struct CoreParams {
     pub track_period_s: f64,
     /// Every zone is reported this often, s.
     pub presence_period_s: f64,
+    /// The tags.
+    pub tags: TagsParams,
 }
 
 impl CoreParams {
@@ -86,6 +91,7 @@ impl CoreParams {
             hold_s: 60.0,
             track_period_s: 0.1,
             presence_period_s: 10.0,
+            tags: TagsParams::default(),
         }
     }
 }
@@ -106,6 +112,10 @@ pub enum Input {
         /// Whether it is online.
         alive: bool,
     },
+    /// A CIR window a tag received (angle of arrival).
+    CirWindow(CirWindow),
+    /// Wheel odometry of a tag.
+    Odometry(Odometry),
     /// Time passes without measurements (the shell's estimate of the site clock now).
     Tick(f64),
 }
@@ -131,6 +141,8 @@ pub enum Output {
     },
     /// A zone's occupancy changed, or its periodic report.
     Presence(Occupancy),
+    /// A tag's pose, every `track_period_s` while the tag is heard from.
+    TagPose(TagPose),
 }
 
 /// Counters of what the core received and dropped.
@@ -187,6 +199,7 @@ pub struct Core<R: Rng> {
     counts: CoreCounts,
     /// The latest target path per channel (tx, rx): its time and delay, ns (first edge).
     latest_paths: BTreeMap<(DeviceId, DeviceId), (f64, f64)>,
+    tags: Tags,
 }
 
 impl<R: Rng> std::fmt::Debug for Core<R> {
@@ -205,7 +218,13 @@ const MAX_DELAY_NS: f64 = 200.0;
 impl<R: Rng> Core<R> {
     /// A core with nothing known yet; `rng` drives the particle filters.
     pub fn new(p: CoreParams, rng: R) -> Self {
+        Self::with_aoa(p, rng, None)
+    }
+
+    /// A core whose tags use the angle-of-arrival model `aoa`.
+    pub fn with_aoa(p: CoreParams, rng: R, aoa: Option<std::sync::Arc<AoaNet>>) -> Self {
         Self {
+            tags: Tags::new(p.tags.clone(), aoa),
             map: NetworkMap::new(p.map.clone()),
             presence: Presence::new(p.zones.clone(), p.hold_s, 0.0),
             p,
@@ -235,6 +254,11 @@ impl<R: Rng> Core<R> {
         self.counts
     }
 
+    /// What the tags received and dropped.
+    pub fn tag_counts(&self) -> crate::tags::TagCounts {
+        self.tags.counts()
+    }
+
     /// The core's clock: the latest time seen, s.
     pub fn now(&self) -> f64 {
         self.now
@@ -259,6 +283,29 @@ impl<R: Rng> Core<R> {
             Input::TargetPath(tp) => {
                 self.seen(tp.rx, tp.t, |n| n.target_paths += 1);
                 self.target_path(&tp, out);
+            }
+            Input::Range(r) if self.tags.is_tag(r.a) || self.tags.is_tag(r.b) => {
+                self.seen(r.a, r.t, |n| n.ranges += 1);
+                let sol = self.solution.as_ref();
+                let anchor =
+                    |d: DeviceId| sol.and_then(|s| s.positions.get(&d)).map(|p| [p.x, p.y]);
+                self.tags.range(&r, anchor, &mut self.rng);
+                self.clock(r.t, out);
+            }
+            Input::CirWindow(w) => {
+                self.seen(w.rx, w.t, |_| {});
+                let sol = self.solution.as_ref();
+                let anchor =
+                    |d: DeviceId| sol.and_then(|s| s.positions.get(&d)).map(|p| [p.x, p.y]);
+                if self.tags.is_tag(w.rx) {
+                    self.tags.cir(&w, anchor, &mut self.rng);
+                }
+                self.clock(w.t, out);
+            }
+            Input::Odometry(o) => {
+                self.seen(o.device, o.t, |_| {});
+                self.tags.odometry(&o, &mut self.rng);
+                self.clock(o.t, out);
             }
             Input::Range(r) => {
                 self.seen(r.a, r.t, |n| n.ranges += 1);
@@ -371,6 +418,7 @@ impl<R: Rng> Core<R> {
                 t + self.p.track_period_s
             };
             self.report_tracks(t, out);
+            out.extend(self.tags.poses(t).into_iter().map(Output::TagPose));
         }
         if t >= self.next_presence {
             self.next_presence = t + self.p.presence_period_s;
@@ -423,6 +471,7 @@ impl<R: Rng> Core<R> {
                 .area
                 .or_else(|| Area::around(msg.devices.iter().map(|d| [d.x, d.y]), self.p.margin_m));
             if let Some(area) = area {
+                self.tags.set_area(area);
                 self.people = Some(match self.p.mode {
                     Mode::Default => {
                         People::Default(Box::new(Tracker::new(self.p.tracker, area, &mut self.rng)))
@@ -619,6 +668,11 @@ impl<R: Rng> Core<R> {
                "offset_ns": offset, "particles": clouds, "ellipses": ellipses})
     }
 
+    /// `state/tags`: every tag's latest pose.
+    pub fn state_tags(&self) -> Value {
+        self.tags.state(self.now, self.p.site.as_str())
+    }
+
     /// Answer `state/<what>`; `None` for an unknown part.
     pub fn state(&self, what: &str) -> Option<Value> {
         match what {
@@ -626,13 +680,14 @@ impl<R: Rng> Core<R> {
             "tracks" => Some(self.state_tracks()),
             "zones" => Some(self.state_zones()),
             "nodes" => Some(self.state_nodes()),
+            "tags" => Some(self.state_tags()),
             _ => None,
         }
     }
 }
 
 /// The parts of `state/` the core answers.
-pub const STATE_PARTS: [&str; 4] = ["map", "tracks", "zones", "nodes"];
+pub const STATE_PARTS: [&str; 5] = ["map", "tracks", "zones", "nodes", "tags"];
 
 #[cfg(test)]
 mod tests {

@@ -116,6 +116,7 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> Result<(
             m,
             &site,
             config.core.zones.iter().map(|z| z.name.clone()).collect(),
+            config.core.tags.ids.clone(),
         )
     });
     // The web map, when configured: frames of the core's state every tick.
@@ -220,8 +221,9 @@ async fn publish(
         let result = match action(site, &o) {
             Ok(Action::Put(key, json)) => {
                 if let Some(m) = mqtt.as_mut() {
-                    // Presence and the map are state: retained. Tracks are a stream.
-                    let retain = !matches!(o, Output::Track { .. });
+                    // Presence and the map are state: retained. Tracks and tag poses are
+                    // streams.
+                    let retain = !matches!(o, Output::Track { .. } | Output::TagPose(_));
                     m.publish(&key.to_string(), json.clone(), retain);
                 }
                 session
@@ -260,6 +262,7 @@ fn action(site: &Name, o: &Output) -> Result<Action, MeshError> {
             Action::Put(Key::Track { site, id: track.id }, mesh::to_json(track)?)
         }
         Output::TrackEnded { id, .. } => Action::Delete(Key::Track { site, id: *id }),
+        Output::TagPose(p) => Action::Put(Key::TagPose { site, tag: p.tag }, mesh::to_json(p)?),
         Output::Presence(p) => Action::Put(
             Key::Presence {
                 site,
@@ -298,7 +301,11 @@ impl Shell {
             })
             .collect();
         Self {
-            core: Core::new(config.core.clone(), Pcg64Mcg::seed_from_u64(config.seed)),
+            core: Core::with_aoa(
+                config.core.clone(),
+                Pcg64Mcg::seed_from_u64(config.seed),
+                config.aoa.as_ref().map(|m| m.net.clone()),
+            ),
             parts,
             anchor: None,
             undecodable: 0,
@@ -355,6 +362,7 @@ impl Shell {
             "tracks": self.core.state_tracks(),
             "zones": self.core.state_zones(),
             "nodes": self.core.state_nodes(),
+            "tags": self.core.state_tags(),
         })
         .to_string()
     }
@@ -367,6 +375,7 @@ impl Shell {
             "tracks": self.core.state_tracks(),
             "zones": self.core.state_zones(),
             "nodes": self.core.state_nodes(),
+            "tags": self.core.state_tags(),
             "detail": self.core.state_detail(100, 0.5),
         })
         .to_string()
@@ -448,11 +457,12 @@ mod tests {
                 "cirrus/home/state/map",
                 "cirrus/home/state/tracks",
                 "cirrus/home/state/zones",
-                "cirrus/home/state/nodes"
+                "cirrus/home/state/nodes",
+                "cirrus/home/state/tags"
             ]
         );
-        assert_eq!(replies(&s, "cirrus/home/state/*").len(), 4);
-        assert_eq!(replies(&s, "cirrus/home/**").len(), 4);
+        assert_eq!(replies(&s, "cirrus/home/state/*").len(), 5);
+        assert_eq!(replies(&s, "cirrus/home/**").len(), 5);
         assert_eq!(
             replies(&s, "cirrus/home/state/nodes"),
             ["cirrus/home/state/nodes"]
@@ -495,9 +505,11 @@ mod tests {
         let t = Instant::now();
         s.sample("cirrus/home/node/1/range/2", b"\x01garbage", t);
         s.sample("cirrus/home/node/01/range/2", b"", t);
-        s.sample("cirrus/home/node/1/cir/2", b"not decoded at all", t);
+        s.sample("cirrus/home/node/1/cir/2", b"not a CIR window", t);
+        // The service's own outputs are not inputs: not decoded at all.
+        s.sample("cirrus/home/tag/9/pose", b"{}", t);
         s.alive("cirrus/home/node/x/alive", true);
-        assert_eq!(s.undecodable, 2);
+        assert_eq!(s.undecodable, 3);
         assert!(s.out.is_empty());
     }
 

@@ -60,6 +60,19 @@ pub enum EvalEvent {
         /// People in it now.
         count: u32,
     },
+    /// A tag's pose.
+    Tag {
+        /// Time.
+        t: f64,
+        /// The tag.
+        id: u16,
+        /// Metres.
+        x: f64,
+        /// Metres.
+        y: f64,
+        /// Radians.
+        heading: f64,
+    },
 }
 
 impl EvalEvent {
@@ -80,6 +93,15 @@ impl EvalEvent {
                 y,
                 present,
             } => json!({"type": "track", "t": t, "id": id, "x": x, "y": y, "present": present}),
+            EvalEvent::Tag {
+                t,
+                id,
+                x,
+                y,
+                heading,
+            } => {
+                json!({"type": "tag", "t": t, "id": id.to_string(), "x": x, "y": y, "heading": heading})
+            }
             EvalEvent::Presence {
                 t,
                 zone,
@@ -119,7 +141,7 @@ impl Evaluator {
     pub fn new(config: &Config, header: &Header) -> Result<Self, EvalError> {
         let node = NodeCore::new(NodeSettings {
             site: config.core.site.clone(),
-            tags: Default::default(),
+            tags: config.core.tags.ids.iter().copied().collect(),
             radio: Radio {
                 sample_period_ns: header.sample_period_ns,
                 preamble_symbols: header.preamble_symbols,
@@ -130,7 +152,11 @@ impl Evaluator {
         let rng = <Pcg64Mcg as rand::SeedableRng>::seed_from_u64(config.seed);
         Ok(Self {
             node,
-            core: Core::new(config.core.clone(), rng),
+            core: Core::with_aoa(
+                config.core.clone(),
+                rng,
+                config.aoa.as_ref().map(|m| m.net.clone()),
+            ),
             dims: config.core.map.dims,
             publications: Vec::new(),
             outputs: Vec::new(),
@@ -214,6 +240,13 @@ impl Evaluator {
                         });
                     }
                 }
+                Output::TagPose(p) => out.push(EvalEvent::Tag {
+                    t: p.t,
+                    id: p.tag.0,
+                    x: p.x,
+                    y: p.y,
+                    heading: p.heading_rad,
+                }),
                 Output::Presence(o) => {
                     let now = (o.occupied, o.count);
                     let before = self.zones.insert(o.zone.as_str().to_string(), now);

@@ -16,6 +16,7 @@ pub mod map;
 pub mod mqtt;
 pub mod presence;
 pub mod tag_tracker;
+pub mod tags;
 pub mod thesis_tracker;
 pub mod tracker;
 pub mod web;

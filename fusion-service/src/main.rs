@@ -463,5 +463,12 @@ fn eval(path: &Path, config: &Config, out_path: &Path, strict: bool) -> Result<(
         c.ranges,
         started.elapsed().as_secs_f64()
     );
+    if !ev.core().params().tags.ids.is_empty() {
+        let t = ev.core().tag_counts();
+        eprintln!(
+            "fusion-service: tags: {} AOA, {} range and {} odometry updates, {} inputs dropped",
+            t.aoa, t.ranges, t.odometry, t.dropped
+        );
+    }
     Ok(())
 }

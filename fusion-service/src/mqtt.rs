@@ -8,8 +8,9 @@
 //! - **availability** on `cirrus/<site>/status`: `online` (retained) once connected, `offline`
 //!   as the connection's last will and on a clean shutdown;
 //! - **Home Assistant discovery** (retained) under `<prefix>/…` (default `homeassistant`): per
-//!   zone a `binary_sensor` (device class `occupancy`) and a people-count `sensor`, all under
-//!   one device per site; published again whenever `<prefix>/status` says `online` (Home
+//!   zone a `binary_sensor` (device class `occupancy`) and a people-count `sensor`, per tag a
+//!   `device_tracker` (`home` while it reports, x/y/heading as attributes), all under one
+//!   device per site; published again whenever `<prefix>/status` says `online` (Home
 //!   Assistant restarted) and on every reconnection.
 //!
 //! The connection is plain TCP, or TLS (rustls) with `[mqtt.tls]`: the broker's certificate
@@ -22,7 +23,7 @@
 
 use std::time::Duration;
 
-use cirrus_protocol::Name;
+use cirrus_protocol::{DeviceId, Name};
 use rumqttc::{
     AsyncClient, Event, LastWill, MqttOptions, Packet, QoS, TlsConfiguration, Transport,
 };
@@ -80,8 +81,13 @@ pub fn availability_topic(site: &Name) -> String {
     format!("cirrus/{site}/status")
 }
 
-/// The Home Assistant discovery messages for `site` and `zones`: (topic, JSON).
-pub fn discovery(prefix: &str, site: &Name, zones: &[Name]) -> Vec<(String, String)> {
+/// The Home Assistant discovery messages for `site`, its `zones` and its `tags`: (topic, JSON).
+pub fn discovery(
+    prefix: &str,
+    site: &Name,
+    zones: &[Name],
+    tags: &[DeviceId],
+) -> Vec<(String, String)> {
     let device = json!({
         "identifiers": [format!("cirrus_{site}")],
         "name": format!("Cirrus {site}"),
@@ -121,12 +127,39 @@ pub fn discovery(prefix: &str, site: &Name, zones: &[Name]) -> Vec<(String, Stri
             .to_string(),
         ));
     }
+    for tag in tags {
+        let id = format!("cirrus_{site}_tag_{tag}");
+        let pose = format!("cirrus/{site}/tag/{tag}/pose");
+        // A tag that reports is at home; its position in the site's frame rides along as
+        // attributes.
+        out.push((
+            format!("{prefix}/device_tracker/{id}/config"),
+            json!({
+                "name": format!("Tag {tag}"),
+                "unique_id": id,
+                "state_topic": pose,
+                "value_template": "home",
+                "json_attributes_topic": pose,
+                "json_attributes_template":
+                    "{{ {'x': value_json.x, 'y': value_json.y, 'heading_rad': value_json.heading_rad} | tojson }}",
+                "source_type": "bluetooth_le",
+                "availability_topic": availability,
+                "device": device,
+            })
+            .to_string(),
+        ));
+    }
     out
 }
 
 impl Mqtt {
     /// Connect (in the background, retrying) to the broker of `settings`.
-    pub fn start(settings: &MqttSettings, site: &Name, zones: Vec<Name>) -> Self {
+    pub fn start(
+        settings: &MqttSettings,
+        site: &Name,
+        zones: Vec<Name>,
+        tags: Vec<DeviceId>,
+    ) -> Self {
         let mut opts = MqttOptions::new(&settings.client_id, &settings.host, settings.port);
         opts.set_keep_alive(Duration::from_secs(10));
         if let Some((user, password)) = &settings.credentials {
@@ -149,7 +182,7 @@ impl Mqtt {
         ));
         let (client, mut events) = AsyncClient::new(opts, 256);
         let status_topic = format!("{}/status", settings.discovery_prefix);
-        let announce = discovery(&settings.discovery_prefix, site, &zones);
+        let announce = discovery(&settings.discovery_prefix, site, &zones, &tags);
         let c = client.clone();
         let broker = format!("{}:{}", settings.host, settings.port);
         let task = tokio::spawn(async move {
@@ -221,8 +254,15 @@ mod tests {
     fn discovery_names_one_device_and_two_entities_per_zone() {
         let site = Name::new("home").unwrap();
         let zones = vec![Name::new("kitchen").unwrap(), Name::new("hall").unwrap()];
-        let d = discovery("homeassistant", &site, &zones);
-        assert_eq!(d.len(), 4);
+        let d = discovery("homeassistant", &site, &zones, &[DeviceId(9)]);
+        assert_eq!(d.len(), 5);
+        let tracker: serde_json::Value = serde_json::from_str(&d[4].1).unwrap();
+        assert_eq!(
+            d[4].0,
+            "homeassistant/device_tracker/cirrus_home_tag_9/config"
+        );
+        assert_eq!(tracker["json_attributes_topic"], "cirrus/home/tag/9/pose");
+        assert_eq!(tracker["state_topic"], "cirrus/home/tag/9/pose");
         assert_eq!(
             d[0].0,
             "homeassistant/binary_sensor/cirrus_home_kitchen_occupancy/config"

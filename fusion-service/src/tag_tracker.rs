@@ -31,7 +31,13 @@ pub enum Process {
     Odometry,
 }
 
-/// Parameters, defaults from thesis P4 §6.2.
+/// Parameters: thesis P4 §6.2's, except that by default AOA likelihoods are tempered and
+/// particles resampled only when the effective size halves ([`TagParams::thesis`] is the
+/// thesis exactly). On the simulated vacuum (`cargo bench -p cirrus-tests --bench aoa`) the
+/// thesis filter with the odometry model reached 0.30 m / 4.6° from AOA alone and 0.13 m /
+/// 3.1° with ranges; tempered (κ = 0.1), 0.008 m / 1.5° and 0.025 m / 1.4°: the tag hears
+/// hundreds of CIRs a second from five anchors, and multiplying them all in as if independent
+/// collapses the cloud onto whatever the first confident mistake favoured.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct TagParams {
     /// Particles (thesis: 1000).
@@ -48,6 +54,16 @@ pub struct TagParams {
     pub use_aoa: bool,
     /// Use range updates.
     pub use_range: bool,
+    /// Resample when the effective sample size falls below this share of the particles
+    /// (thesis: after every update, i.e. 1; weights otherwise carry over between updates).
+    pub resample_below: f64,
+    /// Share of a uniform distribution mixed into every AOA distribution, so that one wrong
+    /// but confident distribution cannot empty the right part of the cloud (thesis: 0).
+    pub aoa_floor: f64,
+    /// Exponent of every AOA likelihood (thesis: 1). Consecutive CIRs of one anchor seen from
+    /// nearly the same pose are far from independent; an exponent below 1 keeps the filter
+    /// from counting the same evidence hundreds of times a second.
+    pub aoa_tempering: f64,
 }
 
 impl Default for TagParams {
@@ -61,6 +77,20 @@ impl Default for TagParams {
             odometry_sigma: [0.002, 0.002, 1.5 * deg],
             use_aoa: true,
             use_range: true,
+            resample_below: 0.5,
+            aoa_floor: 0.0,
+            aoa_tempering: 0.1,
+        }
+    }
+}
+
+impl TagParams {
+    /// Thesis P4 §6.2 exactly: every likelihood as is, resampling after every update.
+    pub fn thesis() -> Self {
+        Self {
+            resample_below: 1.0,
+            aoa_tempering: 1.0,
+            ..Self::default()
         }
     }
 }
@@ -150,7 +180,7 @@ impl TagTracker {
             })
             .collect();
         Self {
-            weights: vec![1.0; p.particles],
+            weights: vec![1.0 / p.particles.max(1) as f64; p.particles],
             p,
             area,
             particles,
@@ -197,9 +227,18 @@ impl TagTracker {
                 self.advance(t, rng);
                 if self.p.use_aoa && !dist.is_empty() {
                     let nb = dist.len();
+                    let floor = self.p.aoa_floor.clamp(0.0, 1.0);
+                    let uniform = 1.0 / nb as f64;
+                    let kappa = self.p.aoa_tempering;
                     self.weigh(rng, |q| {
                         let alpha = (anchor[1] - q.y).atan2(anchor[0] - q.x) - q.th;
-                        f64::from(dist[bin_of(alpha, nb)])
+                        let l =
+                            (1.0 - floor) * f64::from(dist[bin_of(alpha, nb)]) + floor * uniform;
+                        if kappa == 1.0 {
+                            l
+                        } else {
+                            l.powf(kappa)
+                        }
                     });
                 }
             }
@@ -252,46 +291,58 @@ impl TagTracker {
         }
     }
 
-    /// Weight every particle by `lik`, then resample; skipped (and counted) when no particle
-    /// has any likelihood.
+    /// Multiply every particle's weight by `lik`, normalise, and resample when the effective
+    /// sample size fell below `resample_below` of the particles; skipped (and counted) when
+    /// no particle has any likelihood.
     fn weigh(&mut self, rng: &mut impl Rng, lik: impl Fn(&Pose) -> f64) {
         let mut total = 0.0;
+        let old: Vec<f64> = self.weights.clone();
         for (q, w) in self.particles.iter().zip(self.weights.iter_mut()) {
             let l = lik(q);
-            *w = if l.is_finite() && l > 0.0 { l } else { 0.0 };
+            *w *= if l.is_finite() && l > 0.0 { l } else { 0.0 };
             total += *w;
         }
         if !(total.is_finite() && total > 0.0) {
             self.degenerate += 1;
-            self.weights.fill(1.0);
+            self.weights = old;
             return;
         }
-        systematic_resample(&self.weights, rng.random::<f64>(), &mut self.scratch);
-        let old = self.particles.clone();
-        for (dst, &i) in self.particles.iter_mut().zip(&self.scratch) {
-            *dst = old[i];
+        let mut sq = 0.0;
+        for w in &mut self.weights {
+            *w /= total;
+            sq += *w * *w;
         }
-        self.weights.fill(1.0);
+        let n = self.particles.len() as f64;
+        if 1.0 / sq < self.p.resample_below * n || self.p.resample_below >= 1.0 {
+            systematic_resample(&self.weights, rng.random::<f64>(), &mut self.scratch);
+            let old = self.particles.clone();
+            for (dst, &i) in self.particles.iter_mut().zip(&self.scratch) {
+                *dst = old[i];
+            }
+            self.weights.fill(1.0 / n);
+        }
     }
 
-    /// Mean position and circular mean heading of the (equally weighted) particles.
+    /// Weighted mean position and circular mean heading of the particles.
     pub fn estimate(&self) -> TagEstimate {
-        let n = self.particles.len().max(1) as f64;
+        let total: f64 = self.weights.iter().sum();
+        let total = if total > 0.0 { total } else { 1.0 };
         let (mut sx, mut sy, mut sc, mut ss) = (0.0, 0.0, 0.0, 0.0);
-        for q in &self.particles {
-            sx += q.x;
-            sy += q.y;
-            sc += q.th.cos();
-            ss += q.th.sin();
+        for (q, w) in self.particles.iter().zip(&self.weights) {
+            let w = w / total;
+            sx += w * q.x;
+            sy += w * q.y;
+            sc += w * q.th.cos();
+            ss += w * q.th.sin();
         }
-        let (x, y) = (sx / n, sy / n);
+        let (x, y) = (sx, sy);
         let var: f64 = self
             .particles
             .iter()
-            .map(|q| (q.x - x).powi(2) + (q.y - y).powi(2))
-            .sum::<f64>()
-            / n;
-        let r = (sc / n).hypot(ss / n).clamp(1e-12, 1.0);
+            .zip(&self.weights)
+            .map(|(q, w)| w / total * ((q.x - x).powi(2) + (q.y - y).powi(2)))
+            .sum();
+        let r = sc.hypot(ss).clamp(1e-12, 1.0);
         TagEstimate {
             t: self.t.unwrap_or(f64::NAN),
             x,
@@ -300,6 +351,23 @@ impl TagTracker {
             pos_std_m: var.sqrt(),
             heading_std_rad: (-2.0 * r.ln()).sqrt(),
         }
+    }
+
+    /// Covariance of (x, y, θ) over the particles, θ's residuals taken about the circular mean.
+    pub fn covariance(&self) -> [[f64; 3]; 3] {
+        let e = self.estimate();
+        let total: f64 = self.weights.iter().sum();
+        let total = if total > 0.0 { total } else { 1.0 };
+        let mut c = [[0.0; 3]; 3];
+        for (q, w) in self.particles.iter().zip(&self.weights) {
+            let r = [q.x - e.x, q.y - e.y, wrap_pi(q.th - e.heading)];
+            for i in 0..3 {
+                for j in 0..3 {
+                    c[i][j] += w / total * r[i] * r[j];
+                }
+            }
+        }
+        c
     }
 
     /// The area the particles started in.
@@ -516,10 +584,11 @@ mod tests {
 
     #[test]
     fn tracks_a_driving_robot_with_each_combination() {
-        let odo = TagParams::default();
+        // The thesis' filter, with independent AOA measurements at 22 Hz.
+        let odo = TagParams::thesis();
         let walk = TagParams {
             process: Process::RandomWalk,
-            ..TagParams::default()
+            ..TagParams::thesis()
         };
         let deg = 180.0 / PI;
         // Odometry + AOA + range: tight in position and heading.
@@ -544,6 +613,53 @@ mod tests {
             th * deg > 30.0,
             "heading unobservable, yet {:.1}°",
             th * deg
+        );
+        // The default (tempered) filter still tracks with odometry, AOA and ranges.
+        let (pos, th) = run(TagParams::default(), true, true, 4);
+        assert!(
+            pos < 0.1 && th * deg < 5.0,
+            "default: {pos:.3} m {:.1}°",
+            th * deg
+        );
+    }
+
+    #[test]
+    fn weights_carry_over_until_the_effective_size_halves() {
+        let mut rng = Pcg64Mcg::seed_from_u64(5);
+        let mut f = TagTracker::new(TagParams::default(), ROOM, &mut rng);
+        let before: Vec<[f64; 3]> = f.particles().collect();
+        // A flat AOA distribution changes no weight: nothing is resampled.
+        let flat = vec![1.0f32 / N_BINS as f32; N_BINS];
+        f.update(
+            TagInput::Aoa {
+                t: 0.0,
+                anchor: [0.2, 0.2],
+                dist: &flat,
+            },
+            &mut rng,
+        );
+        assert!(
+            before == f.particles().collect::<Vec<_>>(),
+            "resampled on a flat AOA"
+        );
+        // One sharp, tempered one re-weights without resampling; a run of them resamples.
+        let sharp = bump(1.0, 0.05);
+        let aoa = TagInput::Aoa {
+            t: 0.0,
+            anchor: [0.2, 0.2],
+            dist: &sharp,
+        };
+        f.update(aoa, &mut rng);
+        assert!(
+            before == f.particles().collect::<Vec<_>>(),
+            "resampled at once"
+        );
+        for _ in 0..30 {
+            f.update(aoa, &mut rng);
+        }
+        assert!(
+            before != f.particles().collect::<Vec<_>>(),
+            "never resampled"
         );
     }
 }

@@ -27,7 +27,7 @@ pub enum WireError {
 }
 
 /// Decode the sample `payload` published on `key`. `Ok(None)` for keys the core does not use
-/// (CIR windows, odometry, liveliness).
+/// (liveliness, its own outputs).
 pub fn decode(key: &Key, payload: &[u8]) -> Result<Option<Input>, WireError> {
     let bad = |error| WireError::Payload {
         key: key.to_string(),
@@ -51,6 +51,20 @@ pub fn decode(key: &Key, payload: &[u8]) -> Result<Option<Input>, WireError> {
                 return Err(mismatch());
             }
             Ok(Some(Input::Range(r)))
+        }
+        Key::Cir { device, tx, .. } => {
+            let w: mesh::CirWindow = mesh::decode(payload).map_err(bad)?;
+            if w.rx != *device || w.tx != *tx {
+                return Err(mismatch());
+            }
+            Ok(Some(Input::CirWindow(w)))
+        }
+        Key::Odometry { device, .. } => {
+            let o: mesh::Odometry = mesh::decode(payload).map_err(bad)?;
+            if o.device != *device {
+                return Err(mismatch());
+            }
+            Ok(Some(Input::Odometry(o)))
         }
         Key::Status { device, .. } => {
             let s: NodeStatus = mesh::from_json(payload).map_err(bad)?;

@@ -270,6 +270,60 @@ fn the_commands_train_with_truth_or_fused_labels_and_score() {
     assert!(single > 15.0 && single <= 100.0, "{out}");
     assert!(out.contains("calibration error"), "{out}");
 
+    // The live path, offline: `eval` with the tag configured tracks it on the self-localised
+    // map (fixed to the surveyed anchors) near its true pose from its ranges and odometry;
+    // with the model loaded, every CIR window of the tag becomes an AOA update. (How much
+    // the AOA adds depends on the model: `cargo bench -p cirrus-tests --bench aoa`.)
+    let tags_toml = |extra: &str| {
+        format!(
+            "site = \"lab\"\n[map]\nreference = {{ surveyed = {{ \"1\" = [0.2, 0.2], \"2\" = [4.0, 0.2], \
+             \"3\" = [4.0, 4.1], \"4\" = [0.2, 4.1], \"5\" = [2.1, 4.1] }} }}\n[tags]\nids = [9]\n{extra}"
+        )
+    };
+    let config = dir.join("tags.toml");
+    let tracks = dir.join("tracks.jsonl");
+    let eval = |toml: String| {
+        std::fs::write(&config, toml).unwrap();
+        let mut args = os(&["eval"]);
+        args.extend([
+            c1.as_os_str(),
+            "--config".as_ref(),
+            config.as_os_str(),
+            "--out".as_ref(),
+            tracks.as_os_str(),
+        ]);
+        let (ok, _, err) = fusion(&args);
+        assert!(ok, "{err}");
+        err
+    };
+    eval(tags_toml(""));
+    let truth =
+        cirrus_fusion::aoa::data::read_truth(&std::fs::read_to_string(&t1).unwrap()).unwrap();
+    let truth = &truth[&DeviceId(9)];
+    let (mut se, mut n) = (0.0, 0);
+    for line in std::fs::read_to_string(&tracks).unwrap().lines() {
+        let v: serde_json::Value = serde_json::from_str(line).unwrap();
+        if v["type"] != "tag" || v["t"].as_f64().unwrap() < 10.0 {
+            continue;
+        }
+        assert_eq!(v["id"], "9");
+        let t = v["t"].as_f64().unwrap();
+        let q = truth.at(t, 0.1).unwrap();
+        se += (v["x"].as_f64().unwrap() - q[0]).powi(2) + (v["y"].as_f64().unwrap() - q[1]).powi(2);
+        n += 1;
+    }
+    assert!(n > 100, "{n} tag poses after 10 s");
+    let rmse = (se / f64::from(n)).sqrt();
+    assert!(rmse < 0.2, "tag RMSE {rmse:.3} m over {n} poses");
+    let err = eval(tags_toml("model = \"m.safetensors\"\n"));
+    let aoa: u64 = err
+        .split("tags: ")
+        .nth(1)
+        .and_then(|s| s.split(' ').next())
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(0);
+    assert!(aoa > 10_000, "{err}");
+
     // Without motion capture: labels from the range + odometry filter.
     let fused = dir.join("fused.safetensors");
     let mut args = os(&["train-aoa"]);

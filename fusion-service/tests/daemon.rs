@@ -270,6 +270,7 @@ fn the_binary_answers_state_queries_and_exits_0_on_sigterm() {
             [
                 "cirrus/home/state/map",
                 "cirrus/home/state/nodes",
+                "cirrus/home/state/tags",
                 "cirrus/home/state/tracks",
                 "cirrus/home/state/zones"
             ]
@@ -583,7 +584,16 @@ fn the_commented_example_configuration_parses() {
         "the file names the port"
     );
     assert!(tls.client_auth.is_some());
-    // The values the file shows for the trackers and filters are the defaults.
+    // The values the file shows for the trackers, tags and filters are the defaults.
+    // (No model is given — its line is an indented alternative — so AOA is off.)
+    assert_eq!(
+        c.core.tags.filter,
+        cirrus_fusion::tag_tracker::TagParams {
+            use_aoa: false,
+            ..cirrus_fusion::tag_tracker::TagParams::default()
+        }
+    );
+    assert_eq!(c.core.tags.ids, vec![DeviceId(9)]);
     assert_eq!(c.core.tracker, defaults.core.tracker);
     assert_eq!(c.core.thesis, defaults.core.thesis);
     assert_eq!(c.filter, defaults.filter);
@@ -609,4 +619,109 @@ fn the_commented_example_configuration_parses() {
     )
     .unwrap();
     assert!(matches!(c.core.map.reference, Reference::Surveyed(s) if s.len() == 3));
+}
+
+#[test]
+fn a_tags_ranges_and_odometry_become_its_pose_and_stay_out_of_the_map() {
+    use cirrus_protocol::mesh::{Odometry, TagPose};
+    let port = free_port();
+    runtime().block_on(async {
+        let service = Service::start(&toml(port, "[tags]\nids = [9]\n"), port).await;
+        let session = zenoh::open(client_config(port)).await.unwrap();
+        let (tx, mut poses) = tokio::sync::mpsc::unbounded_channel();
+        let _sub = session
+            .declare_subscriber("cirrus/home/tag/*/pose")
+            .callback(move |s| {
+                let _ = tx.send((s.key_expr().to_string(), s.payload().to_bytes().to_vec()));
+            })
+            .await
+            .unwrap();
+        let sent = Instant::now();
+        let (map, t_last) = square_map(&session, 1000.0).await;
+        // The tag drives along +x at 0.2 m/s from (1, 1.5), facing +x: odometry every 15 ms,
+        // a range to each radio every 60 ms.
+        let mut t = t_last + sent.elapsed().as_secs_f64() + 0.5;
+        let mut pos = [1.0, 1.5];
+        for k in 0..200 {
+            t += 0.015;
+            pos[0] += 0.2 * 0.015;
+            #[allow(clippy::cast_possible_truncation)]
+            let o = Odometry {
+                t,
+                device: DeviceId(9),
+                dp_m: (0.2 * 0.015) as f32,
+                dtheta_rad: 0.0,
+                dt_s: 0.015,
+            };
+            let key = Key::Odometry {
+                site: site(),
+                device: DeviceId(9),
+            };
+            put(&session, &key, mesh::encode(&o).unwrap()).await;
+            if k % 4 == 0 {
+                for &(d, p) in &SQUARE {
+                    #[allow(clippy::cast_possible_truncation)]
+                    let r = mesh::Range {
+                        t,
+                        a: DeviceId(d),
+                        b: DeviceId(9),
+                        range_m: dist(p, pos) as f32,
+                        std_m: 0.05,
+                    };
+                    let key = Key::Range {
+                        site: site(),
+                        device: DeviceId(d),
+                        peer: DeviceId(9),
+                    };
+                    put(&session, &key, mesh::encode(&r).unwrap()).await;
+                }
+            }
+        }
+        // A pose from after 2 s of driving, near where the tag was then.
+        let t_start = t - 200.0 * 0.015;
+        let deadline = Instant::now() + Duration::from_secs(10);
+        loop {
+            let Ok(Some((key, json))) =
+                tokio::time::timeout_at(deadline.into(), poses.recv()).await
+            else {
+                panic!("no tag pose after 2 s of driving within 10 s");
+            };
+            assert_eq!(key, "cirrus/home/tag/9/pose");
+            let p: TagPose = mesh::from_json(&json).expect("tag/<id>/pose is a v1 message");
+            assert_eq!(p.tag, DeviceId(9));
+            if p.t < t_start + 2.0 {
+                continue;
+            }
+            let x = 1.0 + 0.2 * (p.t - t_start).min(3.0);
+            let e = dist([p.x, p.y], [x, 1.5]);
+            assert!(
+                e < 0.15,
+                "pose ({:.2}, {:.2}) at {:.2} s, the tag at ({x:.2}, 1.5)",
+                p.x,
+                p.y,
+                p.t - t_start
+            );
+            break;
+        }
+        // The tag's ranges did not make it a device of the map; state/tags has it.
+        let m = get(&session, "cirrus/home/state/map").await;
+        assert_eq!(m[0].1["devices"].as_array().unwrap().len(), 4, "{}", m[0].1);
+        assert_eq!(map.devices.len(), 4);
+        let tags = get_until(
+            &session,
+            "cirrus/home/state/tags",
+            Duration::from_secs(10),
+            |r| {
+                r.first()
+                    .is_some_and(|(_, j)| j["updates"]["odometry"].as_u64() >= Some(200))
+            },
+        )
+        .await;
+        let s = &tags[0].1;
+        assert_eq!(s["tags"][0]["id"], 9, "{s}");
+        assert!(s["updates"]["odometry"].as_u64().unwrap() > 100, "{s}");
+        assert!(s["updates"]["ranges"].as_u64().unwrap() > 100, "{s}");
+        session.close().await.unwrap();
+        service.stop().await;
+    });
 }

@@ -1,5 +1,5 @@
 //! The Python consumer of docs/consumers.md (`docs/examples/cirrus_client.py`, eclipse-zenoh
-//! from PyPI, installed by `.ci/run`) against a running service: it gets the four state parts
+//! from PyPI, installed by `.ci/run`) against a running service: it gets the five state parts
 //! and presence changes.
 
 mod common;
@@ -51,7 +51,7 @@ fn the_python_client_queries_the_state_and_hears_presence() {
         .collect();
     let mut parts: Vec<&str> = lines.iter().filter_map(|l| l["state"].as_str()).collect();
     parts.sort_unstable();
-    assert_eq!(parts, vec!["map", "nodes", "tracks", "zones"]);
+    assert_eq!(parts, vec!["map", "nodes", "tags", "tracks", "zones"]);
     for l in lines.iter().filter(|l| l["state"].is_string()) {
         assert_eq!(l["v"], 1, "{l}");
         assert_eq!(l["site"], "home", "{l}");

@@ -30,6 +30,9 @@ pub enum DataError {
     /// An anchor's position is needed but the capture's header has none.
     #[error("the capture gives no position for device {0}: survey it in the header")]
     NoPosition(DeviceId),
+    /// The network failed on the windows.
+    #[error("the network: {0}")]
+    Model(String),
 }
 
 /// Poses of one tag over time, for interpolation.

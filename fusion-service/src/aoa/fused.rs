@@ -7,8 +7,12 @@ use cirrus_protocol::capture::{Capture, Record};
 use cirrus_protocol::DeviceId;
 use rand::Rng;
 
-use super::data::{DataError, PoseTrack};
-use crate::tag_tracker::{Process, TagInput, TagParams, TagTracker};
+use std::collections::BTreeMap;
+
+use super::data::{tag_cirs, DataError, PoseTrack};
+use super::features;
+use super::model::AoaNet;
+use crate::tag_tracker::{Process, TagEstimate, TagInput, TagParams, TagTracker};
 use crate::thesis_tracker::Area;
 
 /// How the fused labels are made.
@@ -34,8 +38,8 @@ impl Default for FusedParams {
             filter: TagParams::default(),
             range_std_m: 0.1,
             settle_s: 5.0,
-            max_pos_std_m: 0.1,
-            max_heading_std_rad: 10f64.to_radians(),
+            max_pos_std_m: 0.15,
+            max_heading_std_rad: 15f64.to_radians(),
             margin_m: 0.5,
         }
     }
@@ -49,64 +53,123 @@ pub fn fused_poses(
     p: &FusedParams,
     rng: &mut impl Rng,
 ) -> Result<PoseTrack, DataError> {
-    let pos = |d: DeviceId| -> Result<[f64; 2], DataError> {
-        capture
-            .header
-            .devices
-            .iter()
-            .find(|c| c.id == d)
-            .and_then(|c| c.pos)
-            .map(|q| [q[0], q[1]])
-            .ok_or(DataError::NoPosition(d))
-    };
-    let anchors: Vec<[f64; 2]> = capture
-        .header
-        .devices
-        .iter()
-        .filter(|d| d.id != tag)
-        .filter_map(|d| d.pos.map(|q| [q[0], q[1]]))
-        .collect();
-    let area = Area::around(anchors, p.margin_m).ok_or(DataError::NoPosition(tag))?;
     let filter = TagParams {
         process: Process::Odometry,
         use_aoa: false,
         use_range: true,
         ..p.filter
     };
-    let mut f = TagTracker::new(filter, area, rng);
     let mut track = PoseTrack::default();
-    let mut last_odometry: Option<f64> = None;
     let t0 = capture.records.first().map_or(0.0, Record::t);
+    track_capture(
+        capture,
+        tag,
+        None,
+        filter,
+        p.range_std_m,
+        p.margin_m,
+        rng,
+        |e| {
+            if e.t - t0 >= p.settle_s
+                && e.pos_std_m < p.max_pos_std_m
+                && e.heading_std_rad < p.max_heading_std_rad
+            {
+                track.poses.push((e.t, [e.x, e.y, e.heading]));
+            }
+        },
+    )?;
+    Ok(track)
+}
+
+/// Run the tag filter `filter` over `capture` for `tag`: its odometry, its ranges to the
+/// anchors (each with `range_std_m`) and, with `net`, the AOA distribution of every CIR it
+/// received. `estimate` sees the filter's estimate after every input. The particles start
+/// uniform over the anchors' box grown by `margin_m`.
+#[allow(clippy::too_many_arguments)]
+pub fn track_capture(
+    capture: &Capture,
+    tag: DeviceId,
+    net: Option<&AoaNet>,
+    filter: TagParams,
+    range_std_m: f64,
+    margin_m: f64,
+    rng: &mut impl Rng,
+    mut estimate: impl FnMut(&TagEstimate),
+) -> Result<(), DataError> {
+    let positions: BTreeMap<DeviceId, [f64; 2]> = capture
+        .header
+        .devices
+        .iter()
+        .filter_map(|d| d.pos.map(|q| (d.id, [q[0], q[1]])))
+        .collect();
+    let pos = |d: DeviceId| positions.get(&d).copied().ok_or(DataError::NoPosition(d));
+    let area = Area::around(
+        positions
+            .iter()
+            .filter(|(d, _)| **d != tag)
+            .map(|(_, p)| *p),
+        margin_m,
+    )
+    .ok_or(DataError::NoPosition(tag))?;
+    // The network's distributions of the tag's CIRs, in record order.
+    let mut dists = std::collections::VecDeque::new();
+    if let Some(net) = net {
+        let (cirs, _) = tag_cirs(capture, &[tag])?;
+        let rows: Vec<_> = cirs.iter().map(|c| features::raw(&c.window)).collect();
+        for chunk in rows.chunks(4096) {
+            dists.extend(
+                net.predict(chunk)
+                    .map_err(|e| DataError::Model(e.to_string()))?,
+            );
+        }
+    }
+    let mut f = TagTracker::new(filter, area, rng);
+    let mut last_odometry: Option<f64> = None;
     for r in &capture.records {
-        let input = match r {
+        let e = match r {
             Record::Odometry(o) if o.device == tag => {
                 let dt = last_odometry.map_or(filter.step_s, |l| (o.t - l).max(0.0));
                 last_odometry = Some(o.t);
-                TagInput::Odometry {
-                    t: o.t,
-                    dp_m: o.dp,
-                    dtheta_rad: o.dtheta,
-                    dt_s: dt,
-                }
+                f.update(
+                    TagInput::Odometry {
+                        t: o.t,
+                        dp_m: o.dp,
+                        dtheta_rad: o.dtheta,
+                        dt_s: dt,
+                    },
+                    rng,
+                )
             }
             Record::Range(g) if g.a == tag || g.b == tag => {
                 let other = if g.a == tag { g.b } else { g.a };
-                TagInput::Range {
-                    t: g.t,
-                    anchor: pos(other)?,
-                    range_m: g.range_m,
-                    std_m: p.range_std_m,
+                f.update(
+                    TagInput::Range {
+                        t: g.t,
+                        anchor: pos(other)?,
+                        range_m: g.range_m,
+                        std_m: range_std_m,
+                    },
+                    rng,
+                )
+            }
+            Record::Cir(c) if c.rx == tag && net.is_some() => {
+                // tag_cirs kept the CIRs whose window was complete, in this order.
+                if cirrus_edge::node::window(c.fp_index, c.first_index, &c.samples).is_none() {
+                    continue;
                 }
+                let Some(d) = dists.pop_front() else { continue };
+                f.update(
+                    TagInput::Aoa {
+                        t: c.t,
+                        anchor: pos(c.tx)?,
+                        dist: &d,
+                    },
+                    rng,
+                )
             }
             _ => continue,
         };
-        let e = f.update(input, rng);
-        if e.t - t0 >= p.settle_s
-            && e.pos_std_m < p.max_pos_std_m
-            && e.heading_std_rad < p.max_heading_std_rad
-        {
-            track.poses.push((e.t, [e.x, e.y, e.heading]));
-        }
+        estimate(&e);
     }
-    Ok(track)
+    Ok(())
 }
