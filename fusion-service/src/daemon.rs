@@ -357,28 +357,27 @@ impl Shell {
     /// Move the core's clock to the site time at the wall time `now`.
     /// The web map's frame: every state part, as one JSON object.
     fn frame(&self) -> String {
-        serde_json::json!({
-            "map": self.core.state_map(),
-            "tracks": self.core.state_tracks(),
-            "zones": self.core.state_zones(),
-            "nodes": self.core.state_nodes(),
-            "tags": self.core.state_tags(),
-        })
-        .to_string()
+        self.frame_with(None)
     }
 
     /// The frame with the filters' detail: particle clouds (at most 100 points each) and the
     /// ellipses of the target paths of the last half second.
     fn detail_frame(&self) -> String {
-        serde_json::json!({
+        self.frame_with(Some(self.core.state_detail(100, 0.5)))
+    }
+
+    fn frame_with(&self, detail: Option<serde_json::Value>) -> String {
+        let mut frame = serde_json::json!({
             "map": self.core.state_map(),
             "tracks": self.core.state_tracks(),
             "zones": self.core.state_zones(),
             "nodes": self.core.state_nodes(),
             "tags": self.core.state_tags(),
-            "detail": self.core.state_detail(100, 0.5),
-        })
-        .to_string()
+        });
+        if let Some(d) = detail {
+            frame["detail"] = d;
+        }
+        frame.to_string()
     }
 
     fn tick(&mut self, now: Instant) {

@@ -7,7 +7,7 @@
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 
-use cirrus_edge::sim::{Event, Scene, Simulator};
+use cirrus_edge::sim::Scene;
 use cirrus_fusion::aoa::data::{label, tag_cirs, PoseTrack};
 use cirrus_fusion::aoa::model::{metadata_path, AoaNet, ModelError};
 use cirrus_fusion::aoa::train::{train, Provenance, Sample, TrainParams};
@@ -29,25 +29,7 @@ fn simulate_seed(seconds: f64, seed: Option<u64>) -> (Capture, BTreeMap<DeviceId
     if let Some(s) = seed {
         scene.seed = s;
     }
-    let header = scene.capture_header().unwrap();
-    let mut sim = Simulator::new(scene).unwrap();
-    let mut records = Vec::new();
-    let mut truth: BTreeMap<DeviceId, PoseTrack> = BTreeMap::new();
-    sim.run_until(seconds, &mut |e| match e {
-        Event::Tag(p) => truth
-            .entry(p.id)
-            .or_default()
-            .poses
-            .push((p.t, [p.x, p.y, p.heading])),
-        other => records.extend(other.into_record()),
-    });
-    let capture = Capture {
-        header,
-        records,
-        bad_lines: Vec::new(),
-        unknown: Vec::new(),
-    };
-    (capture, truth)
+    cirrus_fusion::aoa::data::simulate(scene, seconds).unwrap()
 }
 
 fn samples(seconds: f64) -> Vec<Sample> {

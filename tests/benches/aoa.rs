@@ -19,7 +19,6 @@
 use std::collections::BTreeMap;
 use std::time::Instant;
 
-use cirrus_edge::sim::{Event, Simulator};
 use cirrus_fusion::aoa::data::{label, tag_cirs, PoseTrack, TagCir};
 use cirrus_fusion::aoa::eval::score;
 use cirrus_fusion::aoa::fused::{fused_poses, track_capture, FusedParams};
@@ -37,27 +36,7 @@ const TAG: DeviceId = DeviceId(9);
 fn simulate(seconds: f64, seed: u64) -> (Capture, BTreeMap<DeviceId, PoseTrack>) {
     let mut sc = scene("vacuum-tag.toml");
     sc.seed = seed;
-    let header = sc.capture_header().expect("a valid scene");
-    let mut sim = Simulator::new(sc).expect("a valid scene");
-    let mut records = Vec::new();
-    let mut truth: BTreeMap<DeviceId, PoseTrack> = BTreeMap::new();
-    sim.run_until(seconds, &mut |e| match e {
-        Event::Tag(p) => truth
-            .entry(p.id)
-            .or_default()
-            .poses
-            .push((p.t, [p.x, p.y, p.heading])),
-        other => records.extend(other.into_record()),
-    });
-    (
-        Capture {
-            header,
-            records,
-            bad_lines: Vec::new(),
-            unknown: Vec::new(),
-        },
-        truth,
-    )
+    cirrus_fusion::aoa::data::simulate(sc, seconds).expect("a valid scene")
 }
 
 fn labelled(c: &Capture, poses: &BTreeMap<DeviceId, PoseTrack>) -> Vec<(TagCir, Sample)> {

@@ -113,6 +113,34 @@ pub fn read_truth(text: &str) -> Result<BTreeMap<DeviceId, PoseTrack>, DataError
     Ok(out)
 }
 
+/// `seconds` of the simulated `scene` (edge-node's simulator): the capture its radios' hosts
+/// would write, and the true poses of its tags.
+pub fn simulate(
+    scene: cirrus_edge::sim::Scene,
+    seconds: f64,
+) -> Result<(Capture, BTreeMap<DeviceId, PoseTrack>), cirrus_edge::sim::SceneError> {
+    use cirrus_edge::sim::{Event, Simulator};
+    let header = scene.capture_header()?;
+    let mut sim = Simulator::new(scene)?;
+    let mut records = Vec::new();
+    let mut truth: BTreeMap<DeviceId, PoseTrack> = BTreeMap::new();
+    sim.run_until(seconds, &mut |e| match e {
+        Event::Tag(p) => truth
+            .entry(p.id)
+            .or_default()
+            .poses
+            .push((p.t, [p.x, p.y, p.heading])),
+        other => records.extend(other.into_record()),
+    });
+    let capture = Capture {
+        header,
+        records,
+        bad_lines: Vec::new(),
+        unknown: Vec::new(),
+    };
+    Ok((capture, truth))
+}
+
 /// One CIR window a tag received.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct TagCir {
