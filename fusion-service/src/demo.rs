@@ -15,8 +15,8 @@ use std::time::Duration;
 use cirrus_edge::sim::scene::{PersonKind, PersonSpec};
 use cirrus_edge::sim::Scene;
 use cirrus_protocol::keyspace::{selector, Key};
-use cirrus_protocol::mesh::{self, DevicePositions, Occupancy, Track};
-use cirrus_protocol::Name;
+use cirrus_protocol::mesh::{self, DevicePositions, Occupancy, TagPose, Track};
+use cirrus_protocol::{DeviceId, Name};
 
 use cirrus_edge::config::Zenoh;
 
@@ -67,6 +67,8 @@ pub enum DemoEvent {
     NewTrack(Track),
     /// A zone's occupancy or count changed.
     Presence(Occupancy),
+    /// A tag's pose (reported every 5 s per tag).
+    Tag(TagPose),
 }
 
 /// Why the demo could not run.
@@ -158,8 +160,15 @@ fn fusion_config(
          [floor]\nmin = [{x0}, {y0}]\nmax = [{x1}, {y1}]\n\
          [presence]\nhold_s = 10.0\n\
          {zones}\n\
+         {tags}\
          [zenoh]\nlisten = [\"tcp/127.0.0.1:{port}\"]\n\
          [web]\nlisten = \"127.0.0.1:{web_port}\"\n{mqtt}",
+        tags = if scene.tags.is_empty() {
+            String::new()
+        } else {
+            let ids: Vec<String> = scene.tags.iter().map(|t| t.id.to_string()).collect();
+            format!("[tags]\nids = [{}]\n", ids.join(", "))
+        },
         site = scene.site,
         surveyed = surveyed.join(", "),
         x0 = floor.min[0],
@@ -260,6 +269,7 @@ pub async fn run(
         (Key::DeviceMap { site: site.clone() }.to_string(), 0u8),
         (selector::tracks(&site), 1),
         (selector::presence(&site), 2),
+        (format!("cirrus/{site}/tag/*/pose"), 3),
     ] {
         let tx = tx.clone();
         subscribers.push(
@@ -274,9 +284,10 @@ pub async fn run(
                         1 => mesh::from_json::<Track>(&bytes)
                             .ok()
                             .map(DemoEvent::NewTrack),
-                        _ => mesh::from_json::<Occupancy>(&bytes)
+                        2 => mesh::from_json::<Occupancy>(&bytes)
                             .ok()
                             .map(DemoEvent::Presence),
+                        _ => mesh::from_json::<TagPose>(&bytes).ok().map(DemoEvent::Tag),
                     };
                     if let Some(e) = event {
                         let _ = tx.send(e);
@@ -289,8 +300,13 @@ pub async fn run(
     // The nodes share one start, a moment ahead, so that their simulated radios agree.
     let start = cirrus_edge::daemon::sources::unix_now() + 0.5;
     let mut nodes = Vec::new();
-    for d in &scene.devices {
-        let config = node_config(&site, d.id, &scene_file, start, port)?;
+    let radios = scene
+        .devices
+        .iter()
+        .map(|d| d.id)
+        .chain(scene.tags.iter().map(|t| t.id));
+    for id in radios {
+        let config = node_config(&site, id, &scene_file, start, port)?;
         nodes.push(tokio::spawn(cirrus_edge::daemon::run(
             config,
             stopped(stop_rx.clone()),
@@ -306,6 +322,7 @@ pub async fn run(
     let mut tracks = std::collections::BTreeSet::new();
     let mut zones = std::collections::BTreeMap::new();
     let mut located = 0;
+    let mut tag_reported: std::collections::BTreeMap<DeviceId, f64> = Default::default();
     loop {
         tokio::select! {
             () = &mut shutdown => break,
@@ -316,6 +333,12 @@ pub async fn run(
                 DemoEvent::Presence(o)
                     if zones.insert(o.zone.clone(), (o.occupied, o.count))
                         == Some((o.occupied, o.count)) => {}
+                DemoEvent::Tag(p)
+                    if tag_reported.get(&p.tag).is_some_and(|t| p.t - t < 5.0) => {}
+                DemoEvent::Tag(p) => {
+                    tag_reported.insert(p.tag, p.t);
+                    report(DemoEvent::Tag(p));
+                }
                 DemoEvent::Map(m) if m.devices.len() == located => {}
                 DemoEvent::Map(m) => {
                     located = m.devices.len();

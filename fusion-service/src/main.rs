@@ -346,6 +346,15 @@ fn print_demo_event(e: DemoEvent) {
             let state = if o.occupied { "occupied" } else { "vacant" };
             println!("{clock} {}: {state}, {} {people}", o.zone, o.count);
         }
+        DemoEvent::Tag(p) => {
+            println!(
+                "{clock} tag {} at ({:.1}, {:.1}), heading {:.0}°",
+                p.tag,
+                p.x,
+                p.y,
+                p.heading_rad.to_degrees()
+            );
+        }
     }
     let _ = std::io::Write::flush(&mut std::io::stdout());
 }

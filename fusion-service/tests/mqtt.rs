@@ -96,7 +96,9 @@ fn discovery_state_and_availability_reach_the_broker() {
                 .is_some_and(|s| s.0 == "online")
             && seen
                 .contains_key("homeassistant/binary_sensor/cirrus_home_kitchen_occupancy/config")
-            && seen.contains_key("homeassistant/sensor/cirrus_home_living-room_people/config");
+            && seen.contains_key("homeassistant/sensor/cirrus_home_living-room_people/config")
+            && seen.contains_key("homeassistant/device_tracker/cirrus_home_tag_9/config")
+            && seen.contains_key("cirrus/home/tag/9/pose");
         if ready && killed_at.is_none() {
             if let Some(d) = demo.take() {
                 d.kill(); // SIGKILL: no clean shutdown, the will must speak.
@@ -111,6 +113,15 @@ fn discovery_state_and_availability_reach_the_broker() {
     assert_eq!(c["state_topic"], "cirrus/home/presence/living-room");
     assert_eq!(c["availability_topic"], "cirrus/home/status");
     assert_eq!(c["device"]["identifiers"][0], "cirrus_home");
+    // The robot vacuum's tag: a device tracker whose attributes come from its pose topic.
+    let (config, _) = &seen["homeassistant/device_tracker/cirrus_home_tag_9/config"];
+    let c: serde_json::Value = serde_json::from_str(config).unwrap();
+    assert_eq!(c["json_attributes_topic"], "cirrus/home/tag/9/pose");
+    assert_eq!(c["device"]["identifiers"][0], "cirrus_home");
+    let (pose, retained) = &seen["cirrus/home/tag/9/pose"];
+    let p: serde_json::Value = serde_json::from_str(pose).unwrap();
+    assert_eq!(p["tag"], 9);
+    assert!(!retained, "poses are a stream, not retained");
     // The map is a state topic too, mapping the zenoh key.
     let (map, _) = &seen["cirrus/home/map/devices"];
     let m: serde_json::Value = serde_json::from_str(map).unwrap();

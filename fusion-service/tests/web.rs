@@ -120,6 +120,11 @@ fn the_map_shows_the_room_turn_occupied_and_the_track_move() {
         attrs(&first, "device", "data-device"),
         vec!["1", "2", "3", "4"]
     );
+    // The robot vacuum's tag is drawn where it drives (its first leg: y = 1 m).
+    let tag_y = attrs(&first, "tag", "data-y");
+    assert_eq!(attrs(&first, "tag", "data-tag"), vec!["9"], "{first}");
+    let y: f64 = tag_y[0].parse().unwrap();
+    assert!((y - 1.0).abs() < 0.3, "tag at y = {y}");
     let p1 = (
         attrs(&first, "track", "data-x"),
         attrs(&first, "track", "data-y"),
