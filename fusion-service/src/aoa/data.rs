@@ -235,6 +235,20 @@ mod tests {
         assert!(read_truth("{\"type\":\"tag\",\"t\":0}\n").is_err());
     }
 
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig::with_cases(2000))]
+        /// Any text: an error naming the line, or tracks of finite, time-ordered poses.
+        #[test]
+        fn any_truth_text_is_read_or_refused(text in "(\\PC{0,80}\n){0,6}|\\{\"type\":\"tag\",\"t\":[-0-9.e]{1,6},\"id\":\"[0-9a]{1,5}\",\"x\":[-0-9.]{1,4},\"y\":1,\"heading\":[0-9.]{1,4}\\}\n") {
+            if let Ok(tracks) = read_truth(&text) {
+                for t in tracks.values() {
+                    assert!(t.poses.windows(2).all(|w| w[0].0 <= w[1].0));
+                    assert!(t.poses.iter().all(|(t, p)| t.is_finite() && p.iter().all(|v| v.is_finite())));
+                }
+            }
+        }
+    }
+
     #[test]
     fn the_angle_is_the_anchor_bearing_minus_the_heading() {
         // Facing +x at the origin, an anchor at (0, 1) is at +90°; facing +y, at 0°.

@@ -315,3 +315,63 @@ pub fn metadata_path(path: &Path) -> PathBuf {
 pub(crate) fn layer_shapes(hidden: &[usize], bins: usize) -> Vec<(usize, usize)> {
     shapes(hidden, bins)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig::with_cases(2000))]
+        /// Any bytes as metadata and weights: a load error, never a panic.
+        #[test]
+        fn arbitrary_model_files_are_refused(meta in proptest::collection::vec(proptest::prelude::any::<u8>(), 0..200),
+                                             weights in proptest::collection::vec(proptest::prelude::any::<u8>(), 0..200)) {
+            let dir = std::env::temp_dir().join(format!("cirrus-model-fuzz-{}", std::process::id()));
+            std::fs::create_dir_all(&dir).unwrap();
+            let path = dir.join("m.safetensors");
+            std::fs::write(metadata_path(&path), &meta).unwrap();
+            std::fs::write(&path, &weights).unwrap();
+            assert!(AoaNet::load(&path).is_err());
+        }
+
+        /// Good metadata and arbitrary bytes as the weights (the safetensors reader's input).
+        #[test]
+        fn arbitrary_weights_under_good_metadata_are_refused(weights in proptest::collection::vec(proptest::prelude::any::<u8>(), 0..400)) {
+            let dir = std::env::temp_dir().join(format!("cirrus-model-fuzz-w-{}", std::process::id()));
+            std::fs::create_dir_all(&dir).unwrap();
+            let path = dir.join("m.safetensors");
+            std::fs::write(metadata_path(&path), serde_json::to_string(&good_meta()).unwrap()).unwrap();
+            // Half the cases: a real safetensors header in front of the noise.
+            let mut bytes = Vec::new();
+            if weights.first().is_some_and(|b| b % 2 == 0) {
+                let header = br#"{"out.weight":{"dtype":"F32","shape":[2,2],"data_offsets":[0,16]}}"#;
+                bytes.extend_from_slice(&(header.len() as u64).to_le_bytes());
+                bytes.extend_from_slice(header);
+            }
+            bytes.extend_from_slice(&weights);
+            std::fs::write(&path, &bytes).unwrap();
+            assert!(AoaNet::load(&path).is_err());
+        }
+    }
+
+    fn good_meta() -> Metadata {
+        Metadata {
+            format: FORMAT.into(),
+            version: VERSION,
+            bins: 8,
+            window: WindowSpec {
+                before: 2,
+                after: 8,
+            },
+            features: FEATURES.into(),
+            hidden: vec![4],
+            normalisation: Normalisation {
+                mean: vec![0.0; N_FEATURES],
+                std: vec![1.0; N_FEATURES],
+            },
+            antenna: "a".into(),
+            device: "dw1000".into(),
+            training: TrainingSummary::default(),
+        }
+    }
+}
