@@ -2,8 +2,9 @@
 //! tests start it on a loopback port): the demo publishes retained discovery for its zones,
 //! availability `online`, presence state; when the fusion process is killed, the broker
 //! publishes its last will, `offline`. Over TLS with client certificates (made by
-//! `deploy/make-certs.sh`), the service connects and publishes; a client without a certificate
-//! is turned away, and the service refuses a broker its roots do not vouch for.
+//! `deploy/make-certs.sh`) and passwords, the service connects and publishes; a client without
+//! a certificate, or with the wrong password, is turned away, and the service refuses a broker
+//! its roots do not vouch for.
 
 mod common;
 
@@ -151,16 +152,19 @@ fn make_certs(dir: &Path, names: &[&str]) {
     );
 }
 
-/// A TLS client of the broker on `port`; `identity`: the certificate it presents.
+/// A TLS client of the broker on `port`; `identity`: the certificate it presents; `password`:
+/// its user's (the user is the client id).
 fn tls_client(
     pki: &Path,
     port: u16,
     id: &str,
     identity: Option<&str>,
+    password: &str,
 ) -> (Client, rumqttc::Connection) {
     let read = |f: &str| std::fs::read(pki.join(f)).unwrap();
     let mut opts = MqttOptions::new(id, "127.0.0.1", port);
     opts.set_keep_alive(Duration::from_secs(5));
+    opts.set_credentials(id, password);
     opts.set_transport(Transport::tls_with_config(TlsConfiguration::Simple {
         ca: read("ca.pem"),
         alpn: None,
@@ -178,7 +182,7 @@ fn service_over_tls(dir: &Path, port: u16, root_ca: &Path) -> (Child, PathBuf) {
             "site = \"home\"\n\
              [[zone]]\nname = \"kitchen\"\npolygon = [[0.0, 0.0], [3.0, 0.0], [3.0, 3.0], [0.0, 3.0]]\n\
              [zenoh]\nlisten = [\"tcp/127.0.0.1:{zport}\"]\n\
-             [mqtt]\nhost = \"127.0.0.1\"\nport = {port}\n\
+             [mqtt]\nhost = \"127.0.0.1\"\nport = {port}\nusername = \"cirrus\"\npassword = \"s3cret\"\n\
              [mqtt.tls]\nroot_ca = {root_ca:?}\ncert = \"pki/fusion.pem\"\nkey = \"pki/fusion-key.pem\"\n",
             zport = free_port(),
         ),
@@ -204,24 +208,43 @@ fn tls_with_client_certificates() {
         &["broker=IP:127.0.0.1,DNS:localhost", "fusion", "tester"],
     );
     let port = free_port();
+    // Users and passwords too: the service's and the tester's.
+    let passwords = dir.join("passwords");
+    for (i, (user, password)) in [("cirrus", "s3cret"), ("cirrus-tester", "t3st")]
+        .iter()
+        .enumerate()
+    {
+        let mut cmd = Command::new("mosquitto_passwd");
+        if i == 0 {
+            cmd.arg("-c");
+        }
+        let ok = cmd
+            .arg("-b")
+            .arg(&passwords)
+            .args([user, password])
+            .status()
+            .unwrap();
+        assert!(ok.success(), "mosquitto_passwd");
+    }
     let conf = dir.join("mosquitto.conf");
     std::fs::write(
         &conf,
         format!(
             "listener {port} 127.0.0.1\ncafile {ca}\ncertfile {cert}\nkeyfile {key}\n\
-             require_certificate true\nallow_anonymous true\n\
+             require_certificate true\nallow_anonymous false\npassword_file {pw}\n\
              # Run as root, mosquitto would switch to its own user, who cannot read the keys.\n\
              user root\n",
             ca = pki.join("ca.pem").display(),
             cert = pki.join("broker.pem").display(),
             key = pki.join("broker-key.pem").display(),
+            pw = passwords.display(),
         ),
     )
     .unwrap();
     let _broker = mosquitto_with(port, &["-c", conf.to_str().unwrap()]);
 
     // Without a client certificate the broker turns the connection away.
-    let (_anon, mut anon_events) = tls_client(&pki, port, "cirrus-anon", None);
+    let (_anon, mut anon_events) = tls_client(&pki, port, "cirrus-tester", None, "t3st");
     let first = anon_events
         .iter()
         .next()
@@ -230,10 +253,18 @@ fn tls_with_client_certificates() {
         first.is_err(),
         "a client without certificate was accepted: {first:?}"
     );
+    // With its certificate but the wrong password, too.
+    let (_wrong, mut wrong_events) =
+        tls_client(&pki, port, "cirrus-tester", Some("tester"), "guess");
+    let first = wrong_events.iter().next().expect("an event");
+    assert!(
+        !matches!(first, Ok(Event::Incoming(Packet::ConnAck(ref a))) if a.code == rumqttc::ConnectReturnCode::Success),
+        "a wrong password was accepted: {first:?}"
+    );
 
     let (service, _log) = service_over_tls(&dir, port, Path::new("pki/ca.pem"));
     let _service = Killed(service);
-    let (client, mut connection) = tls_client(&pki, port, "cirrus-tester", Some("tester"));
+    let (client, mut connection) = tls_client(&pki, port, "cirrus-tester", Some("tester"), "t3st");
     client
         .subscribe("homeassistant/#", QoS::AtLeastOnce)
         .unwrap();
