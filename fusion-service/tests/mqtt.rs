@@ -71,6 +71,10 @@ fn discovery_state_and_availability_reach_the_broker() {
     let deadline = Instant::now() + Duration::from_secs(40);
     let mut demo = Some(demo);
     let mut killed_at = None;
+    // Home Assistant restarting: once everything is seen, `online` on homeassistant/status
+    // must bring the discovery messages again (counted after it is sent).
+    let mut asked_again = false;
+    let mut announced_again = 0;
     for event in connection.iter() {
         assert!(
             Instant::now() < deadline,
@@ -90,6 +94,10 @@ fn discovery_state_and_availability_reach_the_broker() {
             // The last will, published by the broker for the killed process.
             break;
         }
+        if asked_again && p.topic.ends_with("/config") && !p.retain {
+            // Republished live (a retained copy is only sent to new subscriptions).
+            announced_again += 1;
+        }
         seen.insert(p.topic.clone(), (payload, p.retain));
         let ready = occupied
             && seen
@@ -100,7 +108,14 @@ fn discovery_state_and_availability_reach_the_broker() {
             && seen.contains_key("homeassistant/sensor/cirrus_home_living-room_people/config")
             && seen.contains_key("homeassistant/device_tracker/cirrus_home_tag_9/config")
             && seen.contains_key("cirrus/home/tag/9/pose");
-        if ready && killed_at.is_none() {
+        if ready && !asked_again {
+            client
+                .publish("homeassistant/status", QoS::AtLeastOnce, false, "online")
+                .unwrap();
+            asked_again = true;
+        }
+        // Five discovery messages: two per zone and the tag's tracker.
+        if ready && announced_again >= 5 && killed_at.is_none() {
             if let Some(d) = demo.take() {
                 d.kill(); // SIGKILL: no clean shutdown, the will must speak.
             }
