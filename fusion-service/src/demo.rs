@@ -269,7 +269,7 @@ pub async fn run(
         (Key::DeviceMap { site: site.clone() }.to_string(), 0u8),
         (selector::tracks(&site), 1),
         (selector::presence(&site), 2),
-        (format!("cirrus/{site}/tag/*/pose"), 3),
+        (selector::tag_poses(&site), 3),
     ] {
         let tx = tx.clone();
         subscribers.push(

@@ -23,6 +23,7 @@
 
 use std::time::Duration;
 
+use cirrus_protocol::keyspace::Key;
 use cirrus_protocol::{DeviceId, Name};
 use rumqttc::{
     AsyncClient, Event, LastWill, MqttOptions, Packet, QoS, TlsConfiguration, Transport,
@@ -98,7 +99,11 @@ pub fn discovery(
     let mut out = Vec::new();
     for zone in zones {
         let id = format!("cirrus_{site}_{zone}");
-        let state = format!("cirrus/{site}/presence/{zone}");
+        let state = Key::Presence {
+            site: site.clone(),
+            zone: zone.clone(),
+        }
+        .to_string();
         out.push((
             format!("{prefix}/binary_sensor/{id}_occupancy/config"),
             json!({
@@ -129,7 +134,11 @@ pub fn discovery(
     }
     for tag in tags {
         let id = format!("cirrus_{site}_tag_{tag}");
-        let pose = format!("cirrus/{site}/tag/{tag}/pose");
+        let pose = Key::TagPose {
+            site: site.clone(),
+            tag: *tag,
+        }
+        .to_string();
         // A tag that reports is at home; its position in the site's frame rides along as
         // attributes.
         out.push((
