@@ -45,7 +45,9 @@ fn a_release_archive_installs_under_a_root_and_keeps_the_configuration() {
     .unwrap();
     // Stripped first (as a release build would be small): the archive, its unpacked copy and
     // the installed one are three more copies on the test machine's disk.
-    let _ = Command::new("strip").arg(bins.join("fusion-service")).status();
+    let _ = Command::new("strip")
+        .arg(bins.join("fusion-service"))
+        .status();
 
     run(Command::new("bash")
         .arg(deploy("package.sh"))
