@@ -43,7 +43,8 @@
 //! ids = [9]                   # their ranges stay out of the map
 //! # model = "vacuum.safetensors"  # angle-of-arrival network (train-aoa); absent: no AOA
 //! # process = "odometry"      # or "random-walk"; particles = 1000, aoa/ranges = true,
-//! #                           # range_std_m = 0.1 for ranges that carry none
+//! #                           # range_std_m = 0.1 for ranges that carry none; height_m = 0.1
+//! #                           # (the tag's antenna), anchor_height_m (where the map is 2-D)
 //! [web]                       # the live map; absent: not served
 //! listen = "127.0.0.1:8480"
 //! ```
@@ -138,6 +139,8 @@ struct RawTags {
     resample_below: Option<f64>,
     aoa_floor: Option<f64>,
     aoa_tempering: Option<f64>,
+    height_m: Option<f64>,
+    anchor_height_m: Option<f64>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -435,6 +438,21 @@ fn build(raw: Raw, file: Option<&Path>, flags: &Overrides) -> Result<Config, Con
                 return Err(in_file("tags.range_std_m", "must be positive".into()));
             }
             core.tags.range_std_m = r;
+        }
+        if let Some(h) = t.height_m {
+            if !(h.is_finite() && (0.0..=3.0).contains(&h)) {
+                return Err(in_file("tags.height_m", "must lie in 0..=3 m".into()));
+            }
+            core.tags.height_m = h;
+        }
+        if let Some(h) = t.anchor_height_m {
+            if !(h.is_finite() && (0.0..=10.0).contains(&h)) {
+                return Err(in_file(
+                    "tags.anchor_height_m",
+                    "must lie in 0..=10 m".into(),
+                ));
+            }
+            core.tags.anchor_height_m = Some(h);
         }
         if let Some(m) = t.model {
             let path = match (file.and_then(Path::parent), m.is_relative()) {

@@ -287,8 +287,10 @@ impl<R: Rng> Core<R> {
             Input::Range(r) if self.tags.is_tag(r.a) || self.tags.is_tag(r.b) => {
                 self.seen(r.a, r.t, |n| n.ranges += 1);
                 let sol = self.solution.as_ref();
-                let anchor =
-                    |d: DeviceId| sol.and_then(|s| s.positions.get(&d)).map(|p| [p.x, p.y]);
+                let anchor = |d: DeviceId| {
+                    sol.and_then(|s| s.positions.get(&d))
+                        .map(|p| [p.x, p.y, p.z])
+                };
                 self.tags.range(&r, anchor, &mut self.rng);
                 self.clock(r.t, out);
             }

@@ -167,7 +167,14 @@ fn fusion_config(
             String::new()
         } else {
             let ids: Vec<String> = scene.tags.iter().map(|t| t.id.to_string()).collect();
-            format!("[tags]\nids = [{}]\n", ids.join(", "))
+            // The map is 2-D: the radios' height (the scene's, surveyed) for the slant ranges.
+            let z =
+                scene.devices.iter().map(|d| d.pos[2]).sum::<f64>() / scene.devices.len() as f64;
+            let h = scene.tags.first().map_or(0.1, |t| t.height);
+            format!(
+                "[tags]\nids = [{}]\nheight_m = {h}\nanchor_height_m = {z}\n",
+                ids.join(", ")
+            )
         },
         site = scene.site,
         surveyed = surveyed.join(", "),

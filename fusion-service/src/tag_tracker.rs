@@ -128,6 +128,9 @@ pub enum TagInput<'a> {
         range_m: f64,
         /// Its standard deviation, m.
         std_m: f64,
+        /// Height of the anchor's antenna above the tag's, m: the range is measured in 3-D,
+        /// the filter's state is 2-D.
+        height_m: f64,
     },
 }
 
@@ -247,12 +250,13 @@ impl TagTracker {
                 anchor,
                 range_m,
                 std_m,
+                height_m,
             } => {
                 self.advance(t, rng);
-                if self.p.use_range && range_m.is_finite() && std_m > 0.0 {
+                if self.p.use_range && range_m.is_finite() && std_m > 0.0 && height_m.is_finite() {
                     let inv = 1.0 / (2.0 * std_m * std_m);
                     self.weigh(rng, |q| {
-                        let r = (q.x - anchor[0]).hypot(q.y - anchor[1]);
+                        let r = (q.x - anchor[0]).hypot(q.y - anchor[1]).hypot(height_m);
                         (-(r - range_m).powi(2) * inv).exp()
                     });
                 }
@@ -481,6 +485,7 @@ mod tests {
                             anchor,
                             range_m: r,
                             std_m: 0.05,
+                            height_m: 0.0,
                         },
                         &mut rng,
                     );
@@ -571,6 +576,7 @@ mod tests {
                 anchor: [0.2, 0.2],
                 range_m: 2.0,
                 std_m: 0.05,
+                height_m: 0.0,
             },
             &mut rng,
         );
@@ -580,6 +586,32 @@ mod tests {
             .collect();
         let within = off.iter().filter(|d| **d < 0.15).count();
         assert!(within > 950, "{within} of 1000 within 3σ");
+    }
+
+    #[test]
+    fn a_range_from_a_higher_anchor_is_a_shorter_circle_on_the_floor() {
+        // Anchor 1.1 m above the tag, 2.3 m slant range: 2.02 m on the floor.
+        let mut rng = Pcg64Mcg::seed_from_u64(4);
+        let mut f = TagTracker::new(TagParams::default(), ROOM, &mut rng);
+        f.update(
+            TagInput::Range {
+                t: 0.0,
+                anchor: [0.2, 0.2],
+                range_m: 2.3,
+                std_m: 0.05,
+                height_m: 1.1,
+            },
+            &mut rng,
+        );
+        let floor = (2.3f64 * 2.3 - 1.1 * 1.1).sqrt();
+        let near = f
+            .particles()
+            .filter(|q| ((q[0] - 0.2).hypot(q[1] - 0.2) - floor).abs() < 0.15)
+            .count();
+        assert!(
+            near > 950,
+            "{near} of 1000 on the floor circle of {floor:.2} m"
+        );
     }
 
     #[test]

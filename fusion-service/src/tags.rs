@@ -27,6 +27,12 @@ pub struct TagsParams {
     pub range_std_m: f64,
     /// A tag without input for this long is no longer reported, s.
     pub stale_s: f64,
+    /// Height of the tags' antennas above the floor, m (a robot vacuum's: about 0.1); ranges
+    /// are slant ranges to anchors at their mapped height.
+    pub height_m: f64,
+    /// Height of the anchors' antennas, m, where the map does not know it (a 2-D map puts every
+    /// radio at z = 0); `None`: the map's z.
+    pub anchor_height_m: Option<f64>,
 }
 
 impl Default for TagsParams {
@@ -36,6 +42,8 @@ impl Default for TagsParams {
             filter: TagParams::default(),
             range_std_m: 0.1,
             stale_s: 5.0,
+            height_m: 0.1,
+            anchor_height_m: None,
         }
     }
 }
@@ -120,11 +128,11 @@ impl Tags {
         Some(s)
     }
 
-    /// A range between `r.a` and `r.b`, one of them a tag; `anchor` locates the other.
+    /// A range between `r.a` and `r.b`, one of them a tag; `anchor` locates the other (x, y, z).
     pub fn range(
         &mut self,
         r: &Range,
-        anchor: impl Fn(DeviceId) -> Option<[f64; 2]>,
+        anchor: impl Fn(DeviceId) -> Option<[f64; 3]>,
         rng: &mut impl Rng,
     ) {
         let (tag, other) = if self.is_tag(r.a) {
@@ -138,6 +146,8 @@ impl Tags {
             self.p.range_std_m
         };
         let range = f64::from(r.range_m);
+        let height = self.p.height_m;
+        let anchor_height = self.p.anchor_height_m;
         let Some(pos) = anchor(other).filter(|_| range.is_finite() && range >= 0.0) else {
             self.counts.dropped += 1;
             return;
@@ -147,9 +157,10 @@ impl Tags {
                 s.filter.update(
                     TagInput::Range {
                         t: r.t,
-                        anchor: pos,
+                        anchor: [pos[0], pos[1]],
                         range_m: range,
                         std_m: std,
+                        height_m: anchor_height.unwrap_or(pos[2]) - height,
                     },
                     rng,
                 );

@@ -30,6 +30,8 @@ pub struct FusedParams {
     pub max_heading_std_rad: f64,
     /// Margin around the anchors' box where the filter starts its particles, m.
     pub margin_m: f64,
+    /// Height of the tag's antenna above the floor, m.
+    pub tag_height_m: f64,
 }
 
 impl Default for FusedParams {
@@ -41,6 +43,7 @@ impl Default for FusedParams {
             max_pos_std_m: 0.15,
             max_heading_std_rad: 15f64.to_radians(),
             margin_m: 0.5,
+            tag_height_m: 0.1,
         }
     }
 }
@@ -68,6 +71,7 @@ pub fn fused_poses(
         filter,
         p.range_std_m,
         p.margin_m,
+        p.tag_height_m,
         rng,
         |e| {
             if e.t - t0 >= p.settle_s
@@ -84,7 +88,8 @@ pub fn fused_poses(
 /// Run the tag filter `filter` over `capture` for `tag`: its odometry, its ranges to the
 /// anchors (each with `range_std_m`) and, with `net`, the AOA distribution of every CIR it
 /// received. `estimate` sees the filter's estimate after every input. The particles start
-/// uniform over the anchors' box grown by `margin_m`.
+/// uniform over the anchors' box grown by `margin_m`; ranges are slant ranges from the
+/// anchors' surveyed height to the tag's antenna at `tag_height_m`.
 #[allow(clippy::too_many_arguments)]
 pub fn track_capture(
     capture: &Capture,
@@ -93,9 +98,16 @@ pub fn track_capture(
     filter: TagParams,
     range_std_m: f64,
     margin_m: f64,
+    tag_height_m: f64,
     rng: &mut impl Rng,
     mut estimate: impl FnMut(&TagEstimate),
 ) -> Result<(), DataError> {
+    let heights: BTreeMap<DeviceId, f64> = capture
+        .header
+        .devices
+        .iter()
+        .filter_map(|d| d.pos.map(|q| (d.id, q[2])))
+        .collect();
     let positions: BTreeMap<DeviceId, [f64; 2]> = capture
         .header
         .devices
@@ -148,6 +160,7 @@ pub fn track_capture(
                         anchor: pos(other)?,
                         range_m: g.range_m,
                         std_m: range_std_m,
+                        height_m: heights.get(&other).map_or(0.0, |z| z - tag_height_m),
                     },
                     rng,
                 )
