@@ -9,7 +9,7 @@
 //! - `GET /events/detail` — the same frames with a `detail` part: the particle clouds and the
 //!   ellipses of the latest target paths ([`crate::core::Core::state_detail`]). The daemon
 //!   builds it only while someone watches (the page's "particles and ellipses" switch, or
-//!   `/?detail=1`).
+//!   `/?detail=1`, whose page already carries a frame with the detail).
 //!
 //! The daemon loop owns the core; it hands frames to the server through watch channels, so a
 //! slow browser never holds the loop up and a new one gets the current frame at once.
@@ -19,6 +19,7 @@ use std::future::Future;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Arc;
 
+use axum::extract::RawQuery;
 use axum::http::header;
 use axum::response::sse::{Event, KeepAlive, Sse};
 use axum::response::{Html, IntoResponse};
@@ -88,13 +89,34 @@ pub async fn serve(
         detail_viewers,
     } = frames;
     let state_frames = frames.clone();
+    let (page_detail, page_viewers) = (detail.clone(), detail_viewers.clone());
     let page_frames = frames.clone();
     let app = Router::new()
         .route(
             "/",
-            get(move || {
-                let page = page(&page_frames.borrow());
-                async move { Html(page) }
+            get(move |RawQuery(query): RawQuery| {
+                let state = page_frames.borrow().clone();
+                let wants_detail = query
+                    .as_deref()
+                    .is_some_and(|q| q.split('&').any(|kv| kv == "detail=1"));
+                let (mut detail_rx, viewers) = (page_detail.clone(), page_viewers.clone());
+                async move {
+                    // `/?detail=1` carries the detail from the start: ask the loop for it and
+                    // wait (at most a second) for its next frame.
+                    if wants_detail {
+                        let _viewer = Viewer::new(&viewers);
+                        let _ = tokio::time::timeout(
+                            std::time::Duration::from_secs(1),
+                            detail_rx.changed(),
+                        )
+                        .await;
+                        let frame = detail_rx.borrow().clone();
+                        if !frame.is_empty() {
+                            return Html(page(&frame));
+                        }
+                    }
+                    Html(page(&state))
+                }
             }),
         )
         .route(
