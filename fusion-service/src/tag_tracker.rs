@@ -166,6 +166,9 @@ pub struct TagTracker {
     particles: Vec<Pose>,
     weights: Vec<f64>,
     scratch: Vec<usize>,
+    /// Reused buffers of `weigh`: each particle's likelihood, the resampled particles.
+    likes: Vec<f64>,
+    spare: Vec<Pose>,
     /// Time up to which the process has run.
     t: Option<f64>,
     /// Updates skipped because no particle had any likelihood.
@@ -188,6 +191,8 @@ impl TagTracker {
             area,
             particles,
             scratch: Vec::new(),
+            likes: Vec::new(),
+            spare: Vec::new(),
             t: None,
             degenerate: 0,
         }
@@ -299,30 +304,38 @@ impl TagTracker {
     /// sample size fell below `resample_below` of the particles; skipped (and counted) when
     /// no particle has any likelihood.
     fn weigh(&mut self, rng: &mut impl Rng, lik: impl Fn(&Pose) -> f64) {
-        let mut total = 0.0;
-        let old: Vec<f64> = self.weights.clone();
-        for (q, w) in self.particles.iter().zip(self.weights.iter_mut()) {
+        // Likelihoods first, so that a degenerate update leaves the weights untouched.
+        self.likes.clear();
+        self.likes.extend(self.particles.iter().map(|q| {
             let l = lik(q);
-            *w *= if l.is_finite() && l > 0.0 { l } else { 0.0 };
-            total += *w;
-        }
+            if l.is_finite() && l > 0.0 {
+                l
+            } else {
+                0.0
+            }
+        }));
+        let total: f64 = self
+            .weights
+            .iter()
+            .zip(&self.likes)
+            .map(|(w, l)| w * l)
+            .sum();
         if !(total.is_finite() && total > 0.0) {
             self.degenerate += 1;
-            self.weights = old;
             return;
         }
         let mut sq = 0.0;
-        for w in &mut self.weights {
-            *w /= total;
+        for (w, l) in self.weights.iter_mut().zip(&self.likes) {
+            *w = *w * l / total;
             sq += *w * *w;
         }
         let n = self.particles.len() as f64;
         if 1.0 / sq < self.p.resample_below * n || self.p.resample_below >= 1.0 {
             systematic_resample(&self.weights, rng.random::<f64>(), &mut self.scratch);
-            let old = self.particles.clone();
-            for (dst, &i) in self.particles.iter_mut().zip(&self.scratch) {
-                *dst = old[i];
-            }
+            self.spare.clear();
+            self.spare
+                .extend(self.scratch.iter().map(|&i| self.particles[i]));
+            std::mem::swap(&mut self.particles, &mut self.spare);
             self.weights.fill(1.0 / n);
         }
     }

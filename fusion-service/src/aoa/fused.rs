@@ -102,18 +102,14 @@ pub fn track_capture(
     rng: &mut impl Rng,
     mut estimate: impl FnMut(&TagEstimate),
 ) -> Result<(), DataError> {
-    let heights: BTreeMap<DeviceId, f64> = capture
+    let surveyed: BTreeMap<DeviceId, [f64; 3]> = capture
         .header
         .devices
         .iter()
-        .filter_map(|d| d.pos.map(|q| (d.id, q[2])))
+        .filter_map(|d| d.pos.map(|q| (d.id, q)))
         .collect();
-    let positions: BTreeMap<DeviceId, [f64; 2]> = capture
-        .header
-        .devices
-        .iter()
-        .filter_map(|d| d.pos.map(|q| (d.id, [q[0], q[1]])))
-        .collect();
+    let positions: BTreeMap<DeviceId, [f64; 2]> =
+        surveyed.iter().map(|(d, q)| (*d, [q[0], q[1]])).collect();
     let pos = |d: DeviceId| positions.get(&d).copied().ok_or(DataError::NoPosition(d));
     let area = Area::around(
         positions
@@ -160,7 +156,7 @@ pub fn track_capture(
                         anchor: pos(other)?,
                         range_m: g.range_m,
                         std_m: range_std_m,
-                        height_m: heights.get(&other).map_or(0.0, |z| z - tag_height_m),
+                        height_m: surveyed.get(&other).map_or(0.0, |q| q[2] - tag_height_m),
                     },
                     rng,
                 )

@@ -153,16 +153,8 @@ pub fn train(
         ))
     };
     let (x_train, y_train) = tensors(train_idx)?;
-    let (x_val, _) = tensors(val_idx)?;
+    let (x_val, y_val) = tensors(val_idx)?;
     let val_angles: Vec<f64> = val_idx.iter().map(|&i| samples[i].angle).collect();
-    let y_val = Tensor::from_vec(
-        val_angles
-            .iter()
-            .map(|a| bin_of(*a, p.bins) as u32)
-            .collect::<Vec<_>>(),
-        val_idx.len(),
-        &dev,
-    )?;
 
     // Weights and biases uniform in ±1/√fan-in, from `rng`.
     let mut vars = Vec::new();
