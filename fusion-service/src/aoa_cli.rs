@@ -154,7 +154,10 @@ fn fit(samples: &[Sample], o: &TrainOptions, labels: &str, captures: &[PathBuf])
         &p,
         &provenance,
         &mut Pcg64Mcg::seed_from_u64(o.seed),
-        &mut |e| progress(e, started, n_train),
+        &mut |e| {
+            progress(e, started, n_train);
+            std::ops::ControlFlow::Continue(())
+        },
     )?;
     eprintln!(
         "trained in {:.1} s: {} epochs, validation loss {:.3}, {:.1} % < 15°",

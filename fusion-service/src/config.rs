@@ -45,6 +45,14 @@
 //! # process = "odometry"      # or "random-walk"; particles = 1000, aoa/ranges = true,
 //! #                           # range_std_m = 0.1 for ranges that carry none; height_m = 0.1
 //! #                           # (the tag's antenna), anchor_height_m (where the map is 2-D)
+//! # min_accuracy = 0.5        # a model is used only while ≥ this share of its estimates
+//! #                           # fall within 15° (metadata; recent windows when learning)
+//! # [tags.learn]              # learning on the go (docs/aoa.md); absent: off
+//! # out = "/var/lib/cirrus/aoa-learnt.safetensors"  # the accepted models; loaded at start
+//! #                           # in place of `model` when present
+//! # capacity = 50000, keep_every = 5, min_samples = 20000, retrain_after = 20000,
+//! # min_interval_s = 1800, holdout = 0.2, margin = 0.02, hidden = [800, 400, 400],
+//! # max_epochs = 30, batch = 500, antenna = "…"
 //! [web]                       # the live map; absent: not served
 //! listen = "127.0.0.1:8480"
 //! ```
@@ -83,8 +91,11 @@ pub struct Config {
     pub web: Option<std::net::SocketAddr>,
     /// The MQTT broker (`[mqtt]`); `None`: no MQTT.
     pub mqtt: Option<crate::mqtt::MqttSettings>,
-    /// The tags' angle-of-arrival model (`[tags] model`), loaded and checked.
+    /// The tags' angle-of-arrival model (`[tags] model`, or `[tags.learn] out` when that
+    /// exists), loaded and checked.
     pub aoa: Option<AoaModel>,
+    /// Where learning on the go saves the models it accepts (`[tags.learn] out`).
+    pub learn_out: Option<std::path::PathBuf>,
 }
 
 /// A loaded angle-of-arrival model and where it came from.
@@ -141,6 +152,25 @@ struct RawTags {
     aoa_tempering: Option<f64>,
     height_m: Option<f64>,
     anchor_height_m: Option<f64>,
+    min_accuracy: Option<f64>,
+    learn: Option<RawLearn>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawLearn {
+    out: std::path::PathBuf,
+    capacity: Option<usize>,
+    keep_every: Option<usize>,
+    min_samples: Option<usize>,
+    retrain_after: Option<usize>,
+    min_interval_s: Option<f64>,
+    holdout: Option<f64>,
+    margin: Option<f64>,
+    hidden: Option<Vec<usize>>,
+    max_epochs: Option<usize>,
+    batch: Option<usize>,
+    antenna: Option<String>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -393,6 +423,7 @@ fn build(raw: Raw, file: Option<&Path>, flags: &Overrides) -> Result<Config, Con
     }
     // Tags.
     let mut aoa = None;
+    let mut learn_out = None;
     if let Some(t) = raw.tags {
         if t.ids.is_empty() {
             return Err(in_file("tags.ids", "name at least one tag".into()));
@@ -454,20 +485,46 @@ fn build(raw: Raw, file: Option<&Path>, flags: &Overrides) -> Result<Config, Con
             }
             core.tags.anchor_height_m = Some(h);
         }
-        if let Some(m) = t.model {
-            let path = match (file.and_then(Path::parent), m.is_relative()) {
-                (Some(dir), true) if !dir.as_os_str().is_empty() => dir.join(m),
-                _ => m,
-            };
+        if let Some(a) = t.min_accuracy {
+            if !(a.is_finite() && (0.0..=1.0).contains(&a)) {
+                return Err(in_file("tags.min_accuracy", "must lie in [0, 1]".into()));
+            }
+            core.tags.min_accuracy = a;
+        }
+        let relative = |m: std::path::PathBuf| match (file.and_then(Path::parent), m.is_relative())
+        {
+            (Some(dir), true) if !dir.as_os_str().is_empty() => dir.join(m),
+            _ => m,
+        };
+        let load = |key: &str, path: std::path::PathBuf, hint: &str| {
             let net = crate::aoa::model::AoaNet::load(&path)
-                .map_err(|e| in_file("tags.model", e.to_string()))?;
-            aoa = Some(AoaModel {
+                .map_err(|e| in_file(key, format!("{e}{hint}")))?;
+            Ok::<_, ConfigError>(AoaModel {
                 path,
                 net: std::sync::Arc::new(net),
-            });
-        } else if f.use_aoa {
+            })
+        };
+        if let Some(l) = t.learn {
+            let out = relative(l.out.clone());
+            core.tags.learn = Some(learn_params(l).map_err(|(key, why)| in_file(key, why))?);
+            if out.exists() {
+                // A model learnt here before replaced the configured one.
+                aoa = Some(load(
+                    "tags.learn.out",
+                    out.clone(),
+                    " (remove the file to start again from tags.model)",
+                )?);
+            }
+            learn_out = Some(out);
+        }
+        if aoa.is_none() {
+            if let Some(m) = t.model {
+                aoa = Some(load("tags.model", relative(m), "")?);
+            }
+        }
+        if aoa.is_none() && core.tags.learn.is_none() {
             // Without a model there is no angle of arrival: ranges and odometry only.
-            f.use_aoa = false;
+            core.tags.filter.use_aoa = false;
         }
     }
     for (i, z) in raw.zone.into_iter().enumerate() {
@@ -563,6 +620,7 @@ fn build(raw: Raw, file: Option<&Path>, flags: &Overrides) -> Result<Config, Con
         web,
         mqtt,
         aoa,
+        learn_out,
     })
 }
 
@@ -693,6 +751,73 @@ fn tracker_params(t: &toml::Table) -> Result<TrackerParams, (String, String)> {
             "clutter".into(),
             "clutter and searcher_reseed must be below 1".into(),
         ));
+    }
+    Ok(p)
+}
+
+/// `[tags.learn]`'s parameters; an error names the key.
+fn learn_params(l: RawLearn) -> Result<crate::aoa::learn::LearnParams, (&'static str, String)> {
+    let mut p = crate::aoa::learn::LearnParams::default();
+    let count = |key: &'static str, v: Option<usize>, slot: &mut usize| {
+        if let Some(v) = v {
+            if v == 0 || v > 10_000_000 {
+                return Err((key, "must lie in 1..=10000000".to_string()));
+            }
+            *slot = v;
+        }
+        Ok(())
+    };
+    count("tags.learn.capacity", l.capacity, &mut p.capacity)?;
+    count("tags.learn.keep_every", l.keep_every, &mut p.keep_every)?;
+    count("tags.learn.min_samples", l.min_samples, &mut p.min_samples)?;
+    count(
+        "tags.learn.retrain_after",
+        l.retrain_after,
+        &mut p.retrain_after,
+    )?;
+    count(
+        "tags.learn.max_epochs",
+        l.max_epochs,
+        &mut p.train.max_epochs,
+    )?;
+    count("tags.learn.batch", l.batch, &mut p.train.batch)?;
+    if p.min_samples < 50 || p.min_samples > p.capacity {
+        return Err((
+            "tags.learn.min_samples",
+            format!("must lie in 50..=capacity ({})", p.capacity),
+        ));
+    }
+    if let Some(v) = l.min_interval_s {
+        if !(v.is_finite() && v >= 0.0) {
+            return Err(("tags.learn.min_interval_s", "must be 0 or more".into()));
+        }
+        p.min_interval_s = v;
+    }
+    for (key, v, slot, range) in [
+        ("tags.learn.holdout", l.holdout, &mut p.holdout, 0.05..=0.5),
+        ("tags.learn.margin", l.margin, &mut p.margin, 0.0..=1.0),
+    ] {
+        if let Some(v) = v {
+            if !(v.is_finite() && range.contains(&v)) {
+                return Err((
+                    key,
+                    format!("must lie in [{}, {}]", range.start(), range.end()),
+                ));
+            }
+            *slot = v;
+        }
+    }
+    if let Some(h) = l.hidden {
+        if h.is_empty() || h.len() > 8 || h.iter().any(|&w| w == 0 || w > 4096) {
+            return Err((
+                "tags.learn.hidden",
+                "1 to 8 layer widths, each 1..=4096".into(),
+            ));
+        }
+        p.train.hidden = h;
+    }
+    if let Some(a) = l.antenna {
+        p.antenna = a;
     }
     Ok(p)
 }

@@ -16,6 +16,7 @@
 //! - **Node status and liveliness** update the node table that `state/nodes` answers with.
 
 use std::collections::BTreeMap;
+use std::sync::Arc;
 
 use cirrus_protocol::mesh::{
     self, CirWindow, DevicePosition, DevicePositions, NodeStatus, Occupancy, Odometry, TagPose,
@@ -25,6 +26,8 @@ use cirrus_protocol::{DeviceId, Name};
 use rand::Rng;
 use serde_json::{json, Value};
 
+pub use crate::aoa::learn::SharedNet;
+use crate::aoa::learn::{Job, Outcome, Verdict};
 use crate::aoa::model::AoaNet;
 use crate::map::{MapParams, NetworkMap, Solution};
 use crate::presence::{Person, Presence, Zone};
@@ -116,6 +119,13 @@ pub enum Input {
     CirWindow(CirWindow),
     /// Wheel odometry of a tag.
     Odometry(Odometry),
+    /// What [`Output::AoaTraining`] job `job` made, or why it made nothing.
+    AoaTrained {
+        /// The job's id.
+        job: u64,
+        /// The new network and the scores.
+        outcome: Result<Outcome, String>,
+    },
     /// Time passes without measurements (the shell's estimate of the site clock now).
     Tick(f64),
 }
@@ -143,6 +153,16 @@ pub enum Output {
     Presence(Occupancy),
     /// A tag's pose, every `track_period_s` while the tag is heard from.
     TagPose(TagPose),
+    /// Learning on the go: train a network on this (the shell does, off the core's thread,
+    /// and feeds it back as [`Input::AoaTrained`]).
+    AoaTraining(Arc<Job>),
+    /// What came of a training; `accepted` is the new model, now in use (the shell saves it).
+    AoaModel {
+        /// The verdict.
+        verdict: Verdict,
+        /// The accepted network.
+        accepted: Option<SharedNet>,
+    },
 }
 
 /// Counters of what the core received and dropped.
@@ -259,6 +279,11 @@ impl<R: Rng> Core<R> {
         self.tags.counts()
     }
 
+    /// The tags' AOA model, if any, and whether it is in use.
+    pub fn tag_model(&self) -> Option<(&AoaNet, bool)> {
+        self.tags.model().map(|(n, used)| (n.as_ref(), used))
+    }
+
     /// The core's clock: the latest time seen, s.
     pub fn now(&self) -> f64 {
         self.now
@@ -308,6 +333,14 @@ impl<R: Rng> Core<R> {
                 self.seen(o.device, o.t, |_| {});
                 self.tags.odometry(&o, &mut self.rng);
                 self.clock(o.t, out);
+            }
+            Input::AoaTrained { job, outcome } => {
+                if let Some((verdict, accepted)) = self.tags.trained(job, outcome) {
+                    out.push(Output::AoaModel {
+                        verdict,
+                        accepted: accepted.map(SharedNet),
+                    });
+                }
             }
             Input::Range(r) => {
                 self.seen(r.a, r.t, |n| n.ranges += 1);
@@ -421,6 +454,9 @@ impl<R: Rng> Core<R> {
             };
             self.report_tracks(t, out);
             out.extend(self.tags.poses(t).into_iter().map(Output::TagPose));
+            if let Some(job) = self.tags.poll(t, &mut self.rng) {
+                out.push(Output::AoaTraining(job));
+            }
         }
         if t >= self.next_presence {
             self.next_presence = t + self.p.presence_period_s;

@@ -9,9 +9,14 @@
 //! The core's clock is message time. Every [`TICK`] the loop feeds [`Input::Tick`] with the
 //! latest message time plus the wall time since that message arrived, so tracks fade and
 //! presence holds expire when no measurements come.
+//!
+//! Learning on the go (`[tags.learn]`): when the core hands out a training
+//! ([`Output::AoaTraining`]), a worker thread trains it and the loop feeds the network back;
+//! an accepted network is saved to `[tags.learn] out` (written beside it, then renamed). On
+//! shutdown a running training stops at its next epoch.
 
 use std::future::Future;
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
@@ -27,6 +32,8 @@ use zenoh::key_expr::KeyExpr;
 use zenoh::query::Query;
 use zenoh::sample::{Sample, SampleKind};
 
+use crate::aoa::learn::{run_job, Job, Outcome};
+use crate::aoa::model::{metadata_path, AoaNet};
 use crate::config::Config;
 use crate::core::{Core, Input, Output, STATE_PARTS};
 
@@ -142,6 +149,15 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> Result<(
         }
     };
 
+    // Trainings run beside the loop; their networks come back here.
+    let (trained_tx, mut trained) = mpsc::unbounded_channel::<Trained>();
+    let cancel = Arc::new(AtomicBool::new(false));
+    let learning = Learning {
+        trained: trained_tx,
+        cancel: cancel.clone(),
+        out: config.learn_out.clone(),
+    };
+
     let mut tick = tokio::time::interval(TICK);
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     let mut dropped_log = Throttle::new(LOG_EVERY);
@@ -154,6 +170,9 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> Result<(
                 shell.sample(s.key_expr().as_str(), &s.payload().to_bytes(), at);
             }
             Some(s) = alive.recv() => shell.alive(s.key_expr().as_str(), s.kind() == SampleKind::Put),
+            Some((job, outcome)) = trained.recv() => {
+                shell.core.update(Input::AoaTrained { job, outcome }, &mut shell.out);
+            }
             Some(query) = queries.recv() => {
                 for (key, json) in shell.state(query.key_expr()) {
                     if let Err(e) = query.reply(key, json).encoding(Encoding::APPLICATION_JSON).await {
@@ -176,8 +195,10 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> Result<(
                 }
             }
         }
+        learning.handle(&mut shell.out);
         publish(&session, &site, &mut shell.out, &mut mqtt).await;
     }
+    cancel.store(true, Ordering::Relaxed);
 
     let c = shell.core.counts();
     info!(
@@ -236,6 +257,7 @@ async fn publish(
                 .delete(key.to_string())
                 .await
                 .map_err(|e| e.to_string()),
+            Ok(Action::None) => Ok(()),
             // The core's messages are finite by construction; say so if one is not.
             Err(e) => Err(e.to_string()),
         };
@@ -252,6 +274,8 @@ enum Action {
     Put(Key, Vec<u8>),
     /// Delete the key (a track ended).
     Delete(Key),
+    /// Nothing to publish (the shell handles it: learning).
+    None,
 }
 
 fn action(site: &Name, o: &Output) -> Result<Action, MeshError> {
@@ -270,7 +294,114 @@ fn action(site: &Name, o: &Output) -> Result<Action, MeshError> {
             },
             mesh::to_json(p)?,
         ),
+        Output::AoaTraining(_) | Output::AoaModel { .. } => Action::None,
     })
+}
+
+/// A training's job id and what it made, or why it made nothing.
+type Trained = (u64, Result<Outcome, String>);
+
+/// The shell's side of learning on the go.
+struct Learning {
+    trained: mpsc::UnboundedSender<Trained>,
+    cancel: Arc<AtomicBool>,
+    out: Option<std::path::PathBuf>,
+}
+
+impl Learning {
+    /// Start the trainings and save the accepted networks among `outputs` (which keeps the
+    /// rest).
+    fn handle(&self, outputs: &mut Vec<Output>) {
+        if !outputs
+            .iter()
+            .any(|o| matches!(o, Output::AoaTraining(_) | Output::AoaModel { .. }))
+        {
+            return;
+        }
+        for o in std::mem::take(outputs) {
+            match o {
+                Output::AoaTraining(job) => self.start(job),
+                Output::AoaModel {
+                    verdict: v,
+                    accepted,
+                } => {
+                    let pct = |s: Option<f64>| s.map(|s| format!("{:.1} %", 100.0 * s));
+                    if let Some(e) = &v.error {
+                        warn!(job = v.job, error = %e, "AOA training failed");
+                    } else if v.accepted {
+                        info!(job = v.job, new = ?pct(v.candidate), old = ?pct(v.current),
+                              "AOA model replaced: the new network scores better on recent windows");
+                    } else {
+                        info!(job = v.job, new = ?pct(v.candidate), old = ?pct(v.current), in_use = v.in_use,
+                              "AOA model kept: the new network does not score better on recent windows");
+                    }
+                    if v.current.is_some() && !v.in_use {
+                        warn!(score = ?pct(v.current), "the AOA model scores below tags.min_accuracy on recent windows: not used");
+                    }
+                    if let (Some(net), Some(path)) = (accepted, &self.out) {
+                        match save(&net.0, path) {
+                            Ok(()) => info!(path = %path.display(), "AOA model saved"),
+                            Err(e) => {
+                                warn!(path = %path.display(), error = %e, "AOA model not saved")
+                            }
+                        }
+                    }
+                }
+                other => outputs.push(other),
+            }
+        }
+    }
+
+    /// Train `job` on a worker thread (not tokio's blocking pool: the runtime would wait for
+    /// it at shutdown).
+    fn start(&self, job: Arc<Job>) {
+        info!(
+            job = job.id,
+            samples = job.train.len(),
+            held_out = job.holdout.len(),
+            "training an AOA network on the windows labelled by the range + odometry filter"
+        );
+        let (tx, cancel) = (self.trained.clone(), self.cancel.clone());
+        let spawned = std::thread::Builder::new()
+            .name("aoa-training".into())
+            .spawn(move || {
+                let started = Instant::now();
+                let r = run_job(&job, &cancel, &mut |e| {
+                    debug!(
+                        job = job.id,
+                        epoch = e.epoch,
+                        validation_loss = e.validation_loss,
+                        below_15deg = e.validation_below_15deg,
+                        "AOA training"
+                    );
+                });
+                debug!(
+                    job = job.id,
+                    seconds = started.elapsed().as_secs_f64(),
+                    "AOA training ended"
+                );
+                let _ = tx.send((job.id, r.map_err(|e| e.to_string())));
+            });
+        if let Err(e) = spawned {
+            warn!(error = %e, "AOA training thread not started");
+        }
+    }
+}
+
+/// Write `net` to `path` and its metadata beside it: both to temporary names first, then
+/// renamed over the old ones (metadata first), so a reader never sees a half-written file.
+fn save(net: &AoaNet, path: &std::path::Path) -> Result<(), String> {
+    let name = path
+        .file_stem()
+        .and_then(|s| s.to_str())
+        .ok_or("the path has no file name")?;
+    let tmp = path.with_file_name(format!("{name}.partial.safetensors"));
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+    }
+    net.save(&tmp).map_err(|e| e.to_string())?;
+    std::fs::rename(metadata_path(&tmp), metadata_path(path)).map_err(|e| e.to_string())?;
+    std::fs::rename(&tmp, path).map_err(|e| e.to_string())
 }
 
 /// The loop's state: the core and what the shell keeps around it.
@@ -430,6 +561,82 @@ mod tests {
     use cirrus_protocol::mesh::Range;
     use cirrus_protocol::DeviceId;
     use serde_json::Value;
+
+    /// The shell's half of learning on the go: a training runs on its worker thread and its
+    /// network comes back on the channel; an accepted network is saved where the next start
+    /// loads it in place of `[tags] model`; a damaged saved model stops the start with the key.
+    #[test]
+    #[allow(clippy::cast_possible_truncation)] // features are f32
+    fn trainings_run_beside_the_loop_and_accepted_models_are_saved_and_reloaded() {
+        use crate::aoa::learn::{LearnParams, Learner, Verdict};
+        use crate::aoa::train::{Sample, TrainParams};
+        use rand::RngExt;
+        let dir = std::env::temp_dir().join(format!("cirrus-learn-shell-{}", std::process::id()));
+        let out = dir.join("state/learnt.safetensors");
+        let (tx, mut rx) = mpsc::unbounded_channel();
+        let learning = Learning {
+            trained: tx,
+            cancel: Arc::new(AtomicBool::new(false)),
+            out: Some(out.clone()),
+        };
+        let mut learner = Learner::new(LearnParams {
+            min_samples: 200,
+            retrain_after: 200,
+            train: TrainParams {
+                hidden: vec![8],
+                bins: 16,
+                batch: 50,
+                max_epochs: 3,
+                ..TrainParams::default()
+            },
+            ..LearnParams::default()
+        });
+        let mut rng = Pcg64Mcg::seed_from_u64(1);
+        for _ in 0..200 {
+            let angle = rng.random_range(0.0..std::f64::consts::TAU);
+            let mut features = [0.0f32; crate::aoa::features::N_FEATURES];
+            features[0] = angle.cos() as f32;
+            features[1] = angle.sin() as f32;
+            learner.keep(Sample { features, angle });
+        }
+        let job = Arc::new(learner.poll(0.0, None, &mut rng).unwrap());
+        let ended = Output::TrackEnded { id: 1, t: 0.0 };
+        let mut outputs = vec![Output::AoaTraining(job.clone()), ended.clone()];
+        learning.handle(&mut outputs);
+        assert_eq!(outputs, [ended], "the rest stays for publishing");
+        let (id, outcome) = rx.blocking_recv().unwrap();
+        assert_eq!(id, job.id);
+        let outcome = outcome.unwrap();
+        assert!((0.0..=1.0).contains(&outcome.candidate) && outcome.current.is_none());
+        let net = outcome.net.0;
+        let verdict = Verdict {
+            job: id,
+            candidate: Some(1.0),
+            current: None,
+            accepted: true,
+            in_use: true,
+            error: None,
+        };
+        learning.handle(&mut vec![Output::AoaModel {
+            verdict,
+            accepted: Some(crate::core::SharedNet(net.clone())),
+        }]);
+        assert!(out.exists() && metadata_path(&out).exists());
+        assert!(!dir.join("state/learnt.partial.safetensors").exists());
+
+        let toml = "site = \"home\"\n[tags]\nids = [9]\n[tags.learn]\nout = \"state/learnt.safetensors\"\n";
+        let file = dir.join("fusion.toml");
+        let c = Config::from_toml_str(toml, Some(&file), &Overrides::default()).unwrap();
+        let loaded = c.aoa.expect("the saved model is loaded");
+        assert_eq!(loaded.path, out);
+        assert_eq!(loaded.net.meta, net.meta);
+        assert_eq!(c.learn_out.as_deref(), Some(out.as_path()));
+        std::fs::write(metadata_path(&out), "{}").unwrap();
+        let e = Config::from_toml_str(toml, Some(&file), &Overrides::default()).unwrap_err();
+        assert_eq!(e.key, "tags.learn.out", "{e}");
+        assert!(e.to_string().contains("remove the file"), "{e}");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 
     fn shell() -> Shell {
         Shell::new(&Config::from_toml_str("site = \"home\"", None, &Overrides::default()).unwrap())

@@ -12,7 +12,11 @@
 //!   changes (the last is the final map);
 //! - `{"type":"track","t":…,"id":…,"x":…,"y":…,"present":…}` for each live track every
 //!   `track_period_s` (default 0.1 s), and once with `"present":false` when it ends;
-//! - `{"type":"presence","t":…,"zone":"…","occupied":…,"count":…}` when a zone changes.
+//! - `{"type":"presence","t":…,"zone":"…","occupied":…,"count":…}` when a zone changes;
+//! - `{"type":"tag","t":…,"id":"…","x":…,"y":…,"heading":…}` for each tag heard from;
+//! - `{"type":"aoa-model","t":…,"job":…,"candidate":…,"current":…,"accepted":…,"in_use":…}`
+//!   after each training when learning on the go (`[tags.learn]`); the evaluator trains
+//!   in-line, where the daemon trains beside its loop, and does not save the models.
 
 use std::collections::BTreeMap;
 
@@ -22,8 +26,9 @@ use cirrus_protocol::capture::{Header, Record};
 use rand_pcg::Pcg64Mcg;
 use serde_json::{json, Value};
 
+use crate::aoa::learn::{run_job, Verdict};
 use crate::config::Config;
-use crate::core::{Core, Output};
+use crate::core::{Core, Input, Output};
 use crate::map::Dims;
 
 /// One line of the evaluator's output.
@@ -73,6 +78,13 @@ pub enum EvalEvent {
         /// Radians.
         heading: f64,
     },
+    /// What came of a training (learning on the go).
+    AoaModel {
+        /// Time.
+        t: f64,
+        /// The verdict.
+        verdict: Verdict,
+    },
 }
 
 impl EvalEvent {
@@ -109,6 +121,11 @@ impl EvalEvent {
                 count,
             } => json!({"type": "presence", "t": t, "zone": zone, "occupied": occupied,
                         "count": count}),
+            EvalEvent::AoaModel { t, verdict: v } => {
+                json!({"type": "aoa-model", "t": t, "job": v.job, "candidate": v.candidate,
+                       "current": v.current, "accepted": v.accepted, "in_use": v.in_use,
+                       "error": v.error})
+            }
         }
     }
 }
@@ -203,8 +220,36 @@ impl Evaluator {
     }
 
     fn drain(&mut self, out: &mut Vec<EvalEvent>) {
-        for o in self.outputs.drain(..) {
+        // A training's verdict is an output of its own: drain until nothing new comes.
+        let mut more = std::mem::take(&mut self.outputs);
+        while !more.is_empty() {
+            let batch = std::mem::take(&mut more);
+            for o in batch {
+                self.event(o, &mut more, out);
+            }
+        }
+    }
+
+    fn event(&mut self, o: Output, more: &mut Vec<Output>, out: &mut Vec<EvalEvent>) {
+        {
             match o {
+                Output::AoaTraining(job) => {
+                    // In-line and deterministic (the job carries its seed); the verdict's
+                    // outputs join the queue.
+                    let cancel = std::sync::atomic::AtomicBool::new(false);
+                    let outcome = run_job(&job, &cancel, &mut |_| {}).map_err(|e| e.to_string());
+                    self.core.update(
+                        Input::AoaTrained {
+                            job: job.id,
+                            outcome,
+                        },
+                        more,
+                    );
+                }
+                Output::AoaModel { verdict, .. } => out.push(EvalEvent::AoaModel {
+                    t: self.core.now(),
+                    verdict,
+                }),
                 Output::Devices(d) => out.push(EvalEvent::Devices {
                     t: d.t,
                     positions: d

@@ -2,6 +2,12 @@
 //! tag's wheel odometry, its ranges to located anchors and — with an angle-of-arrival model —
 //! the AOA distribution of every CIR window it received from a located anchor. Ranges that
 //! involve a tag never reach the network map (a tag moves; the map is of fixed radios).
+//!
+//! A model is used only while it is trusted: from the start if its metadata's validation
+//! score reaches [`TagsParams::min_accuracy`], and — when learning on the go
+//! ([`crate::aoa::learn`]) — as long as it scores that on the most recent labelled windows.
+//! For learning, each tag also runs a range + odometry filter whose settled estimates label
+//! the windows (thesis P4 §6.3, eq. 4.27); the AOA-fed filter never labels its own input.
 
 use std::collections::BTreeMap;
 use std::sync::Arc;
@@ -11,8 +17,11 @@ use cirrus_protocol::DeviceId;
 use rand::Rng;
 use serde_json::{json, Value};
 
+use crate::aoa::data::angle_of;
 use crate::aoa::features;
+use crate::aoa::learn::{Job, LearnParams, Learner, Outcome, Verdict};
 use crate::aoa::model::AoaNet;
+use crate::aoa::train::Sample;
 use crate::tag_tracker::{TagInput, TagParams, TagTracker};
 use crate::thesis_tracker::Area;
 
@@ -33,6 +42,11 @@ pub struct TagsParams {
     /// Height of the anchors' antennas, m, where the map does not know it (a 2-D map puts every
     /// radio at z = 0); `None`: the map's z.
     pub anchor_height_m: Option<f64>,
+    /// A model is used only while its share of AOA estimates within 15° reaches this: its
+    /// metadata's validation share at first, its score on recent labelled windows when learning.
+    pub min_accuracy: f64,
+    /// Learning on the go; `None`: off.
+    pub learn: Option<LearnParams>,
 }
 
 impl Default for TagsParams {
@@ -44,6 +58,8 @@ impl Default for TagsParams {
             stale_s: 5.0,
             height_m: 0.1,
             anchor_height_m: None,
+            min_accuracy: 0.5,
+            learn: None,
         }
     }
 }
@@ -57,12 +73,16 @@ pub struct TagCounts {
     pub ranges: u64,
     /// Odometry records applied.
     pub odometry: u64,
-    /// Inputs dropped: no map yet, the anchor not located, no model, or bad values.
+    /// Inputs dropped: no map yet, the anchor not located, no model in use and no learning,
+    /// or bad values.
     pub dropped: u64,
 }
 
 struct TagState {
     filter: TagTracker,
+    /// Range + odometry only, labelling windows for learning.
+    label: Option<TagTracker>,
+    first_input: f64,
     last_input: f64,
     last_odometry: Option<f64>,
 }
@@ -71,6 +91,11 @@ struct TagState {
 pub struct Tags {
     p: TagsParams,
     net: Option<Arc<AoaNet>>,
+    /// Whether `net` is trusted now.
+    in_use: bool,
+    learner: Option<Learner>,
+    /// The training handed out and not yet judged.
+    job: Option<Arc<Job>>,
     area: Option<Area>,
     tags: BTreeMap<DeviceId, TagState>,
     counts: TagCounts,
@@ -81,15 +106,23 @@ impl std::fmt::Debug for Tags {
         f.debug_struct("Tags")
             .field("ids", &self.p.ids)
             .field("model", &self.net.is_some())
+            .field("in_use", &self.in_use)
             .field("counts", &self.counts)
             .finish_non_exhaustive()
     }
 }
 
 impl Tags {
-    /// Tags of `p`, with the AOA model `net` if any.
+    /// Tags of `p`, with the AOA model `net` if any (used if its metadata's validation share
+    /// below 15° reaches `p.min_accuracy`).
     pub fn new(p: TagsParams, net: Option<Arc<AoaNet>>) -> Self {
+        let in_use = net
+            .as_ref()
+            .is_some_and(|n| n.meta.training.validation_below_15deg >= p.min_accuracy);
         Self {
+            learner: p.learn.clone().map(Learner::new),
+            job: None,
+            in_use,
             p,
             net,
             area: None,
@@ -108,6 +141,46 @@ impl Tags {
         self.counts
     }
 
+    /// The model, if any, and whether it is in use.
+    pub fn model(&self) -> Option<(&Arc<AoaNet>, bool)> {
+        self.net.as_ref().map(|n| (n, self.in_use))
+    }
+
+    /// A training to run, if learning and one is due at `t`.
+    pub fn poll(&mut self, t: f64, rng: &mut impl Rng) -> Option<Arc<Job>> {
+        let job = Arc::new(self.learner.as_mut()?.poll(t, self.net.as_ref(), rng)?);
+        self.job = Some(job.clone());
+        Some(job)
+    }
+
+    /// What job `id` made, or why it made nothing. The new network replaces the model if it
+    /// scored better on the job's held-out windows (and at least `min_accuracy`); the model
+    /// stops being used if it scored below `min_accuracy` there. `None`: not the job awaited.
+    pub fn trained(
+        &mut self,
+        id: u64,
+        outcome: Result<Outcome, String>,
+    ) -> Option<(Verdict, Option<Arc<AoaNet>>)> {
+        self.job.take_if(|j| j.id == id)?;
+        let learner = self.learner.as_mut()?;
+        let scores = outcome.as_ref().map(|o| (o.candidate, o.current));
+        let v = learner.judge(
+            id,
+            scores.map_err(Clone::clone),
+            self.p.min_accuracy,
+            self.in_use,
+        )?;
+        let accepted = match outcome {
+            Ok(o) if v.accepted => {
+                self.net = Some(o.net.0.clone());
+                Some(o.net.0)
+            }
+            _ => None,
+        };
+        self.in_use = v.in_use;
+        Some((v, accepted))
+    }
+
     /// Where the filters start their particles (the first map's floor).
     pub fn set_area(&mut self, area: Area) {
         self.area.get_or_insert(area);
@@ -119,8 +192,11 @@ impl Tags {
             return None;
         }
         let filter = self.p.filter;
+        let learning = self.learner.is_some();
         let s = self.tags.entry(tag).or_insert_with(|| TagState {
             filter: TagTracker::new(filter, area, rng),
+            label: learning.then(|| TagTracker::new(label_filter(filter), area, rng)),
+            first_input: t,
             last_input: t,
             last_odometry: None,
         });
@@ -154,31 +230,56 @@ impl Tags {
         };
         match self.entry(tag, r.t, rng) {
             Some(s) => {
-                s.filter.update(
-                    TagInput::Range {
-                        t: r.t,
-                        anchor: [pos[0], pos[1]],
-                        range_m: range,
-                        std_m: std,
-                        height_m: anchor_height.unwrap_or(pos[2]) - height,
-                    },
-                    rng,
-                );
+                let input = TagInput::Range {
+                    t: r.t,
+                    anchor: [pos[0], pos[1]],
+                    range_m: range,
+                    std_m: std,
+                    height_m: anchor_height.unwrap_or(pos[2]) - height,
+                };
+                s.filter.update(input, rng);
+                if let Some(l) = s.label.as_mut() {
+                    l.update(input, rng);
+                }
                 self.counts.ranges += 1;
             }
             None => self.counts.dropped += 1,
         }
     }
 
-    /// A CIR window the tag `w.rx` received from anchor `w.tx`.
+    /// A CIR window the tag `w.rx` received from anchor `w.tx`: labelled for learning, and
+    /// an AOA update with the model in use.
     pub fn cir(
         &mut self,
         w: &CirWindow,
         anchor: impl Fn(DeviceId) -> Option<[f64; 2]>,
         rng: &mut impl Rng,
     ) {
-        let (Some(net), Some(pos)) = (self.net.clone(), anchor(w.tx)) else {
+        let Some(pos) = anchor(w.tx) else {
             self.counts.dropped += 1;
+            return;
+        };
+        if let (Some(learner), Some(s)) = (self.learner.as_mut(), self.tags.get(&w.rx)) {
+            let lp = learner.params();
+            let settled = w.t - s.first_input >= lp.settle_s;
+            if let Some(label) = s.label.as_ref().filter(|_| settled) {
+                if learner.wants() {
+                    let e = label.estimate();
+                    let lp = learner.params();
+                    if e.pos_std_m < lp.max_pos_std_m && e.heading_std_rad < lp.max_heading_std_rad
+                    {
+                        learner.keep(Sample {
+                            features: features::raw(&w.samples),
+                            angle: angle_of([e.x, e.y, e.heading], pos),
+                        });
+                    }
+                }
+            }
+        }
+        let Some(net) = self.net.clone().filter(|_| self.in_use) else {
+            if self.learner.is_none() {
+                self.counts.dropped += 1;
+            }
             return;
         };
         let Ok(mut p) = net.predict(&[features::raw(&w.samples)]) else {
@@ -216,15 +317,16 @@ impl Tags {
         match self.entry(o.device, o.t, rng) {
             Some(s) => {
                 s.last_odometry = Some(o.t);
-                s.filter.update(
-                    TagInput::Odometry {
-                        t: o.t,
-                        dp_m: dp,
-                        dtheta_rad: dth,
-                        dt_s: dt,
-                    },
-                    rng,
-                );
+                let input = TagInput::Odometry {
+                    t: o.t,
+                    dp_m: dp,
+                    dtheta_rad: dth,
+                    dt_s: dt,
+                };
+                s.filter.update(input, rng);
+                if let Some(l) = s.label.as_mut() {
+                    l.update(input, rng);
+                }
                 self.counts.odometry += 1;
             }
             None => self.counts.dropped += 1,
@@ -258,8 +360,24 @@ impl Tags {
             .map(|p| json!({"id": p.tag.0, "t": p.t, "x": p.x, "y": p.y, "heading": p.heading_rad, "cov": p.cov}))
             .collect();
         let c = self.counts;
-        json!({"v": 1, "site": site, "model": self.net.as_ref().map(|n| n.meta.antenna.clone()),
+        let model = self.net.as_ref().map(|n| {
+            let t = &n.meta.training;
+            json!({"antenna": n.meta.antenna, "labels": t.labels, "samples": t.samples,
+                   "validation_below_15deg": t.validation_below_15deg, "in_use": self.in_use})
+        });
+        json!({"v": 1, "site": site, "model": model,
+               "learning": self.learner.as_ref().map(Learner::status_json),
                "tags": tags,
                "updates": {"aoa": c.aoa, "ranges": c.ranges, "odometry": c.odometry, "dropped": c.dropped}})
+    }
+}
+
+/// The labelling filter of the tags' filter `f`: odometry process, ranges only.
+fn label_filter(f: TagParams) -> TagParams {
+    TagParams {
+        process: crate::tag_tracker::Process::Odometry,
+        use_aoa: false,
+        use_range: true,
+        ..f
     }
 }

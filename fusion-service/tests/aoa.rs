@@ -70,7 +70,10 @@ fn a_network_learns_the_simulated_antenna_and_round_trips() {
         &small(),
         &provenance(),
         &mut Pcg64Mcg::seed_from_u64(1),
-        &mut |e| epochs.push(*e),
+        &mut |e| {
+            epochs.push(*e);
+            std::ops::ControlFlow::Continue(())
+        },
     )
     .unwrap();
     let first = epochs[0];
@@ -148,7 +151,10 @@ fn training_is_deterministic_for_a_seed() {
             &p,
             &provenance(),
             &mut Pcg64Mcg::seed_from_u64(seed),
-            &mut |e| v.push(e.validation_loss),
+            &mut |e| {
+                v.push(e.validation_loss);
+                std::ops::ControlFlow::Continue(())
+            },
         )
         .unwrap();
         v
@@ -181,6 +187,16 @@ fn write_capture(dir: &std::path::Path, seconds: f64, seed: u64) -> (PathBuf, Pa
     let tp = dir.join(format!("vacuum-{seed}.truth.jsonl"));
     std::fs::write(&tp, t).unwrap();
     (c, tp)
+}
+
+/// The AOA updates `eval` reports on stderr.
+fn aoa_updates(stderr: &str) -> u64 {
+    stderr
+        .split("tags: ")
+        .nth(1)
+        .and_then(|s| s.split(' ').next())
+        .and_then(|s| s.parse().ok())
+        .unwrap_or_else(|| panic!("no tag counts in {stderr}"))
 }
 
 fn os<'a>(v: &[&'a str]) -> Vec<&'a std::ffi::OsStr> {
@@ -297,14 +313,11 @@ fn the_commands_train_with_truth_or_fused_labels_and_score() {
     assert!(n > 100, "{n} tag poses after 10 s");
     let rmse = (se / f64::from(n)).sqrt();
     assert!(rmse < 0.2, "tag RMSE {rmse:.3} m over {n} poses");
-    let err = eval(tags_toml("model = \"m.safetensors\"\n"));
-    let aoa: u64 = err
-        .split("tags: ")
-        .nth(1)
-        .and_then(|s| s.split(' ').next())
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(0);
-    assert!(aoa > 10_000, "{err}");
+    let err = eval(tags_toml("model = \"m.safetensors\"\nmin_accuracy = 0.0\n"));
+    assert!(aoa_updates(&err) > 10_000, "{err}");
+    // The guard: a model whose validation share is below `min_accuracy` is not used.
+    let err = eval(tags_toml("model = \"m.safetensors\"\nmin_accuracy = 1.0\n"));
+    assert_eq!(aoa_updates(&err), 0, "{err}");
 
     // Without motion capture: labels from the range + odometry filter.
     let fused = dir.join("fused.safetensors");
@@ -350,5 +363,64 @@ fn the_commands_train_with_truth_or_fused_labels_and_score() {
     ]);
     let (ok, _, err) = fusion(&args);
     assert!(!ok && err.contains("2 captures but 1 truth files"), "{err}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Learning on the go, through `eval` (the live code path, training in-line): the tag starts
+/// without a model; windows labelled by its range + odometry filter train networks; the first
+/// that scores at least `min_accuracy` on the newest windows is used for AOA updates, and a
+/// later one replaces it only if it scores `margin` better.
+#[test]
+fn the_service_learns_a_model_on_the_go() {
+    let dir = std::env::temp_dir().join(format!("cirrus-aoa-learn-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let (c, _) = write_capture(&dir, 30.0, 13);
+    let config = dir.join("learn.toml");
+    std::fs::write(
+        &config,
+        "site = \"lab\"\n[map]\nreference = { surveyed = { \"1\" = [0.2, 0.2], \"2\" = [4.0, 0.2], \
+         \"3\" = [4.0, 4.1], \"4\" = [0.2, 4.1], \"5\" = [2.1, 4.1] } }\n[tags]\nids = [9]\n\
+         min_accuracy = 0.3\n[tags.learn]\nout = \"learnt.safetensors\"\nkeep_every = 2\n\
+         min_samples = 3000\nretrain_after = 3000\nmin_interval_s = 4\nhidden = [64, 64]\n\
+         max_epochs = 30\nbatch = 256\n",
+    )
+    .unwrap();
+    let tracks = dir.join("tracks.jsonl");
+    let mut args = os(&["eval"]);
+    args.extend([
+        c.as_os_str(),
+        "--config".as_ref(),
+        config.as_os_str(),
+        "--out".as_ref(),
+        tracks.as_os_str(),
+    ]);
+    let (ok, _, err) = fusion(&args);
+    assert!(ok, "{err}");
+    let verdicts: Vec<serde_json::Value> = std::fs::read_to_string(&tracks)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+        .filter(|v| v["type"] == "aoa-model")
+        .collect();
+    assert!(verdicts.len() >= 2, "{verdicts:?}");
+    let mut in_use: Option<f64> = None;
+    for v in &verdicts {
+        let new = v["candidate"].as_f64().expect("trained and scored");
+        // Chance is 30° of 360°: labels from the range + odometry filter teach the antenna.
+        assert!(new > 0.2, "{v}");
+        let current = v["current"].as_f64();
+        assert_eq!(current.is_some(), in_use.is_some(), "{v}");
+        let better = new >= 0.3 && current.is_none_or(|c| new >= c + 0.02);
+        assert_eq!(v["accepted"], better, "{v}");
+        if better {
+            in_use = Some(new);
+        }
+    }
+    assert!(in_use.is_some(), "a network was accepted: {verdicts:?}");
+    assert!(aoa_updates(&err) > 1000, "{err}");
+    assert!(
+        !dir.join("learnt.safetensors").exists(),
+        "eval does not save models"
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }

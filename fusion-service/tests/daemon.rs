@@ -503,6 +503,17 @@ fn bad_configuration_exits_64_naming_key_and_file() {
             "mqtt.tls.key",
         ),
         (
+            "bad-learn.toml",
+            "site = \"home\"\n[tags]\nids = [9]\n[tags.learn]\nout = \"m.safetensors\"\n\
+             capacity = 1000\nmin_samples = 5000\n",
+            "tags.learn.min_samples",
+        ),
+        (
+            "bad-min-accuracy.toml",
+            "site = \"home\"\n[tags]\nids = [9]\nmin_accuracy = 1.5\n",
+            "tags.min_accuracy",
+        ),
+        (
             "bad-mqtt-cert.toml",
             "site = \"home\"\n[mqtt]\nhost = \"b\"\n[mqtt.tls]\nroot_ca = \"ca.pem\"\n\
              key = \"ca.pem\"\n",
@@ -584,14 +595,23 @@ fn the_commented_example_configuration_parses() {
         "the file names the port"
     );
     assert!(tls.client_auth.is_some());
-    // The values the file shows for the trackers, tags and filters are the defaults.
-    // (No model is given — its line is an indented alternative — so AOA is off.)
+    // The values the file shows for the trackers, tags, learning and filters are the
+    // defaults. (No model is given — its line is an indented alternative — but learning is
+    // on, so AOA is too, for the models it will learn.)
     assert_eq!(
         c.core.tags.filter,
-        cirrus_fusion::tag_tracker::TagParams {
-            use_aoa: false,
-            ..cirrus_fusion::tag_tracker::TagParams::default()
-        }
+        cirrus_fusion::tag_tracker::TagParams::default()
+    );
+    assert_eq!(
+        c.core.tags.learn,
+        Some(cirrus_fusion::aoa::learn::LearnParams::default())
+    );
+    assert_eq!(c.core.tags.min_accuracy, defaults.core.tags.min_accuracy);
+    assert_eq!(
+        c.learn_out.as_deref(),
+        Some(std::path::Path::new(
+            "/var/lib/cirrus/aoa-learnt.safetensors"
+        ))
     );
     assert_eq!(c.core.tags.ids, vec![DeviceId(9)]);
     assert_eq!(c.core.tracker, defaults.core.tracker);

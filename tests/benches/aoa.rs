@@ -71,6 +71,7 @@ fn fit(samples: &[Sample], hidden: &[usize], epochs: usize, labels: &str) -> (Ao
                 e.validation_loss,
                 100.0 * e.validation_below_15deg
             );
+            std::ops::ControlFlow::Continue(())
         },
     )
     .expect("training runs");

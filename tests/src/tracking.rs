@@ -229,7 +229,7 @@ pub fn evaluate(scene: &Scene, config: &Config, seconds: f64, converge_s: f64) -
                 } => {
                     occupied.insert(zone.clone(), *o);
                 }
-                EvalEvent::Devices { .. } | EvalEvent::Tag { .. } => {}
+                EvalEvent::Devices { .. } | EvalEvent::Tag { .. } | EvalEvent::AoaModel { .. } => {}
             }
         }
         fed = events.len();

@@ -6,5 +6,6 @@ pub mod dist;
 pub mod eval;
 pub mod features;
 pub mod fused;
+pub mod learn;
 pub mod model;
 pub mod train;

@@ -7,6 +7,8 @@
 
 #![allow(clippy::cast_possible_truncation)] // the network computes in f32; bin indices are < 2³²
 
+use std::ops::ControlFlow;
+
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{AdamW, Linear, Optimizer, ParamsAdamW};
 use rand::seq::SliceRandom;
@@ -101,6 +103,9 @@ pub enum TrainError {
     /// A parameter is out of range.
     #[error("bad training parameter: {0}")]
     Params(String),
+    /// The progress callback asked to stop.
+    #[error("training cancelled")]
+    Cancelled,
     /// The tensor library failed.
     #[error(transparent)]
     Model(#[from] ModelError),
@@ -112,13 +117,14 @@ impl From<candle_core::Error> for TrainError {
     }
 }
 
-/// Train a network on `samples`.
+/// Train a network on `samples`. `progress` sees every epoch and may stop the training
+/// ([`TrainError::Cancelled`]).
 pub fn train(
     samples: &[Sample],
     p: &TrainParams,
     provenance: &Provenance,
     rng: &mut impl Rng,
-    progress: &mut dyn FnMut(&EpochReport),
+    progress: &mut dyn FnMut(&EpochReport) -> ControlFlow<()>,
 ) -> Result<AoaNet, TrainError> {
     if samples.len() < 50 {
         return Err(TrainError::TooFew(samples.len()));
@@ -244,13 +250,16 @@ pub fn train(
         } else {
             since_best += 1;
         }
-        progress(&EpochReport {
+        let flow = progress(&EpochReport {
             epoch,
             train_loss: loss_sum / batches.max(1) as f64,
             validation_loss: val_loss,
             validation_below_15deg: below,
             best: improved,
         });
+        if flow.is_break() {
+            return Err(TrainError::Cancelled);
+        }
         if since_best >= p.patience {
             break;
         }
