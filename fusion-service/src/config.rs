@@ -45,6 +45,8 @@
 //! # process = "odometry"      # or "random-walk"; particles = 1000, aoa/ranges = true,
 //! #                           # range_std_m = 0.1 for ranges that carry none; height_m = 0.1
 //! #                           # (the tag's antenna), anchor_height_m (where the map is 2-D)
+//! # aoa_evidence_hz = 10.0    # AOA evidence metered per second (0: aoa_tempering per CIR);
+//! #                           # aoa_floor = 0.3, resample_below = 0.5
 //! # min_accuracy = 0.5        # a model is used only while ≥ this share of its estimates
 //! #                           # fall within 15° (metadata; recent windows when learning)
 //! # [tags.learn]              # learning on the go (docs/aoa.md); absent: off
@@ -150,6 +152,7 @@ struct RawTags {
     resample_below: Option<f64>,
     aoa_floor: Option<f64>,
     aoa_tempering: Option<f64>,
+    aoa_evidence_hz: Option<f64>,
     height_m: Option<f64>,
     anchor_height_m: Option<f64>,
     min_accuracy: Option<f64>,
@@ -461,6 +464,15 @@ fn build(raw: Raw, file: Option<&Path>, flags: &Overrides) -> Result<Config, Con
                 }
                 *slot = v;
             }
+        }
+        if let Some(hz) = t.aoa_evidence_hz {
+            if !(hz.is_finite() && (0.0..=10_000.0).contains(&hz)) {
+                return Err(in_file(
+                    "tags.aoa_evidence_hz",
+                    "must lie in 0..=10000 (0: aoa_tempering for every CIR)".into(),
+                ));
+            }
+            f.aoa_evidence_hz = (hz > 0.0).then_some(hz);
         }
         f.use_aoa = t.aoa.unwrap_or(true);
         f.use_range = t.ranges.unwrap_or(true);

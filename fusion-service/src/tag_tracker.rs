@@ -31,13 +31,13 @@ pub enum Process {
     Odometry,
 }
 
-/// Parameters: thesis P4 §6.2's, except that by default AOA likelihoods are tempered and
-/// particles resampled only when the effective size halves ([`TagParams::thesis`] is the
-/// thesis exactly). On the simulated vacuum (`cargo bench -p cirrus-tests --bench aoa`) the
-/// thesis filter with the odometry model reached 0.30 m / 4.6° from AOA alone and 0.13 m /
-/// 3.1° with ranges; tempered (κ = 0.1), 0.008 m / 1.5° and 0.025 m / 1.4°: the tag hears
-/// hundreds of CIRs a second from five anchors, and multiplying them all in as if independent
-/// collapses the cloud onto whatever the first confident mistake favoured.
+/// Parameters: thesis P4 §6.2's, except that by default the AOA evidence is metered — 10 full
+/// updates' worth a second, however many CIRs arrive, each distribution mixed with 30 % of a
+/// uniform one — and particles are resampled only when the effective size halves
+/// ([`TagParams::thesis`] is the thesis exactly). The tag hears hundreds of CIRs a second from
+/// five anchors, and a network's mistakes repeat from one CIR to the next: multiplied in as if
+/// independent (the thesis), they collapse the cloud onto whatever the first confident mistake
+/// favoured. Figures: `cargo bench -p cirrus-tests --bench aoa`, docs/aoa.md.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct TagParams {
     /// Particles (thesis: 1000).
@@ -60,10 +60,15 @@ pub struct TagParams {
     /// Share of a uniform distribution mixed into every AOA distribution, so that one wrong
     /// but confident distribution cannot empty the right part of the cloud (thesis: 0).
     pub aoa_floor: f64,
-    /// Exponent of every AOA likelihood (thesis: 1). Consecutive CIRs of one anchor seen from
-    /// nearly the same pose are far from independent; an exponent below 1 keeps the filter
-    /// from counting the same evidence hundreds of times a second.
+    /// Exponent of every AOA likelihood (thesis: 1), when `aoa_evidence_hz` is `None`.
+    /// Consecutive CIRs of one anchor seen from nearly the same pose are far from
+    /// independent; an exponent below 1 keeps the filter from counting the same evidence
+    /// hundreds of times a second.
     pub aoa_tempering: f64,
+    /// Full AOA updates' worth of evidence per second, however many CIRs arrive: each AOA
+    /// likelihood's exponent is this times the time since the previous AOA update (at most
+    /// 1). `None`: `aoa_tempering` for every update.
+    pub aoa_evidence_hz: Option<f64>,
 }
 
 impl Default for TagParams {
@@ -78,8 +83,9 @@ impl Default for TagParams {
             use_aoa: true,
             use_range: true,
             resample_below: 0.5,
-            aoa_floor: 0.0,
-            aoa_tempering: 0.1,
+            aoa_floor: 0.3,
+            aoa_tempering: 1.0,
+            aoa_evidence_hz: Some(10.0),
         }
     }
 }
@@ -90,6 +96,8 @@ impl TagParams {
         Self {
             resample_below: 1.0,
             aoa_tempering: 1.0,
+            aoa_evidence_hz: None,
+            aoa_floor: 0.0,
             ..Self::default()
         }
     }
@@ -171,6 +179,8 @@ pub struct TagTracker {
     spare: Vec<Pose>,
     /// Time up to which the process has run.
     t: Option<f64>,
+    /// Time of the latest AOA update.
+    last_aoa: Option<f64>,
     /// Updates skipped because no particle had any likelihood.
     pub degenerate: u64,
 }
@@ -194,6 +204,7 @@ impl TagTracker {
             likes: Vec::new(),
             spare: Vec::new(),
             t: None,
+            last_aoa: None,
             degenerate: 0,
         }
     }
@@ -237,7 +248,14 @@ impl TagTracker {
                     let nb = dist.len();
                     let floor = self.p.aoa_floor.clamp(0.0, 1.0);
                     let uniform = 1.0 / nb as f64;
-                    let kappa = self.p.aoa_tempering;
+                    let kappa = match self.p.aoa_evidence_hz {
+                        Some(hz) => {
+                            let dt = self.last_aoa.map_or(self.p.step_s, |l| (t - l).max(0.0));
+                            (hz * dt).min(1.0)
+                        }
+                        None => self.p.aoa_tempering,
+                    };
+                    self.last_aoa = Some(self.last_aoa.map_or(t, |l| l.max(t)));
                     self.weigh(rng, |q| {
                         let alpha = (anchor[1] - q.y).atan2(anchor[0] - q.x) - q.th;
                         let l =
@@ -521,7 +539,7 @@ mod tests {
         let mut f = TagTracker::new(
             TagParams {
                 particles: 2,
-                ..TagParams::default()
+                ..TagParams::thesis()
             },
             ROOM,
             &mut rng,
@@ -671,7 +689,13 @@ mod tests {
     #[test]
     fn weights_carry_over_until_the_effective_size_halves() {
         let mut rng = Pcg64Mcg::seed_from_u64(5);
-        let mut f = TagTracker::new(TagParams::default(), ROOM, &mut rng);
+        let p = TagParams {
+            aoa_evidence_hz: None,
+            aoa_tempering: 0.1,
+            aoa_floor: 0.0,
+            ..TagParams::default()
+        };
+        let mut f = TagTracker::new(p, ROOM, &mut rng);
         let before: Vec<[f64; 3]> = f.particles().collect();
         // A flat AOA distribution changes no weight: nothing is resampled.
         let flat = vec![1.0f32 / N_BINS as f32; N_BINS];
@@ -706,5 +730,63 @@ mod tests {
             before != f.particles().collect::<Vec<_>>(),
             "never resampled"
         );
+    }
+
+    /// Metered evidence: each AOA likelihood is raised to hz × (time since the previous AOA
+    /// update), so CIRs arriving together share one update's worth, and the weight ratio of
+    /// two particles after an update is the ratio of their floored likelihoods to that power.
+    #[test]
+    fn aoa_evidence_is_metered_by_time_not_by_count() {
+        let mut rng = Pcg64Mcg::seed_from_u64(6);
+        let p = TagParams {
+            particles: 2,
+            aoa_evidence_hz: Some(10.0),
+            aoa_floor: 0.2,
+            resample_below: 0.0,
+            ..TagParams::default()
+        };
+        let mut f = TagTracker::new(p, ROOM, &mut rng);
+        // Two particles at the origin facing +x: one sees the anchor at 0°, one (facing +y)
+        // at −90°.
+        f.particles = vec![
+            Pose {
+                x: 0.0,
+                y: 0.0,
+                th: 0.0,
+            },
+            Pose {
+                x: 0.0,
+                y: 0.0,
+                th: PI / 2.0,
+            },
+        ];
+        f.weights = vec![0.5, 0.5];
+        let mut dist = vec![0.0f32; N_BINS];
+        dist[0] = 0.9;
+        dist[N_BINS * 3 / 4] = 0.1;
+        let aoa = |t| TagInput::Aoa {
+            t,
+            anchor: [1.0, 0.0],
+            dist: &dist,
+        };
+        let floored = |p: f32| 0.8 * f64::from(p) + 0.2 / N_BINS as f64;
+        let ratio = |f: &TagTracker| f.weights[0] / f.weights[1];
+        // The first update counts one process step (15 ms): exponent 0.15.
+        f.update(aoa(1.0), &mut rng);
+        let first = (floored(0.9f32) / floored(0.1f32)).powf(0.15);
+        assert!((ratio(&f) - first).abs() < 1e-9 * first, "{}", ratio(&f));
+        // At the same instant: no more evidence, however many.
+        for _ in 0..100 {
+            f.update(aoa(1.0), &mut rng);
+        }
+        assert!((ratio(&f) - first).abs() < 1e-9 * first);
+        // 50 ms later: exponent 0.5.
+        f.update(aoa(1.05), &mut rng);
+        let second = first * (floored(0.9f32) / floored(0.1f32)).powf(0.5);
+        assert!((ratio(&f) - second).abs() < 1e-9 * second, "{}", ratio(&f));
+        // A second later: capped at one full update.
+        f.update(aoa(2.05), &mut rng);
+        let third = second * floored(0.9f32) / floored(0.1f32);
+        assert!((ratio(&f) - third).abs() < 1e-9 * third, "{}", ratio(&f));
     }
 }

@@ -158,67 +158,78 @@ fn main() {
     println!();
     println!("inference: {single_us:.0} µs per CIR one at a time, {batch_us:.1} µs per CIR in batches of {}", rows.len());
 
-    // The tag filter on the held-out capture, with the truth-trained network.
+    // The tag filter on the held-out capture, with each network.
     println!();
     println!("tag filter, N = 1000, held-out capture, RMSE after 10 s (position / heading):");
     println!();
-    println!("| process | AOA likelihood | AOA only | range only | AOA + range |");
-    println!("|---|---|---|---|---|");
+    println!("| network | process | AOA likelihood | AOA only | range only | AOA + range |");
+    println!("|---|---|---|---|---|---|");
     let truth = &held_truth[&TAG];
-    for process in [Process::RandomWalk, Process::Odometry] {
-        // The thesis' filter (every likelihood as is, resampled after every update), and the
-        // tempered one (exponent κ, resampled when the effective size halves; κ = 0.1 is the
-        // default).
-        for (label, kappa, resample) in [
-            ("thesis (κ = 1)", 1.0, 1.0),
-            ("tempered κ = 0.1", 0.1, 0.5),
-            ("tempered κ = 0.03", 0.03, 0.5),
-        ] {
-            let mut cells = Vec::new();
-            for (aoa, range) in [(true, false), (false, true), (true, true)] {
-                let p = TagParams {
-                    process,
-                    use_aoa: aoa,
-                    use_range: range,
-                    aoa_tempering: kappa,
-                    resample_below: resample,
-                    ..TagParams::thesis()
-                };
-                let (mut se_p, mut se_h, mut n) = (0.0, 0.0, 0usize);
-                let mut rng = Pcg64Mcg::seed_from_u64(3);
-                track_capture(
-                    held,
-                    TAG,
-                    aoa.then_some(&nets[0]),
-                    p,
-                    0.1,
+    for (net, net_name) in nets.iter().zip(["truth-trained", "fused-trained"]) {
+        for process in [Process::RandomWalk, Process::Odometry] {
+            // The thesis' filter (every likelihood as is, resampled after every update); tempered
+            // by a fixed exponent κ per CIR; and the default: 10 full updates' worth of AOA
+            // evidence a second however many CIRs arrive, each distribution mixed with 30 % of a
+            // uniform one; the last two resampled when the effective size halves.
+            for (label, kappa, evidence, floor, resample) in [
+                ("thesis (κ = 1)", 1.0, None, 0.0, 1.0),
+                ("κ = 0.1 per CIR", 0.1, None, 0.0, 0.5),
+                (
+                    "10 Hz of evidence, 30 % floor (default)",
+                    1.0,
+                    Some(10.0),
+                    0.3,
                     0.5,
-                    0.1,
-                    &mut rng,
-                    |e| {
-                        if e.t < 10.0 {
-                            return;
-                        }
-                        if let Some(q) = truth.at(e.t, 0.1) {
-                            se_p += (e.x - q[0]).powi(2) + (e.y - q[1]).powi(2);
-                            se_h += wrap_pi(e.heading - q[2]).powi(2);
-                            n += 1;
-                        }
-                    },
-                )
-                .expect("anchors");
-                let n = n.max(1) as f64;
-                cells.push(format!(
-                    "{:.3} m / {:.1}°",
-                    (se_p / n).sqrt(),
-                    (se_h / n).sqrt().to_degrees()
-                ));
+                ),
+            ] {
+                let mut cells = Vec::new();
+                for (aoa, range) in [(true, false), (false, true), (true, true)] {
+                    let p = TagParams {
+                        process,
+                        use_aoa: aoa,
+                        use_range: range,
+                        aoa_tempering: kappa,
+                        aoa_evidence_hz: evidence,
+                        aoa_floor: floor,
+                        resample_below: resample,
+                        ..TagParams::thesis()
+                    };
+                    let (mut se_p, mut se_h, mut n) = (0.0, 0.0, 0usize);
+                    let mut rng = Pcg64Mcg::seed_from_u64(3);
+                    track_capture(
+                        held,
+                        TAG,
+                        aoa.then_some(net),
+                        p,
+                        0.1,
+                        0.5,
+                        0.1,
+                        &mut rng,
+                        |e| {
+                            if e.t < 10.0 {
+                                return;
+                            }
+                            if let Some(q) = truth.at(e.t, 0.1) {
+                                se_p += (e.x - q[0]).powi(2) + (e.y - q[1]).powi(2);
+                                se_h += wrap_pi(e.heading - q[2]).powi(2);
+                                n += 1;
+                            }
+                        },
+                    )
+                    .expect("anchors");
+                    let n = n.max(1) as f64;
+                    cells.push(format!(
+                        "{:.3} m / {:.1}°",
+                        (se_p / n).sqrt(),
+                        (se_h / n).sqrt().to_degrees()
+                    ));
+                }
+                let name = match process {
+                    Process::RandomWalk => "random walk",
+                    Process::Odometry => "odometry",
+                };
+                println!("| {net_name} | {name} | {label} | {} |", cells.join(" | "));
             }
-            let name = match process {
-                Process::RandomWalk => "random walk",
-                Process::Odometry => "odometry",
-            };
-            println!("| {name} | {label} | {} |", cells.join(" | "));
         }
     }
 }
