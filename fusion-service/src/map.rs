@@ -133,6 +133,17 @@ pub enum MapError {
     /// The ranges do not connect all devices into one network.
     #[error("the ranged pairs do not connect every device")]
     Disconnected,
+    /// Too few ranged pairs to fix the devices' relative positions (a chain or a tree of
+    /// pairs can flex): a k-D map of n devices needs k·n − k(k+1)/2 pairs at least.
+    #[error("{have} ranged pairs among {devices} devices; at least {need} are needed to fix them")]
+    TooFewPairs {
+        /// Pairs usable.
+        have: usize,
+        /// Devices they connect.
+        devices: usize,
+        /// Pairs needed.
+        need: usize,
+    },
     /// The geometry does not fix the map (devices collinear, or coplanar in 3-D).
     #[error("the devices are collinear (or coplanar in 3-D): the map is not determined")]
     Degenerate,
@@ -234,6 +245,33 @@ impl NetworkMap {
                 est.insert((a, b), e);
             }
         }
+        let all = est
+            .keys()
+            .flat_map(|&(a, b)| [a, b])
+            .collect::<BTreeSet<_>>()
+            .len();
+        if all < k + 1 {
+            return Err(MapError::TooFewDevices {
+                have: all,
+                need: k + 1,
+                dims: k,
+            });
+        }
+        let pairs_before = est.len();
+        // A device ranged with fewer than k others could be anywhere on a circle (a sphere):
+        // leave it out, and the devices that then have too few, until none is left to drop.
+        loop {
+            let mut degree: BTreeMap<DeviceId, usize> = BTreeMap::new();
+            for &(a, b) in est.keys() {
+                *degree.entry(a).or_default() += 1;
+                *degree.entry(b).or_default() += 1;
+            }
+            let before = est.len();
+            est.retain(|(a, b), _| degree[a] >= k && degree[b] >= k);
+            if est.len() == before {
+                break;
+            }
+        }
         let ids: Vec<DeviceId> = est
             .keys()
             .flat_map(|&(a, b)| [a, b])
@@ -241,11 +279,13 @@ impl NetworkMap {
             .into_iter()
             .collect();
         let n = ids.len();
+        // Laman's count: k·n − k(k+1)/2 independent distances fix n points in k dimensions.
+        let laman = |n: usize| k * n - k * (k + 1) / 2;
         if n < k + 1 {
-            return Err(MapError::TooFewDevices {
-                have: n,
-                need: k + 1,
-                dims: k,
+            return Err(MapError::TooFewPairs {
+                have: pairs_before,
+                devices: all,
+                need: laman(all),
             });
         }
         let index: BTreeMap<DeviceId, usize> =
@@ -272,6 +312,13 @@ impl NetworkMap {
         }
         if d.iter().any(|v| !v.is_finite()) {
             return Err(MapError::Disconnected);
+        }
+        if est.len() < laman(n) {
+            return Err(MapError::TooFewPairs {
+                have: est.len(),
+                devices: n,
+                need: laman(n),
+            });
         }
         let x0 = classical_mds(&d, k).ok_or(MapError::Degenerate)?;
         // Refinement with Huber re-weighting.
@@ -802,12 +849,45 @@ mod tests {
             s.positions.keys().copied().collect::<Vec<_>>(),
             vec![d(1), d(2), d(3)]
         );
-        // A device ranging to nobody usable is not in the map; a split network is an error.
+        // A device ranging to one other only could be anywhere on a circle: left out.
+        for _ in 0..5 {
+            m.add_range(d(6), d(1), 2.0);
+        }
+        assert!(!m.solve().unwrap().positions.contains_key(&d(6)));
+        // A split network is an error.
         let mut split = NetworkMap::new(MapParams::default());
         for _ in 0..5 {
-            split.add_range(d(1), d(2), 3.0);
-            split.add_range(d(3), d(4), 3.0);
+            for (a, b) in [(1, 2), (2, 3), (1, 3), (4, 5), (5, 6), (4, 6)] {
+                split.add_range(d(a), d(b), 3.0);
+            }
         }
         assert_eq!(split.solve(), Err(MapError::Disconnected));
+    }
+
+    /// Four devices ranged around a cycle only (the square without its diagonals) can flex:
+    /// 4 pairs where 2·4 − 3 = 5 are needed. No map rather than a wrong one; one diagonal
+    /// fixes it.
+    #[test]
+    fn too_few_pairs_to_fix_the_geometry_give_no_map() {
+        let mut m = NetworkMap::new(MapParams::default());
+        let dist =
+            |i: usize, j: usize| (Vector3::from(SQUARE[i]) - Vector3::from(SQUARE[j])).norm();
+        for _ in 0..5 {
+            for (i, j) in [(0, 1), (1, 2), (2, 3), (3, 0)] {
+                m.add_range(d(i as u16 + 1), d(j as u16 + 1), dist(i, j));
+            }
+        }
+        assert_eq!(
+            m.solve(),
+            Err(MapError::TooFewPairs {
+                have: 4,
+                devices: 4,
+                need: 5
+            })
+        );
+        for _ in 0..5 {
+            m.add_range(d(1), d(3), dist(0, 2));
+        }
+        assert_eq!(m.solve().unwrap().positions.len(), 4);
     }
 }
