@@ -35,7 +35,7 @@ pub(crate) struct TrainOptions {
     pub antenna: String,
 }
 
-fn load_capture(path: &Path) -> Result<Capture> {
+pub(crate) fn load_capture(path: &Path) -> Result<Capture> {
     let text = std::fs::read_to_string(path).with_context(|| format!("{}", path.display()))?;
     let c = read_str(&text, OnBadLine::Skip).with_context(|| format!("{}", path.display()))?;
     if !c.bad_lines.is_empty() {

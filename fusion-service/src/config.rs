@@ -47,6 +47,9 @@
 //! #                           # (the tag's antenna), anchor_height_m (where the map is 2-D)
 //! # aoa_evidence_hz = 10.0    # AOA evidence metered per second (0: aoa_tempering per CIR);
 //! #                           # aoa_floor = 0.3, resample_below = 0.5
+//! # range_model = "vacuum-range.json"  # pose-dependent range bias and noise
+//! #                           # (calibrate-range, docs/range-model.md); absent: geometric
+//! # range_model_tempering = 0.05 # exponent of the model's range likelihood
 //! # min_accuracy = 0.5        # a model is used only while ≥ this share of its estimates
 //! #                           # fall within 15° (metadata; recent windows when learning)
 //! # [tags.learn]              # learning on the go (docs/aoa.md); absent: off
@@ -156,6 +159,8 @@ struct RawTags {
     height_m: Option<f64>,
     anchor_height_m: Option<f64>,
     min_accuracy: Option<f64>,
+    range_model: Option<std::path::PathBuf>,
+    range_model_tempering: Option<f64>,
     learn: Option<RawLearn>,
 }
 
@@ -457,6 +462,11 @@ fn build(raw: Raw, file: Option<&Path>, flags: &Overrides) -> Result<Config, Con
             ),
             ("tags.aoa_floor", t.aoa_floor, &mut f.aoa_floor),
             ("tags.aoa_tempering", t.aoa_tempering, &mut f.aoa_tempering),
+            (
+                "tags.range_model_tempering",
+                t.range_model_tempering,
+                &mut f.range_model_tempering,
+            ),
         ] {
             if let Some(v) = v {
                 if !(v.is_finite() && (0.0..=1.0).contains(&v)) {
@@ -516,6 +526,12 @@ fn build(raw: Raw, file: Option<&Path>, flags: &Overrides) -> Result<Config, Con
                 net: std::sync::Arc::new(net),
             })
         };
+        if let Some(m) = t.range_model {
+            let path = relative(m);
+            let model = crate::range_model::RangeModel::load(&path)
+                .map_err(|e| in_file("tags.range_model", e.to_string()))?;
+            core.tags.range_model = Some(std::sync::Arc::new(model));
+        }
         if let Some(l) = t.learn {
             let out = relative(l.out.clone());
             core.tags.learn = Some(learn_params(l).map_err(|(key, why)| in_file(key, why))?);

@@ -15,6 +15,7 @@ pub mod eval;
 pub mod map;
 pub mod mqtt;
 pub mod presence;
+pub mod range_model;
 pub mod tag_tracker;
 pub mod tags;
 pub mod thesis_tracker;

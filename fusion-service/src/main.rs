@@ -20,6 +20,7 @@ use cirrus_protocol::capture::{CaptureReader, Line};
 use clap::{Parser, Subcommand};
 
 mod aoa_cli;
+mod range_cli;
 
 #[derive(Parser)]
 #[command(
@@ -109,6 +110,61 @@ enum Command {
         leave_one_out: bool,
         #[command(flatten)]
         train: TrainArgs,
+    },
+    /// Fit the range model (thesis P1/P2: a sparse Gaussian process of the range error over
+    /// the range vector in the tag's frame, and an offset per tag–anchor pair) to the ranges
+    /// of captures: with the tags' true poses (P1), or without them (P2 §4), estimating each
+    /// tag's trajectory with the model from its ranges and its wheel odometry.
+    CalibrateRange {
+        /// Capture files (uwb-capture v1) with surveyed anchors.
+        #[arg(required = true)]
+        captures: Vec<PathBuf>,
+        /// Ground truth per capture, in order (`edge-node sim --truth`); absent: calibrate
+        /// without ground truth (the tags need odometry).
+        #[arg(long)]
+        truth: Vec<PathBuf>,
+        /// Without ground truth: the trajectory spline's knot spacing, s (thesis P2: 0.05).
+        #[arg(long, default_value_t = 0.1)]
+        knot: f64,
+        /// The model to write (JSON).
+        #[arg(long)]
+        out: PathBuf,
+        /// Pseudo-inputs (thesis: 30–70).
+        #[arg(long, default_value_t = 30)]
+        pseudo: usize,
+        /// Random starts (the best wins).
+        #[arg(long, default_value_t = 3)]
+        starts: usize,
+        /// L-BFGS iterations per start at most.
+        #[arg(long, default_value_t = 150)]
+        max_iters: u64,
+        /// The kernel's angle term: p1 (1 − cos, eq. 1.5) or p2 (√(1 − cos), eq. 2.7).
+        #[arg(long, default_value = "p2")]
+        kernel: String,
+        /// Ranges used at most (a random subset beyond).
+        #[arg(long, default_value_t = 25_000)]
+        max_ranges: usize,
+        /// Seed of the starts and of the subset.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Height of the tags' antennas above the floor, m.
+        #[arg(long, default_value_t = 0.1)]
+        tag_height: f64,
+    },
+    /// Score a range model on captures with ground truth: the range error's standard
+    /// deviation before and after correction, by the model's predicted confidence.
+    EvalRange {
+        /// The model (calibrate-range --out).
+        model: PathBuf,
+        /// Capture files.
+        #[arg(required = true)]
+        captures: Vec<PathBuf>,
+        /// Ground truth per capture, in order.
+        #[arg(long, required = true)]
+        truth: Vec<PathBuf>,
+        /// Height of the tags' antennas above the floor, m.
+        #[arg(long, default_value_t = 0.1)]
+        tag_height: f64,
     },
 }
 
@@ -210,6 +266,49 @@ fn main() -> ExitCode {
             };
             exit(r)
         }
+        Command::CalibrateRange {
+            captures,
+            truth,
+            out,
+            pseudo,
+            starts,
+            max_iters,
+            kernel,
+            max_ranges,
+            seed,
+            tag_height,
+            knot,
+        } => {
+            let kernel = match kernel.as_str() {
+                "p1" => cirrus_fusion::range_model::kernel::KernelKind::P1,
+                "p2" => cirrus_fusion::range_model::kernel::KernelKind::P2,
+                other => {
+                    eprintln!("fusion-service: --kernel {other:?}: p1 or p2");
+                    return ExitCode::from(EXIT_CONFIG);
+                }
+            };
+            exit(range_cli::calibrate_range(
+                &captures,
+                &truth,
+                &out,
+                &range_cli::CalibrateOptions {
+                    pseudo,
+                    starts,
+                    max_iters,
+                    kernel,
+                    max_ranges,
+                    seed,
+                    tag_height_m: tag_height,
+                    knot_s: knot,
+                },
+            ))
+        }
+        Command::EvalRange {
+            model,
+            captures,
+            truth,
+            tag_height,
+        } => exit(range_cli::eval_range(&model, &captures, &truth, tag_height)),
         Command::Eval {
             capture,
             config,

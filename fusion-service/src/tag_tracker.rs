@@ -8,7 +8,10 @@
 //!   A gap of k steps adds k steps' noise.
 //! - **AOA update** (eq. 4.23–4.24): each particle is weighted by the network's probability
 //!   of the angle at which it would see the anchor, atan2(y_A − y, x_A − x) − θ.
-//! - **Range update** (eq. 4.25–4.26): N(‖p − p_A‖ | r_meas, σ²).
+//! - **Range update** (eq. 4.25–4.26): N(‖p − p_A‖ | r_meas, σ²); with a range model
+//!   (thesis P1/P2, [`RangeExpectation`]) N(μ(x) | r_meas, σ(x)²), where the model's mean
+//!   and standard deviation depend on the particle's pose, so a range the model is unsure
+//!   of for that pose weighs less.
 //! - After every update the particles are resampled (systematic); the estimate is the mean
 //!   position and the circular mean heading.
 //!
@@ -69,6 +72,22 @@ pub struct TagParams {
     /// likelihood's exponent is this times the time since the previous AOA update (at most
     /// 1). `None`: `aoa_tempering` for every update.
     pub aoa_evidence_hz: Option<f64>,
+    /// Exponent of every range likelihood given by a range model (the whole density,
+    /// N(r | μ(x), σ(x)²)^κ). The model's σ is the spread of one range (3–6 cm on the simulated
+    /// vacuum), but a hundred ranges a second multiplied in as independent collapse the cloud
+    /// and lose the heading; without a model the filter's fixed `std_m` (0.1 m) plays that
+    /// part. Figures: docs/range-model.md.
+    pub range_model_tempering: f64,
+    /// The range model is used only from this long after the filter's first input, s, and
+    /// then only while the cloud's heading is known to within
+    /// `range_model_max_heading_std_rad`; otherwise ranges weigh as without a model. From
+    /// particles spread over the room the cloud settles on some heading within 0.1 s, before
+    /// any motion could show which (ranges alone do not see it), and the motion corrects it
+    /// over the next seconds; the model's bias depends on the heading, and used that early it
+    /// held a wrong heading in some runs (the tag then drove off the map).
+    pub range_model_after_s: f64,
+    /// See `range_model_after_s`.
+    pub range_model_max_heading_std_rad: f64,
 }
 
 impl Default for TagParams {
@@ -86,6 +105,9 @@ impl Default for TagParams {
             aoa_floor: 0.3,
             aoa_tempering: 1.0,
             aoa_evidence_hz: Some(10.0),
+            range_model_tempering: 0.05,
+            range_model_after_s: 5.0,
+            range_model_max_heading_std_rad: 20f64.to_radians(),
         }
     }
 }
@@ -139,7 +161,16 @@ pub enum TagInput<'a> {
         /// Height of the anchor's antenna above the tag's, m: the range is measured in 3-D,
         /// the filter's state is 2-D.
         height_m: f64,
+        /// The range model of this tag–anchor pair; `None`: the geometric range with `std_m`.
+        model: Option<&'a dyn RangeExpectation>,
     },
+}
+
+/// A pose-dependent range model for one tag–anchor pair (thesis P1/P2): the range a tag at
+/// `pose` (x, y, heading) should measure, and that measurement's standard deviation.
+pub trait RangeExpectation: std::fmt::Debug {
+    /// (expected range, standard deviation), m.
+    fn expect(&self, pose: [f64; 3]) -> (f64, f64);
 }
 
 /// The filter's estimate.
@@ -181,6 +212,8 @@ pub struct TagTracker {
     t: Option<f64>,
     /// Time of the latest AOA update.
     last_aoa: Option<f64>,
+    /// Time of the first input.
+    started: Option<f64>,
     /// Updates skipped because no particle had any likelihood.
     pub degenerate: u64,
 }
@@ -205,6 +238,7 @@ impl TagTracker {
             spare: Vec::new(),
             t: None,
             last_aoa: None,
+            started: None,
             degenerate: 0,
         }
     }
@@ -221,6 +255,12 @@ impl TagTracker {
 
     /// Feed one input; the estimate after it.
     pub fn update(&mut self, input: TagInput<'_>, rng: &mut impl Rng) -> TagEstimate {
+        let t_in = match input {
+            TagInput::Odometry { t, .. } | TagInput::Aoa { t, .. } | TagInput::Range { t, .. } => t,
+        };
+        if self.started.is_none() && t_in.is_finite() {
+            self.started = Some(t_in);
+        }
         match input {
             TagInput::Odometry {
                 t,
@@ -274,14 +314,33 @@ impl TagTracker {
                 range_m,
                 std_m,
                 height_m,
+                model,
             } => {
                 self.advance(t, rng);
-                if self.p.use_range && range_m.is_finite() && std_m > 0.0 && height_m.is_finite() {
-                    let inv = 1.0 / (2.0 * std_m * std_m);
-                    self.weigh(rng, |q| {
-                        let r = (q.x - anchor[0]).hypot(q.y - anchor[1]).hypot(height_m);
-                        (-(r - range_m).powi(2) * inv).exp()
-                    });
+                let usable = self.p.use_range && range_m.is_finite() && height_m.is_finite();
+                let kappa = self.p.range_model_tempering;
+                let settled = self
+                    .started
+                    .is_some_and(|t0| t - t0 >= self.p.range_model_after_s);
+                let model = model.filter(|_| {
+                    settled
+                        && self.estimate().heading_std_rad < self.p.range_model_max_heading_std_rad
+                });
+                match model {
+                    Some(m) if usable => self.weigh(rng, |q| {
+                        // The density, not just the exponent: σ differs between particles.
+                        let (mu, s) = m.expect([q.x, q.y, q.th]);
+                        let log_density = -(mu - range_m).powi(2) / (2.0 * s * s) - s.ln();
+                        (kappa * log_density).exp()
+                    }),
+                    None if usable && std_m > 0.0 => {
+                        let inv = 1.0 / (2.0 * std_m * std_m);
+                        self.weigh(rng, |q| {
+                            let r = (q.x - anchor[0]).hypot(q.y - anchor[1]).hypot(height_m);
+                            (-(r - range_m).powi(2) * inv).exp()
+                        });
+                    }
+                    _ => {}
                 }
             }
         }
@@ -517,6 +576,7 @@ mod tests {
                             range_m: r,
                             std_m: 0.05,
                             height_m: 0.0,
+                            model: None,
                         },
                         &mut rng,
                     );
@@ -608,6 +668,7 @@ mod tests {
                 range_m: 2.0,
                 std_m: 0.05,
                 height_m: 0.0,
+                model: None,
             },
             &mut rng,
         );
@@ -617,6 +678,166 @@ mod tests {
             .collect();
         let within = off.iter().filter(|d| **d < 0.15).count();
         assert!(within > 950, "{within} of 1000 within 3σ");
+    }
+
+    /// A range model that expects `bias` more than the geometric range from `anchor`, with
+    /// standard deviation `std`.
+    #[derive(Debug)]
+    struct Biased {
+        anchor: [f64; 2],
+        bias: f64,
+        std: f64,
+    }
+
+    impl RangeExpectation for Biased {
+        fn expect(&self, pose: [f64; 3]) -> (f64, f64) {
+            let r = (pose[0] - self.anchor[0]).hypot(pose[1] - self.anchor[1]);
+            (r + self.bias, self.std)
+        }
+    }
+
+    /// The defaults with the range model used from the first range, whatever the heading.
+    fn ungated() -> TagParams {
+        TagParams {
+            range_model_after_s: 0.0,
+            range_model_max_heading_std_rad: f64::INFINITY,
+            ..TagParams::default()
+        }
+    }
+
+    #[test]
+    fn the_range_model_waits_for_the_filter_to_settle() {
+        // A model expecting ranges 0.5 m long is ignored before 5 s and, after, while the
+        // heading is unknown (a random walk from uniform headings): the 2 m range stays a 2 m
+        // circle.
+        let m = Biased {
+            anchor: [0.2, 0.2],
+            bias: 0.5,
+            std: 0.05,
+        };
+        let p = TagParams {
+            process: Process::RandomWalk,
+            walk_sigma: [0.0, 0.0, 0.0],
+            range_model_tempering: 1.0,
+            ..TagParams::default()
+        };
+        for t in [0.0, 6.0] {
+            let mut rng = Pcg64Mcg::seed_from_u64(7);
+            let mut f = TagTracker::new(p, ROOM, &mut rng);
+            f.update(
+                TagInput::Odometry {
+                    t: 0.0,
+                    dp_m: 0.0,
+                    dtheta_rad: 0.0,
+                    dt_s: 0.015,
+                },
+                &mut rng,
+            );
+            f.update(
+                TagInput::Range {
+                    t,
+                    anchor: [0.2, 0.2],
+                    range_m: 2.0,
+                    std_m: 0.05,
+                    height_m: 0.0,
+                    model: Some(&m),
+                },
+                &mut rng,
+            );
+            let near = f
+                .particles()
+                .filter(|q| ((q[0] - 0.2).hypot(q[1] - 0.2) - 2.0).abs() < 0.15)
+                .count();
+            assert!(
+                near > 950,
+                "at {t} s: {near} of 1000 on the geometric circle"
+            );
+        }
+    }
+
+    #[test]
+    fn a_range_model_moves_the_circle_by_its_bias() {
+        // The model expects ranges 0.5 m long: a 2.5 m range puts the tag 2 m away.
+        let mut rng = Pcg64Mcg::seed_from_u64(5);
+        let p = TagParams {
+            range_model_tempering: 1.0,
+            ..ungated()
+        };
+        let mut f = TagTracker::new(p, ROOM, &mut rng);
+        let m = Biased {
+            anchor: [0.2, 0.2],
+            bias: 0.5,
+            std: 0.05,
+        };
+        f.update(
+            TagInput::Range {
+                t: 0.0,
+                anchor: [0.2, 0.2],
+                range_m: 2.5,
+                std_m: 0.05,
+                height_m: 0.0,
+                model: Some(&m),
+            },
+            &mut rng,
+        );
+        let near = f
+            .particles()
+            .filter(|q| ((q[0] - 0.2).hypot(q[1] - 0.2) - 2.0).abs() < 0.15)
+            .count();
+        assert!(near > 950, "{near} of 1000 within 3σ of the 2 m circle");
+    }
+
+    #[test]
+    fn ranges_the_model_is_unsure_of_weigh_less() {
+        // A tag standing at (1.5, 2.5); anchor 4's ranges are 0.6 m too long. A filter that
+        // trusts every range equally is pulled off; one whose model knows anchor 4's ranges
+        // are poor (std 1 m) stays close.
+        let tag = [1.5, 2.5];
+        let bad = 3;
+        let run = |know: bool| {
+            let mut rng = Pcg64Mcg::seed_from_u64(6);
+            let p = TagParams {
+                process: Process::RandomWalk,
+                walk_sigma: [0.002, 0.002, 0.01],
+                ..ungated()
+            };
+            let mut f = TagTracker::new(p, ROOM, &mut rng);
+            let models: Vec<Biased> = ANCHORS[..4]
+                .iter()
+                .enumerate()
+                .map(|(i, a)| Biased {
+                    anchor: *a,
+                    bias: 0.0,
+                    std: if know && i == bad { 1.0 } else { 0.05 },
+                })
+                .collect();
+            for k in 0..400 {
+                let i = k % 4;
+                let a = ANCHORS[i];
+                let r = (tag[0] - a[0]).hypot(tag[1] - a[1])
+                    + if i == bad { 0.6 } else { 0.0 }
+                    + 0.03 * n(&mut rng);
+                f.update(
+                    TagInput::Range {
+                        t: k as f64 * 0.015,
+                        anchor: a,
+                        range_m: r,
+                        std_m: 0.05,
+                        height_m: 0.0,
+                        model: Some(&models[i]),
+                    },
+                    &mut rng,
+                );
+            }
+            let e = f.estimate();
+            (e.x - tag[0]).hypot(e.y - tag[1])
+        };
+        let (trusting, knowing) = (run(false), run(true));
+        assert!(knowing < 0.1, "knowing the poor anchor: {knowing:.3} m off");
+        assert!(
+            trusting > 2.0 * knowing,
+            "trusting it: {trusting:.3} m, knowing: {knowing:.3} m"
+        );
     }
 
     #[test]
@@ -631,6 +852,7 @@ mod tests {
                 range_m: 2.3,
                 std_m: 0.05,
                 height_m: 1.1,
+                model: None,
             },
             &mut rng,
         );

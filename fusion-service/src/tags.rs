@@ -22,6 +22,7 @@ use crate::aoa::features;
 use crate::aoa::learn::{Job, LearnParams, Learner, Outcome, Verdict};
 use crate::aoa::model::AoaNet;
 use crate::aoa::train::Sample;
+use crate::range_model::{PairModel, RangeModel};
 use crate::tag_tracker::{TagInput, TagParams, TagTracker};
 use crate::thesis_tracker::Area;
 
@@ -47,6 +48,9 @@ pub struct TagsParams {
     pub min_accuracy: f64,
     /// Learning on the go; `None`: off.
     pub learn: Option<LearnParams>,
+    /// The range model (thesis P1/P2): ranges weigh by its pose-dependent mean and standard
+    /// deviation instead of the geometric range and the message's std; `None`: off.
+    pub range_model: Option<Arc<RangeModel>>,
 }
 
 impl Default for TagsParams {
@@ -60,6 +64,7 @@ impl Default for TagsParams {
             anchor_height_m: None,
             min_accuracy: 0.5,
             learn: None,
+            range_model: None,
         }
     }
 }
@@ -228,6 +233,11 @@ impl Tags {
             self.counts.dropped += 1;
             return;
         };
+        let anchor_pos = [pos[0], pos[1], anchor_height.unwrap_or(pos[2])];
+        let model = self.p.range_model.clone();
+        let pair = model
+            .as_deref()
+            .map(|m| PairModel::new(m, tag, other, anchor_pos, height));
         match self.entry(tag, r.t, rng) {
             Some(s) => {
                 let input = TagInput::Range {
@@ -235,7 +245,10 @@ impl Tags {
                     anchor: [pos[0], pos[1]],
                     range_m: range,
                     std_m: std,
-                    height_m: anchor_height.unwrap_or(pos[2]) - height,
+                    height_m: anchor_pos[2] - height,
+                    model: pair
+                        .as_ref()
+                        .map(|p| p as &dyn crate::tag_tracker::RangeExpectation),
                 };
                 s.filter.update(input, rng);
                 if let Some(l) = s.label.as_mut() {

@@ -4,10 +4,10 @@
 //! round-trips through safetensors + JSON, and a model that does not match its metadata is
 //! refused with the reason; training is deterministic for a seed.
 
-use std::collections::BTreeMap;
-use std::path::PathBuf;
+mod common;
 
-use cirrus_edge::sim::Scene;
+use std::collections::BTreeMap;
+
 use cirrus_fusion::aoa::data::{label, tag_cirs, PoseTrack};
 use cirrus_fusion::aoa::model::{metadata_path, AoaNet, ModelError};
 use cirrus_fusion::aoa::train::{train, Provenance, Sample, TrainParams};
@@ -18,18 +18,7 @@ use rand_pcg::Pcg64Mcg;
 
 /// `seconds` of the vacuum scene: its capture and the tags' true poses.
 fn simulate(seconds: f64) -> (Capture, BTreeMap<DeviceId, PoseTrack>) {
-    simulate_seed(seconds, None)
-}
-
-/// The same with another seed of the scene (its noise, clocks and medium access).
-fn simulate_seed(seconds: f64, seed: Option<u64>) -> (Capture, BTreeMap<DeviceId, PoseTrack>) {
-    let path =
-        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../edge-node/scenes/vacuum-tag.toml");
-    let mut scene = Scene::from_toml_str(&std::fs::read_to_string(path).unwrap()).unwrap();
-    if let Some(s) = seed {
-        scene.seed = s;
-    }
-    cirrus_fusion::aoa::data::simulate(scene, seconds).unwrap()
+    common::vacuum::simulate_seed(seconds, None)
 }
 
 fn samples(seconds: f64) -> Vec<Sample> {
@@ -163,32 +152,6 @@ fn training_is_deterministic_for_a_seed() {
     assert_ne!(run(7), run(8));
 }
 
-/// A capture file and its truth file of `seconds` of the vacuum scene with `seed`.
-fn write_capture(dir: &std::path::Path, seconds: f64, seed: u64) -> (PathBuf, PathBuf) {
-    use cirrus_protocol::capture::CaptureWriter;
-    let (capture, truth) = simulate_seed(seconds, Some(seed));
-    let (mut w, head) = CaptureWriter::new(&capture.header).unwrap();
-    let mut text = head + "\n";
-    for r in &capture.records {
-        text.push_str(&w.record(r).unwrap());
-        text.push('\n');
-    }
-    let c = dir.join(format!("vacuum-{seed}.jsonl"));
-    std::fs::write(&c, text).unwrap();
-    let mut t = String::new();
-    for (id, track) in &truth {
-        for (time, p) in &track.poses {
-            t.push_str(&format!(
-                "{{\"type\":\"tag\",\"t\":{time},\"id\":\"{}\",\"x\":{},\"y\":{},\"heading\":{}}}\n",
-                id.0, p[0], p[1], p[2]
-            ));
-        }
-    }
-    let tp = dir.join(format!("vacuum-{seed}.truth.jsonl"));
-    std::fs::write(&tp, t).unwrap();
-    (c, tp)
-}
-
 /// The AOA updates `eval` reports on stderr.
 fn aoa_updates(stderr: &str) -> u64 {
     stderr
@@ -219,8 +182,8 @@ fn fusion(args: &[&std::ffi::OsStr]) -> (bool, String, String) {
 fn the_commands_train_with_truth_or_fused_labels_and_score() {
     let dir = std::env::temp_dir().join(format!("cirrus-aoa-cli-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
-    let (c1, t1) = write_capture(&dir, 25.0, 11);
-    let (c2, t2) = write_capture(&dir, 10.0, 12);
+    let (c1, t1) = common::vacuum::write_capture(&dir, 25.0, 11);
+    let (c2, t2) = common::vacuum::write_capture(&dir, 10.0, 12);
     let model = dir.join("m.safetensors");
     let small = ["--hidden", "64,64", "--max-epochs", "6"];
     let mut args = os(&["train-aoa"]);
@@ -374,7 +337,7 @@ fn the_commands_train_with_truth_or_fused_labels_and_score() {
 fn the_service_learns_a_model_on_the_go() {
     let dir = std::env::temp_dir().join(format!("cirrus-aoa-learn-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
-    let (c, _) = write_capture(&dir, 30.0, 13);
+    let (c, _) = common::vacuum::write_capture(&dir, 30.0, 13);
     let config = dir.join("learn.toml");
     std::fs::write(
         &config,

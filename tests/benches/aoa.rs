@@ -21,7 +21,7 @@ use std::time::Instant;
 
 use cirrus_fusion::aoa::data::{label, tag_cirs, PoseTrack, TagCir};
 use cirrus_fusion::aoa::eval::score;
-use cirrus_fusion::aoa::fused::{fused_poses, track_capture, FusedParams};
+use cirrus_fusion::aoa::fused::{fused_poses, track_capture, FusedParams, TrackSetup};
 use cirrus_fusion::aoa::model::AoaNet;
 use cirrus_fusion::aoa::train::{train, Provenance, Sample, TrainParams};
 use cirrus_fusion::tag_tracker::{wrap_pi, Process, TagParams};
@@ -196,26 +196,20 @@ fn main() {
                     };
                     let (mut se_p, mut se_h, mut n) = (0.0, 0.0, 0usize);
                     let mut rng = Pcg64Mcg::seed_from_u64(3);
-                    track_capture(
-                        held,
-                        TAG,
-                        aoa.then_some(net),
-                        p,
-                        0.1,
-                        0.5,
-                        0.1,
-                        &mut rng,
-                        |e| {
-                            if e.t < 10.0 {
-                                return;
-                            }
-                            if let Some(q) = truth.at(e.t, 0.1) {
-                                se_p += (e.x - q[0]).powi(2) + (e.y - q[1]).powi(2);
-                                se_h += wrap_pi(e.heading - q[2]).powi(2);
-                                n += 1;
-                            }
-                        },
-                    )
+                    let setup = TrackSetup {
+                        net: aoa.then_some(net),
+                        ..TrackSetup::new(p)
+                    };
+                    track_capture(held, TAG, &setup, &mut rng, |e| {
+                        if e.t < 10.0 {
+                            return;
+                        }
+                        if let Some(q) = truth.at(e.t, 0.1) {
+                            se_p += (e.x - q[0]).powi(2) + (e.y - q[1]).powi(2);
+                            se_h += wrap_pi(e.heading - q[2]).powi(2);
+                            n += 1;
+                        }
+                    })
                     .expect("anchors");
                     let n = n.max(1) as f64;
                     cells.push(format!(

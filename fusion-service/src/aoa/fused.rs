@@ -12,7 +12,8 @@ use std::collections::BTreeMap;
 use super::data::{tag_cirs, DataError, PoseTrack};
 use super::features;
 use super::model::AoaNet;
-use crate::tag_tracker::{Process, TagEstimate, TagInput, TagParams, TagTracker};
+use crate::range_model::{PairModel, RangeModel};
+use crate::tag_tracker::{Process, RangeExpectation, TagEstimate, TagInput, TagParams, TagTracker};
 use crate::thesis_tracker::Area;
 
 /// How the fused labels are made.
@@ -64,44 +65,74 @@ pub fn fused_poses(
     };
     let mut track = PoseTrack::default();
     let t0 = capture.records.first().map_or(0.0, Record::t);
-    track_capture(
-        capture,
-        tag,
-        None,
-        filter,
-        p.range_std_m,
-        p.margin_m,
-        p.tag_height_m,
-        rng,
-        |e| {
-            if e.t - t0 >= p.settle_s
-                && e.pos_std_m < p.max_pos_std_m
-                && e.heading_std_rad < p.max_heading_std_rad
-            {
-                track.poses.push((e.t, [e.x, e.y, e.heading]));
-            }
-        },
-    )?;
+    let setup = TrackSetup {
+        range_std_m: p.range_std_m,
+        margin_m: p.margin_m,
+        tag_height_m: p.tag_height_m,
+        ..TrackSetup::new(filter)
+    };
+    track_capture(capture, tag, &setup, rng, |e| {
+        if e.t - t0 >= p.settle_s
+            && e.pos_std_m < p.max_pos_std_m
+            && e.heading_std_rad < p.max_heading_std_rad
+        {
+            track.poses.push((e.t, [e.x, e.y, e.heading]));
+        }
+    })?;
     Ok(track)
 }
 
-/// Run the tag filter `filter` over `capture` for `tag`: its odometry, its ranges to the
-/// anchors (each with `range_std_m`) and, with `net`, the AOA distribution of every CIR it
-/// received. `estimate` sees the filter's estimate after every input. The particles start
-/// uniform over the anchors' box grown by `margin_m`; ranges are slant ranges from the
-/// anchors' surveyed height to the tag's antenna at `tag_height_m`.
-#[allow(clippy::too_many_arguments)]
+/// How [`track_capture`] runs the tag filter.
+#[derive(Debug, Clone, Copy)]
+pub struct TrackSetup<'a> {
+    /// The filter.
+    pub filter: TagParams,
+    /// With a network: an AOA update from every CIR window the tag received.
+    pub net: Option<&'a AoaNet>,
+    /// With a range model: ranges weigh by its mean and standard deviation.
+    pub range_model: Option<&'a RangeModel>,
+    /// Standard deviation of every range without a model, m.
+    pub range_std_m: f64,
+    /// The particles start uniform over the anchors' box grown by this, m.
+    pub margin_m: f64,
+    /// Height of the tag's antenna above the floor, m: ranges are slant ranges from the
+    /// anchors' surveyed height.
+    pub tag_height_m: f64,
+}
+
+impl<'a> TrackSetup<'a> {
+    /// `filter` without a network or a range model, ranges of 0.1 m std, a 0.5 m margin, a
+    /// 0.1 m antenna.
+    pub fn new(filter: TagParams) -> Self {
+        Self {
+            filter,
+            net: None,
+            range_model: None,
+            range_std_m: 0.1,
+            margin_m: 0.5,
+            tag_height_m: 0.1,
+        }
+    }
+}
+
+/// Run the tag filter over `capture` for `tag` as `setup` says: its odometry, its ranges to
+/// the anchors and, with a network, the AOA distribution of every CIR it received.
+/// `estimate` sees the filter's estimate after every input.
 pub fn track_capture(
     capture: &Capture,
     tag: DeviceId,
-    net: Option<&AoaNet>,
-    filter: TagParams,
-    range_std_m: f64,
-    margin_m: f64,
-    tag_height_m: f64,
+    setup: &TrackSetup<'_>,
     rng: &mut impl Rng,
     mut estimate: impl FnMut(&TagEstimate),
 ) -> Result<(), DataError> {
+    let TrackSetup {
+        filter,
+        net,
+        range_model,
+        range_std_m,
+        margin_m,
+        tag_height_m,
+    } = *setup;
     let surveyed: BTreeMap<DeviceId, [f64; 3]> = capture
         .header
         .devices
@@ -150,13 +181,18 @@ pub fn track_capture(
             }
             Record::Range(g) if g.a == tag || g.b == tag => {
                 let other = if g.a == tag { g.b } else { g.a };
+                let xy = pos(other)?;
+                let z = surveyed.get(&other).map_or(0.0, |q| q[2]);
+                let pair = range_model
+                    .map(|m| PairModel::new(m, tag, other, [xy[0], xy[1], z], tag_height_m));
                 f.update(
                     TagInput::Range {
                         t: g.t,
-                        anchor: pos(other)?,
+                        anchor: xy,
                         range_m: g.range_m,
                         std_m: range_std_m,
-                        height_m: surveyed.get(&other).map_or(0.0, |q| q[2] - tag_height_m),
+                        height_m: z - tag_height_m,
+                        model: pair.as_ref().map(|p| p as &dyn RangeExpectation),
                     },
                     rng,
                 )

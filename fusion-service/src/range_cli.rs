@@ -1,0 +1,287 @@
+//! `fusion-service calibrate-range` and `eval-range`: the range model (thesis P1/P2) from
+//! captures with the tags' true poses.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use cirrus_fusion::aoa::data::{read_truth, PoseTrack};
+use cirrus_fusion::range_model::data::{add_ranges, RangeSet};
+use cirrus_fusion::range_model::eval::{score, tag_rmse, TAG_SETTLE_S};
+use cirrus_fusion::range_model::fit::{fit, FitParams};
+use cirrus_fusion::range_model::joint::{refine, samples, segments, JointParams, Segments};
+use cirrus_fusion::range_model::kernel::KernelKind;
+use cirrus_fusion::range_model::{RangeModel, RangeTraining};
+use cirrus_fusion::tag_tracker::TagParams;
+use cirrus_protocol::capture::Capture;
+use cirrus_protocol::DeviceId;
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
+use rand_pcg::Pcg64Mcg;
+
+use crate::aoa_cli::load_capture;
+
+/// Fitting options of the command line.
+pub(crate) struct CalibrateOptions {
+    /// Pseudo-inputs.
+    pub(crate) pseudo: usize,
+    /// Random starts.
+    pub(crate) starts: usize,
+    /// L-BFGS iterations per start at most.
+    pub(crate) max_iters: u64,
+    /// The angle term.
+    pub(crate) kernel: KernelKind,
+    /// Ranges used at most (a random subset beyond).
+    pub(crate) max_ranges: usize,
+    /// Seed of the starts and the subset.
+    pub(crate) seed: u64,
+    /// The tags' antenna height, m.
+    pub(crate) tag_height_m: f64,
+    /// Without ground truth: the trajectory's knot spacing, s.
+    pub(crate) knot_s: f64,
+}
+
+/// A capture and its tags' true poses.
+type Loaded = (Capture, BTreeMap<DeviceId, PoseTrack>);
+
+fn ranges(
+    captures: &[PathBuf],
+    truth: &[PathBuf],
+    tag_height_m: f64,
+) -> Result<(RangeSet, Vec<Loaded>)> {
+    if truth.len() != captures.len() {
+        bail!(
+            "{} captures but {} truth files: give one --truth per capture, in order",
+            captures.len(),
+            truth.len()
+        );
+    }
+    let mut set = RangeSet::default();
+    let mut loaded = Vec::new();
+    for (c, t) in captures.iter().zip(truth) {
+        let capture = load_capture(c)?;
+        let text = std::fs::read_to_string(t).with_context(|| format!("{}", t.display()))?;
+        let poses = read_truth(&text).with_context(|| format!("{}", t.display()))?;
+        let before = (set.samples.len(), set.dropped);
+        add_ranges(&mut set, &capture, &poses, tag_height_m, 0.1);
+        eprintln!(
+            "{}: {} ranges to tag(s) {:?}{}",
+            c.display(),
+            set.samples.len() - before.0,
+            poses.keys().map(|d| d.0).collect::<Vec<_>>(),
+            match set.dropped - before.1 {
+                0 => String::new(),
+                n => format!(", {n} without a pose or a surveyed anchor"),
+            }
+        );
+        loaded.push((capture, poses));
+    }
+    if set.samples.is_empty() {
+        bail!("no range between a tag of the truth files and a surveyed anchor");
+    }
+    Ok((set, loaded))
+}
+
+/// `calibrate-range CAPTURE… --truth TRUTH… --out MODEL`.
+pub(crate) fn calibrate_range(
+    captures: &[PathBuf],
+    truth: &[PathBuf],
+    out: &Path,
+    o: &CalibrateOptions,
+) -> Result<()> {
+    if truth.is_empty() {
+        return calibrate_without_truth(captures, out, o);
+    }
+    let (mut set, _) = ranges(captures, truth, o.tag_height_m)?;
+    let mut rng = Pcg64Mcg::seed_from_u64(o.seed);
+    if set.samples.len() > o.max_ranges {
+        set.samples.shuffle(&mut rng);
+        set.samples.truncate(o.max_ranges);
+    }
+    let p = FitParams {
+        kind: o.kernel,
+        pseudo: o.pseudo,
+        starts: o.starts,
+        max_iters: o.max_iters,
+        ..FitParams::default()
+    };
+    let started = Instant::now();
+    eprintln!(
+        "fitting {} ranges of {} pairs: {} pseudo-inputs, {} starts",
+        set.samples.len(),
+        set.pairs.len(),
+        p.pseudo,
+        p.starts
+    );
+    let fitted = fit(&set.samples, set.pairs.len(), &p, &mut rng)?;
+    let secs = started.elapsed().as_secs_f64();
+    for (i, s) in fitted.starts.iter().enumerate() {
+        match s {
+            Some(nll) => eprintln!(
+                "start {}: −log likelihood {:.1} ({:.3} per range)",
+                i + 1,
+                nll,
+                nll / set.samples.len() as f64
+            ),
+            None => eprintln!("start {}: failed", i + 1),
+        }
+    }
+    let model = RangeModel::from_fit(
+        &fitted,
+        &set.samples,
+        &set.pairs,
+        RangeTraining {
+            poses: "truth".into(),
+            captures: captures.iter().map(|c| c.display().to_string()).collect(),
+            samples: set.samples.len(),
+            nll_per_range: fitted.nll / set.samples.len() as f64,
+        },
+    )?;
+    let k = &fitted.fitc.kernel.theta;
+    eprintln!(
+        "fitted in {secs:.1} s: θ = ({:.4}, {:.3}, {:.3}), σ = {:.3} m",
+        k[0],
+        k[1],
+        k[2],
+        fitted.fitc.noise.sqrt()
+    );
+    model
+        .save(out)
+        .with_context(|| format!("saving {}", out.display()))?;
+    eprintln!("wrote {}", out.display());
+    Ok(())
+}
+
+/// `calibrate-range CAPTURE… --out MODEL` without `--truth` (thesis P2 §4).
+fn calibrate_without_truth(captures: &[PathBuf], out: &Path, o: &CalibrateOptions) -> Result<()> {
+    if !(o.knot_s.is_finite() && (0.01..=1.0).contains(&o.knot_s)) {
+        bail!("--knot {}: give 0.01–1 s", o.knot_s);
+    }
+    let loaded: Vec<Capture> = captures
+        .iter()
+        .map(|c| load_capture(c))
+        .collect::<Result<_>>()?;
+    let mut rng = Pcg64Mcg::seed_from_u64(o.seed);
+    let started = Instant::now();
+    let Segments {
+        segments,
+        pairs,
+        tags,
+    } = segments(&loaded, o.knot_s, o.tag_height_m, &mut rng)
+        .context("the starting trajectories")?;
+    let n: usize = segments.iter().map(|s| s.ranges.len()).sum();
+    eprintln!(
+        "{} trajectories of tag(s) {:?} from the range + odometry filter: {n} ranges, {} odometry records, {} knots",
+        segments.len(),
+        tags.iter().map(|d| d.0).collect::<Vec<_>>(),
+        segments.iter().map(|s| s.odometry.len()).sum::<usize>(),
+        segments.iter().map(|s| s.spline.coef.len()).sum::<usize>()
+    );
+    let mut first_samples = samples(&segments, o.tag_height_m);
+    if first_samples.len() > o.max_ranges {
+        first_samples.shuffle(&mut rng);
+        first_samples.truncate(o.max_ranges);
+    }
+    let p = FitParams {
+        kind: o.kernel,
+        pseudo: o.pseudo,
+        starts: o.starts,
+        max_iters: o.max_iters,
+        ..FitParams::default()
+    };
+    let first = fit(&first_samples, pairs.len(), &p, &mut rng)?;
+    eprintln!(
+        "model fitted to the filter's trajectories in {:.1} s: −log likelihood {:.3} per range",
+        started.elapsed().as_secs_f64(),
+        first.nll / first_samples.len() as f64
+    );
+    let jp = JointParams {
+        tag_height_m: o.tag_height_m,
+        max_iters: o.max_iters,
+        ..JointParams::default()
+    };
+    let joint = refine(&first, segments, &jp)?;
+    let k = &joint.fitted.fitc.kernel.theta;
+    eprintln!(
+        "trajectories and model refined together in {:.1} s ({} iterations): objective {:.1} → {:.1}; θ = ({:.4}, {:.3}, {:.3}), σ = {:.3} m",
+        started.elapsed().as_secs_f64(),
+        joint.iterations,
+        joint.objective.0,
+        joint.objective.1,
+        k[0],
+        k[1],
+        k[2],
+        joint.fitted.fitc.noise.sqrt()
+    );
+    let all = samples(&joint.segments, o.tag_height_m);
+    let model = RangeModel::from_fit(
+        &joint.fitted,
+        &all,
+        &pairs,
+        RangeTraining {
+            poses: "joint".into(),
+            captures: captures.iter().map(|c| c.display().to_string()).collect(),
+            samples: all.len(),
+            nll_per_range: joint.fitted.nll / all.len() as f64,
+        },
+    )?;
+    model
+        .save(out)
+        .with_context(|| format!("saving {}", out.display()))?;
+    eprintln!("wrote {}", out.display());
+    Ok(())
+}
+
+/// `eval-range MODEL CAPTURE… --truth TRUTH…`.
+#[allow(clippy::print_stdout)]
+pub(crate) fn eval_range(
+    model: &Path,
+    captures: &[PathBuf],
+    truth: &[PathBuf],
+    tag_height_m: f64,
+) -> Result<()> {
+    let m = RangeModel::load(model).with_context(|| format!("{}", model.display()))?;
+    let (set, loaded) = ranges(captures, truth, tag_height_m)?;
+    let unknown = set.pairs.iter().filter(|(t, a)| !m.knows(*t, *a)).count();
+    if unknown > 0 {
+        eprintln!("{unknown} pairs the model was not fitted on: corrected without an offset");
+    }
+    let s = score(&m, &set, 5);
+    println!(
+        "{} ranges: error std {:.3} m → {:.3} m ({:+.0} %), mean {:+.3} m → {:+.3} m",
+        s.count,
+        s.before_std_m,
+        s.after_std_m,
+        100.0 * (s.after_std_m / s.before_std_m - 1.0),
+        s.before_mean_m,
+        s.after_mean_m
+    );
+    println!("by predicted standard deviation (equal-count bins):");
+    for b in &s.bins {
+        println!(
+            "  predicted {:.3}–{:.3} m (mean {:.3}): {} ranges, error std {:.3} → {:.3} m",
+            b.low_m, b.high_m, b.predicted_std_m, b.count, b.before_std_m, b.after_std_m
+        );
+    }
+    println!(
+        "tag filter (ranges + odometry, N = 1000), RMSE position / heading after {TAG_SETTLE_S} s:"
+    );
+    let filter = TagParams::default();
+    for ((capture, poses), path) in loaded.iter().zip(captures) {
+        for (tag, truth) in poses {
+            let without = tag_rmse(capture, *tag, truth, None, filter, tag_height_m, 1)?;
+            let with = tag_rmse(capture, *tag, truth, Some(&m), filter, tag_height_m, 1)?;
+            println!(
+                "  {} tag {}: without the model {:.3} m / {:.1}°, with it {:.3} m / {:.1}°",
+                path.display(),
+                tag.0,
+                without.pos_m,
+                without.heading_rad.to_degrees(),
+                with.pos_m,
+                with.heading_rad.to_degrees()
+            );
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,730 @@
+//! Calibration without ground truth (thesis P2 §4, eq. 2.14–2.20): the maximum a posteriori
+//! estimate of the tag's trajectory and the range model's parameters together, with the tag's
+//! own motion sensor as the trajectory's prior — here wheel odometry, for a ground robot.
+//!
+//! The trajectory of each capture is a uniform cubic B-spline over (x, y, θ) (P2: cubic
+//! B-splines, 50 ms knots). The objective is
+//!
+//! F = −log p(z | trajectory, GP) − log p(odometry | trajectory),
+//!
+//! the first the FITC likelihood of [`super::fitc`] at the range vectors the trajectory gives
+//! (its gradient with respect to those inputs chains back to the spline's coefficients), the
+//! second Gaussian in each odometry record's residuals: forward distance, sideways slip (a
+//! wheeled robot does not move sideways) and heading change, their standard deviations
+//! proportional to the motion plus a floor ([`JointParams`]).
+//!
+//! It starts from a trajectory that needs no model — the range + odometry tag filter's
+//! estimates (thesis P4 §6.3, [`segments`]) — and from a model fitted to that trajectory with
+//! the random starts of P2 §6.4 ([`super::fit::fit`]); then everything moves together under
+//! L-BFGS ([`refine`]). The anchors are fixed (surveyed, or the network map), which fixes
+//! the frame.
+
+use argmin::core::{CostFunction, Executor, Gradient, State};
+use argmin::solver::linesearch::MoreThuenteLineSearch;
+use argmin::solver::quasinewton::LBFGS;
+
+use cirrus_protocol::capture::Capture;
+use cirrus_protocol::DeviceId;
+
+use super::fit::{FitError, Fitted, RangeSample};
+use super::fitc::{Fitc, FitcError};
+use super::kernel::{Kernel, KernelKind};
+use super::range_vector;
+
+/// A uniform cubic B-spline over (x, y, θ): segment i covers [t0 + iΔ, t0 + (i + 1)Δ) and
+/// mixes coefficients i … i + 3.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Spline {
+    /// Start, s.
+    pub t0: f64,
+    /// Knot spacing Δ, s.
+    pub dt: f64,
+    /// The coefficients (segments + 3).
+    pub coef: Vec<[f64; 3]>,
+}
+
+impl Spline {
+    /// A spline over [t0, t1] whose coefficients are `f` at the knots (t0 + (k − 1)Δ): for a
+    /// smooth f the spline follows it to O(Δ²).
+    pub fn sample(t0: f64, t1: f64, dt: f64, f: impl Fn(f64) -> [f64; 3]) -> Self {
+        // Callers check the span and spacing; a non-finite ratio gives one segment.
+        #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
+        let segments = (((t1 - t0) / dt).ceil() as usize).max(1);
+        let coef = (0..segments + 3)
+            .map(|k| f(t0 + (k as f64 - 1.0) * dt))
+            .collect();
+        Self { t0, dt, coef }
+    }
+
+    fn segments(&self) -> usize {
+        self.coef.len() - 3
+    }
+
+    /// The first coefficient and the four basis weights at `t` (clamped to the span).
+    pub fn basis(&self, t: f64) -> (usize, [f64; 4]) {
+        let s = (t - self.t0) / self.dt;
+        // Non-negative; beyond the span (or NaN) it clamps to the last (first) segment.
+        #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
+        let i = (s.floor().max(0.0) as usize).min(self.segments() - 1);
+        let u = (s - i as f64).clamp(0.0, 1.0);
+        let (u2, u3) = (u * u, u * u * u);
+        (
+            i,
+            [
+                (1.0 - u).powi(3) / 6.0,
+                (3.0 * u3 - 6.0 * u2 + 4.0) / 6.0,
+                (-3.0 * u3 + 3.0 * u2 + 3.0 * u + 1.0) / 6.0,
+                u3 / 6.0,
+            ],
+        )
+    }
+
+    /// The pose at `t` (heading unwrapped).
+    pub fn at(&self, t: f64) -> [f64; 3] {
+        let (i, w) = self.basis(t);
+        let mut p = [0.0; 3];
+        for (k, wk) in w.iter().enumerate() {
+            for (d, v) in p.iter_mut().enumerate() {
+                *v += wk * self.coef[i + k][d];
+            }
+        }
+        p
+    }
+}
+
+/// One range of a capture's tag: when, to which anchor (placed), the measured range, its pair.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TimedRange {
+    /// Time, s.
+    pub t: f64,
+    /// The anchor's antenna (x, y, z), m.
+    pub anchor: [f64; 3],
+    /// The measured range, m.
+    pub z: f64,
+    /// Index of its tag–anchor pair.
+    pub pair: usize,
+}
+
+/// One odometry record: motion over (t0, t1].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct OdometryStep {
+    /// Start of the interval, s.
+    pub t0: f64,
+    /// End, s.
+    pub t1: f64,
+    /// Distance forward, m.
+    pub dp: f64,
+    /// Heading change, rad.
+    pub dtheta: f64,
+}
+
+/// One tag over one capture: its ranges, its odometry and the trajectory being estimated.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Segment {
+    /// The ranges.
+    pub ranges: Vec<TimedRange>,
+    /// The odometry.
+    pub odometry: Vec<OdometryStep>,
+    /// The trajectory (its starting value on input, the estimate on output).
+    pub spline: Spline,
+}
+
+/// Parameters of the joint estimate.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct JointParams {
+    /// L-BFGS iterations at most.
+    pub max_iters: u64,
+    /// Odometry's forward error: this share of the distance …
+    pub dp_rel: f64,
+    /// … plus this, m.
+    pub dp_floor_m: f64,
+    /// Sideways slip: this share of the distance …
+    pub slip_rel: f64,
+    /// … plus this, m.
+    pub slip_floor_m: f64,
+    /// Heading change error: this share of the turn …
+    pub dtheta_rel: f64,
+    /// … plus this, rad.
+    pub dtheta_floor_rad: f64,
+    /// Height of the tag's antenna above the floor, m.
+    pub tag_height_m: f64,
+}
+
+impl Default for JointParams {
+    fn default() -> Self {
+        // A robot vacuum's wheel odometry: a few per cent of the distance and of the turn, and
+        // a floor per record for the encoders' resolution.
+        Self {
+            max_iters: 200,
+            dp_rel: 0.03,
+            dp_floor_m: 0.001,
+            slip_rel: 0.02,
+            slip_floor_m: 0.001,
+            dtheta_rel: 0.03,
+            dtheta_floor_rad: 5e-4,
+            tag_height_m: 0.1,
+        }
+    }
+}
+
+/// The joint estimate.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Joint {
+    /// The model, as [`super::fit::fit`] returns one.
+    pub fitted: Fitted,
+    /// The segments with their estimated trajectories.
+    pub segments: Vec<Segment>,
+    /// F at the start and at the end (sums over the data).
+    pub objective: (f64, f64),
+    /// Iterations run.
+    pub iterations: u64,
+}
+
+/// The range samples a trajectory gives (range vectors at its poses), e.g. to build the final
+/// [`super::RangeModel`].
+pub fn samples(segments: &[Segment], tag_height_m: f64) -> Vec<RangeSample> {
+    segments
+        .iter()
+        .flat_map(|s| {
+            s.ranges.iter().map(|r| RangeSample {
+                x: range_vector(s.spline.at(r.t), tag_height_m, r.anchor),
+                z: r.z,
+                pair: r.pair,
+            })
+        })
+        .collect()
+}
+
+struct Problem<'a> {
+    kind: KernelKind,
+    m: usize,
+    pairs: usize,
+    segments: &'a [Segment],
+    p: JointParams,
+    /// Offset of each segment's coefficients in the parameter vector.
+    starts: Vec<usize>,
+    n: usize,
+}
+
+fn norm(x: &[f64; 3]) -> f64 {
+    (x[0] * x[0] + x[1] * x[1] + x[2] * x[2]).sqrt()
+}
+
+impl Problem<'_> {
+    fn fitc(&self, p: &[f64]) -> Fitc {
+        Fitc {
+            kernel: Kernel {
+                kind: self.kind,
+                theta: [p[0].exp(), p[1].exp(), p[2].exp()],
+            },
+            noise: p[3].exp(),
+            pseudo: (0..self.m)
+                .map(|i| [p[4 + 3 * i], p[5 + 3 * i], p[6 + 3 * i]])
+                .collect(),
+        }
+    }
+
+    fn offsets<'p>(&self, p: &'p [f64]) -> &'p [f64] {
+        &p[4 + 3 * self.m..4 + 3 * self.m + self.pairs]
+    }
+
+    /// The pose of segment `s` at `t` from the parameter vector, with its basis.
+    fn pose(&self, p: &[f64], s: usize, t: f64) -> ([f64; 3], usize, [f64; 4]) {
+        let (i, w) = self.segments[s].spline.basis(t);
+        let base = self.starts[s] + 3 * i;
+        let mut q = [0.0; 3];
+        for (k, wk) in w.iter().enumerate() {
+            for (d, v) in q.iter_mut().enumerate() {
+                *v += wk * p[base + 3 * k + d];
+            }
+        }
+        (q, base, w)
+    }
+
+    /// Inputs and residuals of every range.
+    fn inputs(&self, p: &[f64]) -> (Vec<[f64; 3]>, Vec<f64>) {
+        let offsets = self.offsets(p);
+        let mut xs = Vec::with_capacity(self.n);
+        let mut r = Vec::with_capacity(self.n);
+        for (s, seg) in self.segments.iter().enumerate() {
+            for g in &seg.ranges {
+                let (q, _, _) = self.pose(p, s, g.t);
+                let x = range_vector(q, self.p.tag_height_m, g.anchor);
+                r.push(g.z - (norm(&x) - offsets[g.pair]));
+                xs.push(x);
+            }
+        }
+        (xs, r)
+    }
+
+    /// −log p(odometry | trajectory), optionally adding its gradient into `grad`.
+    fn odometry(&self, p: &[f64], mut grad: Option<&mut [f64]>) -> f64 {
+        let jp = &self.p;
+        let mut f = 0.0;
+        for (s, seg) in self.segments.iter().enumerate() {
+            for o in &seg.odometry {
+                let (a, ba, wa) = self.pose(p, s, o.t0);
+                let (b, bb, wb) = self.pose(p, s, o.t1);
+                let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
+                let th = 0.5 * (a[2] + b[2]);
+                let (sn, cs) = th.sin_cos();
+                let fwd = cs * dx + sn * dy;
+                let lat = -sn * dx + cs * dy;
+                let turn = b[2] - a[2];
+                let s1 = jp.dp_rel * o.dp.abs() + jp.dp_floor_m;
+                let s2 = jp.slip_rel * o.dp.abs() + jp.slip_floor_m;
+                let s3 = jp.dtheta_rel * o.dtheta.abs() + jp.dtheta_floor_rad;
+                let (e1, e2, e3) = ((fwd - o.dp) / s1, lat / s2, (turn - o.dtheta) / s3);
+                f += 0.5 * (e1 * e1 + e2 * e2 + e3 * e3);
+                let Some(g) = grad.as_deref_mut() else {
+                    continue;
+                };
+                let (g1, g2, g3) = (e1 / s1, e2 / s2, e3 / s3);
+                // ∂/∂(Δx, Δy, θ_mid, Δθ).
+                let gdx = g1 * cs - g2 * sn;
+                let gdy = g1 * sn + g2 * cs;
+                let gth = g1 * lat - g2 * fwd;
+                let gb = [gdx, gdy, 0.5 * gth + g3];
+                let ga = [-gdx, -gdy, 0.5 * gth - g3];
+                for k in 0..4 {
+                    for d in 0..3 {
+                        g[bb + 3 * k + d] += wb[k] * gb[d];
+                        g[ba + 3 * k + d] += wa[k] * ga[d];
+                    }
+                }
+            }
+        }
+        f
+    }
+
+    fn objective(&self, p: &[f64]) -> Result<f64, FitcError> {
+        let (xs, r) = self.inputs(p);
+        Ok(self.fitc(p).nll(&xs, &r)? + self.odometry(p, None))
+    }
+
+    fn gradient(&self, p: &[f64]) -> Result<Vec<f64>, FitcError> {
+        let (xs, r) = self.inputs(p);
+        let g = self.fitc(p).nll_grad_inputs(&xs, &r)?;
+        let mut grad = vec![0.0; p.len()];
+        grad[..3].copy_from_slice(&g.theta);
+        grad[3] = g.log_noise;
+        for (i, q) in g.pseudo.iter().enumerate() {
+            grad[4 + 3 * i..7 + 3 * i].copy_from_slice(q);
+        }
+        let off = 4 + 3 * self.m;
+        let mut n = 0;
+        for (s, seg) in self.segments.iter().enumerate() {
+            for rg in &seg.ranges {
+                let (q, base, w) = self.pose(p, s, rg.t);
+                let x = &xs[n];
+                let (gx, gr) = (g.inputs[n], g.residual[n]);
+                // r = z − ‖x‖ + o: ∂F/∂o.
+                grad[off + rg.pair] += gr;
+                // x = Rᵀ(θ)(a − p), z-part fixed: ∂x/∂p_x = (−cos θ, sin θ), ∂x/∂p_y =
+                // (−sin θ, −cos θ), ∂x/∂θ = (x1, −x0); ‖x‖ = ‖a − p‖: ∂r/∂p = (a − p)/‖x‖.
+                let (sn, cs) = q[2].sin_cos();
+                let nx = norm(x);
+                let (dx, dy) = (rg.anchor[0] - q[0], rg.anchor[1] - q[1]);
+                let gp = [
+                    gx[0] * -cs + gx[1] * sn + gr * dx / nx,
+                    gx[0] * -sn + gx[1] * -cs + gr * dy / nx,
+                    gx[0] * x[1] - gx[1] * x[0],
+                ];
+                for k in 0..4 {
+                    for d in 0..3 {
+                        grad[base + 3 * k + d] += w[k] * gp[d];
+                    }
+                }
+                n += 1;
+            }
+        }
+        self.odometry(p, Some(&mut grad));
+        Ok(grad)
+    }
+}
+
+impl CostFunction for Problem<'_> {
+    type Param = Vec<f64>;
+    type Output = f64;
+    fn cost(&self, p: &Self::Param) -> Result<f64, argmin::core::Error> {
+        // Per range, as in `fit`; an out-of-range trial step costs +∞.
+        Ok(self
+            .objective(p)
+            .map_or(f64::INFINITY, |v| v / self.n as f64))
+    }
+}
+
+impl Gradient for Problem<'_> {
+    type Param = Vec<f64>;
+    type Gradient = Vec<f64>;
+    fn gradient(&self, p: &Self::Param) -> Result<Vec<f64>, argmin::core::Error> {
+        let scale = 1.0 / self.n as f64;
+        Problem::gradient(self, p)
+            .map(|g| g.into_iter().map(|v| v * scale).collect())
+            .map_err(|e| argmin::core::Error::msg(e.to_string()))
+    }
+}
+
+/// Refine `start` (a model fitted to the segments' starting trajectories, whose pairs index
+/// the ranges' `pair`) and the trajectories together.
+pub fn refine(
+    start: &Fitted,
+    mut segments: Vec<Segment>,
+    p: &JointParams,
+) -> Result<Joint, FitError> {
+    let pairs = start.offsets.len();
+    let m = start.fitc.pseudo.len();
+    let mut x0 = vec![
+        start.fitc.kernel.theta[0].ln(),
+        start.fitc.kernel.theta[1].ln(),
+        start.fitc.kernel.theta[2].ln(),
+        start.fitc.noise.ln(),
+    ];
+    x0.extend(start.fitc.pseudo.iter().flatten());
+    x0.extend(&start.offsets);
+    let mut starts = Vec::new();
+    for s in &segments {
+        if s.ranges.iter().any(|r| r.pair >= pairs) {
+            return Err(FitError::Sample(0));
+        }
+        starts.push(x0.len());
+        x0.extend(s.spline.coef.iter().flatten());
+    }
+    let n: usize = segments.iter().map(|s| s.ranges.len()).sum();
+    if n < 2 * m {
+        return Err(FitError::TooFew {
+            samples: n,
+            pseudo: m,
+        });
+    }
+    let problem = Problem {
+        kind: start.fitc.kernel.kind,
+        m,
+        pairs,
+        segments: &segments,
+        p: *p,
+        starts,
+        n,
+    };
+    let before = problem
+        .objective(&x0)
+        .map_err(|e| FitError::NoStart(e.to_string()))?;
+    let res = Executor::new(
+        Problem {
+            starts: problem.starts.clone(),
+            ..problem
+        },
+        LBFGS::new(MoreThuenteLineSearch::new(), 7),
+    )
+    .configure(|s| s.param(x0.clone()).max_iters(p.max_iters))
+    .run()
+    .map_err(|e| FitError::NoStart(e.to_string()))?;
+    let state = res.state();
+    let iterations = state.get_iter();
+    let best = state.get_best_param().cloned().unwrap_or(x0);
+    let after = problem
+        .objective(&best)
+        .map_err(|e| FitError::NoStart(e.to_string()))?;
+    let fitc = problem.fitc(&best);
+    let offsets = problem.offsets(&best).to_vec();
+    let starts = problem.starts.clone();
+    for (s, seg) in segments.iter_mut().enumerate() {
+        let k = seg.spline.coef.len();
+        for (j, c) in seg.spline.coef.iter_mut().enumerate() {
+            let b = starts[s] + 3 * j;
+            debug_assert!(j < k);
+            *c = [best[b], best[b + 1], best[b + 2]];
+        }
+    }
+    let ranges = samples(&segments, p.tag_height_m);
+    let nll = fitc
+        .nll(
+            &ranges.iter().map(|r| r.x).collect::<Vec<_>>(),
+            &ranges
+                .iter()
+                .map(|r| r.z - (norm(&r.x) - offsets[r.pair]))
+                .collect::<Vec<_>>(),
+        )
+        .map_err(|e| FitError::NoStart(e.to_string()))?;
+    Ok(Joint {
+        fitted: Fitted {
+            fitc,
+            offsets,
+            nll,
+            starts: vec![Some(nll)],
+        },
+        segments,
+        objective: (before, after),
+        iterations,
+    })
+}
+
+/// Why a calibration without ground truth could not be made.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum JointError {
+    /// No device of the captures has odometry: nothing to anchor the trajectory.
+    #[error("no tag with odometry in the captures: calibration without ground truth needs the tag's motion sensor")]
+    NoOdometry,
+    /// The starting trajectory could not be made.
+    #[error(transparent)]
+    Data(#[from] crate::aoa::data::DataError),
+    /// A fit failed.
+    #[error(transparent)]
+    Fit(#[from] FitError),
+}
+
+/// The segments of some captures.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Segments {
+    /// One per tag and capture.
+    pub segments: Vec<Segment>,
+    /// (tag, anchor) of each pair index.
+    pub pairs: Vec<(DeviceId, DeviceId)>,
+    /// The tag of each segment.
+    pub tags: Vec<DeviceId>,
+}
+
+/// The starting trajectory of each tag with odometry in `captures` — the range + odometry
+/// filter's settled estimates (P4 §6.3) as a spline with knots every `knot_s` — with its
+/// ranges to surveyed anchors and its odometry over the same span.
+pub fn segments(
+    captures: &[Capture],
+    knot_s: f64,
+    tag_height_m: f64,
+    rng: &mut impl rand::Rng,
+) -> Result<Segments, JointError> {
+    use crate::aoa::fused::{fused_poses, FusedParams};
+    use cirrus_protocol::capture::Record;
+    use std::collections::{BTreeMap, BTreeSet};
+
+    let mut set = super::data::RangeSet::default();
+    let mut out = Vec::new();
+    let mut tags_out = Vec::new();
+    for capture in captures {
+        let tags: BTreeSet<_> = capture
+            .records
+            .iter()
+            .filter_map(|r| match r {
+                Record::Odometry(o) => Some(o.device),
+                _ => None,
+            })
+            .collect();
+        let surveyed: BTreeMap<_, [f64; 3]> = capture
+            .header
+            .devices
+            .iter()
+            .filter_map(|d| d.pos.map(|q| (d.id, q)))
+            .collect();
+        for &tag in &tags {
+            let fp = FusedParams {
+                tag_height_m,
+                ..FusedParams::default()
+            };
+            let track = fused_poses(capture, tag, &fp, rng)?;
+            let (Some(first), Some(last)) = (track.poses.first(), track.poses.last()) else {
+                continue;
+            };
+            let (t0, t1) = (first.0, last.0);
+            if t1 - t0 < 4.0 * knot_s {
+                continue;
+            }
+            // The heading unwrapped, then linear between the estimates.
+            let mut unwrapped: Vec<(f64, [f64; 3])> = Vec::with_capacity(track.poses.len());
+            for &(t, q) in &track.poses {
+                let th = match unwrapped.last() {
+                    Some((_, p)) => p[2] + crate::tag_tracker::wrap_pi(q[2] - p[2]),
+                    None => q[2],
+                };
+                unwrapped.push((t, [q[0], q[1], th]));
+            }
+            let at = |t: f64| {
+                let i = unwrapped.partition_point(|(s, _)| *s <= t);
+                if i == 0 {
+                    return unwrapped[0].1;
+                }
+                if i == unwrapped.len() {
+                    return unwrapped[i - 1].1;
+                }
+                let ((ta, a), (tb, b)) = (unwrapped[i - 1], unwrapped[i]);
+                let u = if tb > ta { (t - ta) / (tb - ta) } else { 0.0 };
+                [0, 1, 2].map(|d| a[d] + u * (b[d] - a[d]))
+            };
+            let spline = Spline::sample(t0, t1, knot_s, at);
+            let mut ranges = Vec::new();
+            let mut odometry = Vec::new();
+            let mut last_odometry: Option<f64> = None;
+            for r in &capture.records {
+                match r {
+                    Record::Range(g) if (g.a == tag || g.b == tag) && g.range_m.is_finite() => {
+                        let other = if g.a == tag { g.b } else { g.a };
+                        if g.t < t0 || g.t > t1 {
+                            continue;
+                        }
+                        let Some(&anchor) = surveyed.get(&other) else {
+                            continue;
+                        };
+                        ranges.push(TimedRange {
+                            t: g.t,
+                            anchor,
+                            z: g.range_m,
+                            pair: set.pair(tag, other),
+                        });
+                    }
+                    Record::Odometry(o) if o.device == tag => {
+                        if let Some(prev) = last_odometry.filter(|p| *p >= t0 && o.t <= t1) {
+                            if o.dp.is_finite() && o.dtheta.is_finite() && o.t > prev {
+                                odometry.push(OdometryStep {
+                                    t0: prev,
+                                    t1: o.t,
+                                    dp: o.dp,
+                                    dtheta: o.dtheta,
+                                });
+                            }
+                        }
+                        last_odometry = Some(o.t);
+                    }
+                    _ => {}
+                }
+            }
+            if ranges.is_empty() {
+                continue;
+            }
+            out.push(Segment {
+                ranges,
+                odometry,
+                spline,
+            });
+            tags_out.push(tag);
+        }
+    }
+    if out.is_empty() {
+        return Err(JointError::NoOdometry);
+    }
+    Ok(Segments {
+        segments: out,
+        pairs: set.pairs,
+        tags: tags_out,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn circle(t: f64) -> [f64; 3] {
+        // 0.25 m/s on a circle of 1 m radius around (2, 2), heading along it.
+        let w = 0.25;
+        [
+            2.0 + (w * t).cos(),
+            2.0 + (w * t).sin(),
+            w * t + std::f64::consts::FRAC_PI_2,
+        ]
+    }
+
+    #[test]
+    fn a_sampled_spline_follows_a_smooth_path() {
+        let s = Spline::sample(0.0, 10.0, 0.1, circle);
+        for k in 0..100 {
+            let t = 0.1 * k as f64 + 0.037;
+            let (a, b) = (s.at(t), circle(t));
+            for d in 0..3 {
+                assert!((a[d] - b[d]).abs() < 1e-3, "{t}: {a:?} vs {b:?}");
+            }
+        }
+        // The basis sums to 1 everywhere.
+        for t in [0.0, 0.05, 3.33, 9.99, 10.0] {
+            let (_, w) = s.basis(t);
+            assert!((w.iter().sum::<f64>() - 1.0).abs() < 1e-12);
+        }
+    }
+
+    /// A small problem: a tag on the circle ranging four anchors, with odometry.
+    fn problem_data(seconds: f64) -> Vec<Segment> {
+        let anchors = [
+            [0.2, 0.2, 0.9],
+            [4.0, 0.2, 0.9],
+            [4.0, 4.1, 0.9],
+            [0.2, 4.1, 0.9],
+        ];
+        let mut ranges = Vec::new();
+        let mut odometry = Vec::new();
+        let mut k = 0;
+        let mut t = 0.0;
+        while t < seconds {
+            let a = anchors[k % 4];
+            let x = range_vector(circle(t), 0.1, a);
+            // An error that depends on the direction in the tag's frame.
+            let bias = 0.1 * (x[1].atan2(x[0])).cos();
+            ranges.push(TimedRange {
+                t,
+                anchor: a,
+                z: norm(&x) + bias,
+                pair: k % 4,
+            });
+            let (p0, p1) = (circle(t), circle(t + 0.05));
+            odometry.push(OdometryStep {
+                t0: t,
+                t1: t + 0.05,
+                dp: (p1[0] - p0[0]).hypot(p1[1] - p0[1]),
+                dtheta: p1[2] - p0[2],
+            });
+            k += 1;
+            t += 0.05;
+        }
+        // A start off the truth.
+        let spline = Spline::sample(0.0, seconds, 0.1, |t| {
+            let c = circle(t);
+            [c[0] + 0.05, c[1] - 0.03, c[2] + 0.05]
+        });
+        vec![Segment {
+            ranges,
+            odometry,
+            spline,
+        }]
+    }
+
+    #[test]
+    fn the_gradient_matches_finite_differences() {
+        let segments = problem_data(3.0);
+        let m = 4;
+        let mut x = vec![0.05f64.ln(), 0.5f64.ln(), 3.0f64.ln(), 0.0004f64.ln()];
+        for i in 0..m {
+            let a = 1.3 * i as f64 + 0.4;
+            x.extend([2.0 * a.cos(), 2.0 * a.sin(), 0.8]);
+        }
+        x.extend([0.01, -0.02, 0.03, 0.0]);
+        let starts = vec![x.len()];
+        x.extend(segments[0].spline.coef.iter().flatten());
+        for kind in [KernelKind::P1, KernelKind::P2] {
+            let pr = Problem {
+                kind,
+                m,
+                pairs: 4,
+                segments: &segments,
+                p: JointParams::default(),
+                starts: starts.clone(),
+                n: segments[0].ranges.len(),
+            };
+            let g = pr.gradient(&x).unwrap();
+            let h = 1e-6;
+            // Every kernel parameter and offset, and a spread of coefficients.
+            let picks: Vec<usize> = (0..4)
+                .chain(4 + 3 * m..4 + 3 * m + 4)
+                .chain((starts[0]..x.len()).step_by(7))
+                .chain([5, 9])
+                .collect();
+            for i in picks {
+                let (mut up, mut down) = (x.clone(), x.clone());
+                up[i] += h;
+                down[i] -= h;
+                let fd = (pr.objective(&up).unwrap() - pr.objective(&down).unwrap()) / (2.0 * h);
+                assert!(
+                    (g[i] - fd).abs() < 1e-4 * fd.abs().max(1.0),
+                    "{kind:?} parameter {i}: {} vs {fd}",
+                    g[i]
+                );
+            }
+        }
+    }
+}

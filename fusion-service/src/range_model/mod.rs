@@ -1,0 +1,458 @@
+//! The range measurement model of thesis P1/P2: a UWB range's error depends on the pose of the
+//! tag's antenna relative to the anchor's (the platform's body shadows some directions), and
+//! a sparse Gaussian process over the range vector in the tag's frame predicts it — a mean to
+//! subtract and a variance that says how far to trust the measurement.
+//!
+//! - [`kernel`]: the covariance functions (P1 eq. 1.5, P2 eq. 2.7);
+//! - [`fitc`]: the sparse pseudo-input GP (FITC), its likelihood with gradient, its posterior;
+//! - [`fit`]: maximum-likelihood fitting of all parameters, with offsets per tag–anchor pair;
+//! - [`joint`]: calibration without ground truth — the trajectory and the model together,
+//!   with odometry as the trajectory's prior (P2 §4);
+//! - [`data`]: range vectors and measured ranges from captures and tag poses;
+//! - [`eval`]: the error's standard deviation before and after correction, by confidence;
+//! - [`RangeModel`]: a fitted model ready to correct ranges, saved as JSON.
+
+pub mod data;
+pub mod eval;
+pub mod fit;
+pub mod fitc;
+pub mod joint;
+pub mod kernel;
+
+use std::collections::BTreeMap;
+
+use cirrus_protocol::DeviceId;
+use serde::{Deserialize, Serialize};
+
+use fit::{Fitted, RangeSample};
+use fitc::{Fitc, FitcError, Posterior};
+use kernel::{Kernel, KernelKind};
+
+/// `format` of a model file.
+pub const FORMAT: &str = "cirrus-range-model";
+/// Its version.
+pub const VERSION: u32 = 1;
+
+/// Why a model file could not be used.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum RangeModelError {
+    /// Reading or writing.
+    #[error("{path}: {error}")]
+    Io {
+        /// The file.
+        path: std::path::PathBuf,
+        /// What happened.
+        error: std::io::Error,
+    },
+    /// Not JSON of the expected shape.
+    #[error("not a range model: {0}")]
+    Json(#[from] serde_json::Error),
+    /// The content is inconsistent.
+    #[error("{0}")]
+    Invalid(String),
+    /// The GP could not be set up.
+    #[error(transparent)]
+    Fitc(#[from] FitcError),
+}
+
+/// One tag–anchor pair's offset.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct PairOffset {
+    /// The tag.
+    pub tag: u16,
+    /// The anchor.
+    pub anchor: u16,
+    /// o of eq. 2.11, m: the mean is ‖r‖ − o.
+    pub offset: f64,
+}
+
+/// How the model was made.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct RangeTraining {
+    /// "truth" or "fused".
+    pub poses: String,
+    /// The captures.
+    pub captures: Vec<String>,
+    /// Ranges fitted.
+    pub samples: usize,
+    /// Negative log-likelihood per range at the optimum.
+    pub nll_per_range: f64,
+}
+
+/// The file: everything prediction needs (the GP's parameters and its posterior's α and P).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RangeModelFile {
+    /// [`FORMAT`].
+    pub format: String,
+    /// [`VERSION`].
+    pub version: u32,
+    /// The angle term.
+    pub kernel: KernelKind,
+    /// θ0, θ1, θ2.
+    pub theta: [f64; 3],
+    /// σ², m².
+    pub noise: f64,
+    /// The pseudo-inputs (M).
+    pub pseudo: Vec<[f64; 3]>,
+    /// The posterior's weights (M).
+    pub alpha: Vec<f64>,
+    /// The posterior's K⁻¹ − B⁻¹ (M × M, row-major).
+    pub p: Vec<Vec<f64>>,
+    /// The offsets.
+    pub pairs: Vec<PairOffset>,
+    /// Provenance.
+    pub training: RangeTraining,
+}
+
+/// A fitted range model.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RangeModel {
+    post: Posterior,
+    offsets: BTreeMap<(DeviceId, DeviceId), f64>,
+    file: RangeModelFile,
+}
+
+/// A range corrected by the model.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Correction {
+    /// The range the model expects for this range vector, m: ‖r‖ − o + μ(r).
+    pub expected_m: f64,
+    /// The predicted bias, m: expected − ‖r‖ (subtract it from a measurement).
+    pub bias_m: f64,
+    /// The measurement's predicted standard deviation, m.
+    pub std_m: f64,
+}
+
+impl RangeModel {
+    /// The model from a fit on `samples`, whose pair indices name `pairs` (tag, anchor).
+    pub fn from_fit(
+        fitted: &Fitted,
+        samples: &[RangeSample],
+        pairs: &[(DeviceId, DeviceId)],
+        training: RangeTraining,
+    ) -> Result<Self, RangeModelError> {
+        let xs: Vec<[f64; 3]> = samples.iter().map(|s| s.x).collect();
+        let r: Vec<f64> = samples
+            .iter()
+            .map(|s| s.z - (norm(&s.x) - fitted.offsets[s.pair]))
+            .collect();
+        let post = fitted.fitc.posterior(&xs, &r)?;
+        let file = RangeModelFile {
+            format: FORMAT.into(),
+            version: VERSION,
+            kernel: fitted.fitc.kernel.kind,
+            theta: fitted.fitc.kernel.theta,
+            noise: fitted.fitc.noise,
+            pseudo: fitted.fitc.pseudo.clone(),
+            alpha: post.alpha().iter().copied().collect(),
+            p: post
+                .p()
+                .row_iter()
+                .map(|row| row.iter().copied().collect())
+                .collect(),
+            pairs: pairs
+                .iter()
+                .zip(&fitted.offsets)
+                .map(|(&(t, a), &o)| PairOffset {
+                    tag: t.0,
+                    anchor: a.0,
+                    offset: o,
+                })
+                .collect(),
+            training,
+        };
+        Self::from_file(file)
+    }
+
+    /// A model from its file's content, checked.
+    pub fn from_file(file: RangeModelFile) -> Result<Self, RangeModelError> {
+        let bad = |m: String| Err(RangeModelError::Invalid(m));
+        if file.format != FORMAT {
+            return bad(format!("format {:?}, expected {FORMAT:?}", file.format));
+        }
+        if file.version != VERSION {
+            return bad(format!("version {}, expected {VERSION}", file.version));
+        }
+        let m = file.pseudo.len();
+        if m == 0 {
+            return bad("no pseudo-inputs".into());
+        }
+        if file.alpha.len() != m || file.p.len() != m || file.p.iter().any(|row| row.len() != m) {
+            return bad(format!(
+                "{m} pseudo-inputs but alpha has {} and p is {}×{}",
+                file.alpha.len(),
+                file.p.len(),
+                file.p.first().map_or(0, Vec::len)
+            ));
+        }
+        let finite = file.theta.iter().all(|v| v.is_finite() && *v > 0.0)
+            && file.noise.is_finite()
+            && file.noise > 0.0
+            && file.pseudo.iter().flatten().all(|v| v.is_finite())
+            && file.alpha.iter().all(|v| v.is_finite())
+            && file.p.iter().flatten().all(|v| v.is_finite())
+            && file.pairs.iter().all(|p| p.offset.is_finite());
+        if !finite {
+            return bad("a parameter is not finite (or θ, σ² not positive)".into());
+        }
+        let mut offsets = BTreeMap::new();
+        for p in &file.pairs {
+            if offsets
+                .insert((DeviceId(p.tag), DeviceId(p.anchor)), p.offset)
+                .is_some()
+            {
+                return bad(format!("pair {}–{} appears twice", p.tag, p.anchor));
+            }
+        }
+        let fitc = Fitc {
+            kernel: Kernel {
+                kind: file.kernel,
+                theta: file.theta,
+            },
+            noise: file.noise,
+            pseudo: file.pseudo.clone(),
+        };
+        let post = Posterior::from_parts(
+            fitc,
+            nalgebra::DVector::from_column_slice(&file.alpha),
+            nalgebra::DMatrix::from_fn(m, m, |i, j| file.p[i][j]),
+        );
+        Ok(Self {
+            post,
+            offsets,
+            file,
+        })
+    }
+
+    /// The file's content.
+    pub fn file(&self) -> &RangeModelFile {
+        &self.file
+    }
+
+    /// Whether the model knows the pair (its offset).
+    pub fn knows(&self, tag: DeviceId, anchor: DeviceId) -> bool {
+        self.offsets.contains_key(&(tag, anchor))
+    }
+
+    /// The correction of a range between `tag` and `anchor` whose range vector in the tag's
+    /// frame is `x`; a pair the model was not fitted on gets no offset.
+    pub fn correct(&self, tag: DeviceId, anchor: DeviceId, x: &[f64; 3]) -> Correction {
+        self.correct_with(self.offset(tag, anchor), x)
+    }
+
+    fn correct_with(&self, o: f64, x: &[f64; 3]) -> Correction {
+        let (mu, var) = self.post.predict(x);
+        let n = norm(x);
+        let expected = n - o + mu;
+        Correction {
+            expected_m: expected,
+            bias_m: expected - n,
+            std_m: (var + self.post.noise()).sqrt(),
+        }
+    }
+
+    /// The offset of a pair, m (0 for a pair the model was not fitted on).
+    pub fn offset(&self, tag: DeviceId, anchor: DeviceId) -> f64 {
+        self.offsets.get(&(tag, anchor)).copied().unwrap_or(0.0)
+    }
+
+    /// Save as JSON.
+    pub fn save(&self, path: &std::path::Path) -> Result<(), RangeModelError> {
+        let text = serde_json::to_string_pretty(&self.file)?;
+        std::fs::write(path, text).map_err(|error| RangeModelError::Io {
+            path: path.to_path_buf(),
+            error,
+        })
+    }
+
+    /// Load and check.
+    pub fn load(path: &std::path::Path) -> Result<Self, RangeModelError> {
+        let text = std::fs::read_to_string(path).map_err(|error| RangeModelError::Io {
+            path: path.to_path_buf(),
+            error,
+        })?;
+        Self::from_file(serde_json::from_str(&text)?)
+    }
+}
+
+fn norm(x: &[f64; 3]) -> f64 {
+    (x[0] * x[0] + x[1] * x[1] + x[2] * x[2]).sqrt()
+}
+
+/// One tag–anchor pair of a model with the anchor placed: what the tag filter asks of the
+/// model for each particle's pose.
+#[derive(Debug, Clone, Copy)]
+pub struct PairModel<'a> {
+    model: &'a RangeModel,
+    offset: f64,
+    anchor: [f64; 3],
+    tag_height_m: f64,
+}
+
+impl<'a> PairModel<'a> {
+    /// The pair `tag`–`anchor` of `model`, the anchor's antenna at `anchor_pos` (x, y, z), the
+    /// tag's `tag_height_m` above the floor.
+    pub fn new(
+        model: &'a RangeModel,
+        tag: DeviceId,
+        anchor: DeviceId,
+        anchor_pos: [f64; 3],
+        tag_height_m: f64,
+    ) -> Self {
+        Self {
+            model,
+            offset: model.offset(tag, anchor),
+            anchor: anchor_pos,
+            tag_height_m,
+        }
+    }
+}
+
+impl crate::tag_tracker::RangeExpectation for PairModel<'_> {
+    fn expect(&self, pose: [f64; 3]) -> (f64, f64) {
+        let c = self.model.correct_with(
+            self.offset,
+            &range_vector(pose, self.tag_height_m, self.anchor),
+        );
+        (c.expected_m, c.std_m)
+    }
+}
+
+/// The range vector from a tag at `pose` (x, y, heading) with its antenna `tag_height_m` above
+/// the floor to an anchor at `anchor` (x, y, z), in the tag's frame (x forward, y left, z up).
+pub fn range_vector(pose: [f64; 3], tag_height_m: f64, anchor: [f64; 3]) -> [f64; 3] {
+    let (dx, dy) = (anchor[0] - pose[0], anchor[1] - pose[1]);
+    let (s, c) = pose[2].sin_cos();
+    [c * dx + s * dy, -s * dx + c * dy, anchor[2] - tag_height_m]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_range_vector_is_in_the_tag_frame() {
+        // Facing +y at (1, 1), an anchor at (1, 3) 0.9 m up is 2 m ahead and 0.8 m above a
+        // 0.1 m antenna; one at (3, 1) is 2 m to the right (−y in the tag's frame).
+        let r = range_vector(
+            [1.0, 1.0, std::f64::consts::FRAC_PI_2],
+            0.1,
+            [1.0, 3.0, 0.9],
+        );
+        assert!((r[0] - 2.0).abs() < 1e-12 && r[1].abs() < 1e-12 && (r[2] - 0.8).abs() < 1e-12);
+        let r = range_vector(
+            [1.0, 1.0, std::f64::consts::FRAC_PI_2],
+            0.1,
+            [3.0, 1.0, 0.9],
+        );
+        assert!(r[0].abs() < 1e-12 && (r[1] + 2.0).abs() < 1e-12);
+    }
+
+    fn small_file() -> RangeModelFile {
+        RangeModelFile {
+            format: FORMAT.into(),
+            version: VERSION,
+            kernel: KernelKind::P2,
+            theta: [0.01, 0.5, 2.0],
+            noise: 0.001,
+            pseudo: vec![[1.0, 0.0, 0.8], [0.0, 2.0, 0.8]],
+            alpha: vec![0.1, -0.2],
+            p: vec![vec![1.0, 0.1], vec![0.1, 1.0]],
+            pairs: vec![PairOffset {
+                tag: 9,
+                anchor: 1,
+                offset: 0.05,
+            }],
+            training: RangeTraining::default(),
+        }
+    }
+
+    #[test]
+    fn a_model_file_round_trips_and_inconsistent_ones_are_refused() {
+        let f = small_file();
+        let m = RangeModel::from_file(f.clone()).unwrap();
+        let text = serde_json::to_string(m.file()).unwrap();
+        let back = RangeModel::from_file(serde_json::from_str(&text).unwrap()).unwrap();
+        assert_eq!(back, m);
+        // The offset applies to its pair only; far from every pseudo-input the bias is −o and
+        // the variance is θ0 + σ².
+        let far = [-30.0, -30.0, 0.8];
+        let c = m.correct(DeviceId(9), DeviceId(1), &far);
+        assert!((c.bias_m + 0.05).abs() < 1e-6, "{c:?}");
+        assert!((c.std_m - (0.01f64 + 0.001).sqrt()).abs() < 1e-6, "{c:?}");
+        assert!(m.correct(DeviceId(9), DeviceId(2), &far).bias_m.abs() < 1e-6);
+        for (what, broken) in [
+            (
+                "alpha",
+                RangeModelFile {
+                    alpha: vec![0.1],
+                    ..f.clone()
+                },
+            ),
+            (
+                "p",
+                RangeModelFile {
+                    p: vec![vec![1.0, 0.0]],
+                    ..f.clone()
+                },
+            ),
+            (
+                "theta",
+                RangeModelFile {
+                    theta: [0.0, 1.0, 1.0],
+                    ..f.clone()
+                },
+            ),
+            (
+                "version",
+                RangeModelFile {
+                    version: 2,
+                    ..f.clone()
+                },
+            ),
+            (
+                "pairs",
+                RangeModelFile {
+                    pairs: vec![f.pairs[0], f.pairs[0]],
+                    ..f.clone()
+                },
+            ),
+        ] {
+            assert!(
+                matches!(
+                    RangeModel::from_file(broken),
+                    Err(RangeModelError::Invalid(_))
+                ),
+                "{what}"
+            );
+        }
+    }
+
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig::with_cases(2000))]
+        /// Any text, and any small mutation of a valid file: a model or an error, no panic.
+        #[test]
+        fn any_model_text_is_loaded_or_refused(
+            text in "\\PC{0,200}",
+            at in 0usize..400,
+            with in "[-0-9.e\\]\\[,{}\":a-z]{0,3}",
+        ) {
+            if let Ok(f) = serde_json::from_str::<RangeModelFile>(&text) {
+                let _ = RangeModel::from_file(f);
+            }
+            let good = serde_json::to_string(&small_file()).unwrap();
+            let cut = at.min(good.len());
+            if good.is_char_boundary(cut) {
+                let mutated = format!("{}{}{}", &good[..cut], with, &good[cut..]);
+                if let Ok(f) = serde_json::from_str::<RangeModelFile>(&mutated) {
+                    if let Ok(m) = RangeModel::from_file(f) {
+                        let c = m.correct(DeviceId(9), DeviceId(1), &[1.0, 1.0, 0.8]);
+                        proptest::prop_assert!(c.expected_m.is_finite() && c.std_m.is_finite());
+                    }
+                }
+            }
+        }
+    }
+}

@@ -1,0 +1,162 @@
+//! The range model (thesis P1/P2) on the simulated robot vacuum, whose ranges carry an
+//! angle-dependent bias (up to about 0.19 m where its body is in the way, with extra noise
+//! there) and per-device antenna delays: `calibrate-range` fits it on one capture with ground
+//! truth, `eval-range` shows the error's spread shrink on another, and the model's predicted
+//! confidence sort the ranges by how large their errors are.
+
+mod common;
+
+fn fusion(args: &[&std::ffi::OsStr]) -> (bool, String, String) {
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_fusion-service"))
+        .args(args)
+        .output()
+        .unwrap();
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+/// What `eval-range` printed.
+struct Scores {
+    before: f64,
+    after: f64,
+    /// The error std after correction in each bin, from the most confident.
+    bins: Vec<f64>,
+    /// The tag filter's position RMSE without and with the model.
+    tag_without: f64,
+    tag_with: f64,
+}
+
+fn scores(out: &str) -> Scores {
+    let num = |after: &str| -> f64 {
+        let at = out
+            .find(after)
+            .unwrap_or_else(|| panic!("{after:?} in {out}"));
+        out[at + after.len()..]
+            .trim_start()
+            .split(' ')
+            .next()
+            .unwrap()
+            .parse()
+            .unwrap()
+    };
+    let bins = out
+        .lines()
+        .filter(|l| l.trim_start().starts_with("predicted"))
+        .map(|l| {
+            l.rsplit("→ ")
+                .next()
+                .unwrap()
+                .trim_end_matches(" m")
+                .parse()
+                .unwrap()
+        })
+        .collect();
+    Scores {
+        before: num("error std"),
+        after: num("m →"),
+        bins,
+        tag_without: num("without the model"),
+        tag_with: num("with it"),
+    }
+}
+
+#[test]
+fn a_calibrated_model_removes_most_of_the_pose_dependent_error() {
+    let dir = std::env::temp_dir().join(format!("cirrus-range-model-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let (c1, t1) = common::vacuum::write_capture(&dir, 60.0, 41);
+    let (c2, t2) = common::vacuum::write_capture(&dir, 30.0, 42);
+    let model = dir.join("range.json");
+    let (ok, _, err) = fusion(&[
+        "calibrate-range".as_ref(),
+        c1.as_os_str(),
+        "--truth".as_ref(),
+        t1.as_os_str(),
+        "--out".as_ref(),
+        model.as_os_str(),
+        "--pseudo".as_ref(),
+        "15".as_ref(),
+        "--starts".as_ref(),
+        "2".as_ref(),
+        "--max-ranges".as_ref(),
+        "3000".as_ref(),
+    ]);
+    assert!(ok, "{err}");
+    assert!(err.contains("fitted in"), "{err}");
+    let file: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&model).unwrap()).unwrap();
+    assert_eq!(file["format"], "cirrus-range-model");
+    assert_eq!(file["pseudo"].as_array().unwrap().len(), 15);
+    assert_eq!(file["pairs"].as_array().unwrap().len(), 5, "five anchors");
+
+    let (ok, out, err) = fusion(&[
+        "eval-range".as_ref(),
+        model.as_os_str(),
+        c2.as_os_str(),
+        "--truth".as_ref(),
+        t2.as_os_str(),
+    ]);
+    assert!(ok, "{err}");
+    let s = scores(&out);
+    // The target: at least 30 % lower (thesis P1: 0.133 → 0.067–0.100 m); the
+    // simulator's noise alone (3 cm, 8 cm more behind the body) leaves about 0.040 m.
+    assert!(s.after < 0.75 * s.before, "{out}");
+    // The least and the most confident bins: the model knows where it is unsure.
+    assert_eq!(s.bins.len(), 5, "{out}");
+    assert!(
+        s.bins[4] > 1.5 * s.bins[0],
+        "errors grow with the predicted std: {out}"
+    );
+    // The tag filter (ranges + odometry) follows the vacuum closer with the model.
+    assert!(s.tag_with < 0.7 * s.tag_without, "{out}");
+
+    // Without ground truth (P2 §4): the trajectory from ranges and odometry, refined with the
+    // model; scored against the truth of the other capture.
+    let blind = dir.join("blind.json");
+    let (ok, _, err) = fusion(&[
+        "calibrate-range".as_ref(),
+        c1.as_os_str(),
+        "--out".as_ref(),
+        blind.as_os_str(),
+        "--pseudo".as_ref(),
+        "15".as_ref(),
+        "--starts".as_ref(),
+        "1".as_ref(),
+        "--max-iters".as_ref(),
+        "60".as_ref(),
+        "--max-ranges".as_ref(),
+        "3000".as_ref(),
+    ]);
+    assert!(ok, "{err}");
+    assert!(err.contains("refined together"), "{err}");
+    let file: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&blind).unwrap()).unwrap();
+    assert_eq!(file["training"]["poses"], "joint");
+    let (ok, out, err) = fusion(&[
+        "eval-range".as_ref(),
+        blind.as_os_str(),
+        c2.as_os_str(),
+        "--truth".as_ref(),
+        t2.as_os_str(),
+    ]);
+    assert!(ok, "{err}");
+    let b = scores(&out);
+    // Sixty iterations here (the bench runs to convergence): most of the gain already.
+    assert!(b.after < 0.85 * b.before, "{out}");
+    assert!(b.tag_with < 0.9 * b.tag_without, "{out}");
+
+    // A damaged model is refused with the reason.
+    std::fs::write(&model, "{\"format\": \"cirrus-range-model\"}").unwrap();
+    let (ok, _, err) = fusion(&[
+        "eval-range".as_ref(),
+        model.as_os_str(),
+        c2.as_os_str(),
+        "--truth".as_ref(),
+        t2.as_os_str(),
+    ]);
+    assert!(!ok && err.contains("range.json"), "{err}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
