@@ -462,11 +462,6 @@ fn build(raw: Raw, file: Option<&Path>, flags: &Overrides) -> Result<Config, Con
             ),
             ("tags.aoa_floor", t.aoa_floor, &mut f.aoa_floor),
             ("tags.aoa_tempering", t.aoa_tempering, &mut f.aoa_tempering),
-            (
-                "tags.range_model_tempering",
-                t.range_model_tempering,
-                &mut f.range_model_tempering,
-            ),
         ] {
             if let Some(v) = v {
                 if !(v.is_finite() && (0.0..=1.0).contains(&v)) {
@@ -526,10 +521,30 @@ fn build(raw: Raw, file: Option<&Path>, flags: &Overrides) -> Result<Config, Con
                 net: std::sync::Arc::new(net),
             })
         };
+        if let Some(k) = t.range_model_tempering {
+            if !(k.is_finite() && k > 0.0 && k <= 1.0) {
+                return Err(in_file(
+                    "tags.range_model_tempering",
+                    "must lie in (0, 1]".into(),
+                ));
+            }
+            core.tags.filter.range_model_tempering = k;
+        }
         if let Some(m) = t.range_model {
             let path = relative(m);
             let model = crate::range_model::RangeModel::load(&path)
-                .map_err(|e| in_file("tags.range_model", e.to_string()))?;
+                .map_err(|e| in_file("tags.range_model", format!("{}: {e}", path.display())))?;
+            let h = model.file().training.tag_height_m;
+            if (h - core.tags.height_m).abs() > 0.01 {
+                return Err(in_file(
+                    "tags.range_model",
+                    format!(
+                        "{} was calibrated for tag antennas {h} m above the floor, tags.height_m is {} m",
+                        path.display(),
+                        core.tags.height_m
+                    ),
+                ));
+            }
             core.tags.range_model = Some(std::sync::Arc::new(model));
         }
         if let Some(l) = t.learn {

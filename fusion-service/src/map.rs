@@ -134,7 +134,9 @@ pub enum MapError {
     #[error("the ranged pairs do not connect every device")]
     Disconnected,
     /// Too few ranged pairs to fix the devices' relative positions (a chain or a tree of
-    /// pairs can flex): a k-D map of n devices needs k·n − k(k+1)/2 pairs at least.
+    /// pairs can flex, a device ranged with only k others can be mirrored): a k-D map of n
+    /// devices needs k·n − k(k+1)/2 pairs at least and k + 1 neighbours for each device
+    /// (all pairs of k + 1 devices).
     #[error("{have} ranged pairs among {devices} devices; at least {need} are needed to fix them")]
     TooFewPairs {
         /// Pairs usable.
@@ -150,6 +152,52 @@ pub enum MapError {
     /// A reference device of the configuration has no position in the map.
     #[error("reference device {0} is not in the map")]
     MissingReference(DeviceId),
+}
+
+/// How many devices the pairs involve.
+fn devices(est: &BTreeMap<(DeviceId, DeviceId), PairEstimate>) -> usize {
+    est.keys()
+        .flat_map(|&(a, b)| [a, b])
+        .collect::<BTreeSet<_>>()
+        .len()
+}
+
+/// Whether the pairs connect all their devices (true for none).
+fn connected(est: &BTreeMap<(DeviceId, DeviceId), PairEstimate>) -> bool {
+    let Some(&(first, _)) = est.keys().next() else {
+        return true;
+    };
+    let mut seen = BTreeSet::from([first]);
+    let mut todo = vec![first];
+    while let Some(d) = todo.pop() {
+        for &(a, b) in est.keys() {
+            let other = match (a == d, b == d) {
+                (true, _) => b,
+                (_, true) => a,
+                _ => continue,
+            };
+            if seen.insert(other) {
+                todo.push(other);
+            }
+        }
+    }
+    seen.len() == devices(est)
+}
+
+/// Drop the pairs of devices ranged with fewer than `min` others, repeatedly.
+fn prune(est: &mut BTreeMap<(DeviceId, DeviceId), PairEstimate>, min: usize) {
+    loop {
+        let mut degree: BTreeMap<DeviceId, usize> = BTreeMap::new();
+        for &(a, b) in est.keys() {
+            *degree.entry(a).or_default() += 1;
+            *degree.entry(b).or_default() += 1;
+        }
+        let before = est.len();
+        est.retain(|(a, b), _| degree[a] >= min && degree[b] >= min);
+        if est.len() == before {
+            break;
+        }
+    }
 }
 
 /// The self-localization state: per-pair ranges and the latest solution.
@@ -258,18 +306,24 @@ impl NetworkMap {
             });
         }
         let pairs_before = est.len();
-        // A device ranged with fewer than k others could be anywhere on a circle (a sphere):
-        // leave it out, and the devices that then have too few, until none is left to drop.
-        loop {
-            let mut degree: BTreeMap<DeviceId, usize> = BTreeMap::new();
-            for &(a, b) in est.keys() {
-                *degree.entry(a).or_default() += 1;
-                *degree.entry(b).or_default() += 1;
+        // A device ranged with fewer than k others could be anywhere on a circle (a sphere);
+        // one ranged with exactly k others has a mirror image across the line (plane) through
+        // them, which fits its ranges as well: leave such devices out, and the devices that
+        // then have too few, until none is left to drop. The one exception is the simplex —
+        // k + 1 devices all ranged with each other (a triangle in 2-D) — which is fixed up to
+        // a reflection of the whole map. (k + 1 neighbours each and Laman's count are
+        // necessary for a unique map, not sufficient: two rigid groups sharing only k devices
+        // can still fold; a home's radios, ranging all they hear, rarely form that.)
+        let simplex = est.clone();
+        prune(&mut est, k + 1);
+        if devices(&est) < k + 2 {
+            est = simplex;
+            prune(&mut est, k);
+            if !connected(&est) {
+                return Err(MapError::Disconnected);
             }
-            let before = est.len();
-            est.retain(|(a, b), _| degree[a] >= k && degree[b] >= k);
-            if est.len() == before {
-                break;
+            if devices(&est) != k + 1 || est.len() != (k + 1) * k / 2 {
+                est.clear();
             }
         }
         let ids: Vec<DeviceId> = est
@@ -281,11 +335,20 @@ impl NetworkMap {
         let n = ids.len();
         // Laman's count: k·n − k(k+1)/2 independent distances fix n points in k dimensions.
         let laman = |n: usize| k * n - k * (k + 1) / 2;
+        // What n devices need at least: the simplex's pairs, or Laman's count and k + 1
+        // neighbours each.
+        let need = |n: usize| {
+            if n <= k + 1 {
+                n * (n - 1) / 2
+            } else {
+                laman(n).max((n * (k + 1)).div_ceil(2))
+            }
+        };
         if n < k + 1 {
             return Err(MapError::TooFewPairs {
                 have: pairs_before,
                 devices: all,
-                need: laman(all),
+                need: need(all),
             });
         }
         let index: BTreeMap<DeviceId, usize> =
@@ -317,7 +380,7 @@ impl NetworkMap {
             return Err(MapError::TooFewPairs {
                 have: est.len(),
                 devices: n,
-                need: laman(n),
+                need: need(n),
             });
         }
         let x0 = classical_mds(&d, k).ok_or(MapError::Degenerate)?;
@@ -865,8 +928,11 @@ mod tests {
     }
 
     /// Four devices ranged around a cycle only (the square without its diagonals) can flex:
-    /// 4 pairs where 2·4 − 3 = 5 are needed. No map rather than a wrong one; one diagonal
-    /// fixes it.
+    /// 4 pairs where 2·4 − 3 = 5 are needed. With one diagonal the square no longer flexes
+    /// but folds: the two devices off the diagonal, ranged with two others each, fit their
+    /// ranges as well mirrored across it (a CI run of the demo published device 2 at
+    /// (5.5, −5.4) instead of (7.7, 0.3) so). No map rather than a wrong one; both diagonals
+    /// fix it.
     #[test]
     fn too_few_pairs_to_fix_the_geometry_give_no_map() {
         let mut m = NetworkMap::new(MapParams::default());
@@ -882,12 +948,31 @@ mod tests {
             Err(MapError::TooFewPairs {
                 have: 4,
                 devices: 4,
-                need: 5
+                need: 6
             })
         );
         for _ in 0..5 {
             m.add_range(d(1), d(3), dist(0, 2));
         }
-        assert_eq!(m.solve().unwrap().positions.len(), 4);
+        assert_eq!(
+            m.solve(),
+            Err(MapError::TooFewPairs {
+                have: 5,
+                devices: 4,
+                need: 6
+            })
+        );
+        for _ in 0..5 {
+            m.add_range(d(2), d(4), dist(1, 3));
+        }
+        let s = m.solve().unwrap();
+        assert_eq!(s.positions.len(), 4);
+        // The shape is the square's, whatever the frame: every pair at its distance.
+        for i in 0..4 {
+            for j in 0..i {
+                let p = |k: usize| s.positions[&d(k as u16 + 1)];
+                assert!(((p(i) - p(j)).norm() - dist(i, j)).abs() < 1e-6);
+            }
+        }
     }
 }

@@ -1,5 +1,5 @@
 //! `fusion-service calibrate-range` and `eval-range`: the range model (thesis P1/P2) from
-//! captures with the tags' true poses.
+//! captures, with the tags' true poses or without them (P2 §4), and its scores.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -136,6 +136,7 @@ pub(crate) fn calibrate_range(
             captures: captures.iter().map(|c| c.display().to_string()).collect(),
             samples: set.samples.len(),
             nll_per_range: fitted.nll / set.samples.len() as f64,
+            tag_height_m: o.tag_height_m,
         },
     )?;
     let k = &fitted.fitc.kernel.theta;
@@ -224,6 +225,7 @@ fn calibrate_without_truth(captures: &[PathBuf], out: &Path, o: &CalibrateOption
             captures: captures.iter().map(|c| c.display().to_string()).collect(),
             samples: all.len(),
             nll_per_range: joint.fitted.nll / all.len() as f64,
+            tag_height_m: o.tag_height_m,
         },
     )?;
     model
@@ -272,6 +274,14 @@ pub(crate) fn eval_range(
         for (tag, truth) in poses {
             let without = tag_rmse(capture, *tag, truth, None, filter, tag_height_m, 1)?;
             let with = tag_rmse(capture, *tag, truth, Some(&m), filter, tag_height_m, 1)?;
+            if without.count == 0 || with.count == 0 {
+                println!(
+                    "  {} tag {}: no estimate to score (shorter than {TAG_SETTLE_S} s, or no truth then)",
+                    path.display(),
+                    tag.0
+                );
+                continue;
+            }
             println!(
                 "  {} tag {}: without the model {:.3} m / {:.1}°, with it {:.3} m / {:.1}°",
                 path.display(),

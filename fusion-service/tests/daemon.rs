@@ -509,6 +509,17 @@ fn bad_configuration_exits_64_naming_key_and_file() {
             "tags.learn.min_samples",
         ),
         (
+            // Not a range model (the CA certificate written below).
+            "bad-range-model.toml",
+            "site = \"home\"\n[tags]\nids = [9]\nrange_model = \"ca.pem\"\n",
+            "tags.range_model",
+        ),
+        (
+            "bad-range-tempering.toml",
+            "site = \"home\"\n[tags]\nids = [9]\nrange_model_tempering = 0.0\n",
+            "tags.range_model_tempering",
+        ),
+        (
             "bad-min-accuracy.toml",
             "site = \"home\"\n[tags]\nids = [9]\nmin_accuracy = 1.5\n",
             "tags.min_accuracy",

@@ -148,6 +148,7 @@ fn main() {
                     captures: vec!["vacuum-tag seeds 51-53".into()],
                     samples: samples.len(),
                     nll_per_range: fitted.nll / samples.len() as f64,
+                    tag_height_m: TAG_HEIGHT_M,
                 },
             )
             .expect("a model")
@@ -211,7 +212,7 @@ fn main() {
     let stage1 = fit(&first_samples, seg.pairs.len(), &p, &mut rng).expect("a fit");
     let secs1 = t.elapsed().as_secs_f64();
     let (tp0, th0) = traj_rmse(&seg.segments);
-    let model1 = make(&stage1, &first_samples, &seg.pairs, "fused");
+    let model1 = make(&stage1, &first_samples, &seg.pairs, "filter");
     report("P2, filter's trajectory", 30, starts, secs1, &model1);
     let joint =
         refine(&stage1, seg.segments.clone(), &JointParams::default()).expect("a joint fit");

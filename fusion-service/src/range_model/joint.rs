@@ -472,7 +472,19 @@ pub enum JointError {
     /// A fit failed.
     #[error(transparent)]
     Fit(#[from] FitError),
+    /// A trajectory would need too many knots (a capture's times are broken, or the knots
+    /// too close).
+    #[error("a trajectory of {seconds} s at {knot_s} s per knot: more than {MAX_KNOTS} knots")]
+    Span {
+        /// Its length, s.
+        seconds: f64,
+        /// The knot spacing, s.
+        knot_s: f64,
+    },
 }
+
+/// Knots of one trajectory at most (a day at 0.1 s is 864 000).
+pub const MAX_KNOTS: f64 = 1e6;
 
 /// The segments of some captures.
 #[derive(Debug, Clone, PartialEq)]
@@ -528,6 +540,13 @@ pub fn segments(
             let (t0, t1) = (first.0, last.0);
             if t1 - t0 < 4.0 * knot_s {
                 continue;
+            }
+            let knots = (t1 - t0) / knot_s;
+            if knots.is_nan() || knots >= MAX_KNOTS {
+                return Err(JointError::Span {
+                    seconds: t1 - t0,
+                    knot_s,
+                });
             }
             // The heading unwrapped, then linear between the estimates.
             let mut unwrapped: Vec<(f64, [f64; 3])> = Vec::with_capacity(track.poses.len());

@@ -70,7 +70,8 @@ pub struct PairOffset {
 /// How the model was made.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct RangeTraining {
-    /// "truth" or "fused".
+    /// Where the poses came from: "truth" (ground truth) or "joint" (estimated with the
+    /// model, without ground truth).
     pub poses: String,
     /// The captures.
     pub captures: Vec<String>,
@@ -78,6 +79,9 @@ pub struct RangeTraining {
     pub samples: usize,
     /// Negative log-likelihood per range at the optimum.
     pub nll_per_range: f64,
+    /// Height of the tags' antennas above the floor the range vectors assumed, m: a filter
+    /// must use the same.
+    pub tag_height_m: f64,
 }
 
 /// The file: everything prediction needs (the GP's parameters and its posterior's α and P).
@@ -193,7 +197,8 @@ impl RangeModel {
             && file.pseudo.iter().flatten().all(|v| v.is_finite())
             && file.alpha.iter().all(|v| v.is_finite())
             && file.p.iter().flatten().all(|v| v.is_finite())
-            && file.pairs.iter().all(|p| p.offset.is_finite());
+            && file.pairs.iter().all(|p| p.offset.is_finite())
+            && file.training.tag_height_m.is_finite();
         if !finite {
             return bad("a parameter is not finite (or θ, σ² not positive)".into());
         }
