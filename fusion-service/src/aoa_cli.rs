@@ -1,6 +1,5 @@
 //! `fusion-service train-aoa` and `eval-aoa`: the angle-of-arrival network from captures.
 
-use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -10,7 +9,7 @@ use cirrus_fusion::aoa::eval::{score, AoaScores};
 use cirrus_fusion::aoa::fused::{fused_poses, FusedParams};
 use cirrus_fusion::aoa::model::AoaNet;
 use cirrus_fusion::aoa::train::{train, EpochReport, Provenance, Sample, TrainParams};
-use cirrus_protocol::capture::{read_str, Capture, OnBadLine, Record};
+use cirrus_protocol::capture::{read_str, Capture, OnBadLine};
 use cirrus_protocol::DeviceId;
 use rand::SeedableRng;
 use rand_pcg::Pcg64Mcg;
@@ -67,14 +66,7 @@ fn labelled(
         }
         Labels::Fused => {
             // The tags are the devices with wheel odometry.
-            let tags: BTreeSet<DeviceId> = capture
-                .records
-                .iter()
-                .filter_map(|r| match r {
-                    Record::Odometry(o) => Some(o.device),
-                    _ => None,
-                })
-                .collect();
+            let tags = cirrus_fusion::aoa::data::odometry_devices(&capture);
             let mut rng = Pcg64Mcg::seed_from_u64(seed ^ 0x5eed);
             let mut poses = std::collections::BTreeMap::new();
             for &t in &tags {

@@ -42,6 +42,18 @@ pub(crate) struct CalibrateOptions {
     pub(crate) knot_s: f64,
 }
 
+impl CalibrateOptions {
+    fn fit_params(&self) -> FitParams {
+        FitParams {
+            kind: self.kernel,
+            pseudo: self.pseudo,
+            starts: self.starts,
+            max_iters: self.max_iters,
+            ..FitParams::default()
+        }
+    }
+}
+
 /// A capture and its tags' true poses.
 type Loaded = (Capture, BTreeMap<DeviceId, PoseTrack>);
 
@@ -99,13 +111,7 @@ pub(crate) fn calibrate_range(
         set.samples.shuffle(&mut rng);
         set.samples.truncate(o.max_ranges);
     }
-    let p = FitParams {
-        kind: o.kernel,
-        pseudo: o.pseudo,
-        starts: o.starts,
-        max_iters: o.max_iters,
-        ..FitParams::default()
-    };
+    let p = o.fit_params();
     let started = Instant::now();
     eprintln!(
         "fitting {} ranges of {} pairs: {} pseudo-inputs, {} starts",
@@ -184,13 +190,7 @@ fn calibrate_without_truth(captures: &[PathBuf], out: &Path, o: &CalibrateOption
         first_samples.shuffle(&mut rng);
         first_samples.truncate(o.max_ranges);
     }
-    let p = FitParams {
-        kind: o.kernel,
-        pseudo: o.pseudo,
-        starts: o.starts,
-        max_iters: o.max_iters,
-        ..FitParams::default()
-    };
+    let p = o.fit_params();
     let first = fit(&first_samples, pairs.len(), &p, &mut rng)?;
     eprintln!(
         "model fitted to the filter's trajectories in {:.1} s: −log likelihood {:.3} per range",

@@ -35,6 +35,28 @@ pub enum DataError {
     Model(String),
 }
 
+/// The positions (x, y, z) of the devices the capture's header surveys.
+pub fn surveyed(capture: &Capture) -> BTreeMap<DeviceId, [f64; 3]> {
+    capture
+        .header
+        .devices
+        .iter()
+        .filter_map(|d| d.pos.map(|p| (d.id, p)))
+        .collect()
+}
+
+/// The devices with wheel odometry in a capture: its tags.
+pub fn odometry_devices(capture: &Capture) -> std::collections::BTreeSet<DeviceId> {
+    capture
+        .records
+        .iter()
+        .filter_map(|r| match r {
+            Record::Odometry(o) => Some(o.device),
+            _ => None,
+        })
+        .collect()
+}
+
 /// Poses of one tag over time, for interpolation.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct PoseTrack {

@@ -133,12 +133,7 @@ pub fn track_capture(
         margin_m,
         tag_height_m,
     } = *setup;
-    let surveyed: BTreeMap<DeviceId, [f64; 3]> = capture
-        .header
-        .devices
-        .iter()
-        .filter_map(|d| d.pos.map(|q| (d.id, q)))
-        .collect();
+    let surveyed = super::data::surveyed(capture);
     let positions: BTreeMap<DeviceId, [f64; 2]> =
         surveyed.iter().map(|(d, q)| (*d, [q[0], q[1]])).collect();
     let pos = |d: DeviceId| positions.get(&d).copied().ok_or(DataError::NoPosition(d));

@@ -45,12 +45,7 @@ pub fn add_ranges(
     tag_height_m: f64,
     max_gap_s: f64,
 ) {
-    let surveyed: BTreeMap<DeviceId, [f64; 3]> = capture
-        .header
-        .devices
-        .iter()
-        .filter_map(|d| d.pos.map(|p| (d.id, p)))
-        .collect();
+    let surveyed = crate::aoa::data::surveyed(capture);
     for r in &capture.records {
         let Record::Range(g) = r else { continue };
         let (tag, anchor) = if poses.contains_key(&g.a) {

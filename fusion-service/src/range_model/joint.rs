@@ -508,27 +508,13 @@ pub fn segments(
 ) -> Result<Segments, JointError> {
     use crate::aoa::fused::{fused_poses, FusedParams};
     use cirrus_protocol::capture::Record;
-    use std::collections::{BTreeMap, BTreeSet};
 
     let mut set = super::data::RangeSet::default();
     let mut out = Vec::new();
     let mut tags_out = Vec::new();
     for capture in captures {
-        let tags: BTreeSet<_> = capture
-            .records
-            .iter()
-            .filter_map(|r| match r {
-                Record::Odometry(o) => Some(o.device),
-                _ => None,
-            })
-            .collect();
-        let surveyed: BTreeMap<_, [f64; 3]> = capture
-            .header
-            .devices
-            .iter()
-            .filter_map(|d| d.pos.map(|q| (d.id, q)))
-            .collect();
-        for &tag in &tags {
+        let surveyed = crate::aoa::data::surveyed(capture);
+        for tag in crate::aoa::data::odometry_devices(capture) {
             let fp = FusedParams {
                 tag_height_m,
                 ..FusedParams::default()
