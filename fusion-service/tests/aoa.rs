@@ -6,6 +6,8 @@
 
 mod common;
 
+use common::fusion;
+
 use std::collections::BTreeMap;
 
 use cirrus_fusion::aoa::data::{label, tag_cirs, PoseTrack};
@@ -164,18 +166,6 @@ fn aoa_updates(stderr: &str) -> u64 {
 
 fn os<'a>(v: &[&'a str]) -> Vec<&'a std::ffi::OsStr> {
     v.iter().map(|s| std::ffi::OsStr::new(*s)).collect()
-}
-
-fn fusion(args: &[&std::ffi::OsStr]) -> (bool, String, String) {
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_fusion-service"))
-        .args(args)
-        .output()
-        .unwrap();
-    (
-        out.status.success(),
-        String::from_utf8_lossy(&out.stdout).into_owned(),
-        String::from_utf8_lossy(&out.stderr).into_owned(),
-    )
 }
 
 #[test]

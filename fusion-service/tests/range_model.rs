@@ -1,22 +1,13 @@
 //! The range model (thesis P1/P2) on the simulated robot vacuum, whose ranges carry an
 //! angle-dependent bias (up to about 0.19 m where its body is in the way, with extra noise
-//! there) and per-device antenna delays: `calibrate-range` fits it on one capture with ground
-//! truth, `eval-range` shows the error's spread shrink on another, and the model's predicted
-//! confidence sort the ranges by how large their errors are.
+//! there) and per-device antenna delays: `calibrate-range` fits it on one capture, with ground
+//! truth and without (from the tag's ranges and odometry), and `eval-range` shows on another
+//! the error's spread shrink, the model's predicted confidence sort the ranges by how large
+//! their errors are, and the tag filter follow the vacuum closer with the model.
 
 mod common;
 
-fn fusion(args: &[&std::ffi::OsStr]) -> (bool, String, String) {
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_fusion-service"))
-        .args(args)
-        .output()
-        .unwrap();
-    (
-        out.status.success(),
-        String::from_utf8_lossy(&out.stdout).into_owned(),
-        String::from_utf8_lossy(&out.stderr).into_owned(),
-    )
-}
+use common::fusion;
 
 /// What `eval-range` printed.
 struct Scores {

@@ -1,5 +1,6 @@
-//! What the tests that run `fusion-service demo` share: a free loopback port, the demo as a
-//! child process with its stdout as lines, waiting for a line, stopping it.
+//! What the tests that run `fusion-service` share: a run of the command to its end, a free
+//! loopback port, the demo as a child process with its stdout as lines, waiting for a line,
+//! stopping it; simulated vacuum captures (`vacuum`).
 
 #![allow(dead_code, unreachable_pub)]
 
@@ -10,6 +11,19 @@ use std::net::TcpListener;
 use std::process::{Child, Command, Stdio};
 use std::sync::mpsc::Receiver;
 use std::time::{Duration, Instant};
+
+/// Run `fusion-service` with `args` to its end: whether it succeeded, its stdout, its stderr.
+pub fn fusion(args: &[&std::ffi::OsStr]) -> (bool, String, String) {
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_fusion-service"))
+        .args(args)
+        .output()
+        .unwrap();
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
 
 /// A free TCP port on loopback.
 pub fn free_port() -> u16 {
