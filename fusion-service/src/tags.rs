@@ -48,8 +48,9 @@ pub struct TagsParams {
     pub min_accuracy: f64,
     /// Learning on the go; `None`: off.
     pub learn: Option<LearnParams>,
-    /// The range model (thesis P1/P2): ranges weigh by its pose-dependent mean and standard
-    /// deviation instead of the geometric range and the message's std; `None`: off.
+    /// The range model (thesis P1/P2): the ranges of the tags it was fitted on weigh by its
+    /// pose-dependent mean and standard deviation instead of the geometric range and the
+    /// message's std (tempered, once the filter knows its pose: [`TagParams`]); `None`: off.
     pub range_model: Option<Arc<RangeModel>>,
 }
 
@@ -235,8 +236,10 @@ impl Tags {
         };
         let anchor_pos = [pos[0], pos[1], anchor_height.unwrap_or(pos[2])];
         let model = self.p.range_model.clone();
+        // A model describes the tags it was fitted on; another tag's ranges stay geometric.
         let pair = model
             .as_deref()
+            .filter(|m| m.knows_tag(tag))
             .map(|m| PairModel::new(m, tag, other, anchor_pos, height));
         match self.entry(tag, r.t, rng) {
             Some(s) => {

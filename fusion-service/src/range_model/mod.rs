@@ -241,6 +241,12 @@ impl RangeModel {
         self.offsets.contains_key(&(tag, anchor))
     }
 
+    /// Whether the model was fitted on ranges of `tag`: it describes that tag's body and
+    /// antenna, not another's.
+    pub fn knows_tag(&self, tag: DeviceId) -> bool {
+        self.offsets.keys().any(|&(t, _)| t == tag)
+    }
+
     /// The correction of a range between `tag` and `anchor` whose range vector in the tag's
     /// frame is `x`; a pair the model was not fitted on gets no offset.
     pub fn correct(&self, tag: DeviceId, anchor: DeviceId, x: &[f64; 3]) -> Correction {
@@ -388,6 +394,8 @@ mod tests {
         assert!((c.bias_m + 0.05).abs() < 1e-6, "{c:?}");
         assert!((c.std_m - (0.01f64 + 0.001).sqrt()).abs() < 1e-6, "{c:?}");
         assert!(m.correct(DeviceId(9), DeviceId(2), &far).bias_m.abs() < 1e-6);
+        // It knows the tag it was fitted on, and no other.
+        assert!(m.knows_tag(DeviceId(9)) && !m.knows_tag(DeviceId(1)));
         for (what, broken) in [
             (
                 "alpha",
