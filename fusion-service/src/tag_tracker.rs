@@ -672,12 +672,16 @@ mod tests {
             },
             &mut rng,
         );
-        let off: Vec<f64> = f
-            .particles()
-            .map(|q| ((q[0] - 0.2).hypot(q[1] - 0.2) - 2.0).abs())
-            .collect();
-        let within = off.iter().filter(|d| **d < 0.15).count();
+        let within = on_circle(&f, 2.0);
         assert!(within > 950, "{within} of 1000 within 3σ");
+    }
+
+    /// Particles within 0.15 m (3σ of a 5 cm range) of the circle of radius `r` around the
+    /// anchor at (0.2, 0.2).
+    fn on_circle(f: &TagTracker, r: f64) -> usize {
+        f.particles()
+            .filter(|q| ((q[0] - 0.2).hypot(q[1] - 0.2) - r).abs() < 0.15)
+            .count()
     }
 
     /// A range model that expects `bias` more than the geometric range from `anchor`, with
@@ -744,10 +748,7 @@ mod tests {
                 },
                 &mut rng,
             );
-            let near = f
-                .particles()
-                .filter(|q| ((q[0] - 0.2).hypot(q[1] - 0.2) - 2.0).abs() < 0.15)
-                .count();
+            let near = on_circle(&f, 2.0);
             assert!(
                 near > 950,
                 "at {t} s: {near} of 1000 on the geometric circle"
@@ -780,10 +781,7 @@ mod tests {
             },
             &mut rng,
         );
-        let near = f
-            .particles()
-            .filter(|q| ((q[0] - 0.2).hypot(q[1] - 0.2) - 2.0).abs() < 0.15)
-            .count();
+        let near = on_circle(&f, 2.0);
         assert!(near > 950, "{near} of 1000 within 3σ of the 2 m circle");
     }
 
@@ -857,10 +855,7 @@ mod tests {
             &mut rng,
         );
         let floor = (2.3f64 * 2.3 - 1.1 * 1.1).sqrt();
-        let near = f
-            .particles()
-            .filter(|q| ((q[0] - 0.2).hypot(q[1] - 0.2) - floor).abs() < 0.15)
-            .count();
+        let near = on_circle(&f, floor);
         assert!(
             near > 950,
             "{near} of 1000 on the floor circle of {floor:.2} m"

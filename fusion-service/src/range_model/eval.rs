@@ -60,7 +60,7 @@ pub fn score(model: &RangeModel, set: &RangeSet, bins: usize) -> RangeScores {
         .map(|s| {
             let (tag, anchor) = set.pairs[s.pair];
             let c = model.correct(tag, anchor, &s.x);
-            let n = (s.x[0].powi(2) + s.x[1].powi(2) + s.x[2].powi(2)).sqrt();
+            let n = super::norm(&s.x);
             (c.std_m, s.z - n, s.z - c.expected_m)
         })
         .collect();

@@ -13,6 +13,7 @@ use rand::{Rng, RngExt};
 
 use super::fitc::{Fitc, FitcError};
 use super::kernel::{Kernel, KernelKind};
+use super::norm;
 
 /// One training range: the range vector in the tag's frame (m), the measured range (m) and
 /// the index of its tag–anchor pair.
@@ -24,6 +25,50 @@ pub struct RangeSample {
     pub z: f64,
     /// Its pair (index into the offsets).
     pub pair: usize,
+}
+
+impl RangeSample {
+    /// z − (‖x‖ − o) with the pairs' `offsets`: what the GP models.
+    pub fn residual(&self, offsets: &[f64]) -> f64 {
+        super::residual(self.z, &self.x, offsets[self.pair])
+    }
+}
+
+/// Length of the GP's part of a packed parameter vector with `m` pseudo-inputs: log θ (3),
+/// log σ², the pseudo-inputs (3M). The pairs' offsets follow it.
+pub(super) fn gp_len(m: usize) -> usize {
+    4 + 3 * m
+}
+
+/// The GP's part of a packed parameter vector.
+pub(super) fn pack_gp(f: &Fitc) -> Vec<f64> {
+    let mut p: Vec<f64> = f.kernel.theta.iter().map(|t| t.ln()).collect();
+    p.push(f.noise.ln());
+    p.extend(f.pseudo.iter().flatten());
+    p
+}
+
+/// The GP of a packed parameter vector with `m` pseudo-inputs.
+pub(super) fn unpack_gp(kind: KernelKind, m: usize, p: &[f64]) -> Fitc {
+    Fitc {
+        kernel: Kernel {
+            kind,
+            theta: [p[0].exp(), p[1].exp(), p[2].exp()],
+        },
+        noise: p[3].exp(),
+        pseudo: (0..m)
+            .map(|i| [p[4 + 3 * i], p[5 + 3 * i], p[6 + 3 * i]])
+            .collect(),
+    }
+}
+
+/// The GP's part of a gradient, written into the first [`gp_len`] entries of `out`.
+pub(super) fn gp_gradient(g: &super::fitc::NllGrad, out: &mut [f64]) {
+    out[..3].copy_from_slice(&g.theta);
+    out[3] = g.log_noise;
+    for (i, q) in g.pseudo.iter().enumerate() {
+        out[4 + 3 * i..7 + 3 * i].copy_from_slice(q);
+    }
 }
 
 /// Fitting parameters; the start ranges are P2 §6.4's.
@@ -104,60 +149,36 @@ struct Problem<'a> {
     samples: &'a [RangeSample],
     xs: Vec<[f64; 3]>,
     m: usize,
-    pairs: usize,
 }
 
 impl Problem<'_> {
     fn unpack(&self, p: &[f64]) -> (Fitc, Vec<f64>) {
-        let pseudo = (0..self.m)
-            .map(|i| [p[4 + 3 * i], p[5 + 3 * i], p[6 + 3 * i]])
-            .collect();
-        let offsets = p[4 + 3 * self.m..].to_vec();
         (
-            Fitc {
-                kernel: Kernel {
-                    kind: self.kind,
-                    theta: [p[0].exp(), p[1].exp(), p[2].exp()],
-                },
-                noise: p[3].exp(),
-                pseudo,
-            },
-            offsets,
+            unpack_gp(self.kind, self.m, p),
+            p[gp_len(self.m)..].to_vec(),
         )
     }
 
     fn residuals(&self, offsets: &[f64]) -> Vec<f64> {
-        self.samples
-            .iter()
-            .map(|s| s.z - (norm(&s.x) - offsets[s.pair]))
-            .collect()
+        self.samples.iter().map(|s| s.residual(offsets)).collect()
     }
 
     fn eval(&self, p: &[f64]) -> Result<(f64, Vec<f64>), FitcError> {
         let (fitc, offsets) = self.unpack(p);
         let g = fitc.nll_grad(&self.xs, &self.residuals(&offsets))?;
-        let mut grad = Vec::with_capacity(p.len());
-        grad.extend_from_slice(&g.theta);
-        grad.push(g.log_noise);
-        for q in &g.pseudo {
-            grad.extend_from_slice(q);
-        }
+        let mut grad = vec![0.0; p.len()];
+        gp_gradient(&g, &mut grad);
         // r = z − ‖x‖ + o: ∂F/∂o = Σ over the pair's samples of ∂F/∂r.
-        let mut go = vec![0.0; self.pairs];
+        let off = gp_len(self.m);
         for (s, gr) in self.samples.iter().zip(&g.residual) {
-            go[s.pair] += gr;
+            grad[off + s.pair] += gr;
         }
-        grad.extend(go);
         // Per range: L-BFGS's first step is the gradient itself, which for the sum over
         // thousands of ranges would throw the parameters to overflow.
         let scale = 1.0 / self.samples.len() as f64;
         grad.iter_mut().for_each(|v| *v *= scale);
         Ok((g.nll * scale, grad))
     }
-}
-
-fn norm(x: &[f64; 3]) -> f64 {
-    (x[0] * x[0] + x[1] * x[1] + x[2] * x[2]).sqrt()
 }
 
 fn argmin_error(e: FitcError) -> argmin::core::Error {
@@ -210,7 +231,6 @@ pub fn fit(
         samples,
         xs: samples.iter().map(|s| s.x).collect(),
         m: p.pseudo,
-        pairs,
     };
     // Each pair's offset starts at its mean error.
     let mut sums = vec![(0.0, 0usize); pairs];
@@ -328,10 +348,7 @@ mod tests {
         let f = fit(&train, 2, &p, &mut rand_pcg::Pcg64Mcg::seed_from_u64(3)).unwrap();
         assert_eq!(f.starts.len(), 2);
         let xs: Vec<[f64; 3]> = train.iter().map(|s| s.x).collect();
-        let r: Vec<f64> = train
-            .iter()
-            .map(|s| s.z - (norm(&s.x) - f.offsets[s.pair]))
-            .collect();
+        let r: Vec<f64> = train.iter().map(|s| s.residual(&f.offsets)).collect();
         let post = f.fitc.posterior(&xs, &r).unwrap();
         let std = |e: &[f64]| {
             let m = e.iter().sum::<f64>() / e.len() as f64;

@@ -26,9 +26,10 @@ use argmin::solver::quasinewton::LBFGS;
 use cirrus_protocol::capture::Capture;
 use cirrus_protocol::DeviceId;
 
-use super::fit::{FitError, Fitted, RangeSample};
+use super::fit::{gp_gradient, gp_len, pack_gp, unpack_gp, FitError, Fitted, RangeSample};
 use super::fitc::{Fitc, FitcError};
-use super::kernel::{Kernel, KernelKind};
+use super::kernel::KernelKind;
+use super::norm;
 use super::range_vector;
 
 /// A uniform cubic B-spline over (x, y, θ): segment i covers [t0 + iΔ, t0 + (i + 1)Δ) and
@@ -206,26 +207,13 @@ struct Problem<'a> {
     n: usize,
 }
 
-fn norm(x: &[f64; 3]) -> f64 {
-    (x[0] * x[0] + x[1] * x[1] + x[2] * x[2]).sqrt()
-}
-
 impl Problem<'_> {
     fn fitc(&self, p: &[f64]) -> Fitc {
-        Fitc {
-            kernel: Kernel {
-                kind: self.kind,
-                theta: [p[0].exp(), p[1].exp(), p[2].exp()],
-            },
-            noise: p[3].exp(),
-            pseudo: (0..self.m)
-                .map(|i| [p[4 + 3 * i], p[5 + 3 * i], p[6 + 3 * i]])
-                .collect(),
-        }
+        unpack_gp(self.kind, self.m, p)
     }
 
     fn offsets<'p>(&self, p: &'p [f64]) -> &'p [f64] {
-        &p[4 + 3 * self.m..4 + 3 * self.m + self.pairs]
+        &p[gp_len(self.m)..gp_len(self.m) + self.pairs]
     }
 
     /// The pose of segment `s` at `t` from the parameter vector, with its basis.
@@ -250,7 +238,7 @@ impl Problem<'_> {
             for g in &seg.ranges {
                 let (q, _, _) = self.pose(p, s, g.t);
                 let x = range_vector(q, self.p.tag_height_m, g.anchor);
-                r.push(g.z - (norm(&x) - offsets[g.pair]));
+                r.push(super::residual(g.z, &x, offsets[g.pair]));
                 xs.push(x);
             }
         }
@@ -306,12 +294,8 @@ impl Problem<'_> {
         let (xs, r) = self.inputs(p);
         let g = self.fitc(p).nll_grad_inputs(&xs, &r)?;
         let mut grad = vec![0.0; p.len()];
-        grad[..3].copy_from_slice(&g.theta);
-        grad[3] = g.log_noise;
-        for (i, q) in g.pseudo.iter().enumerate() {
-            grad[4 + 3 * i..7 + 3 * i].copy_from_slice(q);
-        }
-        let off = 4 + 3 * self.m;
+        gp_gradient(&g, &mut grad);
+        let off = gp_len(self.m);
         let mut n = 0;
         for (s, seg) in self.segments.iter().enumerate() {
             for rg in &seg.ranges {
@@ -374,13 +358,7 @@ pub fn refine(
 ) -> Result<Joint, FitError> {
     let pairs = start.offsets.len();
     let m = start.fitc.pseudo.len();
-    let mut x0 = vec![
-        start.fitc.kernel.theta[0].ln(),
-        start.fitc.kernel.theta[1].ln(),
-        start.fitc.kernel.theta[2].ln(),
-        start.fitc.noise.ln(),
-    ];
-    x0.extend(start.fitc.pseudo.iter().flatten());
+    let mut x0 = pack_gp(&start.fitc);
     x0.extend(&start.offsets);
     let mut starts = Vec::new();
     for s in &segments {
@@ -442,7 +420,7 @@ pub fn refine(
             &ranges.iter().map(|r| r.x).collect::<Vec<_>>(),
             &ranges
                 .iter()
-                .map(|r| r.z - (norm(&r.x) - offsets[r.pair]))
+                .map(|r| r.residual(&offsets))
                 .collect::<Vec<_>>(),
         )
         .map_err(|e| FitError::NoStart(e.to_string()))?;

@@ -17,6 +17,8 @@ pub enum KernelKind {
     P2,
 }
 
+use super::norm;
+
 /// A kernel with its parameters θ0 (variance, m²), θ1 (angle scale), θ2 (distance scale, m²).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Kernel {
@@ -28,10 +30,6 @@ pub struct Kernel {
 
 /// Below this, √(1 − cos φ) is treated as 0 in derivatives (its slope is infinite there).
 const TINY: f64 = 1e-6;
-
-fn norm(x: &[f64; 3]) -> f64 {
-    (x[0] * x[0] + x[1] * x[1] + x[2] * x[2]).sqrt()
-}
 
 /// The parts of one evaluation that the derivatives need.
 struct Parts {

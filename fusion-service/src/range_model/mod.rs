@@ -140,7 +140,7 @@ impl RangeModel {
         let xs: Vec<[f64; 3]> = samples.iter().map(|s| s.x).collect();
         let r: Vec<f64> = samples
             .iter()
-            .map(|s| s.z - (norm(&s.x) - fitted.offsets[s.pair]))
+            .map(|s| s.residual(&fitted.offsets))
             .collect();
         let post = fitted.fitc.posterior(&xs, &r)?;
         let file = RangeModelFile {
@@ -288,7 +288,13 @@ impl RangeModel {
     }
 }
 
-fn norm(x: &[f64; 3]) -> f64 {
+/// The residual the GP models: a measured range `z` less the mean ‖x‖ − o (eq. 2.11).
+pub(crate) fn residual(z: f64, x: &[f64; 3], offset: f64) -> f64 {
+    z - (norm(x) - offset)
+}
+
+/// ‖x‖: the geometric range of a range vector.
+pub(crate) fn norm(x: &[f64; 3]) -> f64 {
     (x[0] * x[0] + x[1] * x[1] + x[2] * x[2]).sqrt()
 }
 
