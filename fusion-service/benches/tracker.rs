@@ -81,7 +81,7 @@ fn main() {
                 particles,
                 ..TrackerParams::default()
             },
-            area,
+            area.into(),
             &mut rng,
         );
         let n = updates(quick, particles);

@@ -17,8 +17,8 @@
 //! particles = 300
 //!
 //! [floor]                     # where people can be; default: the devices' box + 0.5 m
-//! min = [0.0, 0.0]
-//! max = [5.0, 4.0]
+//! min = [0.0, 0.0]            # a box, or instead the home's outline (default mode keeps
+//! max = [5.0, 4.0]            # people inside it): outline = [[0, 0], [6, 0], [6, 3], [0, 3]]
 //!
 //! [presence]
 //! hold_s = 60.0
@@ -74,7 +74,7 @@ use crate::core::{CoreParams, Mode};
 use crate::map::{Dims, Reference};
 use crate::presence::Zone;
 use crate::thesis_tracker::Area;
-use crate::tracker::TrackerParams;
+use crate::tracker::{Floor, TrackerParams};
 
 /// The web map's address when `[web]` gives none: this machine only.
 pub const DEFAULT_WEB: &str = "127.0.0.1:8480";
@@ -238,8 +238,9 @@ struct RawThesis {
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct RawFloor {
-    min: [f64; 2],
-    max: [f64; 2],
+    min: Option<[f64; 2]>,
+    max: Option<[f64; 2]>,
+    outline: Option<Vec<[f64; 2]>>,
 }
 
 #[derive(Debug, Default, Deserialize)]
@@ -405,15 +406,38 @@ fn build(raw: Raw, file: Option<&Path>, flags: &Overrides) -> Result<Config, Con
         }
     }
     if let Some(f) = raw.floor {
-        let ok = f.min.iter().chain(&f.max).all(|v| v.is_finite())
-            && f.min[0] < f.max[0]
-            && f.min[1] < f.max[1];
-        if !ok {
-            return Err(in_file("floor", "min must lie below max, finite".into()));
-        }
-        core.area = Some(Area {
-            min: f.min,
-            max: f.max,
+        core.floor = Some(match (f.min, f.max, f.outline) {
+            (Some(min), Some(max), None) => {
+                let ok = min.iter().chain(&max).all(|v| v.is_finite())
+                    && min[0] < max[0]
+                    && min[1] < max[1];
+                if !ok {
+                    return Err(in_file("floor", "min must lie below max, finite".into()));
+                }
+                Floor::from(Area { min, max })
+            }
+            (None, None, Some(outline)) => {
+                let finite = outline.iter().flatten().all(|v| v.is_finite());
+                match Floor::outline(outline) {
+                    Some(f)
+                        if finite && polygon_area(f.outline.as_deref().unwrap_or(&[])) > 0.01 =>
+                    {
+                        f
+                    }
+                    _ => {
+                        return Err(in_file(
+                            "floor.outline",
+                            "must have at least three finite corners enclosing some floor".into(),
+                        ))
+                    }
+                }
+            }
+            _ => {
+                return Err(in_file(
+                    "floor",
+                    "give either min and max (a box) or outline (a polygon)".into(),
+                ))
+            }
         });
     }
     // Presence.
@@ -863,4 +887,17 @@ fn learn_params(l: RawLearn) -> Result<crate::aoa::learn::LearnParams, (&'static
         p.antenna = a;
     }
     Ok(p)
+}
+
+/// The area a polygon encloses (shoelace formula), m².
+fn polygon_area(p: &[[f64; 2]]) -> f64 {
+    let n = p.len();
+    (0..n)
+        .map(|i| {
+            let (a, b) = (p[i], p[(i + 1) % n]);
+            a[0] * b[1] - b[0] * a[1]
+        })
+        .sum::<f64>()
+        .abs()
+        / 2.0
 }

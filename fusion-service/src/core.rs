@@ -33,7 +33,7 @@ use crate::map::{MapParams, NetworkMap, Solution};
 use crate::presence::{Person, Presence, Zone};
 use crate::tags::{Tags, TagsParams};
 use crate::thesis_tracker::{Area, Observation, ThesisParams, ThesisTracker};
-use crate::tracker::{Tracker, TrackerParams};
+use crate::tracker::{Floor, Tracker, TrackerParams};
 
 /// Which person tracker runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -62,7 +62,7 @@ pub struct CoreParams {
     /// Thesis-mode tracker parameters.
     pub thesis: ThesisParams,
     /// The floor the tracker searches; `None`: the devices' bounding box plus `margin_m`.
-    pub area: Option<Area>,
+    pub floor: Option<Floor>,
     /// Margin around the devices when no area is given, m.
     pub margin_m: f64,
     /// Zones (rooms).
@@ -88,7 +88,7 @@ impl CoreParams {
             mode: Mode::Default,
             tracker: TrackerParams::default(),
             thesis: ThesisParams::default(),
-            area: None,
+            floor: None,
             margin_m: 0.5,
             zones: Vec::new(),
             hold_s: 60.0,
@@ -504,16 +504,20 @@ impl<R: Rng> Core<R> {
         // The tracker starts with the first map: on the configured floor, or the box around the
         // devices (a solved map has at least three).
         if self.people.is_none() {
-            let area = self
-                .p
-                .area
-                .or_else(|| Area::around(msg.devices.iter().map(|d| [d.x, d.y]), self.p.margin_m));
-            if let Some(area) = area {
+            let floor = self.p.floor.clone().or_else(|| {
+                Area::around(msg.devices.iter().map(|d| [d.x, d.y]), self.p.margin_m)
+                    .map(Floor::from)
+            });
+            if let Some(floor) = floor {
+                let area = floor.area;
                 self.tags.set_area(area);
                 self.people = Some(match self.p.mode {
-                    Mode::Default => {
-                        People::Default(Box::new(Tracker::new(self.p.tracker, area, &mut self.rng)))
-                    }
+                    Mode::Default => People::Default(Box::new(Tracker::new(
+                        self.p.tracker,
+                        floor,
+                        &mut self.rng,
+                    ))),
+                    // The thesis filter searches the box, as P5 §5.2.
                     Mode::Thesis => {
                         People::Thesis(ThesisTracker::new(self.p.thesis, area, &mut self.rng), None)
                     }

@@ -21,7 +21,6 @@ use cirrus_protocol::{DeviceId, Name};
 use cirrus_edge::config::Zenoh;
 
 use crate::config::{Config, Overrides};
-use crate::thesis_tracker::Area;
 
 /// The built-in scene.
 pub const DEMO_SCENE: &str = include_str!("../../edge-node/scenes/demo-home.toml");
@@ -152,12 +151,17 @@ fn fusion_config(
         .map(|d| format!("\"{}\" = [{}, {}, {}]", d.id, d.pos[0], d.pos[1], d.pos[2]))
         .collect();
     let corners = scene.room.corners();
-    let floor = Area::around(corners.iter().copied(), 0.0)
-        .ok_or_else(|| DemoError::Scene("the room has no corners".into()))?;
+    if corners.len() < 3 {
+        return Err(DemoError::Scene("the room has no corners".into()));
+    }
+    let outline: Vec<String> = corners
+        .iter()
+        .map(|c| format!("[{}, {}]", c[0], c[1]))
+        .collect();
     let text = format!(
         "site = \"{site}\"\nlog = \"warn\"\n\
          [map]\nreference = {{ surveyed = {{ {surveyed} }} }}\n\
-         [floor]\nmin = [{x0}, {y0}]\nmax = [{x1}, {y1}]\n\
+         [floor]\noutline = [{outline}]\n\
          [presence]\nhold_s = 10.0\n\
          {zones}\n\
          {tags}\
@@ -178,10 +182,7 @@ fn fusion_config(
         },
         site = scene.site,
         surveyed = surveyed.join(", "),
-        x0 = floor.min[0],
-        y0 = floor.min[1],
-        x1 = floor.max[0],
-        y1 = floor.max[1],
+        outline = outline.join(", "),
     );
     Config::from_toml_str(&text, None, &Overrides::default())
         .map_err(|e| DemoError::Config(e.to_string()))

@@ -45,6 +45,8 @@ use cirrus_protocol::DeviceId;
 use rand::{Rng, RngExt};
 use rand_distr::{Distribution, StandardNormal};
 
+use cirrus_edge::sim::scene::point_in_polygon;
+
 use crate::thesis_tracker::{cauchy, excess_delay_ns, systematic_resample, Area, Observation};
 
 /// Parameters; `Default` is what the service uses.
@@ -217,8 +219,8 @@ struct Cloud {
 }
 
 impl Cloud {
-    fn uniform(n: usize, area: &Area, rng: &mut impl Rng) -> Self {
-        let particles = (0..n).map(|_| uniform_particle(area, rng)).collect();
+    fn uniform(n: usize, floor: &Floor, rng: &mut impl Rng) -> Self {
+        let particles = (0..n).map(|_| uniform_particle(floor, rng)).collect();
         Self {
             particles,
             weights: vec![1.0 / n.max(1) as f64; n],
@@ -264,7 +266,14 @@ impl Cloud {
     }
 
     /// Weight by the target path; normalise; resample if the effective size fell below half.
-    fn weigh(&mut self, o: &Observation, offset: f64, p: &TrackerParams, rng: &mut impl Rng) {
+    fn weigh(
+        &mut self,
+        o: &Observation,
+        offset: f64,
+        p: &TrackerParams,
+        floor: &Floor,
+        rng: &mut impl Rng,
+    ) {
         let mut total = 0.0;
         for (q, w) in self.particles.iter().zip(self.weights.iter_mut()) {
             let l = lik(o, offset, [q.x, q.y], p);
@@ -286,12 +295,12 @@ impl Cloud {
             sq += *w * *w;
         }
         if 1.0 / sq < 0.5 * n as f64 {
-            self.resample(rng, 0.02, 0.05);
+            self.resample(rng, floor, 0.02, 0.05);
         }
     }
 
     /// Down-weight by `w` the particles whose excess delay on the channel is below `cut`.
-    fn occlude(&mut self, o: &Observation, cut: f64, w: f64, rng: &mut impl Rng) {
+    fn occlude(&mut self, o: &Observation, cut: f64, w: f64, floor: &Floor, rng: &mut impl Rng) {
         let mut any = false;
         for (q, wt) in self.particles.iter().zip(self.weights.iter_mut()) {
             if excess_delay_ns(o.tx, o.rx, [q.x, q.y]) < cut {
@@ -308,19 +317,26 @@ impl Cloud {
                     sq += *wt * *wt;
                 }
                 if 1.0 / sq < 0.5 * self.particles.len() as f64 {
-                    self.resample(rng, 0.02, 0.05);
+                    self.resample(rng, floor, 0.02, 0.05);
                 }
             }
         }
     }
 
-    fn resample(&mut self, rng: &mut impl Rng, jitter_pos: f64, jitter_vel: f64) {
+    /// Systematic resampling; each copy jittered by `jitter_pos` (m) and `jitter_vel` (m/s),
+    /// except in position where that would put it off the floor.
+    fn resample(&mut self, rng: &mut impl Rng, floor: &Floor, jitter_pos: f64, jitter_vel: f64) {
         systematic_resample(&self.weights, rng.random::<f64>(), &mut self.picks);
         self.scratch.clear();
         for &i in &self.picks {
             let mut q = self.particles[i];
-            q.x += jitter_pos * normal(rng);
-            q.y += jitter_pos * normal(rng);
+            let to = [
+                q.x + jitter_pos * normal(rng),
+                q.y + jitter_pos * normal(rng),
+            ];
+            if floor.contains(to) {
+                [q.x, q.y] = to;
+            }
             q.vx += jitter_vel * normal(rng);
             q.vy += jitter_vel * normal(rng);
             self.scratch.push(q);
@@ -335,12 +351,91 @@ fn normal(rng: &mut impl Rng) -> f64 {
     StandardNormal.sample(rng)
 }
 
-fn uniform_particle(area: &Area, rng: &mut impl Rng) -> Particle {
+fn uniform_particle(floor: &Floor, rng: &mut impl Rng) -> Particle {
+    let [x, y] = floor.sample(rng);
     Particle {
-        x: rng.random_range(area.min[0]..=area.max[0]),
-        y: rng.random_range(area.min[1]..=area.max[1]),
+        x,
+        y,
         vx: 0.0,
         vy: 0.0,
+    }
+}
+
+/// Where people can be: a box, and optionally the home's outline inside it (an L-shaped flat's
+/// box holds floor nobody can stand on).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Floor {
+    /// The box.
+    pub area: Area,
+    /// The outline, metres, in order (at least three corners); `None`: the whole box.
+    pub outline: Option<Vec<[f64; 2]>>,
+}
+
+/// Whether `q` lies on an edge of the polygon `o` (within 1 nm).
+fn on_outline(q: [f64; 2], o: &[[f64; 2]]) -> bool {
+    (0..o.len()).any(|i| {
+        let (a, b) = (o[i], o[(i + 1) % o.len()]);
+        let (ab, aq) = ([b[0] - a[0], b[1] - a[1]], [q[0] - a[0], q[1] - a[1]]);
+        let len2 = ab[0] * ab[0] + ab[1] * ab[1];
+        let t = if len2 > 0.0 {
+            ((aq[0] * ab[0] + aq[1] * ab[1]) / len2).clamp(0.0, 1.0)
+        } else {
+            0.0
+        };
+        dist(q, [a[0] + t * ab[0], a[1] + t * ab[1]]) <= 1e-9
+    })
+}
+
+impl From<Area> for Floor {
+    fn from(area: Area) -> Self {
+        Floor {
+            area,
+            outline: None,
+        }
+    }
+}
+
+impl Floor {
+    /// The outline and its bounding box; `None` for fewer than three corners.
+    pub fn outline(outline: Vec<[f64; 2]>) -> Option<Floor> {
+        if outline.len() < 3 {
+            return None;
+        }
+        Some(Floor {
+            area: Area::around(outline.iter().copied(), 0.0)?,
+            outline: Some(outline),
+        })
+    }
+
+    /// Whether `p` is on the floor (its edge included: particles stopped at a wall of the box
+    /// lie exactly on it).
+    pub fn contains(&self, p: [f64; 2]) -> bool {
+        let a = &self.area;
+        (a.min[0]..=a.max[0]).contains(&p[0])
+            && (a.min[1]..=a.max[1]).contains(&p[1])
+            && self
+                .outline
+                .as_deref()
+                .is_none_or(|o| point_in_polygon(p, o) || on_outline(p, o))
+    }
+
+    /// A point drawn uniformly over the floor (by rejection from the box; a floor covering
+    /// less than a thousandth of its box gets box points after 1000 draws).
+    fn sample(&self, rng: &mut impl Rng) -> [f64; 2] {
+        let a = &self.area;
+        let mut draw = || {
+            [
+                rng.random_range(a.min[0]..=a.max[0]),
+                rng.random_range(a.min[1]..=a.max[1]),
+            ]
+        };
+        for _ in 0..1000 {
+            let p = draw();
+            if self.contains(p) {
+                return p;
+            }
+        }
+        draw()
     }
 }
 
@@ -400,7 +495,7 @@ struct Recent {
 #[derive(Debug, Clone)]
 pub struct Tracker {
     p: TrackerParams,
-    area: Area,
+    floor: Floor,
     tracks: Vec<Track>,
     searcher: Cloud,
     recent: VecDeque<Recent>,
@@ -416,12 +511,12 @@ pub struct Tracker {
 }
 
 impl Tracker {
-    /// No tracks; the searcher spread over `area`.
-    pub fn new(p: TrackerParams, area: Area, rng: &mut impl Rng) -> Self {
+    /// No tracks; the searcher spread over `floor`.
+    pub fn new(p: TrackerParams, floor: Floor, rng: &mut impl Rng) -> Self {
         Self {
-            searcher: Cloud::uniform(p.searcher_particles, &area, rng),
+            searcher: Cloud::uniform(p.searcher_particles, &floor, rng),
             p,
-            area,
+            floor,
             tracks: Vec::new(),
             recent: VecDeque::new(),
             next_id: 1,
@@ -496,9 +591,11 @@ impl Tracker {
         let a = (-dt / self.p.tau_v).exp();
         let sv = self.p.sigma_v * (1.0 - a * a).sqrt();
         let sp = self.p.sigma_pos * dt.sqrt();
-        let area = self.area;
+        let floor = &self.floor;
+        let area = floor.area;
         for k in &mut self.tracks {
             for q in &mut k.cloud.particles {
+                let from = [q.x, q.y];
                 q.x += q.vx * dt + sp * normal(rng);
                 q.y += q.vy * dt + sp * normal(rng);
                 q.vx = a * q.vx + sv * normal(rng);
@@ -512,12 +609,21 @@ impl Tracker {
                     q.y = q.y.clamp(area.min[1], area.max[1]);
                     q.vy = 0.0;
                 }
+                if !floor.contains([q.x, q.y]) {
+                    [q.x, q.y] = from;
+                    q.vx = 0.0;
+                    q.vy = 0.0;
+                }
             }
         }
         let ss = self.p.searcher_sigma * dt.sqrt();
         for q in &mut self.searcher.particles {
-            q.x = (q.x + ss * normal(rng)).clamp(self.area.min[0], self.area.max[0]);
-            q.y = (q.y + ss * normal(rng)).clamp(self.area.min[1], self.area.max[1]);
+            let from = [q.x, q.y];
+            q.x = (q.x + ss * normal(rng)).clamp(area.min[0], area.max[0]);
+            q.y = (q.y + ss * normal(rng)).clamp(area.min[1], area.max[1]);
+            if !floor.contains([q.x, q.y]) {
+                [q.x, q.y] = from;
+            }
         }
         self.cull(t)
     }
@@ -622,7 +728,7 @@ impl Tracker {
                     }
                 }
                 k.support_t = o.t;
-                k.cloud.weigh(o, offset, &p, rng);
+                k.cloud.weigh(o, offset, &p, &self.floor, rng);
                 if p.offset_gain_ns > 0.0 && k.support >= p.present_rate {
                     let m = k.cloud.mean();
                     let r = o.delay_ns - offset - excess_delay_ns(o.tx, o.rx, [m.x, m.y]);
@@ -637,7 +743,7 @@ impl Tracker {
                     let w = p.occlusion_weight.powf(p.tempering);
                     for (j, other) in self.tracks.iter_mut().enumerate() {
                         if j != i {
-                            other.cloud.occlude(o, cut, w, rng);
+                            other.cloud.occlude(o, cut, w, &self.floor, rng);
                         }
                     }
                 }
@@ -688,10 +794,10 @@ impl Tracker {
                 *w *= 0.05;
             }
         }
-        self.searcher.resample(rng, 0.0, 0.0);
+        self.searcher.resample(rng, &self.floor, 0.0, 0.0);
         for q in &mut self.searcher.particles {
             if rng.random::<f64>() < p.searcher_reseed {
-                *q = uniform_particle(&self.area, rng);
+                *q = uniform_particle(&self.floor, rng);
             }
         }
         if self.tracks.len() >= p.max_tracks || self.recent.len() < p.birth_support {
@@ -706,7 +812,7 @@ impl Tracker {
         let here = [m.x, m.y];
         if tracked.iter().any(|t| dist(*t, here) < p.min_separation_m) {
             // It found someone already tracked: search again elsewhere.
-            self.searcher = Cloud::uniform(p.searcher_particles, &self.area, rng);
+            self.searcher = Cloud::uniform(p.searcher_particles, &self.floor, rng);
             return;
         }
         let mut channels: Vec<(DeviceId, DeviceId)> = Vec::new();
@@ -726,7 +832,7 @@ impl Tracker {
             return;
         }
         // A birth: the track starts from the searcher's particles, at rest.
-        let mut cloud = Cloud::uniform(p.particles, &self.area, rng);
+        let mut cloud = Cloud::uniform(p.particles, &self.floor, rng);
         for q in &mut cloud.particles {
             let i = rng.random_range(0..self.searcher.particles.len());
             let s = self.searcher.particles[i];
@@ -749,7 +855,7 @@ impl Tracker {
             close_since: None,
         });
         self.recent.clear();
-        self.searcher = Cloud::uniform(p.searcher_particles, &self.area, rng);
+        self.searcher = Cloud::uniform(p.searcher_particles, &self.floor, rng);
     }
 }
 
@@ -823,7 +929,7 @@ mod tests {
     #[test]
     fn a_walker_is_born_tracked_and_dies_when_the_evidence_stops() {
         let mut rng = Pcg64Mcg::seed_from_u64(1);
-        let mut tr = Tracker::new(TrackerParams::default(), AREA, &mut rng);
+        let mut tr = Tracker::new(TrackerParams::default(), AREA.into(), &mut rng);
         let walk = |t: f64| [2.5 + 1.2 * (t / 1.2).cos(), 2.0 + 1.2 * (t / 1.2).sin()];
         let mut born = None;
         let mut errors = Vec::new();
@@ -875,7 +981,7 @@ mod tests {
     fn clutter_alone_gives_no_track() {
         // 60 false target paths per second at uniform delays over 0–30 ns, for 30 s.
         let mut rng = Pcg64Mcg::seed_from_u64(2);
-        let mut tr = Tracker::new(TrackerParams::default(), AREA, &mut rng);
+        let mut tr = Tracker::new(TrackerParams::default(), AREA.into(), &mut rng);
         for k in 0..1800 {
             let t = f64::from(k) / 60.0;
             let mut o = observe(k as usize, t, &[[2.0, 2.0]], &mut rng).unwrap();
@@ -892,7 +998,7 @@ mod tests {
         // exchange coordinates — each track keeps its line but takes the other's position
         // along it — which is open work, see docs/fusion.md.)
         let mut rng = Pcg64Mcg::seed_from_u64(3);
-        let mut tr = Tracker::new(TrackerParams::default(), AREA, &mut rng);
+        let mut tr = Tracker::new(TrackerParams::default(), AREA.into(), &mut rng);
         let alice = |t: f64| [1.4 + 0.6 * (t * 1.2).cos(), 1.3 + 0.6 * (t * 1.2).sin()];
         let bob = |t: f64| [3.7 + 0.5 * (t * 0.9).sin(), 2.7 + 0.5 * (t * 0.9).cos()];
         let mut ids: Option<(u32, u32)> = None;
@@ -928,7 +1034,7 @@ mod tests {
         // Every target path arrives 0.6 ns early (the thesis' median offset, sign as measured):
         // the offset converges near −0.6 ns and the track stays on the person.
         let mut rng = Pcg64Mcg::seed_from_u64(4);
-        let mut tr = Tracker::new(TrackerParams::default(), AREA, &mut rng);
+        let mut tr = Tracker::new(TrackerParams::default(), AREA.into(), &mut rng);
         let walk = |t: f64| [2.5 + 1.2 * (t / 1.2).cos(), 2.0 + 1.2 * (t / 1.2).sin()];
         for k in 0..24_000 {
             let t = f64::from(k) / 600.0;
@@ -948,7 +1054,7 @@ mod tests {
     #[test]
     fn a_later_edge_of_a_cir_never_starts_a_search() {
         let mut rng = Pcg64Mcg::seed_from_u64(5);
-        let mut tr = Tracker::new(TrackerParams::default(), AREA, &mut rng);
+        let mut tr = Tracker::new(TrackerParams::default(), AREA.into(), &mut rng);
         let first = observe(0, 1.0, &[[2.0, 2.0]], &mut rng).unwrap();
         assert_eq!(tr.update(&first, &mut rng).0, Assignment::Searcher);
         // The same CIR (time and channel) again, farther: a later leading edge.
@@ -960,6 +1066,71 @@ mod tests {
         // The next CIR of that channel is a first edge again.
         let next = Observation { t: 1.01, ..later };
         assert_eq!(tr.update(&next, &mut rng).0, Assignment::Searcher);
+    }
+
+    /// The 5 m × 4 m room without its corner x > 2.5, y > 2 (an L).
+    fn l_floor() -> Floor {
+        Floor::outline(vec![
+            [0.0, 0.0],
+            [5.0, 0.0],
+            [5.0, 2.0],
+            [2.5, 2.0],
+            [2.5, 4.0],
+            [0.0, 4.0],
+        ])
+        .unwrap()
+    }
+
+    #[test]
+    fn the_floor_outline_includes_its_edges_and_excludes_the_cut_corner() {
+        let f = l_floor();
+        assert_eq!(f.area, AREA);
+        for inside in [
+            [1.0, 1.0],
+            [4.0, 1.0],
+            [1.0, 3.0],
+            [0.0, 0.0],
+            [5.0, 1.0],
+            [2.5, 3.0],
+        ] {
+            assert!(f.contains(inside), "{inside:?}");
+        }
+        for outside in [[4.0, 3.0], [2.6, 2.1], [-0.1, 1.0], [5.0, 4.0]] {
+            assert!(!f.contains(outside), "{outside:?}");
+        }
+        assert!(Floor::outline(vec![[0.0, 0.0], [1.0, 0.0]]).is_none());
+        let mut rng = Pcg64Mcg::seed_from_u64(2);
+        let drawn: Vec<[f64; 2]> = (0..4000).map(|_| f.sample(&mut rng)).collect();
+        assert!(drawn.iter().all(|p| f.contains(*p)));
+        // Uniform over the L: its arm x > 2.5 is 2.5 × 2 of its 15 m².
+        let arm = drawn.iter().filter(|p| p[0] > 2.5).count() as f64 / 4000.0;
+        assert!((arm - 5.0 / 15.0).abs() < 0.03, "{arm}");
+    }
+
+    #[test]
+    fn no_particle_enters_floor_outside_the_outline() {
+        // Target paths that only a person standing in the cut-out corner would give: in the
+        // box a track is born there; on the L no particle ever goes there.
+        let corner = [4.0, 3.0];
+        for (floor, expect_track_there) in [(Floor::from(AREA), true), (l_floor(), false)] {
+            let mut rng = Pcg64Mcg::seed_from_u64(3);
+            let mut tr = Tracker::new(TrackerParams::default(), floor.clone(), &mut rng);
+            let mut there = false;
+            for k in 0..3000 {
+                let t = f64::from(k) / 600.0;
+                let o = observe(k as usize, t, &[corner], &mut rng).unwrap();
+                tr.update(&o, &mut rng);
+                there |= near(&tr.tracks(), corner, 0.5).is_some();
+                let clouds = tr.tracks.iter().map(|k| &k.cloud).chain([&tr.searcher]);
+                for c in clouds {
+                    assert!(
+                        c.particles.iter().all(|q| floor.contains([q.x, q.y])),
+                        "a particle left the floor at {t:.2} s"
+                    );
+                }
+            }
+            assert_eq!(there, expect_track_there);
+        }
     }
 
     #[test]

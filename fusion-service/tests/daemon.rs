@@ -491,6 +491,17 @@ fn bad_configuration_exits_64_naming_key_and_file() {
             "zone[0].polygon",
         ),
         (
+            // Three corners on one line enclose no floor.
+            "bad-floor-outline.toml",
+            "site = \"home\"\n[floor]\noutline = [[0, 0], [1, 0], [2, 0]]\n",
+            "floor.outline",
+        ),
+        (
+            "bad-floor-both.toml",
+            "site = \"home\"\n[floor]\nmin = [0, 0]\nmax = [1, 1]\noutline = [[0, 0], [1, 0], [0, 1]]\n",
+            "floor",
+        ),
+        (
             "bad-mqtt-ca.toml",
             "site = \"home\"\n[mqtt]\nhost = \"b\"\n[mqtt.tls]\nroot_ca = \"no-such-ca.pem\"\n",
             "mqtt.tls.root_ca",
@@ -566,7 +577,7 @@ fn the_commented_example_configuration_parses() {
     assert_eq!(c.core.site.as_str(), "home");
     assert_eq!(c.core.mode, Mode::Default);
     assert_eq!(c.core.map.reference, Reference::Canonical);
-    assert!(c.core.zones.is_empty() && c.core.area.is_none());
+    assert!(c.core.zones.is_empty() && c.core.floor.is_none());
     assert_eq!(c.zenoh.listen, vec!["tcp/0.0.0.0:7448".to_string()]);
     assert!(c.zenoh.connect.is_empty() && !c.zenoh.multicast_scouting);
     let defaults = Config::from_toml_str("site = \"home\"", None, &Overrides::default()).unwrap();
@@ -636,7 +647,7 @@ fn the_commented_example_configuration_parses() {
         }
     );
     assert_eq!(c.core.zones.len(), 2);
-    assert!(c.core.area.is_some() && c.zenoh.tls.is_some());
+    assert!(c.core.floor.is_some() && c.zenoh.tls.is_some());
     assert_eq!(c.zenoh.connect.len(), 3);
     // The surveyed alternative is a valid reference too.
     let surveyed = text

@@ -7,14 +7,12 @@ use std::collections::BTreeMap;
 use cirrus_edge::sim::{Event, Scene, Simulator};
 use cirrus_fusion::config::{Config, Overrides};
 use cirrus_fusion::eval::{EvalEvent, Evaluator};
-use cirrus_fusion::thesis_tracker::Area;
 
 /// The configuration a user of `scene`'s home would write: its site, a map frame surveyed from
-/// three devices (so that errors compare with the scene's coordinates), the room's bounding box
-/// as the floor and the room as one zone. `extra` is appended (TOML).
+/// three devices (so that errors compare with the scene's coordinates), the room's outline as
+/// the floor and the room as one zone. `extra` is appended (TOML).
 pub fn config_for(scene: &Scene, mode: &str, extra: &str) -> Config {
     let corners = scene.room.corners();
-    let floor = Area::around(corners.iter().copied(), 0.0).expect("a room with corners");
     let surveyed: Vec<String> = scene
         .devices
         .iter()
@@ -28,14 +26,10 @@ pub fn config_for(scene: &Scene, mode: &str, extra: &str) -> Config {
     let text = format!(
         "site = \"{site}\"\nmode = \"{mode}\"\n\
          [map]\nreference = {{ surveyed = {{ {surveyed} }} }}\n\
-         [floor]\nmin = [{x0}, {y0}]\nmax = [{x1}, {y1}]\n\
+         [floor]\noutline = [{polygon}]\n\
          [[zone]]\nname = \"room\"\npolygon = [{polygon}]\n{extra}\n",
         site = scene.site,
         surveyed = surveyed.join(", "),
-        x0 = floor.min[0],
-        y0 = floor.min[1],
-        x1 = floor.max[0],
-        y1 = floor.max[1],
         polygon = polygon.join(", "),
     );
     Config::from_toml_str(&text, None, &Overrides::default())
