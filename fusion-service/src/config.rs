@@ -217,6 +217,8 @@ struct RawMap {
     dims: Option<u8>,
     period_s: Option<f64>,
     reference: Option<RawReference>,
+    offset_prior_m: Option<f64>,
+    survey_std_m: Option<f64>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -339,6 +341,18 @@ fn build(raw: Raw, file: Option<&Path>, flags: &Overrides) -> Result<Config, Con
         }
         core.map_period_s = p;
     }
+    if let Some(o) = raw.map.offset_prior_m {
+        if !positive(o) {
+            return Err(in_file("map.offset_prior_m", "must be positive".into()));
+        }
+        core.map.offset_prior_m = Some(o);
+    }
+    if let Some(s) = raw.map.survey_std_m {
+        if !positive(s) {
+            return Err(in_file("map.survey_std_m", "must be positive".into()));
+        }
+        core.map.survey_std_m = s;
+    }
     if let Some(r) = raw.map.reference {
         core.map.reference = match (r.origin, r.x_axis, r.surveyed) {
             (Some(o), Some(x), None) if o != x => Reference::Anchored {
@@ -366,6 +380,14 @@ fn build(raw: Raw, file: Option<&Path>, flags: &Overrides) -> Result<Config, Con
                     return Err(in_file(
                         "map.reference.surveyed",
                         "needs at least 3 devices".into(),
+                    ));
+                }
+                if collinear(surveyed.values()) {
+                    return Err(in_file(
+                        "map.reference.surveyed",
+                        "the devices lie on one line: they cannot tell the map from its mirror \
+                         image; survey one off that line"
+                            .into(),
                     ));
                 }
                 Reference::Surveyed(surveyed)
@@ -887,6 +909,31 @@ fn learn_params(l: RawLearn) -> Result<crate::aoa::learn::LearnParams, (&'static
         p.antenna = a;
     }
     Ok(p)
+}
+
+/// Whether all points lie on one line (within 1 mm² of cross product).
+fn collinear<'a>(points: impl IntoIterator<Item = &'a [f64; 3]>) -> bool {
+    let p: Vec<[f64; 3]> = points.into_iter().copied().collect();
+    let sub = |a: [f64; 3], b: [f64; 3]| [a[0] - b[0], a[1] - b[1], a[2] - b[2]];
+    let Some(&first) = p.first() else {
+        return true;
+    };
+    let Some(dir) = p
+        .iter()
+        .map(|q| sub(*q, first))
+        .find(|v| v.iter().any(|c| c.abs() > 1e-3))
+    else {
+        return true;
+    };
+    p.iter().all(|q| {
+        let v = sub(*q, first);
+        let cross = [
+            dir[1] * v[2] - dir[2] * v[1],
+            dir[2] * v[0] - dir[0] * v[2],
+            dir[0] * v[1] - dir[1] * v[0],
+        ];
+        cross.iter().map(|c| c * c).sum::<f64>().sqrt() <= 1e-3
+    })
 }
 
 /// The area a polygon encloses (shoelace formula), m².

@@ -599,8 +599,13 @@ impl<R: Rng> Core<R> {
             .positions
             .iter()
             .map(|(d, p)| {
-                json!({"id": d.0, "x": p.x, "y": p.y, "z": p.z,
-                       "std_m": s.std_m.get(d).copied().filter(|v| v.is_finite())})
+                let mut v = json!({"id": d.0, "x": p.x, "y": p.y, "z": p.z,
+                       "std_m": s.std_m.get(d).copied().filter(|v| v.is_finite())});
+                if let Some((o, sd)) = s.offsets_m.get(d) {
+                    v["offset_m"] = json!(o);
+                    v["offset_std_m"] = json!(Some(*sd).filter(|v| v.is_finite()));
+                }
+                v
             })
             .collect();
         let residuals: Vec<Value> = s

@@ -74,6 +74,15 @@ pub struct MapParams {
     pub huber_k: f64,
     /// Where the map is placed.
     pub reference: Reference,
+    /// Estimate each device's range offset b (an uncalibrated antenna delay makes every range
+    /// of device i read bᵢ too long: r_ab = ‖x_a − x_b‖ + b_a + b_b) jointly with the
+    /// positions, under a zero-mean Gaussian prior of this standard deviation, m; `None`: the
+    /// offsets are taken as zero (calibrated radios).
+    pub offset_prior_m: Option<f64>,
+    /// With offsets estimated and a surveyed reference, the surveyed positions enter the fit as
+    /// measurements of this standard deviation, m: with few devices they are what separates
+    /// the offsets from the geometry.
+    pub survey_std_m: f64,
 }
 
 impl Default for MapParams {
@@ -86,6 +95,8 @@ impl Default for MapParams {
             floor_m: 0.01,
             huber_k: 3.0,
             reference: Reference::Canonical,
+            offset_prior_m: None,
+            survey_std_m: 0.02,
         }
     }
 }
@@ -110,8 +121,11 @@ pub struct Solution {
     pub positions: BTreeMap<DeviceId, Vector3<f64>>,
     /// 1-σ position uncertainty per device, metres.
     pub std_m: BTreeMap<DeviceId, f64>,
-    /// Fitted minus measured distance per pair, metres.
+    /// Fitted minus measured distance per pair (offsets included), metres.
     pub residuals: BTreeMap<(DeviceId, DeviceId), f64>,
+    /// Per device, its estimated range offset and that estimate's 1-σ uncertainty, metres;
+    /// empty unless `MapParams::offset_prior_m` is set.
+    pub offsets_m: BTreeMap<DeviceId, (f64, f64)>,
     /// RMS of the residuals, metres.
     pub rms_residual_m: f64,
 }
@@ -384,44 +398,124 @@ impl NetworkMap {
             });
         }
         let x0 = classical_mds(&d, k).ok_or(MapError::Degenerate)?;
-        // Refinement with Huber re-weighting.
         let pairs: Vec<(usize, usize, f64, f64)> = est
             .iter()
             .map(|(&(a, b), e)| (index[&a], index[&b], e.distance_m, e.std_m))
             .collect();
+        let survey = match &self.p.reference {
+            Reference::Surveyed(known) => surveyed_indices(known, &ids, k),
+            Reference::Canonical | Reference::Anchored { .. } => Vec::new(),
+        };
+        let survey = if survey.len() >= 3 {
+            survey
+        } else {
+            Vec::new()
+        };
+        let ctx = Context {
+            ids: &ids,
+            index: &index,
+            est: &est,
+            pairs: &pairs,
+            survey: &survey,
+        };
+        let plain = Fit {
+            k,
+            n,
+            offset_prior_m: None,
+            survey: &[],
+            survey_std_m: self.p.survey_std_m,
+        };
+        let (solution, chi2_plain) = self.refine(&ctx, &plain, x0.clone())?;
+        let Some(prior) = self.p.offset_prior_m else {
+            return Ok(solution);
+        };
+        // With offsets: surveyed positions are measurements, so the fit runs in their frame,
+        // from the start moved onto them.
         let mut x = x0;
+        if !survey.is_empty() {
+            let mut start = positions(&x, n, k);
+            rigid_fit(&mut start, &survey);
+            for (i, p) in start.iter().enumerate() {
+                for c in 0..k {
+                    x[i * k + c] = p[c];
+                }
+            }
+        }
+        let with = Fit {
+            k,
+            n,
+            offset_prior_m: Some(prior),
+            survey: &survey,
+            survey_std_m: self.p.survey_std_m,
+        };
+        let (offset, chi2_offset) =
+            self.refine(&ctx, &with, x.resize_vertically(n * k + n, 0.0))?;
+        // The offsets are used only when the ranges and the survey call for them: n more
+        // parameters must lower the misfit by more than χ²(n) would by chance (its 99.9 %
+        // point, ≈ n + 3√(2n) + 3). Otherwise they would soak up what bodies and noise do to
+        // the ranges, and a radio in a corner, ranged only from one side, would trade its
+        // offset against its distance from the others.
+        // And only when the data, not the prior, determine each of them: a posterior standard
+        // deviation below half the prior's.
+        let nf = n as f64;
+        let threshold = nf + 3.0 * (2.0 * nf).sqrt() + 3.0;
+        let determined = offset
+            .offsets_m
+            .values()
+            .all(|&(_, sd)| sd.is_finite() && sd < 0.5 * prior);
+        Ok(if determined && chi2_plain - chi2_offset > threshold {
+            offset
+        } else {
+            solution
+        })
+    }
+
+    /// Levenberg–Marquardt with Huber re-weighting from `x`, then the frame, the residuals and
+    /// the uncertainties; with the misfit: Σ Huber loss of the pairs' residuals in units of
+    /// their uncertainty, plus Σ ‖xᵢ − sᵢ‖²/σ_s² of the surveyed devices after the frame.
+    fn refine(
+        &self,
+        ctx: &Context<'_>,
+        fit: &Fit<'_>,
+        mut x: DVector<f64>,
+    ) -> Result<(Solution, f64), MapError> {
+        let (n, k) = (fit.n, fit.k);
+        let pairs = ctx.pairs;
+        let huber = self.p.huber_k;
         let mut robust = vec![1.0; pairs.len()];
         for _ in 0..4 {
             let problem = Problem {
-                pairs: &pairs,
+                pairs,
                 robust: &robust,
-                k,
+                fit,
                 x: x.clone(),
             };
             let (solved, _report) = LevenbergMarquardt::new().minimize(problem);
             x = solved.x;
-            for (w, &(i, j, dist, std)) in robust.iter_mut().zip(&pairs) {
-                let r = (distance(&x, i, j, k) - dist) / std;
-                *w = if r.abs() <= self.p.huber_k {
+            for (w, &(i, j, dist, std)) in robust.iter_mut().zip(pairs) {
+                let r = (fit.range(&x, i, j) - dist) / std;
+                *w = if r.abs() <= huber {
                     1.0
                 } else {
-                    self.p.huber_k / r.abs()
+                    huber / r.abs()
                 };
             }
         }
-        // Uncertainty from the weighted Jacobian at the solution (pseudo-inverse: the map's
-        // position and orientation are free).
+        // Uncertainty from the weighted Jacobian at the solution (pseudo-inverse: without a
+        // survey in the fit the map's position and orientation are free).
         let problem = Problem {
-            pairs: &pairs,
+            pairs,
             robust: &robust,
-            k,
+            fit,
             x: x.clone(),
         };
-        let std = problem.jacobian().map(|j| {
+        let cov = problem.jacobian().map(|j| {
             let jtj = j.transpose() * &j;
-            let cov = jtj
-                .pseudo_inverse(1e-9)
-                .unwrap_or_else(|_| DMatrix::zeros(n * k, n * k));
+            let m = jtj.nrows();
+            jtj.pseudo_inverse(1e-9)
+                .unwrap_or_else(|_| DMatrix::zeros(m, m))
+        });
+        let std: Option<Vec<f64>> = cov.as_ref().map(|cov| {
             (0..n)
                 .map(|i| {
                     (0..k)
@@ -429,35 +523,56 @@ impl NetworkMap {
                         .sum::<f64>()
                         .sqrt()
                 })
-                .collect::<Vec<f64>>()
+                .collect()
         });
-        let mut pos: Vec<Vector3<f64>> = (0..n)
-            .map(|i| {
-                Vector3::new(
-                    x[i * k],
-                    x[i * k + 1],
-                    if k == 3 { x[i * k + 2] } else { 0.0 },
-                )
-            })
-            .collect();
-        place(&mut pos, &ids, &self.p.reference, k)?;
+        let offsets_m: BTreeMap<DeviceId, (f64, f64)> = if fit.offset_prior_m.is_some() {
+            ctx.ids
+                .iter()
+                .enumerate()
+                .map(|(i, &dev)| {
+                    let sd = cov
+                        .as_ref()
+                        .map_or(f64::NAN, |c| c[(n * k + i, n * k + i)].max(0.0).sqrt());
+                    (dev, (x[n * k + i], sd))
+                })
+                .collect()
+        } else {
+            BTreeMap::new()
+        };
+        let mut pos = positions(&x, n, k);
+        place(&mut pos, ctx.ids, &self.p.reference, k)?;
         let mut residuals = BTreeMap::new();
         let mut ss = 0.0;
-        for (&(a, b), e) in &est {
-            let r = (pos[index[&a]] - pos[index[&b]]).norm() - e.distance_m;
+        let mut chi2 = 0.0;
+        for (&(a, b), e) in ctx.est {
+            let offset = |dev: DeviceId| offsets_m.get(&dev).map_or(0.0, |o| o.0);
+            let r = (pos[ctx.index[&a]] - pos[ctx.index[&b]]).norm() + offset(a) + offset(b)
+                - e.distance_m;
             ss += r * r;
+            let u = (r / e.std_m).abs();
+            chi2 += if u <= huber {
+                u * u
+            } else {
+                2.0 * huber * u - huber * huber
+            };
             residuals.insert((a, b), r);
         }
-        Ok(Solution {
-            positions: ids.iter().zip(&pos).map(|(&d, p)| (d, *p)).collect(),
-            std_m: ids
+        for (i, p) in ctx.survey {
+            chi2 += (pos[*i] - p).norm_squared() / self.p.survey_std_m.powi(2);
+        }
+        let solution = Solution {
+            positions: ctx.ids.iter().zip(&pos).map(|(&d, p)| (d, *p)).collect(),
+            std_m: ctx
+                .ids
                 .iter()
                 .enumerate()
                 .map(|(i, &d)| (d, std.as_ref().map_or(f64::NAN, |s| s[i])))
                 .collect(),
-            rms_residual_m: (ss / est.len() as f64).sqrt(),
+            rms_residual_m: (ss / ctx.est.len() as f64).sqrt(),
             residuals,
-        })
+            offsets_m,
+        };
+        Ok((solution, chi2))
     }
 }
 
@@ -492,11 +607,79 @@ fn classical_mds(d: &DMatrix<f64>, k: usize) -> Option<DVector<f64>> {
     Some(x)
 }
 
-/// The weighted residuals (‖xᵢ − xⱼ‖ − d)·w/σ of every pair, for Levenberg–Marquardt.
+/// The positions (the first n·k parameters) as points.
+fn positions(x: &DVector<f64>, n: usize, k: usize) -> Vec<Vector3<f64>> {
+    (0..n)
+        .map(|i| {
+            Vector3::new(
+                x[i * k],
+                x[i * k + 1],
+                if k == 3 { x[i * k + 2] } else { 0.0 },
+            )
+        })
+        .collect()
+}
+
+/// The surveyed devices that are in the map, by index, in the map's dimension.
+fn surveyed_indices(
+    known: &BTreeMap<DeviceId, [f64; 3]>,
+    ids: &[DeviceId],
+    k: usize,
+) -> Vec<(usize, Vector3<f64>)> {
+    known
+        .iter()
+        .filter_map(|(d, p)| {
+            ids.iter()
+                .position(|x| x == d)
+                .map(|i| (i, Vector3::new(p[0], p[1], if k == 3 { p[2] } else { 0.0 })))
+        })
+        .collect()
+}
+
+/// What both fits of one solve share.
+struct Context<'a> {
+    ids: &'a [DeviceId],
+    index: &'a BTreeMap<DeviceId, usize>,
+    est: &'a BTreeMap<(DeviceId, DeviceId), PairEstimate>,
+    pairs: &'a [(usize, usize, f64, f64)],
+    survey: &'a [(usize, Vector3<f64>)],
+}
+
+/// What the least-squares fit estimates: n positions in k dimensions, then (with a prior) n
+/// range offsets; surveyed positions as measurements.
+struct Fit<'a> {
+    k: usize,
+    n: usize,
+    offset_prior_m: Option<f64>,
+    survey: &'a [(usize, Vector3<f64>)],
+    survey_std_m: f64,
+}
+
+impl Fit<'_> {
+    /// The range the parameters predict for devices i and j.
+    fn range(&self, x: &DVector<f64>, i: usize, j: usize) -> f64 {
+        let o = match self.offset_prior_m {
+            Some(_) => x[self.n * self.k + i] + x[self.n * self.k + j],
+            None => 0.0,
+        };
+        distance(x, i, j, self.k) + o
+    }
+
+    /// Rows besides the pairs: one prior per offset, k per surveyed device.
+    fn extra_rows(&self) -> usize {
+        match self.offset_prior_m {
+            Some(_) => self.n + self.survey.len() * self.k,
+            None => 0,
+        }
+    }
+}
+
+/// The weighted residuals (r̂ᵢⱼ − d)·w/σ of every pair, then the offsets' priors bᵢ/σ_b and
+/// the surveyed positions' (xᵢ − sᵢ)/σ_s, for Levenberg–Marquardt.
 struct Problem<'a> {
     pairs: &'a [(usize, usize, f64, f64)],
     robust: &'a [f64],
-    k: usize,
+    fit: &'a Fit<'a>,
     x: DVector<f64>,
 }
 
@@ -514,23 +697,52 @@ impl LeastSquaresProblem<f64, Dyn, Dyn> for Problem<'_> {
     }
 
     fn residuals(&self) -> Option<DVector<f64>> {
-        Some(DVector::from_iterator(
-            self.pairs.len(),
-            self.pairs
-                .iter()
-                .zip(self.robust)
-                .map(|(&(i, j, d, s), &w)| (distance(&self.x, i, j, self.k) - d) * w.sqrt() / s),
-        ))
+        let f = self.fit;
+        let (n, k) = (f.n, f.k);
+        let mut r: Vec<f64> = self
+            .pairs
+            .iter()
+            .zip(self.robust)
+            .map(|(&(i, j, d, s), &w)| (f.range(&self.x, i, j) - d) * w.sqrt() / s)
+            .collect();
+        if let Some(prior) = f.offset_prior_m {
+            r.extend((0..n).map(|i| self.x[n * k + i] / prior));
+            for (i, p) in f.survey {
+                r.extend((0..k).map(|c| (self.x[i * k + c] - p[c]) / f.survey_std_m));
+            }
+        }
+        Some(DVector::from_vec(r))
     }
 
     fn jacobian(&self) -> Option<DMatrix<f64>> {
-        let mut jac = DMatrix::zeros(self.pairs.len(), self.x.len());
+        let f = self.fit;
+        let (n, k) = (f.n, f.k);
+        let rows = self.pairs.len() + f.extra_rows();
+        let mut jac = DMatrix::zeros(rows, self.x.len());
         for (row, (&(i, j, _, s), &w)) in self.pairs.iter().zip(self.robust).enumerate() {
-            let dist = distance(&self.x, i, j, self.k).max(1e-9);
-            for c in 0..self.k {
-                let g = (self.x[i * self.k + c] - self.x[j * self.k + c]) / dist * w.sqrt() / s;
-                jac[(row, i * self.k + c)] = g;
-                jac[(row, j * self.k + c)] = -g;
+            let dist = distance(&self.x, i, j, k).max(1e-9);
+            let scale = w.sqrt() / s;
+            for c in 0..k {
+                let g = (self.x[i * k + c] - self.x[j * k + c]) / dist * scale;
+                jac[(row, i * k + c)] = g;
+                jac[(row, j * k + c)] = -g;
+            }
+            if f.offset_prior_m.is_some() {
+                jac[(row, n * k + i)] = scale;
+                jac[(row, n * k + j)] = scale;
+            }
+        }
+        if let Some(prior) = f.offset_prior_m {
+            let mut row = self.pairs.len();
+            for i in 0..n {
+                jac[(row, n * k + i)] = 1.0 / prior;
+                row += 1;
+            }
+            for (i, _) in f.survey {
+                for c in 0..k {
+                    jac[(row, i * k + c)] = 1.0 / f.survey_std_m;
+                    row += 1;
+                }
             }
         }
         Some(jac)
@@ -553,14 +765,7 @@ fn place(
         Reference::Canonical => frame(pos, 0, 1, k),
         Reference::Anchored { origin, x_axis } => frame(pos, at(*origin)?, at(*x_axis)?, k),
         Reference::Surveyed(known) => {
-            let pairs: Vec<(usize, Vector3<f64>)> = known
-                .iter()
-                .filter_map(|(d, p)| {
-                    ids.iter()
-                        .position(|x| x == d)
-                        .map(|i| (i, Vector3::new(p[0], p[1], if k == 3 { p[2] } else { 0.0 })))
-                })
-                .collect();
+            let pairs = surveyed_indices(known, ids, k);
             if pairs.len() < 3 {
                 return Err(MapError::MissingReference(
                     *known
@@ -933,6 +1138,148 @@ mod tests {
     /// ranges as well mirrored across it (a CI run of the demo published device 2 at
     /// (5.5, −5.4) instead of (7.7, 0.3) so). No map rather than a wrong one; both diagonals
     /// fix it.
+    /// Like `fed`, every range of device i long by `offsets[i]` (an antenna delay).
+    fn fed_with_offsets(
+        truth: &[[f64; 3]],
+        offsets: &[f64],
+        noise: f64,
+        params: MapParams,
+    ) -> NetworkMap {
+        let mut m = NetworkMap::new(params);
+        let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(4);
+        let n = Normal::new(0.0, noise.max(1e-12)).unwrap();
+        for _ in 0..200 {
+            for a in 0..truth.len() {
+                for b in a + 1..truth.len() {
+                    let (p, q) = (Vector3::from(truth[a]), Vector3::from(truth[b]));
+                    let r = (p - q).norm() + offsets[a] + offsets[b] + n.sample(&mut rng);
+                    m.add_range(d(a as u16 + 1), d(b as u16 + 1), r);
+                }
+            }
+        }
+        m
+    }
+
+    fn surveyed(truth: &[[f64; 3]], ids: std::ops::RangeInclusive<u16>) -> Reference {
+        Reference::Surveyed(ids.map(|i| (d(i), truth[usize::from(i) - 1])).collect())
+    }
+
+    #[test]
+    fn range_offsets_are_estimated_against_surveyed_positions() {
+        // Four radios, three surveyed, antenna delays of −3 to +4.5 cm: 6 ranges against 6
+        // unknowns (4 offsets, the free radio's x and y) once the survey fixes the rest.
+        let offsets = [0.045, 0.0, -0.03, 0.02];
+        let plain = MapParams {
+            reference: surveyed(&SQUARE, 1..=3),
+            ..MapParams::default()
+        };
+        let with = MapParams {
+            offset_prior_m: Some(0.1),
+            survey_std_m: 0.002,
+            ..plain.clone()
+        };
+        let worst = |s: &Solution| {
+            (1..=4)
+                .map(|i| (s.positions[&d(i)] - Vector3::from(SQUARE[usize::from(i) - 1])).norm())
+                .fold(0.0, f64::max)
+        };
+        let before = fed_with_offsets(&SQUARE, &offsets, 0.005, plain)
+            .solve()
+            .unwrap();
+        assert!(before.offsets_m.is_empty());
+        assert!(worst(&before) > 0.02, "{}", worst(&before));
+        let after = fed_with_offsets(&SQUARE, &offsets, 0.005, with)
+            .solve()
+            .unwrap();
+        assert!(worst(&after) < 0.01, "{}", worst(&after));
+        for (i, want) in offsets.iter().enumerate() {
+            let (got, sd) = after.offsets_m[&d(i as u16 + 1)];
+            assert!(
+                (got - want).abs() < 0.01,
+                "device {}: {got} for {want}",
+                i + 1
+            );
+            assert!(sd > 0.0 && sd < 0.05, "device {}: std {sd}", i + 1);
+        }
+        assert!(after.rms_residual_m < 0.005, "{}", after.rms_residual_m);
+    }
+
+    #[test]
+    fn offsets_are_left_out_when_the_ranges_do_not_call_for_them() {
+        // Calibrated radios: four more parameters would only fit the noise.
+        let plain = MapParams {
+            reference: surveyed(&SQUARE, 1..=3),
+            ..MapParams::default()
+        };
+        let with = MapParams {
+            offset_prior_m: Some(0.1),
+            ..plain.clone()
+        };
+        let zero = [0.0; 4];
+        let a = fed_with_offsets(&SQUARE, &zero, 0.005, plain)
+            .solve()
+            .unwrap();
+        let b = fed_with_offsets(&SQUARE, &zero, 0.005, with)
+            .solve()
+            .unwrap();
+        assert!(b.offsets_m.is_empty());
+        assert_eq!(a, b);
+    }
+
+    #[test]
+    fn seven_radios_separate_offsets_from_geometry_without_a_survey() {
+        // 21 ranges against 11 free coordinates and 7 offsets.
+        let seven = [
+            [0.3, 0.3, 0.0],
+            [5.7, 0.3, 0.0],
+            [5.7, 4.7, 0.0],
+            [0.3, 4.7, 0.0],
+            [3.0, 0.3, 0.0],
+            [3.0, 4.7, 0.0],
+            [1.5, 2.6, 0.0],
+        ];
+        let offsets = [0.04, -0.02, 0.03, 0.0, -0.04, 0.01, 0.02];
+        // The ranges are good to 2 mm and nothing else is wrong with them: a 3 mm floor for
+        // model error instead of the default 1 cm.
+        let params = MapParams {
+            offset_prior_m: Some(0.1),
+            floor_m: 0.003,
+            ..MapParams::default()
+        };
+        let s = fed_with_offsets(&seven, &offsets, 0.002, params)
+            .solve()
+            .unwrap();
+        // The corner radios' offsets are the least determined; each estimate lies within 3σ of
+        // the truth.
+        assert!(
+            aligned_error(&s, &seven) < 0.01,
+            "{}",
+            aligned_error(&s, &seven)
+        );
+        for (i, want) in offsets.iter().enumerate() {
+            let (got, sd) = s.offsets_m[&d(i as u16 + 1)];
+            assert!(
+                (got - want).abs() < 3.0 * sd && sd < 0.1,
+                "device {}: {got} ± {sd} for {want}",
+                i + 1
+            );
+        }
+        // Without the offsets the same ranges bend the map.
+        let plain = fed_with_offsets(
+            &seven,
+            &offsets,
+            0.002,
+            MapParams {
+                floor_m: 0.003,
+                ..MapParams::default()
+            },
+        )
+        .solve()
+        .unwrap();
+        let e = aligned_error(&plain, &seven);
+        assert!(e > 0.04, "{e}");
+    }
+
     #[test]
     fn too_few_pairs_to_fix_the_geometry_give_no_map() {
         let mut m = NetworkMap::new(MapParams::default());

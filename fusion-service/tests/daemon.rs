@@ -497,6 +497,16 @@ fn bad_configuration_exits_64_naming_key_and_file() {
             "floor.outline",
         ),
         (
+            "bad-survey-line.toml",
+            "site = \"home\"\n[map]\nreference = { surveyed = { \"1\" = [0, 0], \"2\" = [3, 0], \"3\" = [6, 0] } }\n",
+            "map.reference.surveyed",
+        ),
+        (
+            "bad-offset-prior.toml",
+            "site = \"home\"\n[map]\noffset_prior_m = -0.1\n",
+            "map.offset_prior_m",
+        ),
+        (
             "bad-floor-both.toml",
             "site = \"home\"\n[floor]\nmin = [0, 0]\nmax = [1, 1]\noutline = [[0, 0], [1, 0], [0, 1]]\n",
             "floor",

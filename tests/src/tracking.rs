@@ -13,10 +13,19 @@ use cirrus_fusion::eval::{EvalEvent, Evaluator};
 /// the floor and the room as one zone. `extra` is appended (TOML).
 pub fn config_for(scene: &Scene, mode: &str, extra: &str) -> Config {
     let corners = scene.room.corners();
-    let surveyed: Vec<String> = scene
-        .devices
+    // The first two devices and the next one off the line through them: three collinear
+    // ones would leave the map's reflection open.
+    let (a, b) = (&scene.devices[0], &scene.devices[1]);
+    let third = scene.devices[2..]
         .iter()
-        .take(3)
+        .find(|c| {
+            let cross = (b.pos[0] - a.pos[0]) * (c.pos[1] - a.pos[1])
+                - (b.pos[1] - a.pos[1]) * (c.pos[0] - a.pos[0]);
+            cross.abs() > 1e-3
+        })
+        .expect("a scene whose devices are not all on one line");
+    let surveyed: Vec<String> = [a, b, third]
+        .iter()
         .map(|d| format!("\"{}\" = [{}, {}, 0.0]", d.id, d.pos[0], d.pos[1]))
         .collect();
     let polygon: Vec<String> = corners
