@@ -6,6 +6,7 @@
 //! mode = "default"            # or "thesis"
 //! seed = 1                    # of the particle filters
 //! log = "info"
+//! state_dir = "/var/lib/cirrus"  # the map survives restarts here (map-<site>.json)
 //!
 //! [map]
 //! dims = 2                    # or 3
@@ -101,6 +102,9 @@ pub struct Config {
     pub aoa: Option<AoaModel>,
     /// Where learning on the go saves the models it accepts (`[tags.learn] out`).
     pub learn_out: Option<std::path::PathBuf>,
+    /// Where the daemon keeps what must survive a restart (`state_dir`: the map); `None`:
+    /// nothing is kept.
+    pub state_dir: Option<std::path::PathBuf>,
 }
 
 /// A loaded angle-of-arrival model and where it came from.
@@ -124,6 +128,7 @@ struct Raw {
     site: Option<String>,
     mode: Option<String>,
     seed: Option<u64>,
+    state_dir: Option<std::path::PathBuf>,
     log: Option<String>,
     #[serde(default)]
     map: RawMap,
@@ -478,6 +483,22 @@ fn build(raw: Raw, file: Option<&Path>, flags: &Overrides) -> Result<Config, Con
     // Tags.
     let mut aoa = None;
     let mut learn_out = None;
+    let state_dir = match raw.state_dir {
+        None => None,
+        Some(d) => {
+            let d = match (file.and_then(Path::parent), d.is_relative()) {
+                (Some(dir), true) if !dir.as_os_str().is_empty() => dir.join(d),
+                _ => d,
+            };
+            if d.exists() && !d.is_dir() {
+                return Err(in_file(
+                    "state_dir",
+                    format!("{} is not a directory", d.display()),
+                ));
+            }
+            Some(d)
+        }
+    };
     if let Some(t) = raw.tags {
         if t.ids.is_empty() {
             return Err(in_file("tags.ids", "name at least one tag".into()));
@@ -710,6 +731,7 @@ fn build(raw: Raw, file: Option<&Path>, flags: &Overrides) -> Result<Config, Con
         mqtt,
         aoa,
         learn_out,
+        state_dir,
     })
 }
 

@@ -206,6 +206,8 @@ pub struct Core<R: Rng> {
     rng: R,
     map: NetworkMap,
     solution: Option<Solution>,
+    /// Whether `solution` came from an earlier run and no solve replaced it yet.
+    restored: bool,
     published: Option<DevicePositions>,
     new_ranges: bool,
     next_solve: f64,
@@ -250,6 +252,7 @@ impl<R: Rng> Core<R> {
             p,
             rng,
             solution: None,
+            restored: false,
             published: None,
             new_ranges: false,
             next_solve: f64::NEG_INFINITY,
@@ -469,6 +472,27 @@ impl<R: Rng> Core<R> {
             return;
         };
         self.counts.solves += 1;
+        self.restored = false;
+        self.adopt(s, t, out);
+    }
+
+    /// Take the map of an earlier run (the daemon's map file) as the current one: published at
+    /// once, and the trackers start with it; the next solution of the ranges replaces it.
+    pub fn restore_map(&mut self, s: Solution, t: f64, out: &mut Vec<Output>) {
+        if self.solution.is_some() {
+            return;
+        }
+        self.restored = true;
+        self.adopt(s, t, out);
+    }
+
+    /// Whether the current map is a restored one that no solution has replaced yet.
+    pub fn map_restored(&self) -> bool {
+        self.restored
+    }
+
+    /// Make `s` the current map: publish it if it moved, start the trackers with the first.
+    fn adopt(&mut self, s: Solution, t: f64, out: &mut Vec<Output>) {
         let msg = DevicePositions {
             t,
             devices: s
@@ -613,7 +637,7 @@ impl<R: Rng> Core<R> {
             .iter()
             .map(|((a, b), r)| json!({"a": a.0, "b": b.0, "residual_m": r}))
             .collect();
-        json!({"v": 1, "site": self.p.site.as_str(), "solved": true,
+        json!({"v": 1, "site": self.p.site.as_str(), "solved": true, "restored": self.restored,
                "t": self.published.as_ref().map(|p| p.t),
                "devices": devices, "residuals": residuals, "rms_residual_m": s.rms_residual_m})
     }

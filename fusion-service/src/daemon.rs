@@ -57,6 +57,14 @@ pub enum DaemonError {
     /// The zenoh session could not be opened or a declaration failed.
     #[error("zenoh: {0}")]
     Zenoh(String),
+    /// The state directory could not be made.
+    #[error("state_dir {dir}: {error}")]
+    State {
+        /// The configured directory.
+        dir: std::path::PathBuf,
+        /// What happened.
+        error: std::io::Error,
+    },
     /// The web map's address could not be bound.
     #[error("web map on {addr}: {error}")]
     Web {
@@ -76,6 +84,18 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> Result<(
     let zenoh_config = cirrus_edge::daemon::zenoh_config(&config.zenoh)?;
     let site = config.core.site.clone();
     let mut shell = Shell::new(&config);
+    let map_file = match &config.state_dir {
+        None => None,
+        Some(dir) => {
+            std::fs::create_dir_all(dir).map_err(|error| DaemonError::State {
+                dir: dir.clone(),
+                error,
+            })?;
+            let file = dir.join(format!("map-{site}.json"));
+            restore_map(&mut shell, &file);
+            Some(file)
+        }
+    };
     let session = zenoh::open(zenoh_config).await.map_err(zerr)?;
     info!(site = %site, mode = %config.zenoh.mode, "zenoh session open");
 
@@ -196,6 +216,9 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> Result<(
             }
         }
         learning.handle(&mut shell.out);
+        if let Some(file) = &map_file {
+            save_map(&shell, file);
+        }
         publish(&session, &site, &mut shell.out, &mut mqtt).await;
     }
     cancel.store(true, Ordering::Relaxed);
@@ -229,6 +252,45 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> Result<(
     let _ = subscriber.undeclare().await;
     session.close().await.map_err(zerr)?;
     Ok(())
+}
+
+/// Take the map of the last run from `file`, if there is one the core can use.
+fn restore_map(shell: &mut Shell, file: &std::path::Path) {
+    let text = match std::fs::read_to_string(file) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return,
+        Err(e) => {
+            warn!(file = %file.display(), error = %e, "map file not read");
+            return;
+        }
+    };
+    match crate::persist::from_json(&shell.core.params().site, &text) {
+        Ok((s, t)) => {
+            info!(file = %file.display(), devices = s.positions.len(), "map of the last run restored");
+            shell.core.restore_map(s, t, &mut shell.out);
+        }
+        Err(e) => warn!(file = %file.display(), error = %e, "map file not used"),
+    }
+}
+
+/// When the map changed, write it to `file` (beside it, then renamed: a crash leaves the old
+/// file or the new one, never half of one).
+fn save_map(shell: &Shell, file: &std::path::Path) {
+    let Some(t) = shell.out.iter().find_map(|o| match o {
+        Output::Devices(d) => Some(d.t),
+        _ => None,
+    }) else {
+        return;
+    };
+    let Some(s) = shell.core.solution() else {
+        return;
+    };
+    let text = crate::persist::to_json(&shell.core.params().site, t, s);
+    let partial = file.with_extension("partial.json");
+    let result = std::fs::write(&partial, text).and_then(|()| std::fs::rename(&partial, file));
+    if let Err(e) = result {
+        warn!(file = %file.display(), error = %e, "map not saved");
+    }
 }
 
 /// Put the core's outputs on zenoh, and on MQTT when configured (emptying `outputs`).

@@ -4,7 +4,7 @@
 //! them into one state machine per site for the zenoh service and the offline evaluator;
 //! `daemon`, the zenoh shell around the core (`fusion-service run`); `aoa`, angle of arrival
 //! from one antenna (thesis P3/P4), and `tag_tracker`, the tag particle filter that fuses it
-//! with ranges and odometry.
+//! with ranges and odometry; `persist`, the map file that survives a restart.
 
 pub mod aoa;
 pub mod config;
@@ -14,6 +14,7 @@ pub mod demo;
 pub mod eval;
 pub mod map;
 pub mod mqtt;
+pub mod persist;
 pub mod presence;
 pub mod range_model;
 pub mod tag_tracker;

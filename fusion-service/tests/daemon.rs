@@ -502,6 +502,12 @@ fn bad_configuration_exits_64_naming_key_and_file() {
             "map.reference.surveyed",
         ),
         (
+            // A file where the directory should be (the configuration itself).
+            "bad-state-dir.toml",
+            "site = \"home\"\nstate_dir = \"bad-state-dir.toml\"\n",
+            "state_dir",
+        ),
+        (
             "bad-offset-prior.toml",
             "site = \"home\"\n[map]\noffset_prior_m = -0.1\n",
             "map.offset_prior_m",
@@ -588,6 +594,10 @@ fn the_commented_example_configuration_parses() {
     assert_eq!(c.core.mode, Mode::Default);
     assert_eq!(c.core.map.reference, Reference::Canonical);
     assert!(c.core.zones.is_empty() && c.core.floor.is_none());
+    assert_eq!(
+        c.state_dir.as_deref(),
+        Some(std::path::Path::new("/var/lib/cirrus"))
+    );
     assert_eq!(c.zenoh.listen, vec!["tcp/0.0.0.0:7448".to_string()]);
     assert!(c.zenoh.connect.is_empty() && !c.zenoh.multicast_scouting);
     let defaults = Config::from_toml_str("site = \"home\"", None, &Overrides::default()).unwrap();

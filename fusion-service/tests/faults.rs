@@ -10,7 +10,7 @@
 #![allow(clippy::print_stdout)]
 
 use std::net::TcpStream;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
@@ -24,13 +24,24 @@ fn main() {
         edge_node(&args[i + 1]);
         return;
     }
-    // `cargo test NAME` passes a filter: run only when it names this test (or nothing).
-    let name = "an_edge_node_killed_is_offline_within_3_s_and_taken_back_when_it_returns";
+    // `cargo test NAME` passes a filter: run the tests it names (all without one).
+    let tests: [(&str, fn()); 2] = [
+        (
+            "an_edge_node_killed_is_offline_within_3_s_and_taken_back_when_it_returns",
+            an_edge_node_killed_is_offline_within_3_s_and_taken_back_when_it_returns,
+        ),
+        (
+            "fusion_service_killed_and_restarted_has_its_map_at_once_and_tracks_again",
+            fusion_service_killed_and_restarted_has_its_map_at_once_and_tracks_again,
+        ),
+    ];
     let filters: Vec<&String> = args[1..].iter().filter(|a| !a.starts_with('-')).collect();
-    if filters.is_empty() || filters.iter().any(|f| name.contains(f.as_str())) {
-        println!("test {name} ...");
-        an_edge_node_killed_is_offline_within_3_s_and_taken_back_when_it_returns();
-        println!("test {name} ... ok");
+    for (name, test) in tests {
+        if filters.is_empty() || filters.iter().any(|f| name.contains(f.as_str())) {
+            println!("test {name} ...");
+            test();
+            println!("test {name} ... ok");
+        }
     }
 }
 
@@ -74,6 +85,90 @@ fn spawn_node(id: u16, start: f64, port: u16) -> Child {
         .stdout(Stdio::null())
         .spawn()
         .unwrap()
+}
+
+/// A fresh scratch directory for one test.
+fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("cirrus-faults-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+/// fusion-service's configuration for the four-device room on `port`, with `extra` keys at
+/// the top level; written to `dir`.
+fn service_config(dir: &Path, port: u16, extra: &str) -> PathBuf {
+    let config = dir.join("fusion.toml");
+    std::fs::write(
+        &config,
+        format!(
+            "site = \"home\"\nlog = \"warn\"\n{extra}\n\
+             [map]\nreference = {{ surveyed = {{ \"1\" = [0.4, 0.4], \"2\" = [4.6, 0.4], \"3\" = [4.6, 3.6] }} }}\n\
+             [floor]\nmin = [0.0, 0.0]\nmax = [5.0, 4.0]\n\
+             [zenoh]\nlisten = [\"tcp/127.0.0.1:{port}\"]\n"
+        ),
+    )
+    .unwrap();
+    config
+}
+
+/// The fusion-service binary with `config`, once it listens on `port`.
+fn start_service(config: &Path, port: u16) -> Child {
+    let service = Command::new(env!("CARGO_BIN_EXE_fusion-service"))
+        .args(["run", "--config", config.to_str().unwrap()])
+        .stdout(Stdio::null())
+        .spawn()
+        .unwrap();
+    let t0 = Instant::now();
+    while TcpStream::connect(("127.0.0.1", port)).is_err() {
+        assert!(
+            t0.elapsed() < Duration::from_secs(10),
+            "fusion-service listens"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    service
+}
+
+fn unix_now() -> f64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap()
+        .as_secs_f64()
+}
+
+fn runtime() -> tokio::runtime::Runtime {
+    tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap()
+}
+
+/// Kill `children`, stop `service` with SIGTERM (it must exit 0), remove `dir`; then re-raise
+/// the test's panic, if any.
+fn clean_up(
+    outcome: std::thread::Result<()>,
+    children: Vec<Child>,
+    mut service: Child,
+    dir: &Path,
+) {
+    for mut n in children {
+        let _ = n.kill();
+        let _ = n.wait();
+    }
+    let _ = Command::new("kill")
+        .args(["-TERM", &service.id().to_string()])
+        .status();
+    let status = service.wait().unwrap();
+    let _ = std::fs::remove_dir_all(dir);
+    if let Err(e) = outcome {
+        std::panic::resume_unwind(e);
+    }
+    assert!(
+        status.success(),
+        "fusion-service exits 0 on SIGTERM: {status}"
+    );
 }
 
 /// A zenoh client of the service on `port`.
@@ -145,44 +240,13 @@ fn present_tracks(tracks: &Value) -> usize {
 }
 
 fn an_edge_node_killed_is_offline_within_3_s_and_taken_back_when_it_returns() {
-    let dir = std::env::temp_dir().join(format!("cirrus-faults-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = scratch("node-killed");
     let port = common::free_port();
-    let config = dir.join("fusion.toml");
-    std::fs::write(
-        &config,
-        format!(
-            "site = \"home\"\nlog = \"warn\"\n\
-             [map]\nreference = {{ surveyed = {{ \"1\" = [0.4, 0.4], \"2\" = [4.6, 0.4], \"3\" = [4.6, 3.6] }} }}\n\
-             [floor]\nmin = [0.0, 0.0]\nmax = [5.0, 4.0]\n\
-             [zenoh]\nlisten = [\"tcp/127.0.0.1:{port}\"]\n"
-        ),
-    )
-    .unwrap();
-    let mut service = Command::new(env!("CARGO_BIN_EXE_fusion-service"))
-        .args(["run", "--config", config.to_str().unwrap()])
-        .stdout(Stdio::null())
-        .spawn()
-        .unwrap();
-    let t0 = Instant::now();
-    while TcpStream::connect(("127.0.0.1", port)).is_err() {
-        assert!(
-            t0.elapsed() < Duration::from_secs(10),
-            "fusion-service listens"
-        );
-        std::thread::sleep(Duration::from_millis(50));
-    }
-    let start = std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .unwrap()
-        .as_secs_f64();
+    let config = service_config(&dir, port, "");
+    let service = start_service(&config, port);
+    let start = unix_now();
     let mut nodes: Vec<Child> = (1..=4).map(|id| spawn_node(id, start, port)).collect();
-
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .build()
-        .unwrap();
+    let rt = runtime();
     let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
         rt.block_on(async {
             let session = zenoh::open(client(port)).await.unwrap();
@@ -266,20 +330,113 @@ fn an_edge_node_killed_is_offline_within_3_s_and_taken_back_when_it_returns() {
             session.close().await.unwrap();
         });
     }));
-    for mut n in nodes {
-        let _ = n.kill();
-        let _ = n.wait();
-    }
-    let _ = Command::new("kill")
-        .args(["-TERM", &service.id().to_string()])
-        .status();
-    let status = service.wait().unwrap();
-    let _ = std::fs::remove_dir_all(&dir);
-    if let Err(e) = outcome {
-        std::panic::resume_unwind(e);
-    }
-    assert!(
-        status.success(),
-        "fusion-service exits 0 on SIGTERM: {status}"
+    clean_up(outcome, nodes, service, &dir);
+}
+
+fn fusion_service_killed_and_restarted_has_its_map_at_once_and_tracks_again() {
+    let dir = scratch("service-restarted");
+    let port = common::free_port();
+    let state = dir.join("state");
+    let config = service_config(
+        &dir,
+        port,
+        &format!("state_dir = {:?}", state.display().to_string()),
     );
+    let mut service = start_service(&config, port);
+    let start = unix_now();
+    let nodes: Vec<Child> = (1..=4).map(|id| spawn_node(id, start, port)).collect();
+    let rt = runtime();
+    let map_file = state.join("map-home.json");
+    let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+        rt.block_on(async {
+            let session = zenoh::open(client(port)).await.unwrap();
+            let (map, _) = until(&session, "map", Duration::from_secs(30), "a map", |m| {
+                m["solved"] == true
+            })
+            .await;
+            assert_eq!(map["restored"], false, "{map}");
+            until(
+                &session,
+                "tracks",
+                Duration::from_secs(60),
+                "the walker tracked",
+                |t| present_tracks(t) > 0,
+            )
+            .await;
+            session.close().await.unwrap();
+            map
+        });
+        assert!(
+            map_file.exists(),
+            "the map is kept in {}",
+            map_file.display()
+        );
+
+        // SIGKILL: nothing is written on the way out; the file is what the last map left.
+        service.kill().unwrap();
+        service.wait().unwrap();
+        let kept: Value =
+            serde_json::from_str(&std::fs::read_to_string(&map_file).unwrap()).unwrap();
+        let restarted = Instant::now();
+        service = start_service(&config, port);
+        rt.block_on(async {
+            let session = zenoh::open(client(port)).await.unwrap();
+            // The first answer already has the map, from the file: no range has been solved.
+            let (map, at) = until(
+                &session,
+                "map",
+                Duration::from_secs(5),
+                "the map back",
+                |m| m["solved"] == true,
+            )
+            .await;
+            println!(
+                "map back {:.2} s after the restart, restored = {}",
+                (at - restarted).as_secs_f64(),
+                map["restored"]
+            );
+            assert_eq!(map["restored"], true, "{map}");
+            assert!(at - restarted < Duration::from_secs(2));
+            let xy = |m: &Value| -> Vec<(u64, f64, f64)> {
+                m["devices"]
+                    .as_array()
+                    .unwrap()
+                    .iter()
+                    .map(|d| {
+                        (
+                            d["id"].as_u64().unwrap(),
+                            d["x"].as_f64().unwrap(),
+                            d["y"].as_f64().unwrap(),
+                        )
+                    })
+                    .collect()
+            };
+            // It is the map the file kept.
+            assert_eq!(xy(&map), xy(&kept));
+            assert_eq!(xy(&map).len(), 4);
+            let (_, tracked) = until(
+                &session,
+                "tracks",
+                Duration::from_secs(30),
+                "the walker tracked again",
+                |t| present_tracks(t) > 0,
+            )
+            .await;
+            println!(
+                "walker tracked again {:.2} s after the restart",
+                (tracked - restarted).as_secs_f64()
+            );
+            // The ranges solve again and replace the kept map.
+            until(
+                &session,
+                "map",
+                Duration::from_secs(30),
+                "a new solution",
+                |m| m["restored"] == false,
+            )
+            .await;
+            session.close().await.unwrap();
+        });
+    }));
+    clean_up(outcome, nodes, service, &dir);
 }
