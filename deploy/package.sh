@@ -5,7 +5,7 @@
 #
 # Writes OUT_DIR/cirrus-VERSION-TRIPLE.tar.gz holding cirrus-VERSION-TRIPLE/bin/ (edge-node and
 # fusion-service, whichever BIN_DIR has; at least one), deploy/ (configurations, units,
-# install.sh, make-certs.sh, zenohd.json5), README.md, LICENSE files and SHA256SUMS.
+# install.sh, make-certs.sh, make-acl.sh, zenohd.json5), README.md, LICENSE files and SHA256SUMS.
 set -euo pipefail
 here="$(cd "$(dirname "$0")" && pwd)"
 repo="$(cd "$here/.." && pwd)"

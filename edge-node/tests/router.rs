@@ -1,7 +1,9 @@
 //! The home router configuration of the deploy kit (`deploy/zenohd.json5`) run as a zenoh
 //! router on loopback, with certificates made by `deploy/make-certs.sh`: an edge node in client
 //! mode reaches a reader in client mode through it over mutual TLS, and a machine whose
-//! certificate comes from another authority, or that has none, cannot join.
+//! certificate comes from another authority, or that has none, cannot join; its access control
+//! (written by `deploy/make-acl.sh`) lets a node publish only as itself and home automation only
+//! read.
 
 use std::net::TcpListener;
 use std::path::{Path, PathBuf};
@@ -73,6 +75,30 @@ fn client(pki: &Path, port: u16, identity: Option<(&Path, &str)>) -> zenoh::Conf
     c
 }
 
+/// The deploy file, with the test's certificates in `pki` and a free port: the port and the
+/// router's configuration (written to `dir`).
+fn deploy_router(dir: &Path, pki: &Path) -> (u16, zenoh::Config) {
+    let port = free_port();
+    let text = std::fs::read_to_string(deploy("zenohd.json5"))
+        .unwrap()
+        .replace("/etc/cirrus/pki", pki.to_str().unwrap())
+        .replace("tls/0.0.0.0:7447", &format!("tls/127.0.0.1:{port}"));
+    let router_file = dir.join("zenohd.json5");
+    std::fs::write(&router_file, text).unwrap();
+    (
+        port,
+        zenoh::Config::from_file(&router_file).expect("a valid zenoh config"),
+    )
+}
+
+fn runtime() -> tokio::runtime::Runtime {
+    tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap()
+}
+
 #[test]
 fn the_deploy_router_routes_nodes_over_mutual_tls_and_shuts_strangers_out() {
     let dir = std::env::temp_dir().join(format!("cirrus-router-{}", std::process::id()));
@@ -85,22 +111,8 @@ fn the_deploy_router_routes_nodes_over_mutual_tls_and_shuts_strangers_out() {
     let strangers = dir.join("strangers");
     make_certs(&strangers, &["edge-1"]);
 
-    // The deploy file, with the test's directory and port.
-    let port = free_port();
-    let text = std::fs::read_to_string(deploy("zenohd.json5"))
-        .unwrap()
-        .replace("/etc/cirrus/pki", pki.to_str().unwrap())
-        .replace("tls/0.0.0.0:7447", &format!("tls/127.0.0.1:{port}"));
-    let router_file = dir.join("zenohd.json5");
-    std::fs::write(&router_file, text).unwrap();
-    let router_config = zenoh::Config::from_file(&router_file).expect("a valid zenoh config");
-
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .build()
-        .unwrap();
-    rt.block_on(async {
+    let (port, router_config) = deploy_router(&dir, &pki);
+    runtime().block_on(async {
         let router = zenoh::open(router_config).await.unwrap();
 
         // An edge node in client mode, as the router file's comment tells.
@@ -154,5 +166,240 @@ fn the_deploy_router_routes_nodes_over_mutual_tls_and_shuts_strangers_out() {
 
         router.close().await.unwrap();
     });
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// The next sample of `sub` within `wait`, as (key, payload text).
+async fn next(
+    sub: &zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
+    wait: Duration,
+) -> Option<(String, String)> {
+    let s = tokio::time::timeout(wait, sub.recv_async())
+        .await
+        .ok()?
+        .ok()?;
+    Some((
+        s.key_expr().to_string(),
+        String::from_utf8_lossy(&s.payload().to_bytes()).into_owned(),
+    ))
+}
+
+#[test]
+fn the_deploy_access_control_lets_each_machine_do_only_its_part() {
+    let dir = std::env::temp_dir().join(format!("cirrus-acl-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let pki = dir.join("pki");
+    make_certs(
+        &pki,
+        &[
+            "router=DNS:localhost,IP:127.0.0.1",
+            "edge-1",
+            "fusion",
+            "homeassistant",
+            // From the home's CA, but not in the access control.
+            "guest",
+        ],
+    );
+    let (port, router_config) = deploy_router(&dir, &pki);
+    runtime().block_on(async {
+        let router = zenoh::open(router_config).await.unwrap();
+        let open = |name: &str| zenoh::open(client(&pki, port, Some((&pki, name))));
+        let node = open("edge-1").await.unwrap();
+        let fusion = open("fusion").await.unwrap();
+        let ha = open("homeassistant").await.unwrap();
+        let guest = open("guest").await.unwrap();
+        let settle = || tokio::time::sleep(Duration::from_millis(500));
+
+        // The service hears node 1 under its own keys, and nobody who publishes as node 2 or
+        // as the service: each forbidden put goes first, the allowed one after it is the next
+        // sample.
+        let from_nodes = fusion
+            .declare_subscriber("cirrus/home/node/**")
+            .await
+            .unwrap();
+        settle().await;
+        node.put("cirrus/home/node/2/tp/1", "node 1 as node 2")
+            .await
+            .unwrap();
+        ha.put("cirrus/home/node/1/tp/2", "home automation as node 1")
+            .await
+            .unwrap();
+        guest
+            .put("cirrus/home/node/1/tp/2", "guest as node 1")
+            .await
+            .unwrap();
+        node.put("cirrus/home/node/1/tp/2", "node 1").await.unwrap();
+        assert_eq!(
+            next(&from_nodes, Duration::from_secs(5)).await,
+            Some(("cirrus/home/node/1/tp/2".into(), "node 1".into()))
+        );
+        assert_eq!(next(&from_nodes, Duration::from_millis(500)).await, None);
+
+        // Home automation reads presence; only the service writes it. (The reader is another
+        // session: a session's own puts reach its own subscribers without the router.)
+        let ha_reader = open("homeassistant").await.unwrap();
+        let presence = ha_reader
+            .declare_subscriber("cirrus/home/presence/*")
+            .await
+            .unwrap();
+        settle().await;
+        ha.put("cirrus/home/presence/kitchen", "home automation")
+            .await
+            .unwrap();
+        node.put("cirrus/home/presence/kitchen", "node 1")
+            .await
+            .unwrap();
+        guest
+            .put("cirrus/home/presence/kitchen", "guest")
+            .await
+            .unwrap();
+        fusion
+            .put("cirrus/home/presence/kitchen", "fusion")
+            .await
+            .unwrap();
+        assert_eq!(
+            next(&presence, Duration::from_secs(5)).await,
+            Some(("cirrus/home/presence/kitchen".into(), "fusion".into()))
+        );
+        assert_eq!(next(&presence, Duration::from_millis(500)).await, None);
+
+        // Home automation may not listen to the nodes, nor a guest to anything.
+        let eavesdrop = ha.declare_subscriber("cirrus/home/node/**").await.unwrap();
+        let guest_presence = guest
+            .declare_subscriber("cirrus/home/presence/*")
+            .await
+            .unwrap();
+        settle().await;
+        node.put("cirrus/home/node/1/tp/2", "again").await.unwrap();
+        fusion
+            .put("cirrus/home/presence/kitchen", "again")
+            .await
+            .unwrap();
+        assert!(next(&from_nodes, Duration::from_secs(5)).await.is_some());
+        assert_eq!(next(&eavesdrop, Duration::from_millis(500)).await, None);
+        assert_eq!(
+            next(&guest_presence, Duration::from_millis(500)).await,
+            None
+        );
+
+        // Liveliness: the service sees node 1's token, not one it holds as node 2.
+        let alive = fusion
+            .liveliness()
+            .declare_subscriber("cirrus/home/node/*/alive")
+            .await
+            .unwrap();
+        settle().await;
+        let _as_2 = node
+            .liveliness()
+            .declare_token("cirrus/home/node/2/alive")
+            .await
+            .unwrap();
+        let _as_1 = node
+            .liveliness()
+            .declare_token("cirrus/home/node/1/alive")
+            .await
+            .unwrap();
+        assert_eq!(
+            next(&alive, Duration::from_secs(5)).await.map(|s| s.0),
+            Some("cirrus/home/node/1/alive".into())
+        );
+        assert_eq!(next(&alive, Duration::from_millis(500)).await, None);
+
+        // State queries: home automation asks, the service answers; a guest gets nothing.
+        let state = fusion
+            .declare_queryable("cirrus/home/state/**")
+            .callback(|q| {
+                let key = q.key_expr().clone();
+                tokio::spawn(async move {
+                    let _ = q.reply(key, "{\"v\": 1}").await;
+                });
+            })
+            .await
+            .unwrap();
+        settle().await;
+        let answers = |s: zenoh::Session| async move {
+            let replies = s
+                .get("cirrus/home/state/zones")
+                .timeout(Duration::from_secs(2))
+                .await
+                .unwrap();
+            let mut ok = Vec::new();
+            while let Ok(r) = replies.recv_async().await {
+                if let Ok(sample) = r.result() {
+                    ok.push(String::from_utf8_lossy(&sample.payload().to_bytes()).into_owned());
+                }
+            }
+            ok
+        };
+        assert_eq!(answers(ha.clone()).await, vec!["{\"v\": 1}".to_string()]);
+        assert!(answers(guest.clone()).await.is_empty());
+
+        state.undeclare().await.unwrap();
+        for s in [node, fusion, ha, ha_reader, guest] {
+            s.close().await.unwrap();
+        }
+        router.close().await.unwrap();
+    });
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn the_shipped_access_control_is_what_make_acl_writes() {
+    let file = std::fs::read_to_string(deploy("zenohd.json5")).unwrap();
+    let begin = file
+        .lines()
+        .find(|l| l.starts_with("  // BEGIN access_control: deploy/make-acl.sh "))
+        .expect("a BEGIN line");
+    let args: Vec<&str> = begin
+        .trim_start_matches("  // BEGIN access_control: deploy/make-acl.sh ")
+        .split(' ')
+        .collect();
+    let out = Command::new("bash")
+        .arg(deploy("make-acl.sh"))
+        .args(&args)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{out:?}");
+    let block = String::from_utf8(out.stdout).unwrap();
+    assert!(
+        file.contains(&block),
+        "deploy/zenohd.json5 is not what make-acl.sh writes"
+    );
+
+    // --into replaces the block in place: the file, rewritten, is the same.
+    let dir = std::env::temp_dir().join(format!("cirrus-make-acl-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let copy = dir.join("zenohd.json5");
+    std::fs::write(&copy, &file).unwrap();
+    let into = Command::new("bash")
+        .arg(deploy("make-acl.sh"))
+        .arg("--into")
+        .arg(&copy)
+        .args(&args)
+        .output()
+        .unwrap();
+    assert!(into.status.success(), "{into:?}");
+    assert_eq!(std::fs::read_to_string(&copy).unwrap(), file);
+
+    // Mistakes are named and exit 64.
+    for (bad, says) in [
+        (vec!["home", "node=edge-1:1"], "fusion=NAME is needed"),
+        (vec!["home", "fusion=f", "node=edge-1:07"], "device id '07'"),
+        (vec!["home", "fusion=f", "node=f:1"], "used twice"),
+        (vec!["my home", "fusion=f"], "bad site"),
+        (
+            vec!["home", "fusion=f", "node=e:1", "reader=e"],
+            "a reader and a publisher",
+        ),
+    ] {
+        let out = Command::new("bash")
+            .arg(deploy("make-acl.sh"))
+            .args(&bad)
+            .output()
+            .unwrap();
+        assert_eq!(out.status.code(), Some(64), "{bad:?}");
+        let e = String::from_utf8_lossy(&out.stderr);
+        assert!(e.contains(says), "{bad:?}: {e}");
+    }
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -67,6 +67,7 @@ fn a_release_archive_installs_under_a_root_and_keeps_the_configuration() {
         "bin/fusion-service",
         "deploy/install.sh",
         "deploy/make-certs.sh",
+        "deploy/make-acl.sh",
         "deploy/fusion-service.toml",
         "deploy/cirrus-fusion-service.service",
         "deploy/zenohd.json5",
