@@ -282,7 +282,8 @@ fn the_deploy_access_control_lets_each_machine_do_only_its_part() {
             None
         );
 
-        // Liveliness: the service sees node 1's token, not one it holds as node 2.
+        // Liveliness: the service sees node 1's token, not one it holds as node 2 — as they
+        // appear, and in the history a late subscriber asks for (as the service's does).
         let alive = fusion
             .liveliness()
             .declare_subscriber("cirrus/home/node/*/alive")
@@ -304,6 +305,17 @@ fn the_deploy_access_control_lets_each_machine_do_only_its_part() {
             Some("cirrus/home/node/1/alive".into())
         );
         assert_eq!(next(&alive, Duration::from_millis(500)).await, None);
+        let late = fusion
+            .liveliness()
+            .declare_subscriber("cirrus/home/node/*/alive")
+            .history(true)
+            .await
+            .unwrap();
+        assert_eq!(
+            next(&late, Duration::from_secs(5)).await.map(|s| s.0),
+            Some("cirrus/home/node/1/alive".into())
+        );
+        assert_eq!(next(&late, Duration::from_millis(500)).await, None);
 
         // State queries: home automation asks, the service answers; a guest gets nothing.
         let state = fusion
