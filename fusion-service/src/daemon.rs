@@ -43,6 +43,9 @@ pub const TICK: Duration = Duration::from_millis(100);
 /// Node samples waiting for the loop; beyond this they are dropped and counted (a zenoh
 /// callback must not block: a full channel would stall the whole session).
 const SAMPLE_QUEUE: usize = 8192;
+/// Node samples larger than this are dropped unread (and counted): the largest message, a
+/// CIR window or a status, is well under a kilobyte.
+pub const MAX_SAMPLE_BYTES: usize = 64 * 1024;
 
 /// At most one log line per this interval for each kind of bad or dropped sample.
 const LOG_EVERY: Duration = Duration::from_secs(10);
@@ -99,13 +102,18 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> Result<(
     let session = zenoh::open(zenoh_config).await.map_err(zerr)?;
     info!(site = %site, mode = %config.zenoh.mode, "zenoh session open");
 
-    let dropped = Arc::new(AtomicU64::new(0));
+    let dropped = shell.overflow.clone();
     let (sample_tx, mut samples) = mpsc::channel::<(Sample, Instant)>(SAMPLE_QUEUE);
     let subscriber = {
         let dropped = dropped.clone();
+        let oversize = shell.oversize.clone();
         session
             .declare_subscriber(selector::nodes(&site))
             .callback(move |s| {
+                if s.payload().len() > MAX_SAMPLE_BYTES {
+                    oversize.fetch_add(1, Ordering::Relaxed);
+                    return;
+                }
                 if let Err(mpsc::error::TrySendError::Full(_)) =
                     sample_tx.try_send((s, Instant::now()))
                 {
@@ -476,6 +484,10 @@ struct Shell {
     /// Samples that were not a Cirrus key or did not decode as their key's message.
     undecodable: u64,
     undecodable_log: Throttle,
+    /// Samples dropped because the loop fell behind (the queue was full).
+    overflow: Arc<AtomicU64>,
+    /// Samples dropped unread for their size (over `MAX_SAMPLE_BYTES`).
+    oversize: Arc<AtomicU64>,
     /// What the core produced and the loop has not yet published.
     out: Vec<Output>,
 }
@@ -503,6 +515,8 @@ impl Shell {
             anchor: None,
             undecodable: 0,
             undecodable_log: Throttle::new(LOG_EVERY),
+            overflow: Arc::new(AtomicU64::new(0)),
+            oversize: Arc::new(AtomicU64::new(0)),
             out: Vec::new(),
         }
     }
@@ -587,7 +601,16 @@ impl Shell {
             .iter()
             .filter(|(_, key)| query.intersects(key))
             .filter_map(|(part, key)| {
-                let json = serde_json::to_vec(&self.core.state(part)?).ok()?;
+                let mut v = self.core.state(part)?;
+                if *part == "nodes" {
+                    // What the shell dropped before the core saw it.
+                    if let Some(d) = v.get_mut("dropped") {
+                        d["undecodable"] = self.undecodable.into();
+                        d["overflow"] = self.overflow.load(Ordering::Relaxed).into();
+                        d["oversize"] = self.oversize.load(Ordering::Relaxed).into();
+                    }
+                }
+                let json = serde_json::to_vec(&v).ok()?;
                 Some((key.clone(), json))
             })
             .collect()

@@ -289,8 +289,16 @@ mod tests {
         }
     }
 
+    /// `CIRRUS_FUZZ_CASES` inputs per property (2000 by default).
+    fn cases() -> u32 {
+        std::env::var("CIRRUS_FUZZ_CASES")
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(2000)
+    }
+
     proptest! {
-        #![proptest_config(ProptestConfig::with_cases(2000))]
+        #![proptest_config(ProptestConfig::with_cases(cases()))]
         /// Any bytes: an answer, never a panic.
         #[test]
         fn arbitrary_text_never_panics(text in ".*") {

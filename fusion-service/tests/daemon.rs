@@ -787,3 +787,134 @@ fn a_tags_ranges_and_odometry_become_its_pose_and_stay_out_of_the_map() {
         service.stop().await;
     });
 }
+
+#[test]
+// The flood's figures are printed for the record (`-- --nocapture`).
+#[allow(clippy::print_stdout)]
+fn bad_and_flooding_samples_are_dropped_and_counted_and_the_others_still_heard() {
+    let port = free_port();
+    runtime().block_on(async {
+        let service = Service::start(&toml(port, ""), port).await;
+        let session = zenoh::open(client_config(port)).await.unwrap();
+        let (_, t_last) = square_map(&session, 1000.0).await;
+        let tp = |t: f64, rx: u16, tx: u16, delay_ns: f32| TargetPath {
+            t,
+            rx: DeviceId(rx),
+            tx: DeviceId(tx),
+            delay_ns,
+            quality: TpQuality {
+                segments: 5,
+                peak: 10.0,
+            },
+        };
+        let key = |rx: u16, tx: u16| Key::TargetPath {
+            site: site(),
+            device: DeviceId(rx),
+            tx: DeviceId(tx),
+        };
+        let t = t_last + 1.0;
+        // Bytes that are no message; a message naming other devices than its key; an unknown
+        // key under node/; a megabyte; a target path from a device the map does not know.
+        put(&session, &key(1, 2), vec![0xff; 40]).await;
+        put(
+            &session,
+            &key(1, 2),
+            mesh::encode(&tp(t, 3, 2, 1.0)).unwrap(),
+        )
+        .await;
+        session
+            .put("cirrus/home/node/1/bogus", vec![1, 2, 3])
+            .await
+            .unwrap();
+        put(&session, &key(1, 2), vec![1; 1 << 20]).await;
+        put(
+            &session,
+            &key(9, 2),
+            mesh::encode(&tp(t, 9, 2, 1.0)).unwrap(),
+        )
+        .await;
+        // A NaN delay (our encoder refuses one, so it is patched into the bytes).
+        let mut nan = mesh::encode(&tp(t, 1, 2, 1234.5)).unwrap();
+        let marker = 1234.5f32.to_le_bytes();
+        let at = nan.windows(4).position(|w| w == marker).unwrap();
+        nan[at..at + 4].copy_from_slice(&f32::NAN.to_le_bytes());
+        put(&session, &key(1, 2), nan).await;
+
+        let dropped = |n: &[(String, Value)], what: &str| -> u64 {
+            n.first()
+                .map_or(0, |(_, j)| j["dropped"][what].as_u64().unwrap_or(0))
+        };
+        let nodes = get_until(
+            &session,
+            "cirrus/home/state/nodes",
+            Duration::from_secs(5),
+            |n| {
+                dropped(n, "oversize") == 1
+                    && dropped(n, "unlocated") == 1
+                    && dropped(n, "undecodable") >= 4
+            },
+        )
+        .await;
+        assert_eq!(dropped(&nodes, "oversize"), 1, "{nodes:?}");
+        // The bytes, the mismatch, the unknown key and the NaN.
+        assert_eq!(dropped(&nodes, "undecodable"), 4, "{nodes:?}");
+        assert_eq!(dropped(&nodes, "unlocated"), 1, "{nodes:?}");
+
+        // Node 4 floods: 50 000 target paths as fast as zenoh takes them. Node 2, sending its
+        // usual 20 a second meanwhile, is still heard, and queries are still answered.
+        let heard = |n: &[(String, Value)], id: u64| -> u64 {
+            n.first().map_or(0, |(_, j)| {
+                j["nodes"]
+                    .as_array()
+                    .unwrap()
+                    .iter()
+                    .find(|x| x["id"].as_u64() == Some(id))
+                    .map_or(0, |x| x["target_paths"].as_u64().unwrap_or(0))
+            })
+        };
+        let before = heard(&nodes, 2);
+        let flooder = zenoh::open(client_config(port)).await.unwrap();
+        let flood = tokio::spawn(async move {
+            let body = mesh::encode(&tp(t, 4, 1, 2.0)).unwrap();
+            let k = Key::TargetPath {
+                site: site(),
+                device: DeviceId(4),
+                tx: DeviceId(1),
+            }
+            .to_string();
+            for _ in 0..50_000 {
+                flooder.put(&k, body.clone()).await.unwrap();
+            }
+            flooder.close().await.unwrap();
+        });
+        for i in 0..40 {
+            let m = tp(t + f64::from(i) * 0.05, 2, 1, 2.0);
+            put(&session, &key(2, 1), mesh::encode(&m).unwrap()).await;
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+        let asked = Instant::now();
+        let during = get(&session, "cirrus/home/state/nodes").await;
+        assert!(!during.is_empty(), "state/nodes answered during the flood");
+        println!(
+            "state/nodes answered in {:?} during the flood",
+            asked.elapsed()
+        );
+        flood.await.unwrap();
+        let after = get_until(
+            &session,
+            "cirrus/home/state/nodes",
+            Duration::from_secs(10),
+            |n| heard(n, 2) >= before + 40,
+        )
+        .await;
+        let flooded = heard(&after, 4);
+        println!(
+            "flood: {flooded} of 50000 taken, {} dropped on overflow; node 2: {} of 40",
+            dropped(&after, "overflow"),
+            heard(&after, 2) - before
+        );
+        assert_eq!(heard(&after, 2) - before, 40, "node 2 was starved");
+        session.close().await.unwrap();
+        service.stop().await;
+    });
+}

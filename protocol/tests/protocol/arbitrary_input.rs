@@ -1,6 +1,7 @@
 //! Fuzzing in CI: arbitrary and mutated inputs to every decoder. Each must return a value or an
 //! error — a panic fails the test — and the frame decoder's counters must account for every
-//! frame it yielded. (`fuzz/` holds cargo-fuzz targets for longer, coverage-guided runs.)
+//! frame it yielded. `CIRRUS_FUZZ_CASES` sets how many inputs each property runs (2000 by
+//! default). (`fuzz/` holds cargo-fuzz targets for longer, coverage-guided runs.)
 
 use cirrus_protocol::capture::{self, OnBadLine};
 use cirrus_protocol::frame::{self, FrameDecoder};
@@ -24,8 +25,15 @@ fn mesh_decoders(bytes: &[u8]) {
     let _ = mesh::from_json::<TagPose>(bytes);
 }
 
+fn cases() -> u32 {
+    std::env::var("CIRRUS_FUZZ_CASES")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(2000)
+}
+
 proptest! {
-    #![proptest_config(ProptestConfig { cases: 2000, ..ProptestConfig::default() })]
+    #![proptest_config(ProptestConfig { cases: cases(), ..ProptestConfig::default() })]
 
     #[test]
     fn frame_decoder_takes_any_bytes(bytes in proptest::collection::vec(any::<u8>(), 0..2048)) {
