@@ -270,12 +270,24 @@ fn the_deploy_access_control_lets_each_machine_do_only_its_part() {
             .await
             .unwrap();
         settle().await;
-        node.put("cirrus/home/node/1/tp/2", "again").await.unwrap();
-        fusion
-            .put("cirrus/home/presence/kitchen", "again")
-            .await
-            .unwrap();
-        assert!(next(&from_nodes, Duration::from_secs(5)).await.is_some());
+        // (Put until the service hears it: a CI run once lost this one sample, on a loaded
+        // machine; what is tested here is that the others never hear it.)
+        let mut heard = false;
+        for _ in 0..25 {
+            node.put("cirrus/home/node/1/tp/2", "again").await.unwrap();
+            fusion
+                .put("cirrus/home/presence/kitchen", "again")
+                .await
+                .unwrap();
+            if next(&from_nodes, Duration::from_millis(200))
+                .await
+                .is_some()
+            {
+                heard = true;
+                break;
+            }
+        }
+        assert!(heard, "the service hears node 1");
         assert_eq!(next(&eavesdrop, Duration::from_millis(500)).await, None);
         assert_eq!(
             next(&guest_presence, Duration::from_millis(500)).await,

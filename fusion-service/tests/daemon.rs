@@ -918,3 +918,100 @@ fn bad_and_flooding_samples_are_dropped_and_counted_and_the_others_still_heard()
         service.stop().await;
     });
 }
+
+#[test]
+fn two_services_split_the_sites_between_them_by_configuration() {
+    // Two processes' worth of service, one per site, on one zenoh network: each takes only its
+    // site's keys (`cirrus/<site>/node/**`) and answers only its site's state.
+    let (pn, ps) = (free_port(), free_port());
+    runtime().block_on(async {
+        let north = Service::start(
+            &format!("site = \"north\"\n[zenoh]\nlisten = [\"tcp/127.0.0.1:{pn}\"]\n"),
+            pn,
+        )
+        .await;
+        let south = Service::start(
+            &format!("site = \"south\"\n[zenoh]\nlisten = [\"tcp/127.0.0.1:{ps}\"]\n"),
+            ps,
+        )
+        .await;
+        let mut c = client_config(pn);
+        c.insert_json5(
+            "connect/endpoints",
+            &format!(r#"["tcp/127.0.0.1:{pn}", "tcp/127.0.0.1:{ps}"]"#),
+        )
+        .unwrap();
+        let session = zenoh::open(c).await.unwrap();
+        // The same four radios at each site, the south's room half as big again.
+        let scale = |site: &str| if site == "south" { 1.5 } else { 1.0 };
+        let mut sent = 0;
+        for round in 0..10 {
+            for site in ["north", "south"] {
+                let name = Name::new(site).unwrap();
+                for &(a, pa) in &SQUARE {
+                    for &(b, pb) in &SQUARE {
+                        if a == b {
+                            continue;
+                        }
+                        #[allow(clippy::cast_possible_truncation)]
+                        let r = mesh::Range {
+                            t: 1000.0 + f64::from(round) * 0.2,
+                            a: DeviceId(a),
+                            b: DeviceId(b),
+                            range_m: (dist(pa, pb) * scale(site)) as f32,
+                            std_m: 0.05,
+                        };
+                        let key = Key::Range {
+                            site: name.clone(),
+                            device: DeviceId(a),
+                            peer: DeviceId(b),
+                        };
+                        put(&session, &key, mesh::encode(&r).unwrap()).await;
+                        if site == "north" {
+                            sent += 1;
+                        }
+                    }
+                }
+            }
+        }
+        let side = |m: &[(String, Value)]| -> Option<f64> {
+            let d = m.first()?.1["devices"].as_array()?.clone();
+            let at = |id: u64| {
+                d.iter()
+                    .find(|x| x["id"].as_u64() == Some(id))
+                    .map(|x| [x["x"].as_f64().unwrap(), x["y"].as_f64().unwrap()])
+            };
+            Some(dist(at(1)?, at(2)?))
+        };
+        let want = dist(SQUARE[0].1, SQUARE[1].1);
+        for (site, s) in [("north", 1.0), ("south", 1.5)] {
+            let m = get_until(
+                &session,
+                &format!("cirrus/{site}/state/map"),
+                Duration::from_secs(10),
+                |m| side(m).is_some(),
+            )
+            .await;
+            assert_eq!(m.len(), 1, "one service answers for {site}: {m:?}");
+            let got = side(&m).unwrap();
+            assert!((got - want * s).abs() < 0.01, "{site}: side {got} m");
+        }
+        // Each counted only its own site's ranges.
+        let nodes = get(&session, "cirrus/north/state/nodes").await;
+        let ranges: u64 = nodes[0].1["nodes"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|n| n["ranges"].as_u64().unwrap())
+            .sum();
+        assert_eq!(ranges, sent);
+        // A query for every site's map gets one answer from each service.
+        let all = get(&session, "cirrus/*/state/map").await;
+        let mut keys: Vec<&str> = all.iter().map(|(k, _)| k.as_str()).collect();
+        keys.sort_unstable();
+        assert_eq!(keys, ["cirrus/north/state/map", "cirrus/south/state/map"]);
+        session.close().await.unwrap();
+        north.stop().await;
+        south.stop().await;
+    });
+}
