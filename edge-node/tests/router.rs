@@ -427,3 +427,66 @@ fn the_shipped_access_control_is_what_make_acl_writes() {
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+// How long the way back took is printed for the record (`-- --nocapture`).
+#[allow(clippy::print_stdout)]
+fn client_mode_nodes_and_readers_come_back_after_the_router_restarts() {
+    let dir = std::env::temp_dir().join(format!("cirrus-router-restart-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let pki = dir.join("pki");
+    make_certs(
+        &pki,
+        &["router=DNS:localhost,IP:127.0.0.1", "edge-1", "fusion"],
+    );
+    let (port, router_config) = deploy_router(&dir, &pki);
+    runtime().block_on(async {
+        let router = zenoh::open(router_config.clone()).await.unwrap();
+        let scene =
+            PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("scenes/four-devices-walker.toml");
+        let toml = format!(
+            "site = \"home\"\ndevice = 1\nlog = \"warn\"\n[source]\nkind = \"sim\"\nscene = {scene:?}\n\
+             [zenoh]\nmode = \"client\"\nconnect = [\"tls/localhost:{port}\"]\n\
+             [zenoh.tls]\nroot_ca = \"{p}/ca.pem\"\ncert = \"{p}/edge-1.pem\"\nkey = \"{p}/edge-1-key.pem\"\n",
+            p = pki.display(),
+        );
+        let config = Config::from_toml_str(&toml, None, &Overrides::default()).unwrap();
+        let (stop, stop_rx) = tokio::sync::oneshot::channel::<()>();
+        let node = tokio::spawn(cirrus_edge::daemon::run(config, async {
+            let _ = stop_rx.await;
+        }));
+        let reader = zenoh::open(client(&pki, port, Some((&pki, "fusion"))))
+            .await
+            .unwrap();
+        let sub = reader
+            .declare_subscriber("cirrus/home/node/1/tp/**")
+            .await
+            .unwrap();
+        assert!(
+            next(&sub, Duration::from_secs(15)).await.is_some(),
+            "target paths through the router"
+        );
+
+        // The router goes away for two seconds and comes back on the same address.
+        router.close().await.unwrap();
+        drop(router);
+        tokio::time::sleep(Duration::from_secs(2)).await;
+        while sub.try_recv().ok().flatten().is_some() {}
+        let restarted = std::time::Instant::now();
+        let router = zenoh::open(router_config).await.unwrap();
+        let back = next(&sub, Duration::from_secs(30)).await;
+        assert!(back.is_some(), "no target path within 30 s of the router's restart");
+        let took = restarted.elapsed();
+        println!("target paths again {:.1} s after the router restarted", took.as_secs_f64());
+
+        stop.send(()).unwrap();
+        tokio::time::timeout(Duration::from_secs(3), node)
+            .await
+            .unwrap()
+            .unwrap()
+            .unwrap();
+        reader.close().await.unwrap();
+        router.close().await.unwrap();
+    });
+    let _ = std::fs::remove_dir_all(&dir);
+}

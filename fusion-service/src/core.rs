@@ -73,6 +73,9 @@ pub struct CoreParams {
     pub track_period_s: f64,
     /// Every zone is reported this often, s.
     pub presence_period_s: f64,
+    /// A measurement this far ahead of the site clock, or behind it, is dropped unless other
+    /// devices step with it, s.
+    pub max_clock_step_s: f64,
     /// The tags.
     pub tags: TagsParams,
 }
@@ -94,6 +97,7 @@ impl CoreParams {
             hold_s: 60.0,
             track_period_s: 0.1,
             presence_period_s: 10.0,
+            max_clock_step_s: 5.0,
             tags: TagsParams::default(),
         }
     }
@@ -180,7 +184,19 @@ pub struct CoreCounts {
     pub ranges: u64,
     /// Map solutions computed.
     pub solves: u64,
+    /// Measurements dropped: their device's clock is ahead of the site's by more than
+    /// `max_clock_step_s`.
+    pub ahead: u64,
+    /// ... behind it.
+    pub behind: u64,
+    /// Steps of the site clock that devices agreed on.
+    pub clock_steps: u64,
+    /// Target paths and ranges dropped: the same message again (same channel, time and value).
+    pub duplicate: u64,
 }
+
+/// A channel's last four target paths as (time, delay) bits, and where the next goes.
+type Recent = ([(u64, u32); 4], usize);
 
 /// One node as `state/nodes` reports it.
 #[derive(Debug, Clone, PartialEq, Default)]
@@ -206,6 +222,12 @@ pub struct Core<R: Rng> {
     rng: R,
     map: NetworkMap,
     solution: Option<Solution>,
+    /// The latest time of each device whose clock disagrees with the site's.
+    off_clock: BTreeMap<DeviceId, f64>,
+    /// Per channel (tx, rx), the last few target paths' (time, delay) bits, and per measuring
+    /// pair the last range's: what a repeated message would repeat.
+    recent_tps: BTreeMap<(DeviceId, DeviceId), Recent>,
+    recent_ranges: BTreeMap<(DeviceId, DeviceId), (u64, u32)>,
     /// Whether `solution` came from an earlier run and no solve replaced it yet.
     restored: bool,
     published: Option<DevicePositions>,
@@ -252,6 +274,9 @@ impl<R: Rng> Core<R> {
             p,
             rng,
             solution: None,
+            off_clock: BTreeMap::new(),
+            recent_tps: BTreeMap::new(),
+            recent_ranges: BTreeMap::new(),
             restored: false,
             published: None,
             new_ranges: false,
@@ -308,6 +333,12 @@ impl<R: Rng> Core<R> {
     /// Feed one input; what it caused is appended to `out`.
     pub fn update(&mut self, input: Input, out: &mut Vec<Output>) {
         match input {
+            Input::TargetPath(tp) if !self.admit(tp.rx, tp.t, out) => {}
+            Input::Range(r) if !self.admit(r.a, r.t, out) => {}
+            Input::CirWindow(w) if !self.admit(w.rx, w.t, out) => {}
+            Input::Odometry(o) if !self.admit(o.device, o.t, out) => {}
+            Input::TargetPath(tp) if self.repeated_tp(&tp) => self.counts.duplicate += 1,
+            Input::Range(r) if self.repeated_range(&r) => self.counts.duplicate += 1,
             Input::TargetPath(tp) => {
                 self.seen(tp.rx, tp.t, |n| n.target_paths += 1);
                 self.target_path(&tp, out);
@@ -528,31 +559,116 @@ impl<R: Rng> Core<R> {
         // The tracker starts with the first map: on the configured floor, or the box around the
         // devices (a solved map has at least three).
         if self.people.is_none() {
-            let floor = self.p.floor.clone().or_else(|| {
-                Area::around(msg.devices.iter().map(|d| [d.x, d.y]), self.p.margin_m)
-                    .map(Floor::from)
-            });
-            if let Some(floor) = floor {
-                let area = floor.area;
-                self.tags.set_area(area);
-                self.people = Some(match self.p.mode {
-                    Mode::Default => People::Default(Box::new(Tracker::new(
-                        self.p.tracker,
-                        floor,
-                        &mut self.rng,
-                    ))),
-                    // The thesis filter searches the box, as P5 §5.2.
-                    Mode::Thesis => {
-                        People::Thesis(ThesisTracker::new(self.p.thesis, area, &mut self.rng), None)
-                    }
-                });
-            }
+            self.start_people(msg.devices.iter().map(|d| [d.x, d.y]));
         }
         self.solution = Some(s);
         if changed {
             self.published = Some(msg.clone());
             out.push(Output::Devices(msg));
         }
+    }
+
+    /// Whether `tp` repeats one of the last four target paths of its channel (the same CIR's
+    /// later leading edges share its time but not its delay); remembers it otherwise.
+    fn repeated_tp(&mut self, tp: &TargetPath) -> bool {
+        let me = (tp.t.to_bits(), tp.delay_ns.to_bits());
+        let (ring, next) = self
+            .recent_tps
+            .entry((tp.tx, tp.rx))
+            .or_insert(([(u64::MAX, u32::MAX); 4], 0));
+        if ring.contains(&me) {
+            return true;
+        }
+        ring[*next] = me;
+        *next = (*next + 1) % ring.len();
+        false
+    }
+
+    /// Whether `r` repeats the last range of its measuring pair; remembers it otherwise.
+    fn repeated_range(&mut self, r: &mesh::Range) -> bool {
+        let me = (r.t.to_bits(), r.range_m.to_bits());
+        self.recent_ranges.insert((r.a, r.b), me) == Some(me)
+    }
+
+    /// A tracker on the configured floor, or the box around `devices`.
+    fn start_people(&mut self, devices: impl Iterator<Item = [f64; 2]>) {
+        let floor = self
+            .p
+            .floor
+            .clone()
+            .or_else(|| Area::around(devices, self.p.margin_m).map(Floor::from));
+        if let Some(floor) = floor {
+            let area = floor.area;
+            self.tags.set_area(area);
+            self.people = Some(match self.p.mode {
+                Mode::Default => {
+                    People::Default(Box::new(Tracker::new(self.p.tracker, floor, &mut self.rng)))
+                }
+                // The thesis filter searches the box, as P5 §5.2.
+                Mode::Thesis => {
+                    People::Thesis(ThesisTracker::new(self.p.thesis, area, &mut self.rng), None)
+                }
+            });
+        }
+    }
+
+    /// Whether a measurement of `device` at `t` agrees with the site clock. One more than
+    /// `max_clock_step_s` away (ahead, or behind) is dropped and counted, unless other devices
+    /// (two at least, and half of those online; one if it is the only one online) have stepped
+    /// with it, within a second of each other: then the site clock follows (a step back starts the tracks and zones afresh, as
+    /// their times would otherwise run backwards).
+    fn admit(&mut self, device: DeviceId, t: f64, out: &mut Vec<Output>) -> bool {
+        if !t.is_finite() || !self.now.is_finite() {
+            return true;
+        }
+        let step = t - self.now;
+        if step.abs() <= self.p.max_clock_step_s {
+            self.off_clock.remove(&device);
+            return true;
+        }
+        self.off_clock.insert(device, t);
+        let agree = self
+            .off_clock
+            .values()
+            .filter(|&&u| (u - t).abs() <= 1.0)
+            .count();
+        // (A site with one node online has nobody to confirm: it follows that node.)
+        let online = self.nodes.values().filter(|n| n.online).count();
+        if agree >= 2.min(online.max(1)) && 2 * agree >= online {
+            self.off_clock.clear();
+            self.counts.clock_steps += 1;
+            if step < 0.0 {
+                self.restart_clock(t, out);
+            }
+            return true;
+        }
+        if step > 0.0 {
+            self.counts.ahead += 1;
+        } else {
+            self.counts.behind += 1;
+        }
+        false
+    }
+
+    /// The site clock stepped back to `t`: the tracks end, the tracker and the zones start
+    /// again at `t`, and what is due is rescheduled.
+    fn restart_clock(&mut self, t: f64, out: &mut Vec<Output>) {
+        for (k, _) in self.last_tracks.drain(..) {
+            out.push(Output::TrackEnded { id: k.id, t });
+        }
+        if self.people.is_some() {
+            let devices: Vec<[f64; 2]> = self
+                .solution
+                .as_ref()
+                .map(|s| s.positions.values().map(|p| [p.x, p.y]).collect())
+                .unwrap_or_default();
+            self.start_people(devices.into_iter());
+        }
+        self.presence = Presence::new(self.p.zones.clone(), self.p.hold_s, t);
+        self.now = t;
+        self.next_solve = f64::NEG_INFINITY;
+        self.next_track = f64::NEG_INFINITY;
+        self.next_presence = f64::NEG_INFINITY;
     }
 
     fn report_tracks(&mut self, t: f64, out: &mut Vec<Output>) {
@@ -689,7 +805,9 @@ impl<R: Rng> Core<R> {
             .collect();
         let c = self.counts;
         json!({"v": 1, "site": self.p.site.as_str(), "nodes": nodes,
-               "dropped": {"unlocated": c.unlocated, "late": c.late, "invalid": c.invalid}})
+               "dropped": {"unlocated": c.unlocated, "late": c.late, "invalid": c.invalid,
+                           "ahead": c.ahead, "behind": c.behind, "duplicate": c.duplicate},
+               "clock_steps": c.clock_steps})
     }
 
     /// What the filters see, for the web map's detail view: each particle cloud (at most
@@ -772,6 +890,166 @@ mod tests {
 
     fn dist(a: [f64; 2], b: [f64; 2]) -> f64 {
         (a[0] - b[0]).hypot(a[1] - b[1])
+    }
+
+    const RECT: [(u16, [f64; 2]); 4] = [
+        (1, [0.0, 0.0]),
+        (2, [4.0, 0.0]),
+        (3, [4.0, 3.0]),
+        (4, [0.0, 3.0]),
+    ];
+
+    /// A core with the map of `RECT` (ranges during 0–2 s).
+    #[allow(clippy::cast_possible_truncation)] // f32 on the wire
+    fn mapped() -> (Core<Pcg64Mcg>, Vec<Output>) {
+        let mut core = Core::new(
+            CoreParams::new(Name::new("home").unwrap()),
+            Pcg64Mcg::seed_from_u64(5),
+        );
+        let mut out = Vec::new();
+        for k in 0..20 {
+            for (i, &(a, pa)) in RECT.iter().enumerate() {
+                for &(b, pb) in &RECT[i + 1..] {
+                    let r = Range {
+                        t: f64::from(k) * 0.1,
+                        a: DeviceId(a),
+                        b: DeviceId(b),
+                        range_m: dist(pa, pb) as f32,
+                        std_m: 0.05,
+                    };
+                    core.update(Input::Range(r), &mut out);
+                }
+            }
+        }
+        assert!(core.solution().is_some());
+        (core, out)
+    }
+
+    /// `seconds` of target paths of a person standing at (1.5, 1.2), 50 CIRs a second per
+    /// channel from true time `t0`, each receiver stamping its own clock: true time plus
+    /// `skew(rx)`. Returns how many instants (of 12 target paths) it sent.
+    #[allow(clippy::cast_possible_truncation)] // f32 on the wire
+    fn watch(
+        core: &mut Core<Pcg64Mcg>,
+        out: &mut Vec<Output>,
+        t0: f64,
+        seconds: f64,
+        skew: impl Fn(u16) -> f64,
+    ) -> u64 {
+        let person = [1.5, 1.2];
+        let mut t = t0;
+        let mut instants = 0;
+        while t < t0 + seconds {
+            instants += 1;
+            for &(tx, ptx) in &RECT {
+                for &(rx, prx) in &RECT {
+                    if tx != rx {
+                        let tp = TargetPath {
+                            t: t + skew(rx),
+                            rx: DeviceId(rx),
+                            tx: DeviceId(tx),
+                            delay_ns: excess_delay_ns(ptx, prx, person) as f32,
+                            quality: TpQuality {
+                                segments: 5,
+                                peak: 10.0,
+                            },
+                        };
+                        core.update(Input::TargetPath(tp), out);
+                    }
+                }
+            }
+            t += 0.02;
+        }
+        instants
+    }
+
+    fn tracked(core: &Core<Pcg64Mcg>) -> bool {
+        core.last_tracks.iter().any(|(_, present)| *present)
+    }
+
+    #[test]
+    fn a_node_whose_clock_jumps_is_dropped_and_the_others_still_tracked() {
+        let (mut core, mut out) = mapped();
+        let _ = watch(&mut core, &mut out, 2.0, 4.0, |_| 0.0);
+        assert!(tracked(&core));
+        // Node 3's clock jumps an hour ahead.
+        let n = watch(&mut core, &mut out, 6.0, 4.0, |rx| {
+            if rx == 3 {
+                3600.0
+            } else {
+                0.0
+            }
+        });
+        let c = core.counts();
+        assert_eq!(c.ahead, 3 * n, "node 3's target paths of 4 s: {c:?}");
+        assert_eq!(c.clock_steps, 0);
+        assert!(core.now() < 10.0, "the site clock stayed: {}", core.now());
+        assert!(tracked(&core), "the others keep the person tracked");
+        assert_eq!(core.state_nodes()["dropped"]["ahead"], 3 * n);
+    }
+
+    #[test]
+    fn repeated_messages_are_dropped_and_counted_later_edges_are_not() {
+        let (mut core, mut out) = mapped();
+        let ranges = core.counts().ranges;
+        let r = Range {
+            t: 3.0,
+            a: DeviceId(1),
+            b: DeviceId(2),
+            range_m: 4.0,
+            std_m: 0.05,
+        };
+        core.update(Input::Range(r), &mut out);
+        core.update(Input::Range(r), &mut out);
+        assert_eq!(core.counts().ranges, ranges + 1);
+        let tp = |delay_ns: f32| TargetPath {
+            t: 3.0,
+            rx: DeviceId(1),
+            tx: DeviceId(2),
+            delay_ns,
+            quality: TpQuality {
+                segments: 5,
+                peak: 10.0,
+            },
+        };
+        // The first edge, a later edge of the same CIR, and the first edge again.
+        for d in [2.0, 5.0, 2.0] {
+            core.update(Input::TargetPath(tp(d)), &mut out);
+        }
+        let c = core.counts();
+        assert_eq!(c.target_paths, 2, "{c:?}");
+        assert_eq!(c.duplicate, 2, "{c:?}");
+    }
+
+    #[test]
+    fn the_site_clock_follows_a_step_the_devices_agree_on_forward_or_back() {
+        for step in [3600.0, -3600.0] {
+            let (mut core, mut out) = mapped();
+            let _ = watch(&mut core, &mut out, 2.0, 4.0, |_| 0.0);
+            assert!(tracked(&core));
+            out.clear();
+            // Every node's clock steps (a time server corrected them all).
+            let _ = watch(&mut core, &mut out, 6.0, 4.0, |_| step);
+            let c = core.counts();
+            assert_eq!(c.clock_steps, 1, "{step}: {c:?}");
+            // Until a second node confirmed it, the first stepped measurements were dropped.
+            assert!(
+                c.ahead + c.behind > 0 && c.ahead + c.behind < 10,
+                "{step}: {c:?}"
+            );
+            assert!(
+                (core.now() - (10.0 + step)).abs() < 0.1,
+                "{step}: {}",
+                core.now()
+            );
+            assert!(tracked(&core), "{step}: tracked again on the new clock");
+            if step < 0.0 {
+                assert!(
+                    out.iter().any(|o| matches!(o, Output::TrackEnded { .. })),
+                    "stepping back ends the tracks of the old clock"
+                );
+            }
+        }
     }
 
     #[test]

@@ -16,7 +16,7 @@
 //! shutdown a running training stops at its next epoch.
 
 use std::future::Future;
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
@@ -46,6 +46,18 @@ const SAMPLE_QUEUE: usize = 8192;
 /// Node samples larger than this are dropped unread (and counted): the largest message, a
 /// CIR window or a status, is well under a kilobyte.
 pub const MAX_SAMPLE_BYTES: usize = 64 * 1024;
+/// Samples of one device waiting in the queue at most: a node that floods fills its own share
+/// (and loses the rest, counted as overflow), never the others'.
+pub const PER_DEVICE_QUEUE: u32 = 1024;
+
+/// The queue share a node sample's key belongs to: its device, or one share for keys without
+/// a device id.
+fn share(key: &str) -> usize {
+    key.split('/')
+        .nth(3)
+        .and_then(|d| d.parse::<u16>().ok())
+        .map_or(usize::from(u16::MAX) + 1, usize::from)
+}
 
 /// At most one log line per this interval for each kind of bad or dropped sample.
 const LOG_EVERY: Duration = Duration::from_secs(10);
@@ -103,10 +115,17 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> Result<(
     info!(site = %site, mode = %config.zenoh.mode, "zenoh session open");
 
     let dropped = shell.overflow.clone();
-    let (sample_tx, mut samples) = mpsc::channel::<(Sample, Instant)>(SAMPLE_QUEUE);
+    let (sample_tx, mut samples) = mpsc::channel::<(Sample, Instant, usize)>(SAMPLE_QUEUE);
+    // Samples queued per device (and one share for keys without a device).
+    let queued: Arc<Vec<AtomicU32>> = Arc::new(
+        (0..=usize::from(u16::MAX) + 1)
+            .map(|_| AtomicU32::new(0))
+            .collect(),
+    );
     let subscriber = {
         let dropped = dropped.clone();
         let oversize = shell.oversize.clone();
+        let queued = queued.clone();
         session
             .declare_subscriber(selector::nodes(&site))
             .callback(move |s| {
@@ -114,9 +133,16 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> Result<(
                     oversize.fetch_add(1, Ordering::Relaxed);
                     return;
                 }
+                let i = share(s.key_expr().as_str());
+                if queued[i].fetch_add(1, Ordering::Relaxed) >= PER_DEVICE_QUEUE {
+                    queued[i].fetch_sub(1, Ordering::Relaxed);
+                    dropped.fetch_add(1, Ordering::Relaxed);
+                    return;
+                }
                 if let Err(mpsc::error::TrySendError::Full(_)) =
-                    sample_tx.try_send((s, Instant::now()))
+                    sample_tx.try_send((s, Instant::now(), i))
                 {
+                    queued[i].fetch_sub(1, Ordering::Relaxed);
                     dropped.fetch_add(1, Ordering::Relaxed);
                 }
             })
@@ -194,7 +220,8 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> Result<(
     loop {
         tokio::select! {
             () = &mut shutdown => break,
-            Some((s, at)) = samples.recv() => {
+            Some((s, at, i)) = samples.recv() => {
+                queued[i].fetch_sub(1, Ordering::Relaxed);
                 shell.sample(s.key_expr().as_str(), &s.payload().to_bytes(), at);
             }
             Some(s) = alive.recv() => shell.alive(s.key_expr().as_str(), s.kind() == SampleKind::Put),
@@ -534,12 +561,17 @@ impl Shell {
                     Input::Range(r) => Some(r.t),
                     _ => None,
                 };
-                if let Some(t) = t.filter(|t| t.is_finite()) {
+                let off_clock = |c: crate::core::CoreCounts| c.ahead + c.behind;
+                let before = off_clock(self.core.counts());
+                self.core.update(input, &mut self.out);
+                // The site clock follows only the times the core took: a node whose clock
+                // jumped must not drag the ticks along.
+                let taken = off_clock(self.core.counts()) == before;
+                if let Some(t) = t.filter(|t| t.is_finite() && taken) {
                     if self.anchor.is_none_or(|(latest, _)| t > latest) {
                         self.anchor = Some((t, at));
                     }
                 }
-                self.core.update(input, &mut self.out);
             }
             Ok(None) => {}
             Err(e) => self.undecodable(key, &e),
@@ -646,6 +678,20 @@ mod tests {
     use cirrus_protocol::mesh::Range;
     use cirrus_protocol::DeviceId;
     use serde_json::Value;
+
+    #[test]
+    fn each_device_has_its_queue_share() {
+        assert_eq!(share("cirrus/home/node/7/tp/2"), 7);
+        assert_eq!(share("cirrus/home/node/65535/status"), 65535);
+        let none = usize::from(u16::MAX) + 1;
+        for key in [
+            "cirrus/home/node/x/tp/2",
+            "cirrus/home/node/65536/tp/1",
+            "cirrus/home",
+        ] {
+            assert_eq!(share(key), none, "{key}");
+        }
+    }
 
     /// The shell's half of learning on the go: a training runs on its worker thread and its
     /// network comes back on the channel; an accepted network is saved where the next start
