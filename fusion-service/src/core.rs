@@ -1055,33 +1055,9 @@ mod tests {
     #[test]
     #[allow(clippy::cast_possible_truncation)] // f32 on the wire
     fn the_detail_view_draws_each_channels_ellipse_through_the_person_and_bounded_clouds() {
-        let mut core = Core::new(
-            CoreParams::new(Name::new("home").unwrap()),
-            Pcg64Mcg::seed_from_u64(3),
-        );
-        let mut out = Vec::new();
-        // Four radios on a 4 m × 3 m rectangle, 1 at the origin and 2 on +x: the map's
-        // canonical frame is the rectangle's own.
-        let radios = [
-            (1, [0.0, 0.0]),
-            (2, [4.0, 0.0]),
-            (3, [4.0, 3.0]),
-            (4, [0.0, 3.0]),
-        ];
-        for k in 0..20 {
-            for (i, &(a, pa)) in radios.iter().enumerate() {
-                for &(b, pb) in &radios[i + 1..] {
-                    let r = Range {
-                        t: f64::from(k) * 0.1,
-                        a: DeviceId(a),
-                        b: DeviceId(b),
-                        range_m: dist(pa, pb) as f32,
-                        std_m: 0.05,
-                    };
-                    core.update(Input::Range(r), &mut out);
-                }
-            }
-        }
+        // The map's canonical frame is the rectangle's own (1 at the origin, 2 on +x).
+        let (mut core, mut out) = mapped();
+        let radios = RECT;
         let solved = |d: u16| core.position(DeviceId(d)).expect("solved");
         let at: Vec<(u16, [f64; 2])> = radios.iter().map(|&(d, _)| (d, solved(d))).collect();
         let person = [1.5, 1.2];

@@ -862,6 +862,18 @@ mod tests {
         params: MapParams,
         seed: u64,
     ) -> NetworkMap {
+        fed_offset(truth, &vec![0.0; truth.len()], noise, samples, params, seed)
+    }
+
+    /// Like `fed`, every range of device i long by `offsets[i]` (an antenna delay).
+    fn fed_offset(
+        truth: &[[f64; 3]],
+        offsets: &[f64],
+        noise: f64,
+        samples: usize,
+        params: MapParams,
+        seed: u64,
+    ) -> NetworkMap {
         let mut m = NetworkMap::new(params);
         let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(seed);
         let n = Normal::new(0.0, noise.max(1e-12)).unwrap();
@@ -869,7 +881,8 @@ mod tests {
             for a in 0..truth.len() {
                 for b in a + 1..truth.len() {
                     let (p, q) = (Vector3::from(truth[a]), Vector3::from(truth[b]));
-                    let r = (p - q).norm() + if noise > 0.0 { n.sample(&mut rng) } else { 0.0 };
+                    let e = if noise > 0.0 { n.sample(&mut rng) } else { 0.0 };
+                    let r = (p - q).norm() + offsets[a] + offsets[b] + e;
                     m.add_range(d(a as u16 + 1), d(b as u16 + 1), r);
                 }
             }
@@ -1138,26 +1151,14 @@ mod tests {
     /// ranges as well mirrored across it (a CI run of the demo published device 2 at
     /// (5.5, −5.4) instead of (7.7, 0.3) so). No map rather than a wrong one; both diagonals
     /// fix it.
-    /// Like `fed`, every range of device i long by `offsets[i]` (an antenna delay).
+    /// `fed_offset` with 200 ranges per pair.
     fn fed_with_offsets(
         truth: &[[f64; 3]],
         offsets: &[f64],
         noise: f64,
         params: MapParams,
     ) -> NetworkMap {
-        let mut m = NetworkMap::new(params);
-        let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(4);
-        let n = Normal::new(0.0, noise.max(1e-12)).unwrap();
-        for _ in 0..200 {
-            for a in 0..truth.len() {
-                for b in a + 1..truth.len() {
-                    let (p, q) = (Vector3::from(truth[a]), Vector3::from(truth[b]));
-                    let r = (p - q).norm() + offsets[a] + offsets[b] + n.sample(&mut rng);
-                    m.add_range(d(a as u16 + 1), d(b as u16 + 1), r);
-                }
-            }
-        }
-        m
+        fed_offset(truth, offsets, noise, 200, params, 4)
     }
 
     fn surveyed(truth: &[[f64; 3]], ids: std::ops::RangeInclusive<u16>) -> Reference {

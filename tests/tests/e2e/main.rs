@@ -1,6 +1,7 @@
 //! End-to-end tests of the Cirrus workspace, one module per area. Test data lives in
 //! `tests/data/`, each set with its source and licence.
 
+mod bad_config;
 mod default_tracking;
 mod deploy_units;
 mod filter_agreement;
