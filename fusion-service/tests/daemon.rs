@@ -921,20 +921,24 @@ fn bad_and_flooding_samples_are_dropped_and_counted_and_the_others_still_heard()
 
 #[test]
 fn two_services_split_the_sites_between_them_by_configuration() {
-    // Two processes' worth of service, one per site, on one zenoh network: each takes only its
+    // Two fusion-service processes, one per site, on one zenoh network: each takes only its
     // site's keys (`cirrus/<site>/node/**`) and answers only its site's state.
     let (pn, ps) = (free_port(), free_port());
+    let spawn = |site: &str, port: u16| {
+        Running(
+            Command::new(env!("CARGO_BIN_EXE_fusion-service"))
+                .args(["run", "--site", site])
+                .args(["--listen", &format!("tcp/127.0.0.1:{port}")])
+                .env("RUST_LOG", "warn")
+                .spawn()
+                .unwrap(),
+        )
+    };
+    let north = spawn("north", pn);
+    let south = spawn("south", ps);
     runtime().block_on(async {
-        let north = Service::start(
-            &format!("site = \"north\"\n[zenoh]\nlisten = [\"tcp/127.0.0.1:{pn}\"]\n"),
-            pn,
-        )
-        .await;
-        let south = Service::start(
-            &format!("site = \"south\"\n[zenoh]\nlisten = [\"tcp/127.0.0.1:{ps}\"]\n"),
-            ps,
-        )
-        .await;
+        listening(pn).await;
+        listening(ps).await;
         let mut c = client_config(pn);
         c.insert_json5(
             "connect/endpoints",
@@ -1011,7 +1015,6 @@ fn two_services_split_the_sites_between_them_by_configuration() {
         keys.sort_unstable();
         assert_eq!(keys, ["cirrus/north/state/map", "cirrus/south/state/map"]);
         session.close().await.unwrap();
-        north.stop().await;
-        south.stop().await;
     });
+    drop((north, south));
 }
