@@ -59,6 +59,14 @@ fn percentile(sorted: &[f64], q: f64) -> f64 {
     sorted[i]
 }
 
+fn runtime() -> tokio::runtime::Runtime {
+    tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .expect("a tokio runtime")
+}
+
 fn client(port: u16) -> zenoh::Config {
     let mut c = zenoh::Config::default();
     c.insert_json5("mode", r#""client""#).expect("mode");
@@ -138,11 +146,7 @@ async fn map_ranges(session: &zenoh::Session, site: &Name, t0: f64) {
 #[allow(clippy::too_many_lines)]
 fn run(sites: usize) {
     let port = free_port();
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .build()
-        .expect("a tokio runtime");
+    let rt = runtime();
     rt.block_on(async move {
         let hub = zenoh::open(router(port)).await.expect("the router");
         let names: Vec<Name> = (0..sites)
@@ -312,11 +316,7 @@ fn run(sites: usize) {
 /// a client subscriber for `seconds`; messages received per second.
 fn zenoh_alone(bytes: usize, seconds: f64) -> f64 {
     let port = free_port();
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .build()
-        .expect("a tokio runtime");
+    let rt = runtime();
     rt.block_on(async move {
         let hub = zenoh::open(router(port)).await.expect("the router");
         let publisher_session = zenoh::open(client(port)).await.expect("a publisher");

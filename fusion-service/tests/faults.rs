@@ -233,6 +233,15 @@ fn target_paths(nodes: &Value, id: u64) -> u64 {
     node(nodes, id).map_or(0, |n| n["target_paths"].as_u64().unwrap_or(0))
 }
 
+/// Poll until a track is present (see `until`); when it was.
+async fn tracked(session: &zenoh::Session, within: Duration, what_for: &str) -> Instant {
+    until(session, "tracks", within, what_for, |t| {
+        present_tracks(t) > 0
+    })
+    .await
+    .1
+}
+
 fn present_tracks(tracks: &Value) -> usize {
     tracks["tracks"]
         .as_array()
@@ -258,14 +267,7 @@ fn an_edge_node_killed_is_offline_within_3_s_and_taken_back_when_it_returns() {
                 |n| (1..=4).all(|id| online(n, id) && target_paths(n, id) > 0),
             )
             .await;
-            until(
-                &session,
-                "tracks",
-                Duration::from_secs(60),
-                "the walker tracked",
-                |t| present_tracks(t) > 0,
-            )
-            .await;
+            tracked(&session, Duration::from_secs(60), "the walker tracked").await;
 
             // SIGKILL: the node cannot say goodbye; its liveliness token goes with its link.
             nodes[3].kill().unwrap();
@@ -302,12 +304,10 @@ fn an_edge_node_killed_is_offline_within_3_s_and_taken_back_when_it_returns() {
                 );
             }
             assert!(!online(&later, 4), "{later}");
-            until(
+            tracked(
                 &session,
-                "tracks",
                 Duration::from_secs(10),
                 "the walker still tracked",
-                |t| present_tracks(t) > 0,
             )
             .await;
 
@@ -355,14 +355,7 @@ fn fusion_service_killed_and_restarted_has_its_map_at_once_and_tracks_again() {
             })
             .await;
             assert_eq!(map["restored"], false, "{map}");
-            until(
-                &session,
-                "tracks",
-                Duration::from_secs(60),
-                "the walker tracked",
-                |t| present_tracks(t) > 0,
-            )
-            .await;
+            tracked(&session, Duration::from_secs(60), "the walker tracked").await;
             session.close().await.unwrap();
             map
         });
@@ -414,17 +407,15 @@ fn fusion_service_killed_and_restarted_has_its_map_at_once_and_tracks_again() {
             // It is the map the file kept.
             assert_eq!(xy(&map), xy(&kept));
             assert_eq!(xy(&map).len(), 4);
-            let (_, tracked) = until(
+            let again = tracked(
                 &session,
-                "tracks",
                 Duration::from_secs(30),
                 "the walker tracked again",
-                |t| present_tracks(t) > 0,
             )
             .await;
             println!(
                 "walker tracked again {:.2} s after the restart",
-                (tracked - restarted).as_secs_f64()
+                (again - restarted).as_secs_f64()
             );
             // The ranges solve again and replace the kept map.
             until(
