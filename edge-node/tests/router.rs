@@ -184,6 +184,23 @@ async fn next(
     ))
 }
 
+/// Each of `forbidden` (session, key, payload) puts first, then `allowed`: the allowed one is
+/// the next sample `sub` sees, and nothing follows it.
+async fn only_allowed_arrives(
+    sub: &zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
+    forbidden: &[(&zenoh::Session, &str, &str)],
+    allowed: (&zenoh::Session, &str, &str),
+) {
+    for (session, key, payload) in forbidden.iter().chain([&allowed]) {
+        session.put(*key, *payload).await.unwrap();
+    }
+    assert_eq!(
+        next(sub, Duration::from_secs(5)).await,
+        Some((allowed.1.to_string(), allowed.2.to_string()))
+    );
+    assert_eq!(next(sub, Duration::from_millis(500)).await, None);
+}
+
 #[test]
 fn the_deploy_access_control_lets_each_machine_do_only_its_part() {
     let dir = std::env::temp_dir().join(format!("cirrus-acl-{}", std::process::id()));
@@ -218,22 +235,16 @@ fn the_deploy_access_control_lets_each_machine_do_only_its_part() {
             .await
             .unwrap();
         settle().await;
-        node.put("cirrus/home/node/2/tp/1", "node 1 as node 2")
-            .await
-            .unwrap();
-        ha.put("cirrus/home/node/1/tp/2", "home automation as node 1")
-            .await
-            .unwrap();
-        guest
-            .put("cirrus/home/node/1/tp/2", "guest as node 1")
-            .await
-            .unwrap();
-        node.put("cirrus/home/node/1/tp/2", "node 1").await.unwrap();
-        assert_eq!(
-            next(&from_nodes, Duration::from_secs(5)).await,
-            Some(("cirrus/home/node/1/tp/2".into(), "node 1".into()))
-        );
-        assert_eq!(next(&from_nodes, Duration::from_millis(500)).await, None);
+        only_allowed_arrives(
+            &from_nodes,
+            &[
+                (&node, "cirrus/home/node/2/tp/1", "node 1 as node 2"),
+                (&ha, "cirrus/home/node/1/tp/2", "home automation as node 1"),
+                (&guest, "cirrus/home/node/1/tp/2", "guest as node 1"),
+            ],
+            (&node, "cirrus/home/node/1/tp/2", "node 1"),
+        )
+        .await;
 
         // Home automation reads presence; only the service writes it. (The reader is another
         // session: a session's own puts reach its own subscribers without the router.)
@@ -243,25 +254,16 @@ fn the_deploy_access_control_lets_each_machine_do_only_its_part() {
             .await
             .unwrap();
         settle().await;
-        ha.put("cirrus/home/presence/kitchen", "home automation")
-            .await
-            .unwrap();
-        node.put("cirrus/home/presence/kitchen", "node 1")
-            .await
-            .unwrap();
-        guest
-            .put("cirrus/home/presence/kitchen", "guest")
-            .await
-            .unwrap();
-        fusion
-            .put("cirrus/home/presence/kitchen", "fusion")
-            .await
-            .unwrap();
-        assert_eq!(
-            next(&presence, Duration::from_secs(5)).await,
-            Some(("cirrus/home/presence/kitchen".into(), "fusion".into()))
-        );
-        assert_eq!(next(&presence, Duration::from_millis(500)).await, None);
+        only_allowed_arrives(
+            &presence,
+            &[
+                (&ha, "cirrus/home/presence/kitchen", "home automation"),
+                (&node, "cirrus/home/presence/kitchen", "node 1"),
+                (&guest, "cirrus/home/presence/kitchen", "guest"),
+            ],
+            (&fusion, "cirrus/home/presence/kitchen", "fusion"),
+        )
+        .await;
 
         // Home automation may not listen to the nodes, nor a guest to anything.
         let eavesdrop = ha.declare_subscriber("cirrus/home/node/**").await.unwrap();

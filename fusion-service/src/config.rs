@@ -447,7 +447,12 @@ fn build(raw: Raw, file: Option<&Path>, flags: &Overrides) -> Result<Config, Con
                 let finite = outline.iter().flatten().all(|v| v.is_finite());
                 match Floor::outline(outline) {
                     Some(f)
-                        if finite && polygon_area(f.outline.as_deref().unwrap_or(&[])) > 0.01 =>
+                        if finite
+                            && cirrus_edge::sim::scene::polygon_area(
+                                f.outline.as_deref().unwrap_or(&[]),
+                            )
+                            .abs()
+                                > 0.01 =>
                     {
                         f
                     }
@@ -956,17 +961,4 @@ fn collinear<'a>(points: impl IntoIterator<Item = &'a [f64; 3]>) -> bool {
         ];
         cross.iter().map(|c| c * c).sum::<f64>().sqrt() <= 1e-3
     })
-}
-
-/// The area a polygon encloses (shoelace formula), m².
-fn polygon_area(p: &[[f64; 2]]) -> f64 {
-    let n = p.len();
-    (0..n)
-        .map(|i| {
-            let (a, b) = (p[i], p[(i + 1) % n]);
-            a[0] * b[1] - b[0] * a[1]
-        })
-        .sum::<f64>()
-        .abs()
-        / 2.0
 }
