@@ -466,3 +466,63 @@ fn one_source_per_device_agrees_with_one_for_the_site() {
     assert_eq!(a, b);
     assert!(SimRadio::new(s, Some(DeviceId(77))).is_err());
 }
+
+#[test]
+fn a_hand_held_tags_imu_reads_the_derivatives_of_its_true_pose() {
+    // Noise off: the gyroscope minus its bias, integrated, follows the true heading; the
+    // accelerometer minus its bias, rotated into the room, is the second difference of the
+    // true positions; a level IMU reads gravity on z.
+    let mut s = load("hand-held-tag.toml");
+    s.tags[0].acc_noise = 0.0;
+    s.tags[0].gyr_noise = 0.0;
+    let (acc_bias, gyr_bias) = (s.tags[0].acc_bias, s.tags[0].gyr_bias);
+    let mut sim = Simulator::new(s).unwrap();
+    let ev = events(&mut sim, 20.0);
+    let truth: Vec<(f64, [f64; 3])> = ev
+        .iter()
+        .filter_map(|e| match e {
+            Event::Tag(p) => Some((p.t, [p.x, p.y, p.heading])),
+            _ => None,
+        })
+        .collect();
+    let imu: Vec<_> = ev
+        .iter()
+        .filter_map(|e| match e {
+            Event::Imu(i) => Some(*i),
+            _ => None,
+        })
+        .collect();
+    assert!(
+        (imu.len() as f64 - 20.0 * 200.0).abs() <= 2.0,
+        "{} samples",
+        imu.len()
+    );
+    assert!(!ev.iter().any(|e| matches!(e, Event::Odometry(_))));
+    let at = |t: f64| truth[truth.partition_point(|p| p.0 < t - 1e-9)].1;
+    let wrap = |a: f64| (a + PI).rem_euclid(2.0 * PI) - PI;
+    let mut heading = at(imu[0].t)[2];
+    let mut worst_heading: f64 = 0.0;
+    let mut worst_acc: f64 = 0.0;
+    for w in imu.windows(2) {
+        let (a, b) = (&w[0], &w[1]);
+        heading += 0.5 * (a.gyr[2] + b.gyr[2] - 2.0 * gyr_bias[2]) * (b.t - a.t);
+        assert!((b.acc[2] - acc_bias[2] - 9.806_65).abs() < 1e-9);
+        assert!((b.gyr[0] - gyr_bias[0]).abs() < 1e-12);
+        let tt = (b.t * 100.0).round() / 100.0;
+        if (b.t - tt).abs() < 1e-6 && tt > 1.0 && tt < 19.0 {
+            worst_heading = worst_heading.max(wrap(heading - at(tt)[2]).abs());
+            let (p0, p1, p2) = (at(tt - 0.01), at(tt), at(tt + 0.01));
+            let world = [0, 1].map(|d| (p0[d] - 2.0 * p1[d] + p2[d]) / 1e-4);
+            let (sn, cs) = p1[2].sin_cos();
+            let body = [
+                cs * world[0] + sn * world[1],
+                -sn * world[0] + cs * world[1],
+            ];
+            for d in 0..2 {
+                worst_acc = worst_acc.max((b.acc[d] - acc_bias[d] - body[d]).abs());
+            }
+        }
+    }
+    assert!(worst_heading < 0.01, "heading off by {worst_heading} rad");
+    assert!(worst_acc < 0.02, "acceleration off by {worst_acc} m/s²");
+}

@@ -10,6 +10,7 @@ use cirrus_fusion::aoa::data::{read_truth, PoseTrack};
 use cirrus_fusion::range_model::data::{add_ranges, RangeSet};
 use cirrus_fusion::range_model::eval::{score, tag_rmse, TAG_SETTLE_S};
 use cirrus_fusion::range_model::fit::{fit, FitParams};
+use cirrus_fusion::range_model::imu::ImuParams;
 use cirrus_fusion::range_model::joint::{refine, samples, segments, JointParams, Segments};
 use cirrus_fusion::range_model::kernel::KernelKind;
 use cirrus_fusion::range_model::{RangeModel, RangeTraining};
@@ -175,14 +176,21 @@ fn calibrate_without_truth(captures: &[PathBuf], out: &Path, o: &CalibrateOption
         segments,
         pairs,
         tags,
-    } = segments(&loaded, o.knot_s, o.tag_height_m, &mut rng)
-        .context("the starting trajectories")?;
+    } = segments(
+        &loaded,
+        o.knot_s,
+        o.tag_height_m,
+        &ImuParams::default(),
+        &mut rng,
+    )
+    .context("the starting trajectories")?;
     let n: usize = segments.iter().map(|s| s.ranges.len()).sum();
     eprintln!(
-        "{} trajectories of tag(s) {:?} from the range + odometry filter: {n} ranges, {} odometry records, {} knots",
+        "{} starting trajectories of tag(s) {:?} (range + odometry filter, or ranges + IMU): {n} ranges, {} odometry records, {} IMU samples, {} knots",
         segments.len(),
         tags.iter().map(|d| d.0).collect::<Vec<_>>(),
         segments.iter().map(|s| s.odometry.len()).sum::<usize>(),
+        segments.iter().map(|s| s.imu.len()).sum::<usize>(),
         segments.iter().map(|s| s.spline.coef.len()).sum::<usize>()
     );
     let mut first_samples = samples(&segments, o.tag_height_m);
@@ -193,7 +201,7 @@ fn calibrate_without_truth(captures: &[PathBuf], out: &Path, o: &CalibrateOption
     let p = o.fit_params();
     let first = fit(&first_samples, pairs.len(), &p, &mut rng)?;
     eprintln!(
-        "model fitted to the filter's trajectories in {:.1} s: −log likelihood {:.3} per range",
+        "model fitted to the starting trajectories in {:.1} s: −log likelihood {:.3} per range",
         started.elapsed().as_secs_f64(),
         first.nll / first_samples.len() as f64
     );
@@ -271,7 +279,16 @@ pub(crate) fn eval_range(
     );
     let filter = TagParams::default();
     for ((capture, poses), path) in loaded.iter().zip(captures) {
+        let with_odometry = cirrus_fusion::aoa::data::odometry_devices(capture);
         for (tag, truth) in poses {
+            if !with_odometry.contains(tag) {
+                println!(
+                    "  {} tag {}: no odometry in the capture, and the tag filter needs it (not scored)",
+                    path.display(),
+                    tag.0
+                );
+                continue;
+            }
             let without = tag_rmse(capture, *tag, truth, None, filter, tag_height_m, 1)?;
             let with = tag_rmse(capture, *tag, truth, Some(&m), filter, tag_height_m, 1)?;
             if without.count == 0 || with.count == 0 {

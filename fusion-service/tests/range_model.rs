@@ -15,7 +15,7 @@ struct Scores {
     after: f64,
     /// The error std after correction in each bin, from the most confident.
     bins: Vec<f64>,
-    /// The tag filter's position RMSE without and with the model.
+    /// The tag filter's position RMSE without and with the model (NaN when not scored).
     tag_without: f64,
     tag_with: f64,
 }
@@ -33,6 +33,13 @@ fn scores(out: &str) -> Scores {
             .parse()
             .unwrap()
     };
+    let num_or_nan = |after: &str| {
+        if out.contains(after) {
+            num(after)
+        } else {
+            f64::NAN
+        }
+    };
     let bins = out
         .lines()
         .filter(|l| l.trim_start().starts_with("predicted"))
@@ -49,8 +56,8 @@ fn scores(out: &str) -> Scores {
         before: num("error std"),
         after: num("m →"),
         bins,
-        tag_without: num("without the model"),
-        tag_with: num("with it"),
+        tag_without: num_or_nan("without the model"),
+        tag_with: num_or_nan("with it"),
     }
 }
 
@@ -149,5 +156,63 @@ fn a_calibrated_model_removes_most_of_the_pose_dependent_error() {
         t2.as_os_str(),
     ]);
     assert!(!ok && err.contains("range.json"), "{err}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_model_calibrated_from_ranges_and_an_imu_alone_corrects_the_ranges() {
+    // The hand-held tag: no odometry, no ground truth, a level IMU with biases (P2 §4 with
+    // the IMU as the only motion sensor). Scored on another capture against its truth.
+    let dir = std::env::temp_dir().join(format!("cirrus-range-imu-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let (c1, _) = common::vacuum::write_scene_capture(&dir, "hand-held-tag", 40.0, 71);
+    let (c2, t2) = common::vacuum::write_scene_capture(&dir, "hand-held-tag", 30.0, 81);
+    let blind = dir.join("imu.json");
+    let (ok, _, err) = fusion(&[
+        "calibrate-range".as_ref(),
+        c1.as_os_str(),
+        "--out".as_ref(),
+        blind.as_os_str(),
+        "--tag-height".as_ref(),
+        "1.0".as_ref(),
+        "--pseudo".as_ref(),
+        "15".as_ref(),
+        "--starts".as_ref(),
+        "1".as_ref(),
+        "--max-iters".as_ref(),
+        "60".as_ref(),
+        "--max-ranges".as_ref(),
+        "3000".as_ref(),
+    ]);
+    assert!(ok, "{err}");
+    // 40 s at 200 Hz.
+    let imu: usize = err
+        .split(" IMU samples")
+        .next()
+        .and_then(|s| s.rsplit(' ').next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("{err}"));
+    assert!(
+        err.contains(" 0 odometry records") && (7990..=8000).contains(&imu),
+        "{err}"
+    );
+    let file: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&blind).unwrap()).unwrap();
+    assert_eq!(file["training"]["poses"], "joint");
+    let (ok, out, err) = fusion(&[
+        "eval-range".as_ref(),
+        blind.as_os_str(),
+        c2.as_os_str(),
+        "--truth".as_ref(),
+        t2.as_os_str(),
+        "--tag-height".as_ref(),
+        "1.0".as_ref(),
+    ]);
+    assert!(ok, "{err}");
+    let s = scores(&out);
+    assert!(s.after < 0.85 * s.before, "{out}");
+    assert_eq!(s.bins.len(), 5, "{out}");
+    assert!(s.bins[4] > 1.5 * s.bins[0], "{out}");
+    assert!(out.contains("no odometry in the capture"), "{out}");
     let _ = std::fs::remove_dir_all(&dir);
 }

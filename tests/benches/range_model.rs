@@ -25,6 +25,7 @@ use cirrus_fusion::aoa::data::PoseTrack;
 use cirrus_fusion::range_model::data::{add_ranges, RangeSet};
 use cirrus_fusion::range_model::eval::{score, tag_rmse};
 use cirrus_fusion::range_model::fit::{fit, FitParams, Fitted, RangeSample};
+use cirrus_fusion::range_model::imu::ImuParams;
 use cirrus_fusion::range_model::joint::{refine, samples, segments, JointParams};
 use cirrus_fusion::range_model::kernel::KernelKind;
 use cirrus_fusion::range_model::{RangeModel, RangeTraining};
@@ -186,7 +187,14 @@ fn main() {
     let t = Instant::now();
     let mut rng = Pcg64Mcg::seed_from_u64(3);
     let captures: Vec<Capture> = train_captures.iter().map(|(c, _)| c.clone()).collect();
-    let seg = segments(&captures, 0.1, TAG_HEIGHT_M, &mut rng).expect("trajectories");
+    let seg = segments(
+        &captures,
+        0.1,
+        TAG_HEIGHT_M,
+        &ImuParams::default(),
+        &mut rng,
+    )
+    .expect("trajectories");
     let traj_rmse = |segs: &[cirrus_fusion::range_model::joint::Segment]| {
         let (mut se, mut sh, mut n) = (0.0, 0.0, 0usize);
         for (s, (_, truth)) in segs.iter().zip(&train_captures) {

@@ -25,7 +25,7 @@ pub mod scene;
 
 use std::f64::consts::TAU;
 
-use cirrus_protocol::capture::{CirRecord, OdometryRecord, RangeRecord, Record};
+use cirrus_protocol::capture::{CirRecord, ImuRecord, OdometryRecord, RangeRecord, Record};
 use cirrus_protocol::link::{Complex16, DsTwr, FpIndex};
 use cirrus_protocol::{DeviceId, DeviceTime, TICKS_PER_SECOND};
 use nalgebra::Complex;
@@ -35,7 +35,11 @@ use rand_pcg::Pcg64Mcg;
 
 use channel::{Path, PathKind, C_M_PER_NS};
 use motion::{body, body_height, wrap_angle, Person, Robot, BODY_RADIUS};
+use scene::TagMotion;
 pub use scene::{Scene, SceneError};
+
+/// Standard gravity, m/s² (what a level accelerometer at rest reads upwards).
+pub const GRAVITY_M_S2: f64 = 9.806_65;
 
 /// Accumulator index around which the chip places the first path (DW1000, 64 MHz PRF).
 pub const FIRST_PATH_INDEX: f64 = 745.0;
@@ -85,6 +89,8 @@ pub enum Event {
     Range(RangeRecord),
     /// Wheel odometry of a tag.
     Odometry(OdometryRecord),
+    /// An IMU sample of a hand-held tag.
+    Imu(ImuRecord),
     /// Where a person is.
     Person(PersonTruth),
     /// Where a tag is.
@@ -99,6 +105,7 @@ impl Event {
             Event::Cir(r) => Some(Record::Cir(r)),
             Event::Range(r) => Some(Record::Range(r)),
             Event::Odometry(r) => Some(Record::Odometry(r)),
+            Event::Imu(r) => Some(Record::Imu(r)),
             Event::Person(_) | Event::Tag(_) => None,
         }
     }
@@ -109,6 +116,7 @@ impl Event {
             Event::Cir(r) => r.t,
             Event::Range(r) => r.t,
             Event::Odometry(r) => r.t,
+            Event::Imu(r) => r.t,
             Event::Person(p) => p.t,
             Event::Tag(p) => p.t,
         }
@@ -258,7 +266,14 @@ impl Simulator {
                 }
             }
         }
-        let next_odometry = scene.tags.iter().map(|t| 1.0 / t.odometry_hz).collect();
+        let next_odometry = scene
+            .tags
+            .iter()
+            .map(|t| match t.motion {
+                TagMotion::Robot => 1.0 / t.odometry_hz,
+                TagMotion::HandHeld => 1.0 / t.imu_hz,
+            })
+            .collect();
         Ok(Self {
             room: channel::Room::new(&scene.room, scene.radio.carrier_ghz()),
             frame_s: scene.radio.frame_seconds(),
@@ -617,8 +632,13 @@ impl Simulator {
         }
     }
 
+    /// Wheel odometry of robots, IMU samples of hand-held tags.
     fn odometry(&mut self, c0: f64, c1: f64) {
         for i in 0..self.robots.len() {
+            if self.robots[i].spec().motion == TagMotion::HandHeld {
+                self.imu(i, c0, c1);
+                continue;
+            }
             let dt = 1.0 / self.robots[i].spec().odometry_hz;
             while self.next_odometry[i] < c1 {
                 let t = self.next_odometry[i];
@@ -638,6 +658,43 @@ impl Simulator {
                 }
                 self.next_odometry[i] += dt;
             }
+        }
+    }
+
+    /// A level IMU on a hand-held tag: specific force and angular rate in the tag's frame
+    /// (x where it points, y to its left, z up), plus the spec's biases and white noise.
+    fn imu(&mut self, i: usize, c0: f64, c1: f64) {
+        let spec = self.robots[i].spec().clone();
+        let dt = 1.0 / spec.imu_hz;
+        while self.next_odometry[i] < c1 {
+            let t = self.next_odometry[i];
+            self.next_odometry[i] += dt;
+            if t < c0 {
+                continue;
+            }
+            let Some(h) = self.robots[i].hand_state(t) else {
+                return;
+            };
+            let (s, c) = h.heading.sin_cos();
+            let truth_acc = [
+                c * h.acc[0] + s * h.acc[1],
+                -s * h.acc[0] + c * h.acc[1],
+                GRAVITY_M_S2,
+            ];
+            let truth_gyr = [0.0, 0.0, h.yaw_rate];
+            let rng = &mut self.odo_rng;
+            let mut acc = [0.0; 3];
+            let mut gyr = [0.0; 3];
+            for a in 0..3 {
+                acc[a] = truth_acc[a] + spec.acc_bias[a] + spec.acc_noise * standard_normal(rng);
+                gyr[a] = truth_gyr[a] + spec.gyr_bias[a] + spec.gyr_noise * standard_normal(rng);
+            }
+            self.events.push(Event::Imu(ImuRecord {
+                t,
+                device: DeviceId(spec.id),
+                acc,
+                gyr,
+            }));
         }
     }
 
@@ -766,6 +823,7 @@ impl SimRadio {
                 Event::Cir(c) => mine(c.rx),
                 Event::Range(r) => mine(r.a),
                 Event::Odometry(o) => mine(o.device),
+                Event::Imu(o) => mine(o.device),
                 Event::Person(_) | Event::Tag(_) => false,
             };
             if keep {

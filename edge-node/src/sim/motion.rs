@@ -6,7 +6,7 @@ use std::f64::consts::{PI, TAU};
 use rand::RngExt;
 use rand_pcg::Pcg64Mcg;
 
-use super::scene::{point_in_polygon, PersonKind, PersonSpec, Posture, TagSpec};
+use super::scene::{point_in_polygon, PersonKind, PersonSpec, Posture, TagMotion, TagSpec};
 
 /// One straight stretch (or a pause, when `from == to`) of a person's trajectory.
 #[derive(Debug, Clone, Copy)]
@@ -353,13 +353,112 @@ pub struct TagPose {
     pub heading: f64,
 }
 
-/// A differential-drive robot carrying a tag: drives straight between waypoints, turns on the
-/// spot at each.
+/// A hand-held tag's motion at one instant, in the room's frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct HandState {
+    /// Position, metres.
+    pub pos: [f64; 2],
+    /// Velocity, m/s.
+    pub vel: [f64; 2],
+    /// Acceleration, m/s².
+    pub acc: [f64; 2],
+    /// Where the tag points (its x axis), radians, unwrapped.
+    pub heading: f64,
+    /// Its rate of turn, rad/s.
+    pub yaw_rate: f64,
+}
+
+/// Period of a hand-held tag's sway about the walking direction, s.
+const SWAY_PERIOD_S: f64 = 7.0;
+
+/// The smooth path of a hand-held tag: a looped uniform cubic B-spline over the waypoints
+/// (continuous acceleration, so an IMU sees no impulses).
+#[derive(Debug, Clone)]
+struct HandPath {
+    ctrl: Vec<[f64; 2]>,
+    seg_s: f64,
+    sway: f64,
+}
+
+impl HandPath {
+    fn new(spec: &TagSpec) -> Self {
+        let n = spec.waypoints.len();
+        let mean_leg = (0..n)
+            .map(|i| dist(spec.waypoints[i], spec.waypoints[(i + 1) % n]))
+            .sum::<f64>()
+            / n as f64;
+        Self {
+            ctrl: spec.waypoints.clone(),
+            seg_s: mean_leg / spec.speed,
+            sway: spec.sway_rad,
+        }
+    }
+
+    fn at(&self, t: f64) -> HandState {
+        let n = self.ctrl.len();
+        let s = (t / self.seg_s).rem_euclid(n as f64);
+        // In [0, n): the segment index is exact.
+        #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
+        let i = (s.floor() as usize).min(n - 1);
+        let u = s - i as f64;
+        let (u2, u3) = (u * u, u * u * u);
+        let w = [
+            (1.0 - u).powi(3) / 6.0,
+            (3.0 * u3 - 6.0 * u2 + 4.0) / 6.0,
+            (-3.0 * u3 + 3.0 * u2 + 3.0 * u + 1.0) / 6.0,
+            u3 / 6.0,
+        ];
+        let d = 1.0 / self.seg_s;
+        let dw = [
+            -0.5 * (1.0 - u).powi(2) * d,
+            (1.5 * u2 - 2.0 * u) * d,
+            (-1.5 * u2 + u + 0.5) * d,
+            0.5 * u2 * d,
+        ];
+        let dd = d * d;
+        let ddw = [
+            (1.0 - u) * dd,
+            (3.0 * u - 2.0) * dd,
+            (1.0 - 3.0 * u) * dd,
+            u * dd,
+        ];
+        let (mut pos, mut vel, mut acc) = ([0.0; 2], [0.0; 2], [0.0; 2]);
+        for k in 0..4 {
+            let c = self.ctrl[(i + k) % n];
+            for a in 0..2 {
+                pos[a] += w[k] * c[a];
+                vel[a] += dw[k] * c[a];
+                acc[a] += ddw[k] * c[a];
+            }
+        }
+        let v2 = vel[0] * vel[0] + vel[1] * vel[1];
+        let (travel, turn) = if v2 > 1e-12 {
+            (
+                vel[1].atan2(vel[0]),
+                (vel[0] * acc[1] - vel[1] * acc[0]) / v2,
+            )
+        } else {
+            (0.0, 0.0)
+        };
+        let omega = TAU / SWAY_PERIOD_S;
+        HandState {
+            pos,
+            vel,
+            acc,
+            heading: travel + self.sway * (omega * t).sin(),
+            yaw_rate: turn + self.sway * omega * (omega * t).cos(),
+        }
+    }
+}
+
+/// A tag's carrier: a differential-drive robot (drives straight between waypoints, turns on
+/// the spot at each) or a hand (a smooth path, [`TagMotion::HandHeld`]).
 #[derive(Debug, Clone)]
 pub struct Robot {
     spec: TagSpec,
     legs: Vec<TagLeg>,
     next: usize,
+    hand: Option<HandPath>,
 }
 
 /// `a` wrapped into [−π, π).
@@ -379,11 +478,18 @@ impl Robot {
             from: h,
             to: h,
         }];
+        let hand = (spec.motion == TagMotion::HandHeld).then(|| HandPath::new(&spec));
         Self {
             spec,
             legs,
             next: 1,
+            hand,
         }
+    }
+
+    /// A hand-held tag's motion at `t` (`None` for a robot).
+    pub fn hand_state(&self, t: f64) -> Option<HandState> {
+        self.hand.as_ref().map(|h| h.at(t))
     }
 
     /// The tag's id.
@@ -436,6 +542,13 @@ impl Robot {
 
     /// Pose at time `t` ≥ 0.
     pub fn at(&mut self, t: f64) -> TagPose {
+        if let Some(h) = &self.hand {
+            let s = h.at(t);
+            return TagPose {
+                pos: s.pos,
+                heading: wrap_angle(s.heading),
+            };
+        }
         while self.legs.last().is_some_and(|l| l.t1() <= t) {
             self.extend();
         }

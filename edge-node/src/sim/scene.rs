@@ -185,13 +185,31 @@ fn default_pause() -> [f64; 2] {
     [0.0, 3.0]
 }
 
-/// A tag on a robot vacuum: differential drive through waypoints, wheel odometry.
+/// How a tag moves.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum TagMotion {
+    /// A robot vacuum: differential drive, straight between the waypoints and turning on the
+    /// spot at each, with wheel odometry.
+    #[default]
+    Robot,
+    /// Carried by hand at a fixed height: a smooth path (the uniform cubic B-spline whose
+    /// control points are the waypoints, looped, one segment per `mean leg / speed`), pointed
+    /// `sway_rad` either side of the walking direction (period 7 s), with a level IMU.
+    HandHeld,
+}
+
+/// A tag: a robot vacuum (differential drive through waypoints, wheel odometry) or a hand-held
+/// tag with an IMU.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct TagSpec {
     /// Its device id.
     pub id: u16,
-    /// Waypoints, driven in order and looped.
+    /// How it moves.
+    #[serde(default)]
+    pub motion: TagMotion,
+    /// Waypoints, driven in order and looped (hand-held: the path's control points).
     pub waypoints: Vec<[f64; 2]>,
     /// Driving speed, m/s.
     #[serde(default = "default_tag_speed")]
@@ -220,8 +238,38 @@ pub struct TagSpec {
     /// Frames the tag broadcasts per second, overriding `radio.rate_hz`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub rate_hz: Option<f64>,
+    /// Hand-held: how far the tag is turned either side of the walking direction, rad.
+    #[serde(default = "default_sway")]
+    pub sway_rad: f64,
+    /// Hand-held: IMU samples per second.
+    #[serde(default = "default_imu_hz")]
+    pub imu_hz: f64,
+    /// Hand-held: accelerometer noise per axis and sample, m/s².
+    #[serde(default = "default_acc_noise")]
+    pub acc_noise: f64,
+    /// Hand-held: gyroscope noise per axis and sample, rad/s.
+    #[serde(default = "default_gyr_noise")]
+    pub gyr_noise: f64,
+    /// Hand-held: accelerometer bias (tag frame: forward, left, up), m/s².
+    #[serde(default)]
+    pub acc_bias: [f64; 3],
+    /// Hand-held: gyroscope bias, rad/s.
+    #[serde(default)]
+    pub gyr_bias: [f64; 3],
 }
 
+fn default_sway() -> f64 {
+    0.5
+}
+fn default_imu_hz() -> f64 {
+    200.0
+}
+fn default_acc_noise() -> f64 {
+    0.05
+}
+fn default_gyr_noise() -> f64 {
+    0.005
+}
 fn default_tag_speed() -> f64 {
     0.25
 }
@@ -565,6 +613,28 @@ impl Scene {
                     format!("tag[{i}]"),
                     "speed, turn_rate, odometry_hz must be positive",
                 ));
+            }
+            if t.motion == TagMotion::HandHeld {
+                if t.waypoints.len() < 3 {
+                    return Err(invalid(
+                        format!("tag[{i}].waypoints"),
+                        "a hand-held tag's path needs at least 3 control points",
+                    ));
+                }
+                let finite = |v: &[f64]| v.iter().all(|x| x.is_finite());
+                if !(t.imu_hz > 0.0
+                    && t.imu_hz <= 2000.0
+                    && t.acc_noise >= 0.0
+                    && t.gyr_noise >= 0.0
+                    && t.sway_rad.abs() <= 1.5
+                    && finite(&t.acc_bias)
+                    && finite(&t.gyr_bias))
+                {
+                    return Err(invalid(
+                        format!("tag[{i}]"),
+                        "imu_hz must lie in (0, 2000], noises must be ≥ 0, |sway_rad| ≤ 1.5, biases finite",
+                    ));
+                }
             }
         }
         for (i, p) in self.people.iter().enumerate() {

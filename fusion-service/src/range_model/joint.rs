@@ -28,6 +28,7 @@ use cirrus_protocol::DeviceId;
 
 use super::fit::{gp_gradient, gp_len, pack_gp, unpack_gp, FitError, Fitted, RangeSample};
 use super::fitc::{Fitc, FitcError};
+use super::imu::{imu_term, Biases, ImuParams, ImuStep};
 use super::kernel::KernelKind;
 use super::norm;
 use super::range_vector;
@@ -80,6 +81,31 @@ impl Spline {
         )
     }
 
+    /// As [`Spline::basis`], with the weights' first and second derivatives in t.
+    pub fn basis_derivs(&self, t: f64) -> (usize, [f64; 4], [f64; 4], [f64; 4]) {
+        let (i, w) = self.basis(t);
+        let u = ((t - self.t0) / self.dt - i as f64).clamp(0.0, 1.0);
+        let u2 = u * u;
+        let d = 1.0 / self.dt;
+        let dd = d * d;
+        (
+            i,
+            w,
+            [
+                -0.5 * (1.0 - u).powi(2) * d,
+                (1.5 * u2 - 2.0 * u) * d,
+                (-1.5 * u2 + u + 0.5) * d,
+                0.5 * u2 * d,
+            ],
+            [
+                (1.0 - u) * dd,
+                (3.0 * u - 2.0) * dd,
+                (1.0 - 3.0 * u) * dd,
+                u * dd,
+            ],
+        )
+    }
+
     /// The pose at `t` (heading unwrapped).
     pub fn at(&self, t: f64) -> [f64; 3] {
         let (i, w) = self.basis(t);
@@ -119,13 +145,18 @@ pub struct OdometryStep {
     pub dtheta: f64,
 }
 
-/// One tag over one capture: its ranges, its odometry and the trajectory being estimated.
+/// One tag over one capture: its ranges, its motion sensor's records (wheel odometry, or an
+/// IMU with its biases) and the trajectory being estimated.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Segment {
     /// The ranges.
     pub ranges: Vec<TimedRange>,
     /// The odometry.
     pub odometry: Vec<OdometryStep>,
+    /// The IMU samples.
+    pub imu: Vec<ImuStep>,
+    /// With IMU samples, its biases (starting values on input, the estimate on output).
+    pub biases: Option<Biases>,
     /// The trajectory (its starting value on input, the estimate on output).
     pub spline: Spline,
 }
@@ -149,6 +180,8 @@ pub struct JointParams {
     pub dtheta_floor_rad: f64,
     /// Height of the tag's antenna above the floor, m.
     pub tag_height_m: f64,
+    /// The IMU's noise and biases, for tags with one.
+    pub imu: ImuParams,
 }
 
 impl Default for JointParams {
@@ -164,6 +197,7 @@ impl Default for JointParams {
             dtheta_rel: 0.03,
             dtheta_floor_rad: 5e-4,
             tag_height_m: 0.1,
+            imu: ImuParams::default(),
         }
     }
 }
@@ -216,7 +250,20 @@ impl Problem<'_> {
         &p[gp_len(self.m)..gp_len(self.m) + self.pairs]
     }
 
-    /// The pose of segment `s` at `t` from the parameter vector, with its basis.
+    /// Where the heading correction (Δθ₀, Δb) of an IMU segment sits in the parameter vector:
+    /// after its coefficients and biases.
+    fn turn_at(&self, s: usize) -> Option<usize> {
+        let seg = &self.segments[s];
+        seg.biases
+            .as_ref()
+            .map(|b| self.starts[s] + 3 * seg.spline.coef.len() + 3 * b.knots.len())
+    }
+
+    /// The pose of segment `s` at `t` from the parameter vector, with its basis. An IMU
+    /// segment's heading adds Δθ₀ + Δb·(t − t₀): a turn of the whole trajectory, and a drift
+    /// that the gyroscope's bias takes back (so its residuals do not change), moved as one
+    /// parameter each — the accelerometer and the ranges see them, and L-BFGS would otherwise
+    /// have to find them as a collective move of thousands of coefficients.
     fn pose(&self, p: &[f64], s: usize, t: f64) -> ([f64; 3], usize, [f64; 4]) {
         let (i, w) = self.segments[s].spline.basis(t);
         let base = self.starts[s] + 3 * i;
@@ -225,6 +272,9 @@ impl Problem<'_> {
             for (d, v) in q.iter_mut().enumerate() {
                 *v += wk * p[base + 3 * k + d];
             }
+        }
+        if let Some(r) = self.turn_at(s) {
+            q[2] += p[r] + p[r + 1] * (t - self.segments[s].spline.t0);
         }
         (q, base, w)
     }
@@ -285,9 +335,42 @@ impl Problem<'_> {
         f
     }
 
+    /// −log p(IMU | trajectory) − log p(biases), optionally adding its gradient into `grad`.
+    fn imu(&self, p: &[f64], mut grad: Option<&mut [f64]>) -> f64 {
+        let mut f = 0.0;
+        for (s, seg) in self.segments.iter().enumerate() {
+            let Some(biases) = &seg.biases else {
+                continue;
+            };
+            let (c0, nc, nb) = (
+                self.starts[s],
+                3 * seg.spline.coef.len(),
+                3 * biases.knots.len(),
+            );
+            let (coef, rest) = p[c0..c0 + nc + nb + 2].split_at(nc);
+            let (bias, turn) = rest.split_at(nb);
+            let g = grad.as_deref_mut().map(|g| {
+                let (gc, rest) = g[c0..c0 + nc + nb + 2].split_at_mut(nc);
+                let (gb, gt) = rest.split_at_mut(nb);
+                (gc, gb, gt)
+            });
+            f += imu_term(
+                &seg.spline,
+                biases,
+                &seg.imu,
+                coef,
+                bias,
+                [turn[0], turn[1]],
+                &self.p.imu,
+                g,
+            );
+        }
+        f
+    }
+
     fn objective(&self, p: &[f64]) -> Result<f64, FitcError> {
         let (xs, r) = self.inputs(p);
-        Ok(self.fitc(p).nll(&xs, &r)? + self.odometry(p, None))
+        Ok(self.fitc(p).nll(&xs, &r)? + self.odometry(p, None) + self.imu(p, None))
     }
 
     fn gradient(&self, p: &[f64]) -> Result<Vec<f64>, FitcError> {
@@ -319,10 +402,15 @@ impl Problem<'_> {
                         grad[base + 3 * k + d] += w[k] * gp[d];
                     }
                 }
+                if let Some(r) = self.turn_at(s) {
+                    grad[r] += gp[2];
+                    grad[r + 1] += gp[2] * (rg.t - seg.spline.t0);
+                }
                 n += 1;
             }
         }
         self.odometry(p, Some(&mut grad));
+        self.imu(p, Some(&mut grad));
         Ok(grad)
     }
 }
@@ -367,6 +455,10 @@ pub fn refine(
         }
         starts.push(x0.len());
         x0.extend(s.spline.coef.iter().flatten());
+        if let Some(b) = &s.biases {
+            x0.extend(b.knots.iter().flatten());
+            x0.extend([0.0, 0.0]);
+        }
     }
     let n: usize = segments.iter().map(|s| s.ranges.len()).sum();
     if n < 2 * m {
@@ -413,6 +505,25 @@ pub fn refine(
             debug_assert!(j < k);
             *c = [best[b], best[b + 1], best[b + 2]];
         }
+        if let Some(biases) = &mut seg.biases {
+            let b0 = starts[s] + 3 * k;
+            let n = biases.knots.len();
+            for (j, v) in biases.knots.iter_mut().enumerate() {
+                *v = [best[b0 + 3 * j], best[b0 + 3 * j + 1], best[b0 + 3 * j + 2]];
+            }
+            // Fold the heading correction in: a cubic B-spline reproduces a linear function
+            // with its values at t₀ + (j − 1)Δ as coefficients; the gyroscope's bias takes
+            // the drift back.
+            let (turn, drift) = (best[b0 + 3 * n], best[b0 + 3 * n + 1]);
+            let (t0, dt) = (seg.spline.t0, seg.spline.dt);
+            for (j, c) in seg.spline.coef.iter_mut().enumerate() {
+                c[2] += turn + drift * (j as f64 - 1.0) * dt;
+            }
+            for v in &mut biases.knots {
+                v[2] -= drift;
+            }
+            debug_assert!(t0.is_finite());
+        }
     }
     let ranges = samples(&segments, p.tag_height_m);
     let nll = fitc
@@ -441,8 +552,8 @@ pub fn refine(
 #[derive(Debug, thiserror::Error)]
 #[non_exhaustive]
 pub enum JointError {
-    /// No device of the captures has odometry: nothing to anchor the trajectory.
-    #[error("no tag with odometry in the captures: calibration without ground truth needs the tag's motion sensor")]
+    /// No device of the captures has odometry or an IMU: nothing to anchor the trajectory.
+    #[error("no tag with odometry or an IMU in the captures: calibration without ground truth needs the tag's motion sensor")]
     NoOdometry,
     /// The starting trajectory could not be made.
     #[error(transparent)]
@@ -475,13 +586,63 @@ pub struct Segments {
     pub tags: Vec<DeviceId>,
 }
 
-/// The starting trajectory of each tag with odometry in `captures` — the range + odometry
-/// filter's settled estimates (P4 §6.3) as a spline with knots every `knot_s` — with its
-/// ranges to surveyed anchors and its odometry over the same span.
+/// The devices with IMU samples in a capture.
+pub fn imu_devices(capture: &Capture) -> std::collections::BTreeSet<DeviceId> {
+    use cirrus_protocol::capture::Record;
+    capture
+        .records
+        .iter()
+        .filter_map(|r| match r {
+            Record::Imu(i) => Some(i.device),
+            _ => None,
+        })
+        .collect()
+}
+
+/// The finite ranges of `tag` to surveyed anchors within `span`, by time.
+fn tag_ranges(
+    capture: &Capture,
+    tag: DeviceId,
+    span: (f64, f64),
+    surveyed: &std::collections::BTreeMap<DeviceId, [f64; 3]>,
+    set: &mut super::data::RangeSet,
+) -> Vec<TimedRange> {
+    use cirrus_protocol::capture::Record;
+    let mut ranges: Vec<TimedRange> = capture
+        .records
+        .iter()
+        .filter_map(|r| match r {
+            Record::Range(g)
+                if (g.a == tag || g.b == tag)
+                    && g.range_m.is_finite()
+                    && g.t >= span.0
+                    && g.t <= span.1 =>
+            {
+                let other = if g.a == tag { g.b } else { g.a };
+                let anchor = *surveyed.get(&other)?;
+                Some(TimedRange {
+                    t: g.t,
+                    anchor,
+                    z: g.range_m,
+                    pair: set.pair(tag, other),
+                })
+            }
+            _ => None,
+        })
+        .collect();
+    ranges.sort_by(|a, b| a.t.total_cmp(&b.t));
+    ranges
+}
+
+/// The starting trajectory of each tag with a motion sensor in `captures`, as a spline with
+/// knots every `knot_s`, with its ranges to surveyed anchors and its sensor's records over the
+/// same span. With wheel odometry the start is the range + odometry filter's settled estimates
+/// (P4 §6.3); with an IMU (and no odometry) it is [`super::imu::start`].
 pub fn segments(
     captures: &[Capture],
     knot_s: f64,
     tag_height_m: f64,
+    imu_params: &ImuParams,
     rng: &mut impl rand::Rng,
 ) -> Result<Segments, JointError> {
     use crate::aoa::fused::{fused_poses, FusedParams};
@@ -534,26 +695,11 @@ pub fn segments(
                 [0, 1, 2].map(|d| a[d] + u * (b[d] - a[d]))
             };
             let spline = Spline::sample(t0, t1, knot_s, at);
-            let mut ranges = Vec::new();
+            let ranges = tag_ranges(capture, tag, (t0, t1), &surveyed, &mut set);
             let mut odometry = Vec::new();
             let mut last_odometry: Option<f64> = None;
             for r in &capture.records {
                 match r {
-                    Record::Range(g) if (g.a == tag || g.b == tag) && g.range_m.is_finite() => {
-                        let other = if g.a == tag { g.b } else { g.a };
-                        if g.t < t0 || g.t > t1 {
-                            continue;
-                        }
-                        let Some(&anchor) = surveyed.get(&other) else {
-                            continue;
-                        };
-                        ranges.push(TimedRange {
-                            t: g.t,
-                            anchor,
-                            z: g.range_m,
-                            pair: set.pair(tag, other),
-                        });
-                    }
                     Record::Odometry(o) if o.device == tag => {
                         if let Some(prev) = last_odometry.filter(|p| *p >= t0 && o.t <= t1) {
                             if o.dp.is_finite() && o.dtheta.is_finite() && o.t > prev {
@@ -576,6 +722,57 @@ pub fn segments(
             out.push(Segment {
                 ranges,
                 odometry,
+                imu: Vec::new(),
+                biases: None,
+                spline,
+            });
+            tags_out.push(tag);
+        }
+        let odometry_tags = crate::aoa::data::odometry_devices(capture);
+        for tag in imu_devices(capture).difference(&odometry_tags) {
+            let tag = *tag;
+            let imu: Vec<ImuStep> = capture
+                .records
+                .iter()
+                .filter_map(|r| match r {
+                    Record::Imu(i)
+                        if i.device == tag
+                            && i.t.is_finite()
+                            && i.acc.iter().chain(&i.gyr).all(|v| v.is_finite()) =>
+                    {
+                        Some(ImuStep {
+                            t: i.t,
+                            acc: [i.acc[0], i.acc[1]],
+                            gyr: i.gyr[2],
+                        })
+                    }
+                    _ => None,
+                })
+                .collect();
+            let (Some(first), Some(last)) = (imu.first(), imu.last()) else {
+                continue;
+            };
+            let (t0, t1) = (first.t, last.t);
+            if t1 - t0 < 4.0 * knot_s || (t1 - t0) / knot_s >= MAX_KNOTS {
+                if (t1 - t0) / knot_s >= MAX_KNOTS || !(t1 - t0).is_finite() {
+                    return Err(JointError::Span {
+                        seconds: t1 - t0,
+                        knot_s,
+                    });
+                }
+                continue;
+            }
+            let ranges = tag_ranges(capture, tag, (t0, t1), &surveyed, &mut set);
+            let Some((spline, biases)) =
+                super::imu::start(&ranges, &imu, tag_height_m, t0, t1, knot_s, imu_params)
+            else {
+                continue;
+            };
+            out.push(Segment {
+                ranges,
+                odometry: Vec::new(),
+                imu,
+                biases: Some(biases),
                 spline,
             });
             tags_out.push(tag);
@@ -663,8 +860,158 @@ mod tests {
         vec![Segment {
             ranges,
             odometry,
+            imu: Vec::new(),
+            biases: None,
             spline,
         }]
+    }
+
+    /// The circle's tag with a level IMU instead of odometry: 200 Hz, biases (0.05, −0.03)
+    /// m/s² and 0.01 rad/s, no noise; the start's heading off by 0.1 rad.
+    fn imu_problem_data(seconds: f64) -> Vec<Segment> {
+        let mut segs = problem_data(seconds);
+        let seg = &mut segs[0];
+        seg.odometry.clear();
+        let w: f64 = 0.25;
+        let mut t = 0.0;
+        while t < seconds {
+            let q = circle(t);
+            // p̈ = −w²(cos wt, sin wt): in the tag frame (heading wt + π/2) it points left.
+            let a = [-w * w * (w * t).cos(), -w * w * (w * t).sin()];
+            let (sn, cs) = q[2].sin_cos();
+            seg.imu.push(ImuStep {
+                t,
+                acc: [cs * a[0] + sn * a[1] + 0.05, -sn * a[0] + cs * a[1] - 0.03],
+                gyr: w + 0.01,
+            });
+            t += 0.005;
+        }
+        seg.biases = Some(Biases::constant(0.0, seconds, 1.0, [0.0, 0.0, 0.005]));
+        for c in &mut seg.spline.coef {
+            c[2] += 0.1;
+        }
+        segs
+    }
+
+    #[test]
+    fn the_imu_terms_gradient_matches_finite_differences() {
+        let segments = imu_problem_data(3.0);
+        let m = 3;
+        let mut x = vec![0.05f64.ln(), 0.5f64.ln(), 3.0f64.ln(), 0.0004f64.ln()];
+        for i in 0..m {
+            let a = 1.7 * i as f64 + 0.2;
+            x.extend([2.0 * a.cos(), 2.0 * a.sin(), 0.8]);
+        }
+        x.extend([0.01, -0.02, 0.03, 0.0]);
+        let starts = vec![x.len()];
+        x.extend(segments[0].spline.coef.iter().flatten());
+        let biases = segments[0].biases.as_ref().unwrap();
+        for (j, b) in biases.knots.iter().enumerate() {
+            x.extend([b[0] + 0.01 * j as f64, b[1] - 0.02, b[2] + 0.001 * j as f64]);
+        }
+        x.extend([0.03, -0.004]);
+        let pr = Problem {
+            kind: KernelKind::P2,
+            m,
+            pairs: 4,
+            segments: &segments,
+            p: JointParams::default(),
+            starts: starts.clone(),
+            n: segments[0].ranges.len(),
+        };
+        let g = pr.gradient(&x).unwrap();
+        let h = 1e-6;
+        // A spread of coefficients, every bias and both turn parameters.
+        let n = x.len();
+        let picks: Vec<usize> = (starts[0]..n - 14).step_by(5).chain(n - 14..n).collect();
+        for i in picks {
+            let (mut up, mut down) = (x.clone(), x.clone());
+            up[i] += h;
+            down[i] -= h;
+            let fd = (pr.objective(&up).unwrap() - pr.objective(&down).unwrap()) / (2.0 * h);
+            assert!(
+                (g[i] - fd).abs() < 1e-4 * fd.abs().max(1.0),
+                "parameter {i} of {n}: {} vs {fd}",
+                g[i]
+            );
+        }
+    }
+
+    #[test]
+    fn the_imu_start_finds_the_heading_and_the_gyroscopes_bias() {
+        // Walking speed (1 m/s on a circle of 1 m, 1 m/s² inwards), exact ranges to four
+        // anchors at 100 Hz, an exact IMU with biases (0.05, −0.03) m/s² and 0.01 rad/s: the
+        // start's heading, known only from the IMU, follows the truth to a few degrees and
+        // its gyroscope bias is within 2 mrad/s.
+        let walk = |t: f64| {
+            [
+                2.0 + t.cos(),
+                2.0 + t.sin(),
+                t + std::f64::consts::FRAC_PI_2,
+            ]
+        };
+        let anchors = [
+            [0.2, 0.2, 0.9],
+            [4.0, 0.2, 0.9],
+            [4.0, 4.1, 0.9],
+            [0.2, 4.1, 0.9],
+        ];
+        let seconds = 20.0;
+        let mut ranges = Vec::new();
+        let mut imu = Vec::new();
+        for k in 0..2000 {
+            let t = f64::from(k) * 0.01;
+            let a = anchors[k as usize % 4];
+            ranges.push(TimedRange {
+                t,
+                anchor: a,
+                z: norm(&range_vector(walk(t), 0.1, a)),
+                pair: k as usize % 4,
+            });
+        }
+        for k in 0..4000 {
+            let t = f64::from(k) * 0.005;
+            let q = walk(t);
+            let acc = [-t.cos(), -t.sin()];
+            let (sn, cs) = q[2].sin_cos();
+            imu.push(ImuStep {
+                t,
+                acc: [
+                    cs * acc[0] + sn * acc[1] + 0.05,
+                    -sn * acc[0] + cs * acc[1] - 0.03,
+                ],
+                gyr: 1.0 + 0.01,
+            });
+        }
+        let (spline, biases) = super::super::imu::start(
+            &ranges,
+            &imu,
+            0.1,
+            0.0,
+            seconds - 0.01,
+            0.1,
+            &ImuParams::default(),
+        )
+        .expect("a start");
+        assert!(
+            (biases.knots[0][2] - 0.01).abs() < 0.002,
+            "{:?}",
+            biases.knots[0]
+        );
+        for k in 1..19 {
+            let t = f64::from(k);
+            let (e, q) = (spline.at(t), walk(t));
+            assert!(
+                crate::tag_tracker::wrap_pi(e[2] - q[2]).abs() < 0.06,
+                "{t} s: heading {} vs {}",
+                e[2],
+                q[2]
+            );
+            assert!(
+                (e[0] - q[0]).hypot(e[1] - q[1]) < 0.03,
+                "{t} s: {e:?} vs {q:?}"
+            );
+        }
     }
 
     #[test]

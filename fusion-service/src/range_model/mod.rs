@@ -8,6 +8,7 @@
 //! - [`fit`]: maximum-likelihood fitting of all parameters, with offsets per tag–anchor pair;
 //! - [`joint`]: calibration without ground truth — the trajectory and the model together,
 //!   with odometry as the trajectory's prior (P2 §4);
+//! - [`imu`]: the IMU as that prior instead (P2 eq. 2.15–2.16, 2.19–2.20), for a level IMU;
 //! - [`data`]: range vectors and measured ranges from captures and tag poses;
 //! - [`eval`]: the error's standard deviation before and after correction, by confidence;
 //! - [`RangeModel`]: a fitted model ready to correct ranges, saved as JSON.
@@ -16,6 +17,7 @@ pub mod data;
 pub mod eval;
 pub mod fit;
 pub mod fitc;
+pub mod imu;
 pub mod joint;
 pub mod kernel;
 

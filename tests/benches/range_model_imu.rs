@@ -1,0 +1,200 @@
+//! Calibration of the range model without ground truth with an IMU as the only motion sensor
+//! (thesis P2 §4), on the simulated hand-held tag (edge-node/scenes/hand-held-tag.toml: level
+//! IMU at 200 Hz with biases, ranges with the tag's angle-dependent bias):
+//! `cargo bench -p cirrus-tests --bench range_model_imu`.
+//!
+//! Simulates three training captures (scene seeds 71–73, `CIRRUS_RANGE_SECONDS` each, default
+//! 90 s) and two held-out ones (seeds 81, 82, 60 s). Prints, for the model fitted with the
+//! ground-truth poses (the reference), fitted to the starting trajectory (ranges + IMU, no
+//! model), and refined jointly with the trajectories and the IMU's biases (P2 eq. 2.14): the
+//! time, the held-out ranges' error std before and after correction, and the trajectories'
+//! error against the truth. `CIRRUS_RANGE_STARTS` sets the random starts (default 3),
+//! `CIRRUS_RANGE_KNOT` the spline's knot spacing (default 0.1 s, as `calibrate-range`),
+//! `CIRRUS_RANGE_ITERS` the joint's L-BFGS iterations (default 200).
+
+// Printing the figures is this program's purpose.
+#![allow(clippy::print_stdout)]
+#![allow(clippy::cast_precision_loss)] // counts
+
+use std::collections::BTreeMap;
+use std::time::Instant;
+
+use cirrus_fusion::aoa::data::PoseTrack;
+use cirrus_fusion::range_model::data::{add_ranges, RangeSet};
+use cirrus_fusion::range_model::eval::score;
+use cirrus_fusion::range_model::fit::{fit, FitParams, Fitted, RangeSample};
+use cirrus_fusion::range_model::imu::ImuParams;
+use cirrus_fusion::range_model::joint::{refine, samples, segments, JointParams, Segment};
+use cirrus_fusion::range_model::{RangeModel, RangeTraining};
+use cirrus_fusion::tag_tracker::wrap_pi;
+use cirrus_protocol::capture::Capture;
+use cirrus_protocol::DeviceId;
+use cirrus_tests::pipeline::scene;
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
+use rand_pcg::Pcg64Mcg;
+
+const TAG: DeviceId = DeviceId(9);
+const TAG_HEIGHT_M: f64 = 1.0;
+const MAX_RANGES: usize = 25_000;
+
+fn simulate(seconds: f64, seed: u64) -> (Capture, BTreeMap<DeviceId, PoseTrack>) {
+    let mut sc = scene("hand-held-tag.toml");
+    sc.seed = seed;
+    cirrus_fusion::aoa::data::simulate(sc, seconds).expect("a valid scene")
+}
+
+fn env<T: std::str::FromStr>(key: &str, default: T) -> T {
+    std::env::var(key)
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(default)
+}
+
+fn main() {
+    let seconds: f64 = env("CIRRUS_RANGE_SECONDS", 90.0);
+    let starts: usize = env("CIRRUS_RANGE_STARTS", 3);
+    let knot_s: f64 = env("CIRRUS_RANGE_KNOT", 0.1);
+    let iters: u64 = env("CIRRUS_RANGE_ITERS", 200);
+    let t = Instant::now();
+    let train: Vec<_> = (71..=73).map(|s| simulate(seconds, s)).collect();
+    let held: Vec<_> = [81, 82].into_iter().map(|s| simulate(60.0, s)).collect();
+    let mut truth_set = RangeSet::default();
+    for (c, truth) in &train {
+        add_ranges(&mut truth_set, c, truth, TAG_HEIGHT_M, 0.1);
+    }
+    let mut test = RangeSet {
+        pairs: truth_set.pairs.clone(),
+        ..RangeSet::default()
+    };
+    for (c, truth) in &held {
+        add_ranges(&mut test, c, truth, TAG_HEIGHT_M, 0.1);
+    }
+    let mut rng = Pcg64Mcg::seed_from_u64(1);
+    truth_set.samples.shuffle(&mut rng);
+    truth_set.samples.truncate(MAX_RANGES);
+    println!(
+        "simulated in {:.1} s: {} training ranges with true poses (seeds 71–73, {seconds} s each), {} held-out (seeds 81, 82, 60 s each)",
+        t.elapsed().as_secs_f64(),
+        truth_set.samples.len(),
+        test.samples.len(),
+    );
+    let make =
+        |fitted: &Fitted, samples: &[RangeSample], pairs: &[(DeviceId, DeviceId)], poses: &str| {
+            RangeModel::from_fit(
+                fitted,
+                samples,
+                pairs,
+                RangeTraining {
+                    poses: poses.into(),
+                    captures: vec!["hand-held-tag seeds 71-73".into()],
+                    samples: samples.len(),
+                    nll_per_range: fitted.nll / samples.len() as f64,
+                    tag_height_m: TAG_HEIGHT_M,
+                },
+            )
+            .expect("a model")
+        };
+    let p = FitParams {
+        starts,
+        ..FitParams::default()
+    };
+    println!();
+    println!("| model (P2 kernel, M = 30) | time | held-out range error std before → after | mean before → after | trajectory RMSE |");
+    println!("|---|---|---|---|---|");
+    let report = |label: &str, secs: f64, model: &RangeModel, traj: &str| {
+        let s = score(model, &test, 5);
+        println!(
+            "| {label} | {secs:.0} s | {:.3} → {:.3} m ({:+.0} %) | {:+.3} → {:+.3} m | {traj} |",
+            s.before_std_m,
+            s.after_std_m,
+            100.0 * (s.after_std_m / s.before_std_m - 1.0),
+            s.before_mean_m,
+            s.after_mean_m,
+        );
+    };
+    let t = Instant::now();
+    let reference = fit(&truth_set.samples, truth_set.pairs.len(), &p, &mut rng).expect("a fit");
+    let reference = make(&reference, &truth_set.samples, &truth_set.pairs, "truth");
+    report(
+        "ground-truth poses (P1)",
+        t.elapsed().as_secs_f64(),
+        &reference,
+        "–",
+    );
+
+    let traj_rmse = |segs: &[Segment]| {
+        let (mut se, mut sh, mut n) = (0.0, 0.0, 0usize);
+        for (s, (_, truth)) in segs.iter().zip(&train) {
+            for r in &s.ranges {
+                if let Some(q) = truth[&TAG].at(r.t, 0.1) {
+                    let e = s.spline.at(r.t);
+                    se += (e[0] - q[0]).powi(2) + (e[1] - q[1]).powi(2);
+                    sh += wrap_pi(e[2] - q[2]).powi(2);
+                    n += 1;
+                }
+            }
+        }
+        let n = n.max(1) as f64;
+        format!(
+            "{:.3} m / {:.1}°",
+            (se / n).sqrt(),
+            (sh / n).sqrt().to_degrees()
+        )
+    };
+    let t = Instant::now();
+    let mut rng = Pcg64Mcg::seed_from_u64(3);
+    let captures: Vec<Capture> = train.iter().map(|(c, _)| c.clone()).collect();
+    let imu = ImuParams::default();
+    let seg = segments(&captures, knot_s, TAG_HEIGHT_M, &imu, &mut rng).expect("trajectories");
+    let start_secs = t.elapsed().as_secs_f64();
+    let mut first_samples = samples(&seg.segments, TAG_HEIGHT_M);
+    first_samples.shuffle(&mut rng);
+    first_samples.truncate(MAX_RANGES);
+    let stage1 = fit(&first_samples, seg.pairs.len(), &p, &mut rng).expect("a fit");
+    let model1 = make(&stage1, &first_samples, &seg.pairs, "start");
+    report(
+        "starting trajectory (ranges + IMU, no model)",
+        t.elapsed().as_secs_f64(),
+        &model1,
+        &traj_rmse(&seg.segments),
+    );
+    let jp = JointParams {
+        tag_height_m: TAG_HEIGHT_M,
+        imu,
+        max_iters: iters,
+        ..JointParams::default()
+    };
+    let joint = refine(&stage1, seg.segments.clone(), &jp).expect("a joint fit");
+    let secs = t.elapsed().as_secs_f64();
+    let all = samples(&joint.segments, TAG_HEIGHT_M);
+    let model2 = make(&joint.fitted, &all, &seg.pairs, "joint");
+    report(
+        "**no ground truth: joint MAP with the IMU (P2 §4)**",
+        secs,
+        &model2,
+        &traj_rmse(&joint.segments),
+    );
+    let bias = |segs: &[Segment]| -> String {
+        segs.iter()
+            .filter_map(|s| s.biases.as_ref())
+            .map(|b| {
+                let n = b.knots.len() as f64;
+                let m = |d: usize| b.knots.iter().map(|k| k[d]).sum::<f64>() / n;
+                format!("[{:+.3}, {:+.3}] m/s², {:+.4} rad/s", m(0), m(1), m(2))
+            })
+            .collect::<Vec<_>>()
+            .join("; ")
+    };
+    println!();
+    println!(
+        "{} ranges, {} IMU samples, {} spline knots; starting trajectories in {start_secs:.1} s; joint: {} iterations, objective {:.0} → {:.0}",
+        all.len(),
+        seg.segments.iter().map(|s| s.imu.len()).sum::<usize>(),
+        seg.segments.iter().map(|s| s.spline.coef.len()).sum::<usize>(),
+        joint.iterations,
+        joint.objective.0,
+        joint.objective.1
+    );
+    println!("IMU biases (mean over each capture's knots; simulated [+0.080, −0.050] m/s², +0.0120 rad/s): start {}; joint {}", bias(&seg.segments), bias(&joint.segments));
+}
