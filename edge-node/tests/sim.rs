@@ -105,6 +105,24 @@ fn bad_scenes_name_the_key() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("person[0].pos"), "{e}");
+    // A hand-held tag needs a path of three control points, and an IMU rate.
+    let tag = "[[tag]]\nid = 9\nmotion = \"hand-held\"\nwaypoints = [[1.0, 1.0], [2.0, 2.0], [3.0, 1.0]]\n";
+    assert!(Scene::from_toml_str(&format!("{base}{tag}")).is_ok());
+    let e = Scene::from_toml_str(&format!("{base}{}", tag.replace(", [3.0, 1.0]]", "]")))
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("tag[0].waypoints") && e.contains("3 control points"),
+        "{e}"
+    );
+    let e = Scene::from_toml_str(&format!("{base}{tag}imu_hz = 0.0\n"))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("tag[0]") && e.contains("imu_hz"), "{e}");
+    let e = Scene::from_toml_str(&format!("{base}{}", tag.replace("hand-held", "handheld")))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("handheld"), "{e}");
 }
 
 #[test]

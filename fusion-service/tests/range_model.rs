@@ -61,6 +61,38 @@ fn scores(out: &str) -> Scores {
     }
 }
 
+/// `calibrate-range CAPTURE --out MODEL` without ground truth, small (M = 15, one start, 60
+/// iterations, 3 000 ranges for the first fit), the tag's antenna `tag_height` m up: its
+/// standard error, after checking that it wrote a model made that way.
+fn calibrate_without_truth(
+    capture: &std::path::Path,
+    out: &std::path::Path,
+    tag_height: f64,
+) -> String {
+    let height = tag_height.to_string();
+    let (ok, _, err) = fusion(&[
+        "calibrate-range".as_ref(),
+        capture.as_os_str(),
+        "--out".as_ref(),
+        out.as_os_str(),
+        "--tag-height".as_ref(),
+        height.as_ref(),
+        "--pseudo".as_ref(),
+        "15".as_ref(),
+        "--starts".as_ref(),
+        "1".as_ref(),
+        "--max-iters".as_ref(),
+        "60".as_ref(),
+        "--max-ranges".as_ref(),
+        "3000".as_ref(),
+    ]);
+    assert!(ok, "{err}");
+    let file: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out).unwrap()).unwrap();
+    assert_eq!(file["training"]["poses"], "joint");
+    err
+}
+
 #[test]
 fn a_calibrated_model_removes_most_of_the_pose_dependent_error() {
     let dir = std::env::temp_dir().join(format!("cirrus-range-model-{}", std::process::id()));
@@ -114,25 +146,8 @@ fn a_calibrated_model_removes_most_of_the_pose_dependent_error() {
     // Without ground truth (P2 §4): the trajectory from ranges and odometry, refined with the
     // model; scored against the truth of the other capture.
     let blind = dir.join("blind.json");
-    let (ok, _, err) = fusion(&[
-        "calibrate-range".as_ref(),
-        c1.as_os_str(),
-        "--out".as_ref(),
-        blind.as_os_str(),
-        "--pseudo".as_ref(),
-        "15".as_ref(),
-        "--starts".as_ref(),
-        "1".as_ref(),
-        "--max-iters".as_ref(),
-        "60".as_ref(),
-        "--max-ranges".as_ref(),
-        "3000".as_ref(),
-    ]);
-    assert!(ok, "{err}");
+    let err = calibrate_without_truth(&c1, &blind, 0.1);
     assert!(err.contains("refined together"), "{err}");
-    let file: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&blind).unwrap()).unwrap();
-    assert_eq!(file["training"]["poses"], "joint");
     let (ok, out, err) = fusion(&[
         "eval-range".as_ref(),
         blind.as_os_str(),
@@ -168,23 +183,7 @@ fn a_model_calibrated_from_ranges_and_an_imu_alone_corrects_the_ranges() {
     let (c1, _) = common::vacuum::write_scene_capture(&dir, "hand-held-tag", 40.0, 71);
     let (c2, t2) = common::vacuum::write_scene_capture(&dir, "hand-held-tag", 30.0, 81);
     let blind = dir.join("imu.json");
-    let (ok, _, err) = fusion(&[
-        "calibrate-range".as_ref(),
-        c1.as_os_str(),
-        "--out".as_ref(),
-        blind.as_os_str(),
-        "--tag-height".as_ref(),
-        "1.0".as_ref(),
-        "--pseudo".as_ref(),
-        "15".as_ref(),
-        "--starts".as_ref(),
-        "1".as_ref(),
-        "--max-iters".as_ref(),
-        "60".as_ref(),
-        "--max-ranges".as_ref(),
-        "3000".as_ref(),
-    ]);
-    assert!(ok, "{err}");
+    let err = calibrate_without_truth(&c1, &blind, 1.0);
     // 40 s at 200 Hz.
     let imu: usize = err
         .split(" IMU samples")
@@ -196,9 +195,6 @@ fn a_model_calibrated_from_ranges_and_an_imu_alone_corrects_the_ranges() {
         err.contains(" 0 odometry records") && (7990..=8000).contains(&imu),
         "{err}"
     );
-    let file: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&blind).unwrap()).unwrap();
-    assert_eq!(file["training"]["poses"], "joint");
     let (ok, out, err) = fusion(&[
         "eval-range".as_ref(),
         blind.as_os_str(),

@@ -27,22 +27,15 @@ use cirrus_fusion::config::{Config, Overrides};
 use cirrus_fusion::eval::{EvalEvent, Evaluator};
 use cirrus_fusion::tag_tracker::wrap_pi;
 use cirrus_protocol::DeviceId;
-use cirrus_tests::pipeline::scene;
+use cirrus_tests::pipeline::{env_or, scene};
 
 const TAG: DeviceId = DeviceId(9);
 
-fn env<T: std::str::FromStr>(key: &str, default: T) -> T {
-    std::env::var(key)
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(default)
-}
-
 fn main() {
-    let seconds: f64 = env("CIRRUS_LEARN_SECONDS", 300.0);
-    let interval: f64 = env("CIRRUS_LEARN_INTERVAL", 60.0);
-    let retrain: usize = env("CIRRUS_LEARN_RETRAIN", 10_000);
-    let extra: String = env("CIRRUS_LEARN_TAGS", String::new());
+    let seconds: f64 = env_or("CIRRUS_LEARN_SECONDS", 300.0);
+    let interval: f64 = env_or("CIRRUS_LEARN_INTERVAL", 60.0);
+    let retrain: usize = env_or("CIRRUS_LEARN_RETRAIN", 10_000);
+    let extra: String = env_or("CIRRUS_LEARN_TAGS", String::new());
     let mut sc = scene("vacuum-tag.toml");
     sc.seed = 31;
     let started = Instant::now();

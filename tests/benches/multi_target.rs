@@ -2,7 +2,9 @@
 //! `cargo bench -p cirrus-tests --bench multi_target`. For every CIR with a target path
 //! (tracking profile, 40 s, after 8 s), the later leading edges are compared with the excess
 //! delays of the two people: near the person the first edge did not match ("the other
-//! person"), near the same person, or neither (within 1.5 ns).
+//! person"), near the same person, or neither (within 1.5 ns). First, from the ground truth
+//! alone: how often each person is the nearer one (smaller excess path) on enough ellipses
+//! for first echoes to locate them (seeds 100–111, 10–60 s).
 
 // Printing the figures is this program's purpose.
 #![allow(clippy::print_stdout)]
@@ -15,7 +17,66 @@ use cirrus_edge::sim::{Event, Simulator};
 use cirrus_protocol::DeviceId;
 use cirrus_tests::pipeline::scene;
 
+/// Share of 10 Hz samples in which both people are the nearer one on at least three ellipses,
+/// and per person the distribution of that count.
+fn first_echo_visibility() {
+    let mut counts = [[0usize; 7]; 2];
+    let (mut both, mut n) = (0usize, 0usize);
+    for seed in 100..112u64 {
+        let mut sc = scene("two-people.toml");
+        sc.seed = seed;
+        let devs: Vec<[f64; 3]> = sc.devices.iter().map(|d| d.pos).collect();
+        let mut sim = Simulator::new(sc).expect("a valid scene");
+        let mut people: BTreeMap<String, [f64; 2]> = BTreeMap::new();
+        let mut next = 10.0;
+        sim.run_until(60.0, &mut |e| {
+            let Event::Person(p) = e else {
+                return;
+            };
+            people.insert(p.id, [p.x, p.y]);
+            if p.t < next || people.len() != 2 {
+                return;
+            }
+            next += 0.1;
+            n += 1;
+            let pos: Vec<[f64; 2]> = people.values().copied().collect();
+            let d = |a: [f64; 3], q: [f64; 2]| {
+                ((a[0] - q[0]).powi(2) + (a[1] - q[1]).powi(2) + (a[2] - 1.25).powi(2)).sqrt()
+            };
+            let mut first = [0usize; 2];
+            for (i, a) in devs.iter().enumerate() {
+                for b in &devs[i + 1..] {
+                    let path = |q: [f64; 2]| d(*a, q) + d(*b, q);
+                    first[usize::from(path(pos[0]) >= path(pos[1]))] += 1;
+                }
+            }
+            for k in 0..2 {
+                counts[k][first[k].min(6)] += 1;
+            }
+            both += usize::from(first.iter().all(|&f| f >= 3));
+        });
+    }
+    let pct = |v: usize| 100.0 * v as f64 / n.max(1) as f64;
+    println!(
+        "first echoes, from the truth ({n} samples): both people the nearer one on ≥ 3 ellipses in {:.1} % of them",
+        pct(both)
+    );
+    for (k, c) in counts.iter().enumerate() {
+        let s: Vec<String> = c
+            .iter()
+            .enumerate()
+            .map(|(e, v)| format!("{e}: {:.0} %", pct(*v)))
+            .collect();
+        println!(
+            "  person {k}, ellipses on which they are the nearer: {}",
+            s.join(", ")
+        );
+    }
+    println!();
+}
+
 fn main() {
+    first_echo_visibility();
     let sc = scene("two-people.toml");
     let pos: BTreeMap<DeviceId, [f64; 3]> =
         sc.devices.iter().map(|d| (DeviceId(d.id), d.pos)).collect();

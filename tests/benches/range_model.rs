@@ -28,11 +28,11 @@ use cirrus_fusion::range_model::fit::{fit, FitParams, Fitted, RangeSample};
 use cirrus_fusion::range_model::imu::ImuParams;
 use cirrus_fusion::range_model::joint::{refine, samples, segments, JointParams};
 use cirrus_fusion::range_model::kernel::KernelKind;
-use cirrus_fusion::range_model::{RangeModel, RangeTraining};
+use cirrus_fusion::range_model::RangeModel;
 use cirrus_fusion::tag_tracker::{wrap_pi, TagParams};
 use cirrus_protocol::capture::Capture;
 use cirrus_protocol::DeviceId;
-use cirrus_tests::pipeline::scene;
+use cirrus_tests::pipeline::{env_or, range_model, simulate_tags};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rand_pcg::Pcg64Mcg;
@@ -41,21 +41,12 @@ const TAG: DeviceId = DeviceId(9);
 const TAG_HEIGHT_M: f64 = 0.1;
 
 fn simulate(seconds: f64, seed: u64) -> (Capture, BTreeMap<DeviceId, PoseTrack>) {
-    let mut sc = scene("vacuum-tag.toml");
-    sc.seed = seed;
-    cirrus_fusion::aoa::data::simulate(sc, seconds).expect("a valid scene")
-}
-
-fn env<T: std::str::FromStr>(key: &str, default: T) -> T {
-    std::env::var(key)
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(default)
+    simulate_tags("vacuum-tag.toml", seconds, seed)
 }
 
 fn main() {
-    let seconds: f64 = env("CIRRUS_RANGE_SECONDS", 90.0);
-    let starts: usize = env("CIRRUS_RANGE_STARTS", 3);
+    let seconds: f64 = env_or("CIRRUS_RANGE_SECONDS", 90.0);
+    let starts: usize = env_or("CIRRUS_RANGE_STARTS", 3);
     let t = Instant::now();
     let mut train = RangeSet::default();
     let mut train_captures = Vec::new();
@@ -140,19 +131,14 @@ fn main() {
     };
     let make =
         |fitted: &Fitted, samples: &[RangeSample], pairs: &[(DeviceId, DeviceId)], poses: &str| {
-            RangeModel::from_fit(
+            range_model(
                 fitted,
                 samples,
                 pairs,
-                RangeTraining {
-                    poses: poses.into(),
-                    captures: vec!["vacuum-tag seeds 51-53".into()],
-                    samples: samples.len(),
-                    nll_per_range: fitted.nll / samples.len() as f64,
-                    tag_height_m: TAG_HEIGHT_M,
-                },
+                poses,
+                "vacuum-tag seeds 51-53",
+                TAG_HEIGHT_M,
             )
-            .expect("a model")
         };
     let mut first = None;
     for (kind, m, k) in [

@@ -25,11 +25,11 @@ use cirrus_fusion::range_model::eval::score;
 use cirrus_fusion::range_model::fit::{fit, FitParams, Fitted, RangeSample};
 use cirrus_fusion::range_model::imu::ImuParams;
 use cirrus_fusion::range_model::joint::{refine, samples, segments, JointParams, Segment};
-use cirrus_fusion::range_model::{RangeModel, RangeTraining};
+use cirrus_fusion::range_model::RangeModel;
 use cirrus_fusion::tag_tracker::wrap_pi;
 use cirrus_protocol::capture::Capture;
 use cirrus_protocol::DeviceId;
-use cirrus_tests::pipeline::scene;
+use cirrus_tests::pipeline::{env_or, range_model, simulate_tags};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rand_pcg::Pcg64Mcg;
@@ -39,23 +39,14 @@ const TAG_HEIGHT_M: f64 = 1.0;
 const MAX_RANGES: usize = 25_000;
 
 fn simulate(seconds: f64, seed: u64) -> (Capture, BTreeMap<DeviceId, PoseTrack>) {
-    let mut sc = scene("hand-held-tag.toml");
-    sc.seed = seed;
-    cirrus_fusion::aoa::data::simulate(sc, seconds).expect("a valid scene")
-}
-
-fn env<T: std::str::FromStr>(key: &str, default: T) -> T {
-    std::env::var(key)
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(default)
+    simulate_tags("hand-held-tag.toml", seconds, seed)
 }
 
 fn main() {
-    let seconds: f64 = env("CIRRUS_RANGE_SECONDS", 90.0);
-    let starts: usize = env("CIRRUS_RANGE_STARTS", 3);
-    let knot_s: f64 = env("CIRRUS_RANGE_KNOT", 0.1);
-    let iters: u64 = env("CIRRUS_RANGE_ITERS", 200);
+    let seconds: f64 = env_or("CIRRUS_RANGE_SECONDS", 90.0);
+    let starts: usize = env_or("CIRRUS_RANGE_STARTS", 3);
+    let knot_s: f64 = env_or("CIRRUS_RANGE_KNOT", 0.1);
+    let iters: u64 = env_or("CIRRUS_RANGE_ITERS", 200);
     let t = Instant::now();
     let train: Vec<_> = (71..=73).map(|s| simulate(seconds, s)).collect();
     let held: Vec<_> = [81, 82].into_iter().map(|s| simulate(60.0, s)).collect();
@@ -81,19 +72,14 @@ fn main() {
     );
     let make =
         |fitted: &Fitted, samples: &[RangeSample], pairs: &[(DeviceId, DeviceId)], poses: &str| {
-            RangeModel::from_fit(
+            range_model(
                 fitted,
                 samples,
                 pairs,
-                RangeTraining {
-                    poses: poses.into(),
-                    captures: vec!["hand-held-tag seeds 71-73".into()],
-                    samples: samples.len(),
-                    nll_per_range: fitted.nll / samples.len() as f64,
-                    tag_height_m: TAG_HEIGHT_M,
-                },
+                poses,
+                "hand-held-tag seeds 71-73",
+                TAG_HEIGHT_M,
             )
-            .expect("a model")
         };
     let p = FitParams {
         starts,

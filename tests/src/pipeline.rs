@@ -17,6 +17,55 @@ pub fn scene(name: &str) -> Scene {
     Scene::from_toml_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
 }
 
+/// The environment variable `key` parsed, or `default` (the benches' knobs).
+pub fn env_or<T: std::str::FromStr>(key: &str, default: T) -> T {
+    std::env::var(key)
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(default)
+}
+
+/// `seconds` of scene `name` with `seed`: the capture and the tags' true poses.
+pub fn simulate_tags(
+    name: &str,
+    seconds: f64,
+    seed: u64,
+) -> (
+    cirrus_protocol::capture::Capture,
+    std::collections::BTreeMap<cirrus_protocol::DeviceId, cirrus_fusion::aoa::data::PoseTrack>,
+) {
+    let mut sc = scene(name);
+    sc.seed = seed;
+    cirrus_fusion::aoa::data::simulate(sc, seconds).expect("a valid scene")
+}
+
+/// A range model from a bench's fit: its training named after the poses it used ("truth",
+/// "joint", …) and the captures.
+pub fn range_model(
+    fitted: &cirrus_fusion::range_model::fit::Fitted,
+    samples: &[cirrus_fusion::range_model::fit::RangeSample],
+    pairs: &[(cirrus_protocol::DeviceId, cirrus_protocol::DeviceId)],
+    poses: &str,
+    captures: &str,
+    tag_height_m: f64,
+) -> cirrus_fusion::range_model::RangeModel {
+    #[allow(clippy::cast_precision_loss)] // a count of ranges
+    let per_range = fitted.nll / samples.len().max(1) as f64;
+    cirrus_fusion::range_model::RangeModel::from_fit(
+        fitted,
+        samples,
+        pairs,
+        cirrus_fusion::range_model::RangeTraining {
+            poses: poses.into(),
+            captures: vec![captures.into()],
+            samples: samples.len(),
+            nll_per_range: per_range,
+            tag_height_m,
+        },
+    )
+    .expect("a model")
+}
+
 /// What the filters found over a simulated run.
 #[derive(Debug, Clone, Default)]
 pub struct Detections {

@@ -893,16 +893,42 @@ mod tests {
         segs
     }
 
+    /// The GP part of a parameter vector: log θ, log σ², `m` pseudo-inputs on a circle (angle
+    /// `step`·i + `phase`), four offsets.
+    fn gp_start(m: usize, step: f64, phase: f64) -> Vec<f64> {
+        let mut x = vec![0.05f64.ln(), 0.5f64.ln(), 3.0f64.ln(), 0.0004f64.ln()];
+        for i in 0..m {
+            let a = step * i as f64 + phase;
+            x.extend([2.0 * a.cos(), 2.0 * a.sin(), 0.8]);
+        }
+        x.extend([0.01, -0.02, 0.03, 0.0]);
+        x
+    }
+
+    /// The gradient against central differences at the `picks`.
+    fn check_gradient(pr: &Problem<'_>, x: &[f64], picks: impl IntoIterator<Item = usize>) {
+        let g = pr.gradient(x).unwrap();
+        let h = 1e-6;
+        for i in picks {
+            let (mut up, mut down) = (x.to_vec(), x.to_vec());
+            up[i] += h;
+            down[i] -= h;
+            let fd = (pr.objective(&up).unwrap() - pr.objective(&down).unwrap()) / (2.0 * h);
+            assert!(
+                (g[i] - fd).abs() < 1e-4 * fd.abs().max(1.0),
+                "{:?} parameter {i} of {}: {} vs {fd}",
+                pr.kind,
+                x.len(),
+                g[i]
+            );
+        }
+    }
+
     #[test]
     fn the_imu_terms_gradient_matches_finite_differences() {
         let segments = imu_problem_data(3.0);
         let m = 3;
-        let mut x = vec![0.05f64.ln(), 0.5f64.ln(), 3.0f64.ln(), 0.0004f64.ln()];
-        for i in 0..m {
-            let a = 1.7 * i as f64 + 0.2;
-            x.extend([2.0 * a.cos(), 2.0 * a.sin(), 0.8]);
-        }
-        x.extend([0.01, -0.02, 0.03, 0.0]);
+        let mut x = gp_start(m, 1.7, 0.2);
         let starts = vec![x.len()];
         x.extend(segments[0].spline.coef.iter().flatten());
         let biases = segments[0].biases.as_ref().unwrap();
@@ -919,22 +945,9 @@ mod tests {
             starts: starts.clone(),
             n: segments[0].ranges.len(),
         };
-        let g = pr.gradient(&x).unwrap();
-        let h = 1e-6;
         // A spread of coefficients, every bias and both turn parameters.
         let n = x.len();
-        let picks: Vec<usize> = (starts[0]..n - 14).step_by(5).chain(n - 14..n).collect();
-        for i in picks {
-            let (mut up, mut down) = (x.clone(), x.clone());
-            up[i] += h;
-            down[i] -= h;
-            let fd = (pr.objective(&up).unwrap() - pr.objective(&down).unwrap()) / (2.0 * h);
-            assert!(
-                (g[i] - fd).abs() < 1e-4 * fd.abs().max(1.0),
-                "parameter {i} of {n}: {} vs {fd}",
-                g[i]
-            );
-        }
+        check_gradient(&pr, &x, (starts[0]..n - 14).step_by(5).chain(n - 14..n));
     }
 
     #[test]
@@ -1018,12 +1031,7 @@ mod tests {
     fn the_gradient_matches_finite_differences() {
         let segments = problem_data(3.0);
         let m = 4;
-        let mut x = vec![0.05f64.ln(), 0.5f64.ln(), 3.0f64.ln(), 0.0004f64.ln()];
-        for i in 0..m {
-            let a = 1.3 * i as f64 + 0.4;
-            x.extend([2.0 * a.cos(), 2.0 * a.sin(), 0.8]);
-        }
-        x.extend([0.01, -0.02, 0.03, 0.0]);
+        let mut x = gp_start(m, 1.3, 0.4);
         let starts = vec![x.len()];
         x.extend(segments[0].spline.coef.iter().flatten());
         for kind in [KernelKind::P1, KernelKind::P2] {
@@ -1036,25 +1044,12 @@ mod tests {
                 starts: starts.clone(),
                 n: segments[0].ranges.len(),
             };
-            let g = pr.gradient(&x).unwrap();
-            let h = 1e-6;
             // Every kernel parameter and offset, and a spread of coefficients.
-            let picks: Vec<usize> = (0..4)
+            let picks = (0..4)
                 .chain(4 + 3 * m..4 + 3 * m + 4)
                 .chain((starts[0]..x.len()).step_by(7))
-                .chain([5, 9])
-                .collect();
-            for i in picks {
-                let (mut up, mut down) = (x.clone(), x.clone());
-                up[i] += h;
-                down[i] -= h;
-                let fd = (pr.objective(&up).unwrap() - pr.objective(&down).unwrap()) / (2.0 * h);
-                assert!(
-                    (g[i] - fd).abs() < 1e-4 * fd.abs().max(1.0),
-                    "{kind:?} parameter {i}: {} vs {fd}",
-                    g[i]
-                );
-            }
+                .chain([5, 9]);
+            check_gradient(&pr, &x, picks);
         }
     }
 }
