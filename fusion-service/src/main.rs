@@ -114,13 +114,13 @@ enum Command {
     /// Fit the range model (thesis P1/P2: a sparse Gaussian process of the range error over
     /// the range vector in the tag's frame, and an offset per tag–anchor pair) to the ranges
     /// of captures: with the tags' true poses (P1), or without them (P2 §4), estimating each
-    /// tag's trajectory with the model from its ranges and its wheel odometry.
+    /// tag's trajectory with the model from its ranges and its wheel odometry or its IMU.
     CalibrateRange {
         /// Capture files (uwb-capture v1) with surveyed anchors.
         #[arg(required = true)]
         captures: Vec<PathBuf>,
         /// Ground truth per capture, in order (`edge-node sim --truth`); absent: calibrate
-        /// without ground truth (the tags need odometry).
+        /// without ground truth (the tags need odometry or an IMU).
         #[arg(long)]
         truth: Vec<PathBuf>,
         /// Without ground truth: the trajectory spline's knot spacing, s (thesis P2: 0.05).
@@ -150,6 +150,13 @@ enum Command {
         /// Height of the tags' antennas above the floor, m.
         #[arg(long, default_value_t = 0.1)]
         tag_height: f64,
+        /// Without ground truth, a tag with an IMU: its accelerometer's noise per axis and
+        /// sample, m/s².
+        #[arg(long, default_value_t = 0.05)]
+        acc_std: f64,
+        /// … and its gyroscope's, rad/s.
+        #[arg(long, default_value_t = 0.005)]
+        gyr_std: f64,
     },
     /// Score a range model on captures with ground truth: the range error's standard
     /// deviation before and after correction, by the model's predicted confidence.
@@ -278,6 +285,8 @@ fn main() -> ExitCode {
             seed,
             tag_height,
             knot,
+            acc_std,
+            gyr_std,
         } => {
             let kernel = match kernel.as_str() {
                 "p1" => cirrus_fusion::range_model::kernel::KernelKind::P1,
@@ -300,6 +309,11 @@ fn main() -> ExitCode {
                     seed,
                     tag_height_m: tag_height,
                     knot_s: knot,
+                    imu: cirrus_fusion::range_model::imu::ImuParams {
+                        acc_std,
+                        gyr_std,
+                        ..Default::default()
+                    },
                 },
             ))
         }

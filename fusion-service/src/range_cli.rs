@@ -10,7 +10,7 @@ use cirrus_fusion::aoa::data::{read_truth, PoseTrack};
 use cirrus_fusion::range_model::data::{add_ranges, RangeSet};
 use cirrus_fusion::range_model::eval::{score, tag_rmse, TAG_SETTLE_S};
 use cirrus_fusion::range_model::fit::{fit, FitParams};
-use cirrus_fusion::range_model::imu::ImuParams;
+use cirrus_fusion::range_model::imu::{imu_tilts, ImuParams, MAX_TILT_RAD};
 use cirrus_fusion::range_model::joint::{refine, samples, segments, JointParams, Segments};
 use cirrus_fusion::range_model::kernel::KernelKind;
 use cirrus_fusion::range_model::{RangeModel, RangeTraining};
@@ -41,6 +41,8 @@ pub(crate) struct CalibrateOptions {
     pub(crate) tag_height_m: f64,
     /// Without ground truth: the trajectory's knot spacing, s.
     pub(crate) knot_s: f64,
+    /// Without ground truth: a tag's IMU.
+    pub(crate) imu: ImuParams,
 }
 
 impl CalibrateOptions {
@@ -166,24 +168,35 @@ fn calibrate_without_truth(captures: &[PathBuf], out: &Path, o: &CalibrateOption
     if !(o.knot_s.is_finite() && (0.01..=1.0).contains(&o.knot_s)) {
         bail!("--knot {}: give 0.01–1 s", o.knot_s);
     }
+    for (flag, v) in [("--acc-std", o.imu.acc_std), ("--gyr-std", o.imu.gyr_std)] {
+        if !(v.is_finite() && v > 0.0) {
+            bail!("{flag} {v}: give a positive standard deviation");
+        }
+    }
     let loaded: Vec<Capture> = captures
         .iter()
         .map(|c| load_capture(c))
         .collect::<Result<_>>()?;
     let mut rng = Pcg64Mcg::seed_from_u64(o.seed);
     let started = Instant::now();
+    for (capture, path) in loaded.iter().zip(captures) {
+        for (tag, tilt) in imu_tilts(capture) {
+            if tilt > MAX_TILT_RAD {
+                eprintln!(
+                    "warning: {} tag {}: its IMU reads gravity {:.0}° off its z axis on average; the calibration takes the IMU as level, so its accelerations will be misread",
+                    path.display(),
+                    tag.0,
+                    tilt.to_degrees()
+                );
+            }
+        }
+    }
     let Segments {
         segments,
         pairs,
         tags,
-    } = segments(
-        &loaded,
-        o.knot_s,
-        o.tag_height_m,
-        &ImuParams::default(),
-        &mut rng,
-    )
-    .context("the starting trajectories")?;
+    } = segments(&loaded, o.knot_s, o.tag_height_m, &o.imu, &mut rng)
+        .context("the starting trajectories")?;
     let n: usize = segments.iter().map(|s| s.ranges.len()).sum();
     eprintln!(
         "{} starting trajectories of tag(s) {:?} (range + odometry filter, or ranges + IMU): {n} ranges, {} odometry records, {} IMU samples, {} knots",

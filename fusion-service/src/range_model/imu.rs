@@ -19,6 +19,42 @@
 
 use super::joint::{Spline, TimedRange};
 
+/// How far from level an IMU may be before its planar reading is doubtful, rad (10°: the
+/// accelerometer's x and y then carry 17 % of gravity's 9.8 m/s² — far more than a walk's
+/// accelerations — unless it is removed, which a level model cannot).
+pub const MAX_TILT_RAD: f64 = 0.175;
+
+/// Per device with IMU samples in `capture`: the angle between its mean specific force (at
+/// rest or on average, gravity) and its z axis, rad.
+pub fn imu_tilts(
+    capture: &cirrus_protocol::capture::Capture,
+) -> std::collections::BTreeMap<cirrus_protocol::DeviceId, f64> {
+    use cirrus_protocol::capture::Record;
+    let mut sums: std::collections::BTreeMap<cirrus_protocol::DeviceId, [f64; 3]> =
+        std::collections::BTreeMap::new();
+    for r in &capture.records {
+        if let Record::Imu(i) = r {
+            if i.acc.iter().all(|v| v.is_finite()) {
+                let s = sums.entry(i.device).or_default();
+                for (sd, ad) in s.iter_mut().zip(i.acc) {
+                    *sd += ad;
+                }
+            }
+        }
+    }
+    sums.into_iter()
+        .map(|(id, s)| {
+            let n = (s[0] * s[0] + s[1] * s[1] + s[2] * s[2]).sqrt();
+            let tilt = if n > 0.0 {
+                (s[2] / n).clamp(-1.0, 1.0).acos()
+            } else {
+                std::f64::consts::PI
+            };
+            (id, tilt)
+        })
+        .collect()
+}
+
 /// One IMU sample as the calibration uses it.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ImuStep {
@@ -548,6 +584,31 @@ impl Band {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_tilted_imu_is_told_from_a_level_one() {
+        // The simulated hand-held tag's IMU is level (its biases and 5 s of walking
+        // accelerations tilt the mean by a degree or two); the same samples turned 20° about
+        // the x axis read gravity 20° off z.
+        let path = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+            .join("../edge-node/scenes/hand-held-tag.toml");
+        let scene = cirrus_edge::sim::Scene::from_toml_str(&std::fs::read_to_string(path).unwrap())
+            .unwrap();
+        let (mut capture, _) = crate::aoa::data::simulate(scene, 5.0).unwrap();
+        let tag = cirrus_protocol::DeviceId(9);
+        let level = imu_tilts(&capture)[&tag];
+        assert!(level < 0.05, "{level} rad");
+        let (s, c) = 20f64.to_radians().sin_cos();
+        for r in &mut capture.records {
+            if let cirrus_protocol::capture::Record::Imu(i) = r {
+                let [x, y, z] = i.acc;
+                i.acc = [x, c * y - s * z, s * y + c * z];
+            }
+        }
+        let tilted = imu_tilts(&capture)[&tag];
+        assert!((tilted - 20f64.to_radians()).abs() < 0.05, "{tilted} rad");
+        assert!(tilted > MAX_TILT_RAD && level < MAX_TILT_RAD);
+    }
 
     #[test]
     fn the_band_solver_agrees_with_a_dense_one() {
