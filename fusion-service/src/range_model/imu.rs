@@ -585,6 +585,48 @@ impl Band {
 mod tests {
     use super::*;
 
+    use proptest::prelude::*;
+
+    fn cases() -> u32 {
+        // Each case runs a start over a few hundred samples: a tenth of the decoders' count.
+        std::env::var("CIRRUS_FUZZ_CASES")
+            .ok()
+            .and_then(|v| v.parse::<u32>().ok())
+            .unwrap_or(2000)
+            / 10
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(cases()))]
+
+        /// Whatever the ranges and IMU samples (in any order, repeated times, wild values),
+        /// the start returns, and what it returns is finite.
+        #[test]
+        fn the_start_never_panics_and_returns_finite_values(
+            ranges in proptest::collection::vec(
+                (0.0f64..10.0, 0usize..4, -1.0f64..12.0), 0..120),
+            steps in proptest::collection::vec(
+                (0.0f64..10.0, -50.0f64..50.0, -50.0f64..50.0, -10.0f64..10.0), 0..300),
+        ) {
+            let anchors = [[0.2, 0.2, 0.9], [4.0, 0.2, 0.9], [4.0, 4.1, 0.9], [0.2, 4.1, 0.9]];
+            let mut ranges: Vec<TimedRange> = ranges
+                .into_iter()
+                .map(|(t, a, z)| TimedRange { t, anchor: anchors[a], z, pair: a })
+                .collect();
+            ranges.sort_by(|a, b| a.t.total_cmp(&b.t));
+            let steps: Vec<ImuStep> = steps
+                .into_iter()
+                .map(|(t, ax, ay, g)| ImuStep { t, acc: [ax, ay], gyr: g })
+                .collect();
+            if let Some((spline, biases)) =
+                start(&ranges, &steps, 0.1, 0.0, 10.0, 0.1, &ImuParams::default())
+            {
+                prop_assert!(spline.coef.iter().flatten().all(|v| v.is_finite()));
+                prop_assert!(biases.knots.iter().flatten().all(|v| v.is_finite()));
+            }
+        }
+    }
+
     #[test]
     fn a_tilted_imu_is_told_from_a_level_one() {
         // The simulated hand-held tag's IMU is level (its biases and 5 s of walking

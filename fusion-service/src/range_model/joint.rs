@@ -731,7 +731,7 @@ pub fn segments(
         let odometry_tags = crate::aoa::data::odometry_devices(capture);
         for tag in imu_devices(capture).difference(&odometry_tags) {
             let tag = *tag;
-            let imu: Vec<ImuStep> = capture
+            let mut imu: Vec<ImuStep> = capture
                 .records
                 .iter()
                 .filter_map(|r| match r {
@@ -749,6 +749,8 @@ pub fn segments(
                     _ => None,
                 })
                 .collect();
+            // By time: a capture's records need not be.
+            imu.sort_by(|a, b| a.t.total_cmp(&b.t));
             let (Some(first), Some(last)) = (imu.first(), imu.last()) else {
                 continue;
             };
