@@ -1000,15 +1000,23 @@ fn two_services_split_the_sites_between_them_by_configuration() {
             let got = side(&m).unwrap();
             assert!((got - want * s).abs() < 0.01, "{site}: side {got} m");
         }
-        // Each counted only its own site's ranges.
-        let nodes = get(&session, "cirrus/north/state/nodes").await;
-        let ranges: u64 = nodes[0].1["nodes"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .map(|n| n["ranges"].as_u64().unwrap())
-            .sum();
-        assert_eq!(ranges, sent);
+        // Each counted only its own site's ranges: once it has taken in as many as were sent
+        // to it (the map can come before the last of them is counted), there are no more.
+        let counted = |m: &[(String, Value)]| -> Option<u64> {
+            m.first()?.1["nodes"]
+                .as_array()?
+                .iter()
+                .map(|n| n["ranges"].as_u64())
+                .sum()
+        };
+        let nodes = get_until(
+            &session,
+            "cirrus/north/state/nodes",
+            Duration::from_secs(10),
+            |m| counted(m).is_some_and(|r| r >= sent),
+        )
+        .await;
+        assert_eq!(counted(&nodes), Some(sent));
         // A query for every site's map gets one answer from each service.
         let all = get(&session, "cirrus/*/state/map").await;
         let mut keys: Vec<&str> = all.iter().map(|(k, _)| k.as_str()).collect();
