@@ -29,10 +29,10 @@ use cirrus_fusion::range_model::imu::ImuParams;
 use cirrus_fusion::range_model::joint::{refine, samples, segments, JointParams};
 use cirrus_fusion::range_model::kernel::KernelKind;
 use cirrus_fusion::range_model::RangeModel;
-use cirrus_fusion::tag_tracker::{wrap_pi, TagParams};
+use cirrus_fusion::tag_tracker::TagParams;
 use cirrus_protocol::capture::Capture;
 use cirrus_protocol::DeviceId;
-use cirrus_tests::pipeline::{env_or, range_model, simulate_tags};
+use cirrus_tests::pipeline::{env_or, range_model, simulate_tags, trajectory_rmse};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rand_pcg::Pcg64Mcg;
@@ -181,21 +181,9 @@ fn main() {
         &mut rng,
     )
     .expect("trajectories");
-    let traj_rmse = |segs: &[cirrus_fusion::range_model::joint::Segment]| {
-        let (mut se, mut sh, mut n) = (0.0, 0.0, 0usize);
-        for (s, (_, truth)) in segs.iter().zip(&train_captures) {
-            for r in &s.ranges {
-                if let Some(q) = truth[&TAG].at(r.t, 0.1) {
-                    let e = s.spline.at(r.t);
-                    se += (e[0] - q[0]).powi(2) + (e[1] - q[1]).powi(2);
-                    sh += wrap_pi(e[2] - q[2]).powi(2);
-                    n += 1;
-                }
-            }
-        }
-        let n = n.max(1) as f64;
-        ((se / n).sqrt(), (sh / n).sqrt().to_degrees())
-    };
+    let truths: Vec<_> = train_captures.iter().map(|(_, t)| t).collect();
+    let traj_rmse =
+        |segs: &[cirrus_fusion::range_model::joint::Segment]| trajectory_rmse(segs, &truths, TAG);
     let mut first_samples = samples(&seg.segments, TAG_HEIGHT_M);
     first_samples.shuffle(&mut rng);
     first_samples.truncate(25_000);

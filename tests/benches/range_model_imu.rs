@@ -26,10 +26,9 @@ use cirrus_fusion::range_model::fit::{fit, FitParams, Fitted, RangeSample};
 use cirrus_fusion::range_model::imu::ImuParams;
 use cirrus_fusion::range_model::joint::{refine, samples, segments, JointParams, Segment};
 use cirrus_fusion::range_model::RangeModel;
-use cirrus_fusion::tag_tracker::wrap_pi;
 use cirrus_protocol::capture::Capture;
 use cirrus_protocol::DeviceId;
-use cirrus_tests::pipeline::{env_or, range_model, simulate_tags};
+use cirrus_tests::pipeline::{env_or, range_model, simulate_tags, trajectory_rmse};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rand_pcg::Pcg64Mcg;
@@ -109,24 +108,10 @@ fn main() {
         "–",
     );
 
+    let truths: Vec<_> = train.iter().map(|(_, t)| t).collect();
     let traj_rmse = |segs: &[Segment]| {
-        let (mut se, mut sh, mut n) = (0.0, 0.0, 0usize);
-        for (s, (_, truth)) in segs.iter().zip(&train) {
-            for r in &s.ranges {
-                if let Some(q) = truth[&TAG].at(r.t, 0.1) {
-                    let e = s.spline.at(r.t);
-                    se += (e[0] - q[0]).powi(2) + (e[1] - q[1]).powi(2);
-                    sh += wrap_pi(e[2] - q[2]).powi(2);
-                    n += 1;
-                }
-            }
-        }
-        let n = n.max(1) as f64;
-        format!(
-            "{:.3} m / {:.1}°",
-            (se / n).sqrt(),
-            (sh / n).sqrt().to_degrees()
-        )
+        let (p, h) = trajectory_rmse(segs, &truths, TAG);
+        format!("{p:.3} m / {h:.1}°")
     };
     let t = Instant::now();
     let mut rng = Pcg64Mcg::seed_from_u64(3);

@@ -66,6 +66,32 @@ pub fn range_model(
     .expect("a model")
 }
 
+/// The RMSE of estimated trajectories against the truth at their ranges' times: position (m)
+/// and heading (°). Segment i belongs to `truths[i]`, tag `tag`.
+pub fn trajectory_rmse(
+    segments: &[cirrus_fusion::range_model::joint::Segment],
+    truths: &[&std::collections::BTreeMap<
+        cirrus_protocol::DeviceId,
+        cirrus_fusion::aoa::data::PoseTrack,
+    >],
+    tag: cirrus_protocol::DeviceId,
+) -> (f64, f64) {
+    let (mut se, mut sh, mut n) = (0.0, 0.0, 0usize);
+    for (s, truth) in segments.iter().zip(truths) {
+        for r in &s.ranges {
+            if let Some(q) = truth.get(&tag).and_then(|p| p.at(r.t, 0.1)) {
+                let e = s.spline.at(r.t);
+                se += (e[0] - q[0]).powi(2) + (e[1] - q[1]).powi(2);
+                sh += cirrus_fusion::tag_tracker::wrap_pi(e[2] - q[2]).powi(2);
+                n += 1;
+            }
+        }
+    }
+    #[allow(clippy::cast_precision_loss)] // a count of ranges
+    let n = n.max(1) as f64;
+    ((se / n).sqrt(), (sh / n).sqrt().to_degrees())
+}
+
 /// What the filters found over a simulated run.
 #[derive(Debug, Clone, Default)]
 pub struct Detections {
