@@ -524,7 +524,7 @@ fn a_hand_held_tags_imu_reads_the_derivatives_of_its_true_pose() {
     for w in imu.windows(2) {
         let (a, b) = (&w[0], &w[1]);
         heading += 0.5 * (a.gyr[2] + b.gyr[2] - 2.0 * gyr_bias[2]) * (b.t - a.t);
-        assert!((b.acc[2] - acc_bias[2] - 9.806_65).abs() < 1e-9);
+        assert!((b.acc[2] - acc_bias[2] - cirrus_edge::sim::GRAVITY_M_S2).abs() < 1e-9);
         assert!((b.gyr[0] - gyr_bias[0]).abs() < 1e-12);
         let tt = (b.t * 100.0).round() / 100.0;
         if (b.t - tt).abs() < 1e-6 && tt > 1.0 && tt < 19.0 {

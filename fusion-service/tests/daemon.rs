@@ -4,7 +4,8 @@
 //! become a track near the person; bad configuration exits 64; the example configuration in
 //! `deploy/` parses.
 
-use std::net::TcpListener;
+mod common;
+
 use std::path::PathBuf;
 use std::process::{Child, Command};
 use std::time::{Duration, Instant};
@@ -19,30 +20,16 @@ use cirrus_protocol::mesh::{self, DevicePositions, TargetPath, TpQuality, Track}
 use cirrus_protocol::{DeviceId, Name};
 use serde_json::Value;
 
+use common::{free_port, runtime};
+
 fn scratch(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("cirrus-fusion-daemon-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     dir.join(name)
 }
 
-fn free_port() -> u16 {
-    TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
-
 fn site() -> Name {
     Name::new("home").unwrap()
-}
-
-fn runtime() -> tokio::runtime::Runtime {
-    tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .build()
-        .unwrap()
 }
 
 /// The devices of the test site: a 3 m square, ids 1…4 counter-clockwise from the origin, so the

@@ -137,14 +137,6 @@ fn unix_now() -> f64 {
         .as_secs_f64()
 }
 
-fn runtime() -> tokio::runtime::Runtime {
-    tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .build()
-        .unwrap()
-}
-
 /// Kill `children`, stop `service` with SIGTERM (it must exit 0), remove `dir`; then re-raise
 /// the test's panic, if any.
 fn clean_up(
@@ -255,7 +247,7 @@ fn an_edge_node_killed_is_offline_within_3_s_and_taken_back_when_it_returns() {
     let service = start_service(&config, port);
     let start = unix_now();
     let mut nodes: Vec<Child> = (1..=4).map(|id| spawn_node(id, start, port)).collect();
-    let rt = runtime();
+    let rt = common::runtime();
     let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
         rt.block_on(async {
             let session = zenoh::open(client(port)).await.unwrap();
@@ -345,7 +337,7 @@ fn fusion_service_killed_and_restarted_has_its_map_at_once_and_tracks_again() {
     let mut service = start_service(&config, port);
     let start = unix_now();
     let nodes: Vec<Child> = (1..=4).map(|id| spawn_node(id, start, port)).collect();
-    let rt = runtime();
+    let rt = common::runtime();
     let map_file = state.join("map-home.json");
     let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
         rt.block_on(async {

@@ -18,10 +18,8 @@
 #![allow(clippy::print_stdout)]
 #![allow(clippy::cast_precision_loss)] // counts
 
-use std::collections::BTreeMap;
 use std::time::Instant;
 
-use cirrus_fusion::aoa::data::PoseTrack;
 use cirrus_fusion::range_model::data::{add_ranges, RangeSet};
 use cirrus_fusion::range_model::eval::{score, tag_rmse};
 use cirrus_fusion::range_model::fit::{fit, FitParams, Fitted, RangeSample};
@@ -40,9 +38,7 @@ use rand_pcg::Pcg64Mcg;
 const TAG: DeviceId = DeviceId(9);
 const TAG_HEIGHT_M: f64 = 0.1;
 
-fn simulate(seconds: f64, seed: u64) -> (Capture, BTreeMap<DeviceId, PoseTrack>) {
-    simulate_tags("vacuum-tag.toml", seconds, seed)
-}
+const SCENE: &str = "vacuum-tag.toml";
 
 fn main() {
     let seconds: f64 = env_or("CIRRUS_RANGE_SECONDS", 90.0);
@@ -51,11 +47,14 @@ fn main() {
     let mut train = RangeSet::default();
     let mut train_captures = Vec::new();
     for seed in 51..=53 {
-        let (c, truth) = simulate(seconds, seed);
+        let (c, truth) = simulate_tags(SCENE, seconds, seed);
         add_ranges(&mut train, &c, &truth, TAG_HEIGHT_M, 0.1);
         train_captures.push((c, truth));
     }
-    let held: Vec<_> = [61, 62].into_iter().map(|s| simulate(60.0, s)).collect();
+    let held: Vec<_> = [61, 62]
+        .into_iter()
+        .map(|s| simulate_tags(SCENE, 60.0, s))
+        .collect();
     let mut test = RangeSet {
         pairs: train.pairs.clone(),
         ..RangeSet::default()

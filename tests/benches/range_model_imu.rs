@@ -16,10 +16,8 @@
 #![allow(clippy::print_stdout)]
 #![allow(clippy::cast_precision_loss)] // counts
 
-use std::collections::BTreeMap;
 use std::time::Instant;
 
-use cirrus_fusion::aoa::data::PoseTrack;
 use cirrus_fusion::range_model::data::{add_ranges, RangeSet};
 use cirrus_fusion::range_model::eval::score;
 use cirrus_fusion::range_model::fit::{fit, FitParams, Fitted, RangeSample};
@@ -37,9 +35,7 @@ const TAG: DeviceId = DeviceId(9);
 const TAG_HEIGHT_M: f64 = 1.0;
 const MAX_RANGES: usize = 25_000;
 
-fn simulate(seconds: f64, seed: u64) -> (Capture, BTreeMap<DeviceId, PoseTrack>) {
-    simulate_tags("hand-held-tag.toml", seconds, seed)
-}
+const SCENE: &str = "hand-held-tag.toml";
 
 fn main() {
     let seconds: f64 = env_or("CIRRUS_RANGE_SECONDS", 90.0);
@@ -47,8 +43,13 @@ fn main() {
     let knot_s: f64 = env_or("CIRRUS_RANGE_KNOT", 0.1);
     let iters: u64 = env_or("CIRRUS_RANGE_ITERS", 200);
     let t = Instant::now();
-    let train: Vec<_> = (71..=73).map(|s| simulate(seconds, s)).collect();
-    let held: Vec<_> = [81, 82].into_iter().map(|s| simulate(60.0, s)).collect();
+    let train: Vec<_> = (71..=73)
+        .map(|s| simulate_tags(SCENE, seconds, s))
+        .collect();
+    let held: Vec<_> = [81, 82]
+        .into_iter()
+        .map(|s| simulate_tags(SCENE, 60.0, s))
+        .collect();
     let mut truth_set = RangeSet::default();
     for (c, truth) in &train {
         add_ranges(&mut truth_set, c, truth, TAG_HEIGHT_M, 0.1);

@@ -189,7 +189,7 @@ pub struct Simulator {
     rates: Vec<f64>,
     pending: Vec<Tx>,
     next_range: Vec<((usize, usize), f64)>,
-    next_odometry: Vec<f64>,
+    next_sensor: Vec<f64>,
     next_truth: u64,
     horizon: f64,
     events: Vec<Event>,
@@ -266,7 +266,7 @@ impl Simulator {
                 }
             }
         }
-        let next_odometry = scene
+        let next_sensor = scene
             .tags
             .iter()
             .map(|t| match t.motion {
@@ -289,7 +289,7 @@ impl Simulator {
             rates,
             pending: Vec::new(),
             next_range,
-            next_odometry,
+            next_sensor,
             next_truth: 0,
             horizon: 0.0,
             events: Vec::new(),
@@ -640,8 +640,8 @@ impl Simulator {
                 continue;
             }
             let dt = 1.0 / self.robots[i].spec().odometry_hz;
-            while self.next_odometry[i] < c1 {
-                let t = self.next_odometry[i];
+            while self.next_sensor[i] < c1 {
+                let t = self.next_sensor[i];
                 if t >= c0 {
                     let (dp, dth) = self.robots[i].motion_between(t - dt, t);
                     let spec = self.robots[i].spec();
@@ -656,7 +656,7 @@ impl Simulator {
                         dtheta,
                     }));
                 }
-                self.next_odometry[i] += dt;
+                self.next_sensor[i] += dt;
             }
         }
     }
@@ -666,9 +666,9 @@ impl Simulator {
     fn imu(&mut self, i: usize, c0: f64, c1: f64) {
         let spec = self.robots[i].spec().clone();
         let dt = 1.0 / spec.imu_hz;
-        while self.next_odometry[i] < c1 {
-            let t = self.next_odometry[i];
-            self.next_odometry[i] += dt;
+        while self.next_sensor[i] < c1 {
+            let t = self.next_sensor[i];
+            self.next_sensor[i] += dt;
             if t < c0 {
                 continue;
             }

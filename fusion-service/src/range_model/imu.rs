@@ -216,8 +216,9 @@ const ACC_HALF_SPAN_S: f64 = 0.3;
 /// Gyroscope biases searched for the start, rad/s (± this, in 201 steps).
 const GYR_BIAS_SEARCH: f64 = 0.05;
 
-/// A position and velocity from the ranges within a window around `t` (Gauss–Newton from
-/// `guess`), or `None` with fewer than three anchors in it or no convergence.
+/// A position and velocity from the ranges within a window around `t` (15 Gauss–Newton steps
+/// at most from `guess`), or `None` with fewer than three anchors in it, a singular system or
+/// a non-finite result.
 fn fix(ranges: &[TimedRange], t: f64, tag_height_m: f64, guess: [f64; 4]) -> Option<[f64; 4]> {
     let lo = ranges.partition_point(|r| r.t < t - FIX_HALF_WINDOW_S);
     let hi = ranges.partition_point(|r| r.t <= t + FIX_HALF_WINDOW_S);
@@ -320,16 +321,15 @@ pub fn start(
             ],
         ))
     };
-    // A fix's velocity at `t`, linear between fixes no more than two steps apart.
-    let at_fix = |t: f64| -> Option<[f64; 4]> {
+    // The fixes' state at `t`, linear between the two around it, with their time apart.
+    let between = |t: f64| -> Option<([f64; 4], f64)> {
         let k = fixes.partition_point(|f| f.0 <= t);
         let ((ta, a), (tb, b)) = (*fixes.get(k.checked_sub(1)?)?, *fixes.get(k)?);
-        if tb - ta > 2.5 * FIX_STEP_S {
-            return None;
-        }
         let u = (t - ta) / (tb - ta);
-        Some([0, 1, 2, 3].map(|d| a[d] + u * (b[d] - a[d])))
+        Some(([0, 1, 2, 3].map(|d| a[d] + u * (b[d] - a[d])), tb - ta))
     };
+    // A velocity only between fixes no more than two steps apart.
+    let at_fix = |t: f64| between(t).and_then(|(x, gap)| (gap <= 2.5 * FIX_STEP_S).then_some(x));
     // (t, G(t), body acceleration, world acceleration) wherever all are known.
     let mut pairs: Vec<(f64, f64, [f64; 2], [f64; 2])> = Vec::new();
     for &(t, _) in &fixes {
@@ -375,18 +375,13 @@ pub fn start(
         );
         theta0 + gt - b * (t - t0)
     };
+    // Positions across any gap, held at the first and last fix beyond them.
     let position = |t: f64| {
-        let k = fixes.partition_point(|f| f.0 <= t);
-        if k == 0 {
-            return [fixes[0].1[0], fixes[0].1[1]];
-        }
-        if k == fixes.len() {
-            let f = fixes[k - 1].1;
-            return [f[0], f[1]];
-        }
-        let ((ta, a), (tb, c)) = (fixes[k - 1], fixes[k]);
-        let u = (t - ta) / (tb - ta);
-        [a[0] + u * (c[0] - a[0]), a[1] + u * (c[1] - a[1])]
+        let x = between(t).map_or_else(
+            || fixes[if t < fixes[0].0 { 0 } else { fixes.len() - 1 }].1,
+            |(x, _)| x,
+        );
+        [x[0], x[1]]
     };
     let mut spline = Spline::sample(t0, t1, knot_s, |t| {
         let q = position(t);

@@ -515,14 +515,13 @@ pub fn refine(
             // with its values at t₀ + (j − 1)Δ as coefficients; the gyroscope's bias takes
             // the drift back.
             let (turn, drift) = (best[b0 + 3 * n], best[b0 + 3 * n + 1]);
-            let (t0, dt) = (seg.spline.t0, seg.spline.dt);
+            let dt = seg.spline.dt;
             for (j, c) in seg.spline.coef.iter_mut().enumerate() {
                 c[2] += turn + drift * (j as f64 - 1.0) * dt;
             }
             for v in &mut biases.knots {
                 v[2] -= drift;
             }
-            debug_assert!(t0.is_finite());
         }
     }
     let ranges = samples(&segments, p.tag_height_m);
@@ -584,6 +583,22 @@ pub struct Segments {
     pub pairs: Vec<(DeviceId, DeviceId)>,
     /// The tag of each segment.
     pub tags: Vec<DeviceId>,
+}
+
+/// Whether a trajectory over [t0, t1] gets a spline with knots `knot_s` apart: not when it is
+/// shorter than four knots; an error when it would need more than [`MAX_KNOTS`].
+fn worth_a_spline(t0: f64, t1: f64, knot_s: f64) -> Result<bool, JointError> {
+    if t1 - t0 < 4.0 * knot_s {
+        return Ok(false);
+    }
+    let knots = (t1 - t0) / knot_s;
+    if knots.is_nan() || knots >= MAX_KNOTS {
+        return Err(JointError::Span {
+            seconds: t1 - t0,
+            knot_s,
+        });
+    }
+    Ok(true)
 }
 
 /// The devices with IMU samples in a capture.
@@ -663,15 +678,8 @@ pub fn segments(
                 continue;
             };
             let (t0, t1) = (first.0, last.0);
-            if t1 - t0 < 4.0 * knot_s {
+            if !worth_a_spline(t0, t1, knot_s)? {
                 continue;
-            }
-            let knots = (t1 - t0) / knot_s;
-            if knots.is_nan() || knots >= MAX_KNOTS {
-                return Err(JointError::Span {
-                    seconds: t1 - t0,
-                    knot_s,
-                });
             }
             // The heading unwrapped, then linear between the estimates.
             let mut unwrapped: Vec<(f64, [f64; 3])> = Vec::with_capacity(track.poses.len());
@@ -755,13 +763,7 @@ pub fn segments(
                 continue;
             };
             let (t0, t1) = (first.t, last.t);
-            if t1 - t0 < 4.0 * knot_s || (t1 - t0) / knot_s >= MAX_KNOTS {
-                if (t1 - t0) / knot_s >= MAX_KNOTS || !(t1 - t0).is_finite() {
-                    return Err(JointError::Span {
-                        seconds: t1 - t0,
-                        knot_s,
-                    });
-                }
+            if !worth_a_spline(t0, t1, knot_s)? {
                 continue;
             }
             let ranges = tag_ranges(capture, tag, (t0, t1), &surveyed, &mut set);

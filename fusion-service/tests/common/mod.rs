@@ -25,6 +25,15 @@ pub fn fusion(args: &[&std::ffi::OsStr]) -> (bool, String, String) {
     )
 }
 
+/// A two-worker tokio runtime, for the tests' zenoh sessions.
+pub fn runtime() -> tokio::runtime::Runtime {
+    tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap()
+}
+
 /// A free TCP port on loopback.
 pub fn free_port() -> u16 {
     TcpListener::bind("127.0.0.1:0")
