@@ -58,6 +58,7 @@ fn make_sim_capture(seconds: f64) -> PathBuf {
             .map(|d| CaptureDevice {
                 id: DeviceId(d.id),
                 pos: None,
+                attitude: None,
             })
             .collect(),
     };
@@ -523,10 +524,12 @@ fn replay_paces_and_loops() {
             CaptureDevice {
                 id: DeviceId(1),
                 pos: None,
+                attitude: None,
             },
             CaptureDevice {
                 id: DeviceId(2),
                 pos: None,
+                attitude: None,
             },
         ],
     };

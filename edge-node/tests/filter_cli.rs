@@ -41,6 +41,7 @@ fn capture(path: &Path, bad_line_at: Option<usize>) {
             .map(|id| CaptureDevice {
                 id: DeviceId(id),
                 pos: None,
+                attitude: None,
             })
             .collect(),
     };

@@ -339,6 +339,7 @@ fn ranges_have_the_configured_statistics() {
             antenna_delay_ns: 0.4,
             clock_ppm: 15.0,
             surveyed: false,
+            attitude_deg: None,
             rate_hz: None,
         },
         Device {
@@ -347,6 +348,7 @@ fn ranges_have_the_configured_statistics() {
             antenna_delay_ns: 0.6,
             clock_ppm: -10.0,
             surveyed: false,
+            attitude_deg: None,
             rate_hz: None,
         },
     ];
@@ -361,6 +363,43 @@ fn ranges_have_the_configured_statistics() {
         4.0 + bias
     );
     assert!((std / 0.03 - 1.0).abs() < 0.15, "std {std}");
+}
+
+#[test]
+fn a_directional_anchor_biases_its_ranges_by_the_direction_in_its_own_frame() {
+    // Device 2 is 4 m along +x from device 1. Facing it (yaw 0) device 1's antenna sees it on
+    // its boresight: 0.045·cos 0 = +4.5 cm. Turned by yaw 90°, it sees device 2 at azimuth
+    // −90°: 0.045·cos(−180°) + 0.02·sin(−90°) = −6.5 cm. Level, so no elevation term.
+    let mut s = pair();
+    s.ranging.rate_hz = 20.0;
+    s.ranging.std_m = 0.01;
+    s.radio.rate_hz = 0.0;
+    for d in &mut s.devices {
+        d.antenna_delay_ns = 0.0;
+        d.surveyed = true;
+    }
+    let mean = |s: Scene| {
+        let r = ranges(&events(&mut Simulator::new(s).unwrap(), 20.0));
+        r.iter().sum::<f64>() / r.len() as f64
+    };
+    let d = s.devices[1].pos[0] - s.devices[0].pos[0];
+    assert!((mean(s.clone()) - d).abs() < 0.003);
+    for (yaw, bias) in [(0.0, 0.045), (90.0, -0.065)] {
+        let mut turned = s.clone();
+        turned.devices[0].attitude_deg = Some([0.0, 0.0, yaw]);
+        let got = mean(turned.clone()) - d;
+        assert!((got - bias).abs() < 0.003, "yaw {yaw}: {got}");
+        // The header gives the surveyed attitude, in radians.
+        let h = turned.capture_header().unwrap();
+        assert_eq!(
+            h.devices[0].attitude,
+            Some([0.0, 0.0, f64::to_radians(yaw)])
+        );
+        assert_eq!(h.devices[1].attitude, None);
+    }
+    let mut bad = s.clone();
+    bad.devices[0].attitude_deg = Some([0.0, f64::NAN, 0.0]);
+    assert!(Simulator::new(bad).is_err());
 }
 
 #[test]

@@ -57,6 +57,28 @@ pub struct CaptureDevice {
     /// Surveyed position in metres, site frame, where known.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub pos: Option<[f64; 3]>,
+    /// Surveyed attitude of its antenna, where known (only with `pos`): roll, pitch, yaw in
+    /// radians, Z-Y-X: the antenna's frame is the site's turned by yaw about z, then pitch about
+    /// the new y, then roll about the new x (R = R_z(yaw)·R_y(pitch)·R_x(roll) takes antenna
+    /// coordinates to site coordinates).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub attitude: Option<[f64; 3]>,
+}
+
+/// The rotation of an [`CaptureDevice::attitude`] (roll, pitch, yaw, radians, Z-Y-X), row-major:
+/// R = R_z(yaw)·R_y(pitch)·R_x(roll), which takes a vector in the antenna's frame to the site's
+/// (its transpose takes a site vector into the antenna's frame).
+#[must_use]
+pub fn attitude_matrix(attitude: [f64; 3]) -> [[f64; 3]; 3] {
+    let [roll, pitch, yaw] = attitude;
+    let (sr, cr) = roll.sin_cos();
+    let (sp, cp) = pitch.sin_cos();
+    let (sy, cy) = yaw.sin_cos();
+    [
+        [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+        [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+        [-sp, cp * sr, cp * cr],
+    ]
 }
 
 /// One channel impulse response.
@@ -204,6 +226,9 @@ pub enum Problem {
     /// A version this reader does not know.
     #[error("version {0} is not supported (this reader knows version {VERSION})")]
     UnsupportedVersion(u64),
+    /// A device's attitude without its position.
+    #[error("device {0} has an `attitude` but no `pos`")]
+    AttitudeWithoutPosition(DeviceId),
 }
 
 /// A bad line: where, which field, what is wrong.
@@ -485,6 +510,9 @@ impl Checker {
             if !devices.insert(d.id) {
                 return Err(("devices", Problem::DuplicateDevice(d.id)));
             }
+            if d.attitude.is_some() && d.pos.is_none() {
+                return Err(("devices", Problem::AttitudeWithoutPosition(d.id)));
+            }
         }
         if !(header.sample_period_ns.is_finite() && header.sample_period_ns > 0.0) {
             return Err(("sample_period_ns", Problem::OutOfRange("a positive number")));
@@ -554,7 +582,12 @@ fn finite_header(h: &Header) -> Result<(), Fault> {
         .iter()
         .filter_map(|d| d.pos)
         .flatten()
-        .try_for_each(|v| finite("devices[].pos", v))
+        .try_for_each(|v| finite("devices[].pos", v))?;
+    h.devices
+        .iter()
+        .filter_map(|d| d.attitude)
+        .flatten()
+        .try_for_each(|v| finite("devices[].attitude", v))
 }
 
 fn finite_record(r: &Record) -> Result<(), Fault> {
@@ -698,7 +731,12 @@ fn parse_header(obj: &Obj<'_>) -> Result<Header, LineError> {
         } else {
             None
         };
-        devices.push(CaptureDevice { id, pos });
+        let attitude = if map.contains_key("attitude") {
+            Some(dev.f64_3("attitude").map_err(prefixed)?)
+        } else {
+            None
+        };
+        devices.push(CaptureDevice { id, pos, attitude });
     }
     Ok(Header {
         site,

@@ -92,7 +92,11 @@ impl Recorder {
             devices: self
                 .devices
                 .iter()
-                .map(|&id| CaptureDevice { id, pos: None })
+                .map(|&id| CaptureDevice {
+                    id,
+                    pos: None,
+                    attitude: None,
+                })
                 .collect(),
         };
         let (writer, line) =

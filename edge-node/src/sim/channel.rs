@@ -225,6 +225,16 @@ pub fn tag_body_blockage(alpha: f64) -> f64 {
     }
 }
 
+/// A directional anchor antenna's range bias, metres, toward the unit direction `u` in the
+/// antenna's own frame (x its boresight, z up): its phase centre moves with the direction, by
+/// up to about ±6 cm in azimuth and ±2 cm in elevation (the part P1 eq. 1.7 models with the
+/// range vector in the anchor's frame). Smooth, and the same for every anchor of one model.
+pub fn anchor_range_bias(u: [f64; 3]) -> f64 {
+    let az = u[1].atan2(u[0]);
+    let el = u[2].clamp(-1.0, 1.0).asin();
+    0.045 * (2.0 * az).cos() + 0.02 * az.sin() + 0.02 * (2.0 * el).sin()
+}
+
 /// The tag's angle-dependent range bias, metres (thesis P1/P2: systematic, pose-dependent,
 /// larger where the signal passes through the platform). The repeatable part; the caller adds
 /// the less repeatable part in the blocked sector.

@@ -153,6 +153,8 @@ struct RadioDev {
     fixed: Option<[f64; 3]>,
     robot: Option<usize>,
     antenna_delay_ns: f64,
+    /// The antenna's attitude (a fixed device with `attitude_deg`): antenna to site frame.
+    attitude: Option<[[f64; 3]; 3]>,
     clock_ppm: f64,
     clock_offset_ticks: f64,
 }
@@ -229,6 +231,9 @@ impl Simulator {
                 fixed: Some(d.pos),
                 robot: None,
                 antenna_delay_ns: d.antenna_delay_ns,
+                attitude: d
+                    .attitude_deg
+                    .map(|a| cirrus_protocol::capture::attitude_matrix(a.map(f64::to_radians))),
                 clock_ppm: d.clock_ppm,
                 clock_offset_ticks: 0.0,
             })
@@ -238,6 +243,7 @@ impl Simulator {
             fixed: None,
             robot: Some(i),
             antenna_delay_ns: t.antenna_delay_ns,
+            attitude: None,
             clock_ppm: t.clock_ppm,
             clock_offset_ticks: 0.0,
         }));
@@ -588,6 +594,14 @@ impl Simulator {
                 let alpha = wrap_angle((other[1] - me[1]).atan2(other[0] - me[0]) - h);
                 let block = channel::tag_body_blockage(alpha);
                 extra_m += channel::tag_range_bias(alpha) + 0.08 * block * standard_normal(rng);
+            }
+        }
+        // A directional anchor antenna's bias toward the other end, in its own frame.
+        for (me, here, there) in [(a, pa, pb), (b, pb, pa)] {
+            if let Some(r) = self.radios[me].attitude.filter(|_| d > 0.0) {
+                let v = [0, 1, 2].map(|i| there[i] - here[i]);
+                let u = [0, 1, 2].map(|j| (r[0][j] * v[0] + r[1][j] * v[1] + r[2][j] * v[2]) / d);
+                extra_m += channel::anchor_range_bias(u);
             }
         }
         let delays_ns = (self.radios[a].antenna_delay_ns + self.radios[b].antenna_delay_ns) / 2.0;

@@ -111,6 +111,13 @@ pub struct Device {
     /// Whether the capture header gives its position (as if surveyed).
     #[serde(default)]
     pub surveyed: bool,
+    /// The attitude of its antenna, degrees: roll, pitch, yaw (Z-Y-X, as a capture header's
+    /// `attitude`, docs/capture-format.md). With it the antenna is directional: every range
+    /// of this device carries the bias of [`super::channel::anchor_range_bias`] in the
+    /// direction of the other device, seen in this frame; a surveyed device's header gives it.
+    /// Without it the antenna adds no direction-dependent bias.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub attitude_deg: Option<[f64; 3]>,
     /// Frames this device broadcasts per second, overriding `radio.rate_hz`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub rate_hz: Option<f64>,
@@ -467,10 +474,15 @@ impl Scene {
                 .map(|d| CaptureDevice {
                     id: DeviceId(d.id),
                     pos: d.surveyed.then_some(d.pos),
+                    attitude: d
+                        .attitude_deg
+                        .filter(|_| d.surveyed)
+                        .map(|a| a.map(f64::to_radians)),
                 })
                 .chain(self.tags.iter().map(|t| CaptureDevice {
                     id: DeviceId(t.id),
                     pos: None,
+                    attitude: None,
                 }))
                 .collect(),
         })
@@ -587,6 +599,14 @@ impl Scene {
                 return Err(invalid(
                     format!("device[{i}].clock_ppm"),
                     "must be finite, |ppm| ≤ 100",
+                ));
+            }
+            if d.attitude_deg
+                .is_some_and(|a| !a.iter().all(|v| v.is_finite()))
+            {
+                return Err(invalid(
+                    format!("device[{i}].attitude_deg"),
+                    "must be three finite angles",
                 ));
             }
         }

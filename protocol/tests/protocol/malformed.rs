@@ -396,6 +396,18 @@ fn capture_header_faults_are_fatal() {
             Some("devices[1].pos"),
             Problem::WrongType("an array of 3 numbers"),
         ),
+        // An attitude with two angles, named down to the member.
+        (
+            HEADER.replace("\"pos\":[0,0,1.2]", "\"pos\":[0,0,1.2],\"attitude\":[0,0]"),
+            Some("devices[1].attitude"),
+            Problem::WrongType("an array of 3 numbers"),
+        ),
+        // An attitude for a device whose position is not known: it cannot be used.
+        (
+            HEADER.replace("{\"id\":1}", "{\"id\":1,\"attitude\":[0,0,1.5]}"),
+            Some("devices"),
+            Problem::AttitudeWithoutPosition(DeviceId(1)),
+        ),
         // A record first: the header is missing.
         (cir(GOOD_CIR), Some("type"), Problem::MissingHeader),
     ] {
@@ -411,6 +423,66 @@ fn capture_header_faults_are_fatal() {
         assert!(e.is_fatal());
     }
     assert_eq!(capture::read_str("", OnBadLine::Skip).unwrap_err().line, 1);
+}
+
+/// The header of docs/capture-format.md with a surveyed attitude: read, and written back byte
+/// for byte.
+#[test]
+fn a_header_with_a_surveyed_attitude_reads_and_writes_back_byte_for_byte() {
+    let line = r#"{"type":"header","format":"uwb-capture","version":1,"site":"lab","radio":"dw1000","sample_period_ns":1.0016025641,"preamble_symbols":128,"devices":[{"id":1},{"id":2,"pos":[3.9,0.1,1.2],"attitude":[0.0,-0.1,2.356]}]}"#;
+    let c = capture::read_str(&format!("{line}\n"), OnBadLine::Stop).unwrap();
+    let d = &c.header.devices[1];
+    assert_eq!(
+        (d.id, d.pos, d.attitude),
+        (DeviceId(2), Some([3.9, 0.1, 1.2]), Some([0.0, -0.1, 2.356]))
+    );
+    assert_eq!(c.header.devices[0].attitude, None);
+    let (_, written) = capture::CaptureWriter::new(&c.header).unwrap();
+    assert_eq!(written, line);
+    // The writer refuses what the reader refuses.
+    let mut h = c.header.clone();
+    h.devices[0].attitude = Some([0.0, 0.0, 1.0]);
+    let e = capture::CaptureWriter::new(&h).unwrap_err();
+    assert_eq!(e.problem, Problem::AttitudeWithoutPosition(DeviceId(1)));
+    h.devices[0].attitude = None;
+    h.devices[1].attitude = Some([0.0, f64::NAN, 1.0]);
+    let e = capture::CaptureWriter::new(&h).unwrap_err();
+    assert_eq!(e.field.as_deref(), Some("devices[].attitude"));
+}
+
+/// The attitude's convention by hand: yaw alone turns the antenna's x axis (its boresight)
+/// toward the site's y; pitch alone tips it down (toward −z); roll alone turns its y toward z.
+#[test]
+fn attitude_rotations_by_hand() {
+    let apply = |a: [f64; 3], v: [f64; 3]| {
+        let r = capture::attitude_matrix(a);
+        [0, 1, 2].map(|i| r[i][0] * v[0] + r[i][1] * v[1] + r[i][2] * v[2])
+    };
+    let close = |a: [f64; 3], b: [f64; 3]| a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-12);
+    let q = std::f64::consts::FRAC_PI_2;
+    assert!(close(
+        apply([0.0, 0.0, q], [1.0, 0.0, 0.0]),
+        [0.0, 1.0, 0.0]
+    ));
+    assert!(close(
+        apply([0.0, q, 0.0], [1.0, 0.0, 0.0]),
+        [0.0, 0.0, -1.0]
+    ));
+    assert!(close(
+        apply([q, 0.0, 0.0], [0.0, 1.0, 0.0]),
+        [0.0, 0.0, 1.0]
+    ));
+    // Z-Y-X: yaw 90° then pitch 90° points the boresight straight down, its y along −x.
+    assert!(close(apply([0.0, q, q], [1.0, 0.0, 0.0]), [0.0, 0.0, -1.0]));
+    assert!(close(apply([0.0, q, q], [0.0, 1.0, 0.0]), [-1.0, 0.0, 0.0]));
+    // A rotation: orthonormal, determinant 1.
+    let r = capture::attitude_matrix([0.3, -0.7, 2.1]);
+    for i in 0..3 {
+        for j in 0..3 {
+            let d: f64 = (0..3).map(|k| r[i][k] * r[j][k]).sum();
+            assert!((d - f64::from(u8::from(i == j))).abs() < 1e-12);
+        }
+    }
 }
 
 #[test]

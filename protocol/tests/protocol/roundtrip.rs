@@ -88,8 +88,8 @@ proptest! {
             sample_period_ns: cirrus_protocol::DW1000_SAMPLE_PERIOD_NS,
             preamble_symbols: 128,
             devices: vec![
-                CaptureDevice { id: DeviceId(1), pos: None },
-                CaptureDevice { id: DeviceId(2), pos: Some([0.5, -1.25, 1.2]) },
+                CaptureDevice { id: DeviceId(1), pos: None, attitude: None },
+                CaptureDevice { id: DeviceId(2), pos: Some([0.5, -1.25, 1.2]), attitude: Some([0.0, -0.1, 2.356]) },
             ],
         };
         let mut records = Vec::new();
