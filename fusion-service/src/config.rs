@@ -617,6 +617,19 @@ fn build(raw: Raw, file: Option<&Path>, flags: &Overrides) -> Result<Config, Con
                     ),
                 ));
             }
+            // The anchor-frame kernel's attitudes are in the frame the anchors were surveyed
+            // in: the map must be that frame, not one of its own choosing.
+            if model.kind().uses_anchor_frame()
+                && !matches!(core.map.reference, crate::map::Reference::Surveyed(_))
+            {
+                return Err(in_file(
+                    "tags.range_model",
+                    format!(
+                        "{} is an anchor-frame model (p1-anchor): its anchors' attitudes are in the surveyed frame, so it needs map.reference.surveyed",
+                        path.display()
+                    ),
+                ));
+            }
             core.tags.range_model = Some(std::sync::Arc::new(model));
         }
         if let Some(l) = t.learn {

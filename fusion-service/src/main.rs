@@ -138,7 +138,9 @@ enum Command {
         /// L-BFGS iterations per start at most.
         #[arg(long, default_value_t = 150)]
         max_iters: u64,
-        /// The kernel's angle term: p1 (1 − cos, eq. 1.5) or p2 (√(1 − cos), eq. 2.7).
+        /// The kernel: p1 (1 − cos, eq. 1.5) or p2 (√(1 − cos), eq. 2.7) over the range vector
+        /// in the tag's frame, or p1-anchor (eq. 1.7: the anchor's frame too; needs every
+        /// anchor's surveyed attitude in the captures' headers).
         #[arg(long, default_value = "p2")]
         kernel: String,
         /// Ranges used at most (a random subset beyond).
@@ -291,8 +293,9 @@ fn main() -> ExitCode {
             let kernel = match kernel.as_str() {
                 "p1" => cirrus_fusion::range_model::kernel::KernelKind::P1,
                 "p2" => cirrus_fusion::range_model::kernel::KernelKind::P2,
+                "p1-anchor" => cirrus_fusion::range_model::kernel::KernelKind::P1Anchor,
                 other => {
-                    eprintln!("fusion-service: --kernel {other:?}: p1 or p2");
+                    eprintln!("fusion-service: --kernel {other:?}: p1, p2 or p1-anchor");
                     return ExitCode::from(EXIT_CONFIG);
                 }
             };

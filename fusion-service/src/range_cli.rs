@@ -7,7 +7,7 @@ use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use cirrus_fusion::aoa::data::{read_truth, PoseTrack};
-use cirrus_fusion::range_model::data::{add_ranges, RangeSet};
+use cirrus_fusion::range_model::data::{add_ranges, attitudes, RangeSet};
 use cirrus_fusion::range_model::eval::{score, tag_rmse, TAG_SETTLE_S};
 use cirrus_fusion::range_model::fit::{fit, FitParams};
 use cirrus_fusion::range_model::imu::{imu_tilts, ImuParams, MAX_TILT_RAD};
@@ -55,6 +55,60 @@ impl CalibrateOptions {
             ..FitParams::default()
         }
     }
+}
+
+/// The anchors' attitudes an anchor-frame kernel needs: every anchor of `pairs` surveyed, with
+/// one attitude across all `captures` (the model keeps it); nothing for the tag-frame kernels.
+fn anchor_attitudes(
+    kind: KernelKind,
+    pairs: &[(DeviceId, DeviceId)],
+    captures: &[(&Capture, &Path)],
+) -> Result<BTreeMap<DeviceId, [f64; 3]>> {
+    let mut out = BTreeMap::new();
+    if !kind.uses_anchor_frame() {
+        return Ok(out);
+    }
+    let anchors: std::collections::BTreeSet<DeviceId> = pairs.iter().map(|&(_, a)| a).collect();
+    for (capture, path) in captures {
+        let here = attitudes(capture);
+        for &a in &anchors {
+            let in_capture = capture.header.devices.iter().any(|d| d.id == a);
+            match (here.get(&a), out.get(&a)) {
+                (None, _) if in_capture => bail!(
+                    "{}: anchor {} has no surveyed attitude; --kernel p1-anchor needs one for every anchor (the header's devices[].attitude, docs/capture-format.md)",
+                    path.display(),
+                    a.0
+                ),
+                (Some(x), Some(y)) if x != y => bail!(
+                    "{}: anchor {}'s attitude {x:?} differs from {y:?} in an earlier capture: an anchor-frame model is for anchors that stay put",
+                    path.display(),
+                    a.0
+                ),
+                (Some(&x), _) => {
+                    out.insert(a, x);
+                }
+                _ => {}
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// θ as printed.
+fn theta_text(f: &cirrus_fusion::range_model::fitc::Fitc) -> String {
+    let k = &f.kernel.theta[..f.kernel.kind.n_theta()];
+    let parts: Vec<String> = k
+        .iter()
+        .enumerate()
+        .map(|(i, v)| {
+            if i == 0 {
+                format!("{v:.4}")
+            } else {
+                format!("{v:.3}")
+            }
+        })
+        .collect();
+    format!("θ = ({}), σ = {:.3} m", parts.join(", "), f.noise.sqrt())
 }
 
 /// A capture and its tags' true poses.
@@ -108,7 +162,13 @@ pub(crate) fn calibrate_range(
     if truth.is_empty() {
         return calibrate_without_truth(captures, out, o);
     }
-    let (mut set, _) = ranges(captures, truth, o.tag_height_m)?;
+    let (mut set, loaded) = ranges(captures, truth, o.tag_height_m)?;
+    let with_paths: Vec<(&Capture, &Path)> = loaded
+        .iter()
+        .zip(captures)
+        .map(|((c, _), p)| (c, p.as_path()))
+        .collect();
+    let attitudes = anchor_attitudes(o.kernel, &set.pairs, &with_paths)?;
     let mut rng = Pcg64Mcg::seed_from_u64(o.seed);
     if set.samples.len() > o.max_ranges {
         set.samples.shuffle(&mut rng);
@@ -140,6 +200,7 @@ pub(crate) fn calibrate_range(
         &fitted,
         &set.samples,
         &set.pairs,
+        &attitudes,
         RangeTraining {
             poses: "truth".into(),
             captures: captures.iter().map(|c| c.display().to_string()).collect(),
@@ -148,14 +209,7 @@ pub(crate) fn calibrate_range(
             tag_height_m: o.tag_height_m,
         },
     )?;
-    let k = &fitted.fitc.kernel.theta;
-    eprintln!(
-        "fitted in {secs:.1} s: θ = ({:.4}, {:.3}, {:.3}), σ = {:.3} m",
-        k[0],
-        k[1],
-        k[2],
-        fitted.fitc.noise.sqrt()
-    );
+    eprintln!("fitted in {secs:.1} s: {}", theta_text(&fitted.fitc));
     model
         .save(out)
         .with_context(|| format!("saving {}", out.display()))?;
@@ -195,8 +249,15 @@ fn calibrate_without_truth(captures: &[PathBuf], out: &Path, o: &CalibrateOption
         segments,
         pairs,
         tags,
+        ..
     } = segments(&loaded, o.knot_s, o.tag_height_m, &o.imu, &mut rng)
         .context("the starting trajectories")?;
+    let with_paths: Vec<(&Capture, &Path)> = loaded
+        .iter()
+        .zip(captures)
+        .map(|(c, p)| (c, p.as_path()))
+        .collect();
+    let attitudes = anchor_attitudes(o.kernel, &pairs, &with_paths)?;
     let n: usize = segments.iter().map(|s| s.ranges.len()).sum();
     eprintln!(
         "{} starting trajectories of tag(s) {:?} (range + odometry filter, or ranges + IMU): {n} ranges, {} odometry records, {} IMU samples, {} knots",
@@ -224,23 +285,20 @@ fn calibrate_without_truth(captures: &[PathBuf], out: &Path, o: &CalibrateOption
         ..JointParams::default()
     };
     let joint = refine(&first, segments, &jp)?;
-    let k = &joint.fitted.fitc.kernel.theta;
     eprintln!(
-        "trajectories and model refined together in {:.1} s ({} iterations): objective {:.1} → {:.1}; θ = ({:.4}, {:.3}, {:.3}), σ = {:.3} m",
+        "trajectories and model refined together in {:.1} s ({} iterations): objective {:.1} → {:.1}; {}",
         started.elapsed().as_secs_f64(),
         joint.iterations,
         joint.objective.0,
         joint.objective.1,
-        k[0],
-        k[1],
-        k[2],
-        joint.fitted.fitc.noise.sqrt()
+        theta_text(&joint.fitted.fitc)
     );
     let all = samples(&joint.segments, o.tag_height_m);
     let model = RangeModel::from_fit(
         &joint.fitted,
         &all,
         &pairs,
+        &attitudes,
         RangeTraining {
             poses: "joint".into(),
             captures: captures.iter().map(|c| c.display().to_string()).collect(),
@@ -266,6 +324,26 @@ pub(crate) fn eval_range(
 ) -> Result<()> {
     let m = RangeModel::load(model).with_context(|| format!("{}", model.display()))?;
     let (set, loaded) = ranges(captures, truth, tag_height_m)?;
+    if m.kind().uses_anchor_frame() {
+        // Each capture's ranges go in with its own header's attitudes: they must be there,
+        // and be the ones the model was fitted with.
+        let with_paths: Vec<(&Capture, &Path)> = loaded
+            .iter()
+            .zip(captures)
+            .map(|((c, _), p)| (c, p.as_path()))
+            .collect();
+        let surveyed = anchor_attitudes(m.kind(), &set.pairs, &with_paths)?;
+        for (a, att) in &surveyed {
+            let kept = m.file().anchors.iter().find(|k| k.anchor == a.0);
+            if kept.is_some_and(|k| k.attitude != *att) {
+                bail!(
+                    "anchor {}: the captures survey its attitude as {att:?}, the model was fitted with {:?}",
+                    a.0,
+                    kept.map(|k| k.attitude)
+                );
+            }
+        }
+    }
     let unknown = set.pairs.iter().filter(|(t, a)| !m.knows(*t, *a)).count();
     if unknown > 0 {
         eprintln!("{unknown} pairs the model was not fitted on: corrected without an offset");

@@ -240,7 +240,7 @@ impl Tags {
         let pair = model
             .as_deref()
             .filter(|m| m.knows_tag(tag))
-            .map(|m| PairModel::new(m, tag, other, anchor_pos, height));
+            .and_then(|m| PairModel::new(m, tag, other, anchor_pos, height));
         match self.entry(tag, r.t, rng) {
             Some(s) => {
                 let input = TagInput::Range {

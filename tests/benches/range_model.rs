@@ -134,6 +134,7 @@ fn main() {
                 fitted,
                 samples,
                 pairs,
+                &std::collections::BTreeMap::new(),
                 poses,
                 "vacuum-tag seeds 51-53",
                 TAG_HEIGHT_M,

@@ -76,6 +76,7 @@ fn main() {
                 fitted,
                 samples,
                 pairs,
+                &std::collections::BTreeMap::new(),
                 poses,
                 "hand-held-tag seeds 71-73",
                 TAG_HEIGHT_M,

@@ -40,11 +40,12 @@ pub fn simulate_tags(
 }
 
 /// A range model from a bench's fit: its training named after the poses it used ("truth",
-/// "joint", …) and the captures.
+/// "joint", …) and the captures; an anchor-frame fit keeps the anchors' `attitudes`.
 pub fn range_model(
     fitted: &cirrus_fusion::range_model::fit::Fitted,
     samples: &[cirrus_fusion::range_model::fit::RangeSample],
     pairs: &[(cirrus_protocol::DeviceId, cirrus_protocol::DeviceId)],
+    attitudes: &std::collections::BTreeMap<cirrus_protocol::DeviceId, [f64; 3]>,
     poses: &str,
     captures: &str,
     tag_height_m: f64,
@@ -55,6 +56,7 @@ pub fn range_model(
         fitted,
         samples,
         pairs,
+        attitudes,
         cirrus_fusion::range_model::RangeTraining {
             poses: poses.into(),
             captures: vec![captures.into()],

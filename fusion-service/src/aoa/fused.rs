@@ -180,7 +180,7 @@ pub fn track_capture(
                 let z = surveyed.get(&other).map_or(0.0, |q| q[2]);
                 let pair = range_model
                     .filter(|m| m.knows_tag(tag))
-                    .map(|m| PairModel::new(m, tag, other, [xy[0], xy[1], z], tag_height_m));
+                    .and_then(|m| PairModel::new(m, tag, other, [xy[0], xy[1], z], tag_height_m));
                 f.update(
                     TagInput::Range {
                         t: g.t,

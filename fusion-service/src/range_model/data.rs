@@ -1,6 +1,7 @@
 //! Training and test ranges from a capture: each range between a tag and a surveyed anchor,
 //! with the tag's pose at that time (from ground truth, or from a filter's estimates), becomes
-//! a range vector in the tag's frame and the measured range.
+//! a range vector in the tag's frame (and in the anchor's, where the header surveys the
+//! anchor's attitude) and the measured range.
 
 use std::collections::BTreeMap;
 
@@ -8,7 +9,7 @@ use cirrus_protocol::capture::{Capture, Record};
 use cirrus_protocol::DeviceId;
 
 use super::fit::RangeSample;
-use super::range_vector;
+use super::{range_input, Rotation};
 use crate::aoa::data::PoseTrack;
 
 /// A capture's ranges to the tags, with their pairs.
@@ -20,6 +21,26 @@ pub struct RangeSet {
     pub pairs: Vec<(DeviceId, DeviceId)>,
     /// Ranges dropped: no pose at that time, or the other device not surveyed.
     pub dropped: usize,
+    /// The surveyed attitudes of the anchors (roll, pitch, yaw; from the captures' headers).
+    pub attitudes: BTreeMap<DeviceId, [f64; 3]>,
+}
+
+/// The attitudes (roll, pitch, yaw) the capture's header surveys.
+pub fn attitudes(capture: &Capture) -> BTreeMap<DeviceId, [f64; 3]> {
+    capture
+        .header
+        .devices
+        .iter()
+        .filter_map(|d| d.attitude.map(|a| (d.id, a)))
+        .collect()
+}
+
+/// The anchors' frames (anchor to site) of a capture's surveyed attitudes.
+pub fn frames(capture: &Capture) -> BTreeMap<DeviceId, Rotation> {
+    attitudes(capture)
+        .into_iter()
+        .map(|(d, a)| (d, cirrus_protocol::capture::attitude_matrix(a)))
+        .collect()
 }
 
 impl RangeSet {
@@ -46,6 +67,8 @@ pub fn add_ranges(
     max_gap_s: f64,
 ) {
     let surveyed = crate::aoa::data::surveyed(capture);
+    let frames = frames(capture);
+    set.attitudes.extend(attitudes(capture));
     for r in &capture.records {
         let Record::Range(g) = r else { continue };
         let (tag, anchor) = if poses.contains_key(&g.a) {
@@ -65,7 +88,7 @@ pub fn add_ranges(
         }
         let pair = set.pair(tag, anchor);
         set.samples.push(RangeSample {
-            x: range_vector(pose, tag_height_m, *a),
+            x: range_input(pose, tag_height_m, *a, frames.get(&anchor)),
             z: g.range_m,
             pair,
         });

@@ -12,15 +12,16 @@ use argmin::solver::quasinewton::LBFGS;
 use rand::{Rng, RngExt};
 
 use super::fitc::{Fitc, FitcError};
-use super::kernel::{Kernel, KernelKind};
+use super::kernel::{Input, Kernel, KernelKind};
 use super::norm;
 
-/// One training range: the range vector in the tag's frame (m), the measured range (m) and
-/// the index of its tag–anchor pair.
+/// One training range: the range vector (m), the measured range (m) and the index of its
+/// tag–anchor pair.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RangeSample {
-    /// From the tag's antenna to the anchor's, in the tag's frame.
-    pub x: [f64; 3],
+    /// From the tag's antenna to the anchor's, in the tag's frame, then in the anchor's (zero
+    /// where the anchor's attitude is not known).
+    pub x: Input,
     /// The measured range.
     pub z: f64,
     /// Its pair (index into the offsets).
@@ -34,47 +35,61 @@ impl RangeSample {
     }
 }
 
-/// Length of the GP's part of a packed parameter vector with `m` pseudo-inputs: log θ (3),
-/// log σ², the pseudo-inputs (3M). The pairs' offsets follow it.
-pub(super) fn gp_len(m: usize) -> usize {
-    4 + 3 * m
+/// Length of the GP's part of a packed parameter vector with `m` pseudo-inputs: log θ
+/// ([`KernelKind::n_theta`]), log σ², the pseudo-inputs ([`KernelKind::dim`] each). The pairs'
+/// offsets follow it.
+pub(super) fn gp_len(kind: KernelKind, m: usize) -> usize {
+    kind.n_theta() + 1 + kind.dim() * m
 }
 
 /// The GP's part of a packed parameter vector.
 pub(super) fn pack_gp(f: &Fitc) -> Vec<f64> {
-    let mut p: Vec<f64> = f.kernel.theta.iter().map(|t| t.ln()).collect();
+    let kind = f.kernel.kind;
+    let mut p: Vec<f64> = f.kernel.theta[..kind.n_theta()]
+        .iter()
+        .map(|t| t.ln())
+        .collect();
     p.push(f.noise.ln());
-    p.extend(f.pseudo.iter().flatten());
+    for q in &f.pseudo {
+        p.extend(&q[..kind.dim()]);
+    }
     p
 }
 
 /// The GP of a packed parameter vector with `m` pseudo-inputs.
 pub(super) fn unpack_gp(kind: KernelKind, m: usize, p: &[f64]) -> Fitc {
+    let (nt, dim) = (kind.n_theta(), kind.dim());
+    let mut theta = [1.0; 4];
+    for (t, v) in theta.iter_mut().zip(&p[..nt]) {
+        *t = v.exp();
+    }
     Fitc {
-        kernel: Kernel {
-            kind,
-            theta: [p[0].exp(), p[1].exp(), p[2].exp()],
-        },
-        noise: p[3].exp(),
+        kernel: Kernel { kind, theta },
+        noise: p[nt].exp(),
         pseudo: (0..m)
-            .map(|i| [p[4 + 3 * i], p[5 + 3 * i], p[6 + 3 * i]])
+            .map(|i| {
+                let mut q = [0.0; 6];
+                q[..dim].copy_from_slice(&p[nt + 1 + dim * i..nt + 1 + dim * (i + 1)]);
+                q
+            })
             .collect(),
     }
 }
 
 /// The GP's part of a gradient, written into the first [`gp_len`] entries of `out`.
-pub(super) fn gp_gradient(g: &super::fitc::NllGrad, out: &mut [f64]) {
-    out[..3].copy_from_slice(&g.theta);
-    out[3] = g.log_noise;
+pub(super) fn gp_gradient(kind: KernelKind, g: &super::fitc::NllGrad, out: &mut [f64]) {
+    let (nt, dim) = (kind.n_theta(), kind.dim());
+    out[..nt].copy_from_slice(&g.theta[..nt]);
+    out[nt] = g.log_noise;
     for (i, q) in g.pseudo.iter().enumerate() {
-        out[4 + 3 * i..7 + 3 * i].copy_from_slice(q);
+        out[nt + 1 + dim * i..nt + 1 + dim * (i + 1)].copy_from_slice(&q[..dim]);
     }
 }
 
 /// Fitting parameters; the start ranges are P2 §6.4's.
 #[derive(Debug, Clone, PartialEq)]
 pub struct FitParams {
-    /// The angle term.
+    /// The kernel.
     pub kind: KernelKind,
     /// Pseudo-inputs (thesis: 30–70).
     pub pseudo: usize,
@@ -88,6 +103,8 @@ pub struct FitParams {
     pub theta1: (f64, f64),
     /// θ2 …
     pub theta2: (f64, f64),
+    /// θ3 (the anchor-frame kernel's), as θ1.
+    pub theta3: (f64, f64),
     /// The pseudo-inputs' norms, m (their directions are those of random training inputs).
     pub pseudo_norm: (f64, f64),
     /// The noise's starting standard deviation, m.
@@ -104,6 +121,7 @@ impl Default for FitParams {
             theta0: (0.1, 1.0),
             theta1: (0.1, 3.0),
             theta2: (1.0, 10.0),
+            theta3: (0.1, 3.0),
             pseudo_norm: (1.0, 7.0),
             noise_std: 0.1,
         }
@@ -143,11 +161,11 @@ pub enum FitError {
     NoStart(String),
 }
 
-/// The packed parameter vector: log θ (3), log σ², pseudo-inputs (3M), offsets (P).
+/// The packed parameter vector: the GP's ([`gp_len`]), then the offsets (P).
 struct Problem<'a> {
     kind: KernelKind,
     samples: &'a [RangeSample],
-    xs: Vec<[f64; 3]>,
+    xs: Vec<Input>,
     m: usize,
 }
 
@@ -155,7 +173,7 @@ impl Problem<'_> {
     fn unpack(&self, p: &[f64]) -> (Fitc, Vec<f64>) {
         (
             unpack_gp(self.kind, self.m, p),
-            p[gp_len(self.m)..].to_vec(),
+            p[gp_len(self.kind, self.m)..].to_vec(),
         )
     }
 
@@ -167,9 +185,9 @@ impl Problem<'_> {
         let (fitc, offsets) = self.unpack(p);
         let g = fitc.nll_grad(&self.xs, &self.residuals(&offsets))?;
         let mut grad = vec![0.0; p.len()];
-        gp_gradient(&g, &mut grad);
+        gp_gradient(self.kind, &g, &mut grad);
         // r = z − ‖x‖ + o: ∂F/∂o = Σ over the pair's samples of ∂F/∂r.
-        let off = gp_len(self.m);
+        let off = gp_len(self.kind, self.m);
         for (s, gr) in self.samples.iter().zip(&g.residual) {
             grad[off + s.pair] += gr;
         }
@@ -223,6 +241,7 @@ pub fn fit(
             || !s.z.is_finite()
             || !s.x.iter().all(|v| v.is_finite())
             || norm(&s.x) == 0.0
+            || (p.kind.uses_anchor_frame() && norm(&s.x[3..]) == 0.0)
     }) {
         return Err(FitError::Sample(i));
     }
@@ -250,16 +269,25 @@ pub fn fit(
             rng.random_range(p.theta0.0..=p.theta0.1).ln(),
             rng.random_range(p.theta1.0..=p.theta1.1).ln(),
             rng.random_range(p.theta2.0..=p.theta2.1).ln(),
-            (p.noise_std * p.noise_std).ln(),
         ];
+        if p.kind.n_theta() == 4 {
+            start.push(rng.random_range(p.theta3.0..=p.theta3.1).ln());
+        }
+        start.push((p.noise_std * p.noise_std).ln());
         for _ in 0..p.pseudo {
-            // A training input's direction, turned a little (the P2 kernel has a kink where
+            // A training input's directions, turned a little (the P2 kernel has a kink where
             // two directions meet), at a norm from the range.
-            let d = samples[rng.random_range(0..samples.len())].x;
-            let n = norm(&d);
-            let d = d.map(|v| v / n + rng.random_range(-0.05..0.05));
-            let s = rng.random_range(p.pseudo_norm.0..=p.pseudo_norm.1) / norm(&d);
-            start.extend(d.map(|v| v * s));
+            let x = samples[rng.random_range(0..samples.len())].x;
+            let to = rng.random_range(p.pseudo_norm.0..=p.pseudo_norm.1);
+            for part in x[..p.kind.dim()].chunks(3) {
+                let n = norm(part);
+                let d: Vec<f64> = part
+                    .iter()
+                    .map(|v| v / n + rng.random_range(-0.05..0.05))
+                    .collect();
+                let s = to / norm(&d);
+                start.extend(d.iter().map(|v| v * s));
+            }
         }
         start.extend(&offsets);
         let solver = LBFGS::new(MoreThuenteLineSearch::new(), 7);
@@ -323,7 +351,7 @@ mod tests {
             .map(|i| {
                 let az: f64 = rng.random_range(-std::f64::consts::PI..std::f64::consts::PI);
                 let d: f64 = rng.random_range(1.0..5.0);
-                let x = [d * az.cos(), d * az.sin(), 0.8];
+                let x = [d * az.cos(), d * az.sin(), 0.8, 0.0, 0.0, 0.0];
                 let pair = i % 2;
                 let offset = [0.05, -0.03][pair];
                 let bias = 0.12 * (0.5 - 0.5 * az.cos()).powi(2);
@@ -347,7 +375,7 @@ mod tests {
         };
         let f = fit(&train, 2, &p, &mut rand_pcg::Pcg64Mcg::seed_from_u64(3)).unwrap();
         assert_eq!(f.starts.len(), 2);
-        let xs: Vec<[f64; 3]> = train.iter().map(|s| s.x).collect();
+        let xs: Vec<Input> = train.iter().map(|s| s.x).collect();
         let r: Vec<f64> = train.iter().map(|s| s.residual(&f.offsets)).collect();
         let post = f.fitc.posterior(&xs, &r).unwrap();
         let std = |e: &[f64]| {
@@ -380,6 +408,76 @@ mod tests {
         );
         let diff = f.offsets[0] - f.offsets[1];
         assert!((diff - 0.08).abs() < 0.02, "offset difference {diff}");
+    }
+
+    /// Ranges whose error depends on the direction the anchor sees the tag in (its antenna's
+    /// pattern, P1 eq. 1.7's case), independent of the direction in the tag's frame.
+    fn anchor_samples(n: usize, seed: u64) -> Vec<RangeSample> {
+        let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(seed);
+        (0..n)
+            .map(|_| {
+                let az: f64 = rng.random_range(-std::f64::consts::PI..std::f64::consts::PI);
+                let seen: f64 = rng.random_range(-1.2..1.2);
+                let d: f64 = rng.random_range(1.0..5.0);
+                let e = 0.8 / d;
+                let h = (1.0 - e * e).sqrt();
+                let x = [
+                    h * d * az.cos(),
+                    h * d * az.sin(),
+                    0.8,
+                    h * d * seen.cos(),
+                    h * d * seen.sin(),
+                    -0.8,
+                ];
+                let bias = 0.06 * (2.0 * seen).cos();
+                let z = norm(&x) + bias + 0.02 * rng.sample::<f64, _>(rand_distr::StandardNormal);
+                RangeSample { x, z, pair: 0 }
+            })
+            .collect()
+    }
+
+    #[test]
+    fn only_the_anchor_frame_kernel_learns_an_anchor_antennas_pattern() {
+        let (train, test) = (anchor_samples(500, 6), anchor_samples(300, 7));
+        let after = |kind: KernelKind| {
+            let p = FitParams {
+                kind,
+                pseudo: 12,
+                starts: 2,
+                max_iters: 100,
+                ..FitParams::default()
+            };
+            let f = fit(&train, 1, &p, &mut rand_pcg::Pcg64Mcg::seed_from_u64(3)).unwrap();
+            let xs: Vec<Input> = train.iter().map(|s| s.x).collect();
+            let r: Vec<f64> = train.iter().map(|s| s.residual(&f.offsets)).collect();
+            let post = f.fitc.posterior(&xs, &r).unwrap();
+            let e: Vec<f64> = test
+                .iter()
+                .map(|s| s.z - (norm(&s.x) - f.offsets[0] + post.predict(&s.x).0))
+                .collect();
+            let m = e.iter().sum::<f64>() / e.len() as f64;
+            (e.iter().map(|v| (v - m).powi(2)).sum::<f64>() / e.len() as f64).sqrt()
+        };
+        // Before (the offset takes the pattern's mean): the pattern's std over ψ ~ U(−1.2, 1.2)
+        // is 0.06·√(½ + sin 4.8/9.6 − (sin 2.4/2.4)²) = 0.034 m, with the 0.02 m noise 0.039 m.
+        // The tag's frame says nothing of ψ: its kernel stays there; the anchor's frame reaches
+        // the noise.
+        let (tag_frame, anchor_frame) = (after(KernelKind::P2), after(KernelKind::P1Anchor));
+        assert!(tag_frame > 0.036, "tag frame {tag_frame:.3} m");
+        assert!(anchor_frame < 0.025, "anchor frame {anchor_frame:.3} m");
+        // The anchor-frame kernel needs the anchor's part of every input.
+        let mut bad = train.clone();
+        bad[4].x[3..].fill(0.0);
+        let p = FitParams {
+            kind: KernelKind::P1Anchor,
+            pseudo: 5,
+            ..FitParams::default()
+        };
+        let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(1);
+        assert!(matches!(
+            fit(&bad, 1, &p, &mut rng),
+            Err(FitError::Sample(4))
+        ));
     }
 
     #[test]

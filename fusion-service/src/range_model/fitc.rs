@@ -17,7 +17,7 @@
 
 use nalgebra::{DMatrix, DVector};
 
-use super::kernel::Kernel;
+use super::kernel::{Input, Kernel};
 
 /// Added to K_Γ̄Γ̄'s diagonal, relative to θ0, so its Cholesky factor exists.
 pub const JITTER: f64 = 1e-8;
@@ -45,7 +45,7 @@ pub struct Fitc {
     /// σ², m².
     pub noise: f64,
     /// Γ̄.
-    pub pseudo: Vec<[f64; 3]>,
+    pub pseudo: Vec<Input>,
 }
 
 /// The negative log-likelihood and its gradient.
@@ -53,16 +53,16 @@ pub struct Fitc {
 pub struct NllGrad {
     /// −log p(z).
     pub nll: f64,
-    /// ∂/∂ log θ0, log θ1, log θ2.
-    pub theta: [f64; 3],
+    /// ∂/∂ log θ0 … log θ3 (the last 0 for the tag-frame kernels).
+    pub theta: [f64; 4],
     /// ∂/∂ log σ².
     pub log_noise: f64,
     /// ∂/∂ each pseudo-input.
-    pub pseudo: Vec<[f64; 3]>,
+    pub pseudo: Vec<Input>,
     /// ∂/∂ each residual r_n = z_n − m_n (γ = C⁻¹r).
     pub residual: Vec<f64>,
     /// ∂/∂ each training input (with [`Fitc::nll_grad_inputs`]; empty otherwise).
-    pub inputs: Vec<[f64; 3]>,
+    pub inputs: Vec<Input>,
 }
 
 /// What prediction needs, computed once from the training data.
@@ -76,7 +76,7 @@ pub struct Posterior {
 }
 
 impl Fitc {
-    fn check(&self, xs: &[[f64; 3]], r: &[f64]) -> Result<(), FitcError> {
+    fn check(&self, xs: &[Input], r: &[f64]) -> Result<(), FitcError> {
         if xs.is_empty() || self.pseudo.is_empty() || xs.len() != r.len() {
             return Err(FitcError::Shape(format!(
                 "{} inputs, {} residuals, {} pseudo-inputs",
@@ -92,7 +92,7 @@ impl Fitc {
                 self.kernel.theta, self.noise
             )));
         }
-        let finite = |p: &[f64; 3]| p.iter().all(|v| v.is_finite());
+        let finite = |p: &Input| p.iter().all(|v| v.is_finite());
         if !xs.iter().all(finite)
             || !self.pseudo.iter().all(finite)
             || !r.iter().all(|v| v.is_finite())
@@ -119,7 +119,7 @@ impl Fitc {
     }
 
     /// The shared factorisation for inputs `xs`.
-    fn factor(&self, xs: &[[f64; 3]]) -> Result<Factors, FitcError> {
+    fn factor(&self, xs: &[Input]) -> Result<Factors, FitcError> {
         let (n, m) = (xs.len(), self.pseudo.len());
         let (kmm, l) = self.kmm()?;
         let kmn = DMatrix::from_fn(m, n, |i, j| self.kernel.k(&self.pseudo[i], &xs[j]));
@@ -155,25 +155,25 @@ impl Fitc {
     }
 
     /// −log N(r | 0, Q + D): `r` are the residuals z − m at the inputs `xs`.
-    pub fn nll(&self, xs: &[[f64; 3]], r: &[f64]) -> Result<f64, FitcError> {
+    pub fn nll(&self, xs: &[Input], r: &[f64]) -> Result<f64, FitcError> {
         self.check(xs, r)?;
         let f = self.factor(xs)?;
         Ok(f.nll(r).0)
     }
 
     /// The negative log-likelihood and its gradient.
-    pub fn nll_grad(&self, xs: &[[f64; 3]], r: &[f64]) -> Result<NllGrad, FitcError> {
+    pub fn nll_grad(&self, xs: &[Input], r: &[f64]) -> Result<NllGrad, FitcError> {
         self.gradient(xs, r, false)
     }
 
     /// … and its gradient with respect to the training inputs too (for calibration without
     /// ground truth, where the inputs follow the estimated trajectory). Since k(x, x) = θ0,
     /// the inputs enter only through K_Γ̄Γ: ∂F/∂x_n = Σ_i G1_in ∂k(Γ̄_i, x_n)/∂x_n.
-    pub fn nll_grad_inputs(&self, xs: &[[f64; 3]], r: &[f64]) -> Result<NllGrad, FitcError> {
+    pub fn nll_grad_inputs(&self, xs: &[Input], r: &[f64]) -> Result<NllGrad, FitcError> {
         self.gradient(xs, r, true)
     }
 
-    fn gradient(&self, xs: &[[f64; 3]], r: &[f64], inputs: bool) -> Result<NllGrad, FitcError> {
+    fn gradient(&self, xs: &[Input], r: &[f64], inputs: bool) -> Result<NllGrad, FitcError> {
         self.check(xs, r)?;
         let (n, m) = (xs.len(), self.pseudo.len());
         let f = self.factor(xs)?;
@@ -210,12 +210,12 @@ impl Fitc {
                 .transpose();
         let sum_w: f64 = w.iter().sum();
         let t0 = self.kernel.diag();
-        let mut theta = [0.0; 3];
+        let mut theta = [0.0; 4];
         // The diagonal d_n = θ0 and the jitter (∝ θ0) depend on θ0 only.
         theta[0] += 0.5 * sum_w * t0;
-        let mut pseudo = vec![[0.0; 3]; m];
+        let mut pseudo = vec![[0.0; 6]; m];
         let mut d_inputs = if inputs {
-            vec![[0.0; 3]; n]
+            vec![[0.0; 6]; n]
         } else {
             Vec::new()
         };
@@ -267,7 +267,7 @@ impl Fitc {
     }
 
     /// The posterior for predictions given training inputs `xs` and residuals `r`.
-    pub fn posterior(&self, xs: &[[f64; 3]], r: &[f64]) -> Result<Posterior, FitcError> {
+    pub fn posterior(&self, xs: &[Input], r: &[f64]) -> Result<Posterior, FitcError> {
         self.check(xs, r)?;
         let f = self.factor(xs)?;
         let m = self.pseudo.len();
@@ -297,7 +297,7 @@ impl Fitc {
 impl Posterior {
     /// The predicted residual's mean (O(M)) and the latent variance (O(M²)) at `x`; a
     /// measurement's variance adds [`Posterior::noise`].
-    pub fn predict(&self, x: &[f64; 3]) -> (f64, f64) {
+    pub fn predict(&self, x: &Input) -> (f64, f64) {
         let ks = DVector::from_iterator(
             self.model.pseudo.len(),
             self.model.pseudo.iter().map(|q| self.model.kernel.k(q, x)),
@@ -396,28 +396,41 @@ mod tests {
     use crate::range_model::kernel::KernelKind;
     use rand::{RngExt, SeedableRng};
 
-    fn data(n: usize, seed: u64) -> (Vec<[f64; 3]>, Vec<f64>) {
+    fn data(n: usize, seed: u64) -> (Vec<Input>, Vec<f64>) {
         let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(seed);
-        let xs: Vec<[f64; 3]> = (0..n)
+        let xs: Vec<Input> = (0..n)
             .map(|_| {
                 let a: f64 = rng.random_range(-3.0..3.0);
                 let d: f64 = rng.random_range(1.0..5.0);
-                [d * a.cos(), d * a.sin(), 0.8]
+                // The anchor's frame: turned by another angle.
+                let b: f64 = rng.random_range(-3.0..3.0);
+                [
+                    d * a.cos(),
+                    d * a.sin(),
+                    0.8,
+                    d * b.cos(),
+                    d * b.sin(),
+                    -0.8,
+                ]
             })
             .collect();
-        // A smooth, direction-dependent error plus noise.
+        // A smooth error depending on the direction in both frames, plus noise.
         let r = xs
             .iter()
-            .map(|x| 0.1 * (x[1].atan2(x[0]) * 2.0).sin() + rng.random_range(-0.02..0.02))
+            .map(|x| {
+                0.1 * (x[1].atan2(x[0]) * 2.0).sin()
+                    + 0.05 * x[4].atan2(x[3]).cos()
+                    + rng.random_range(-0.02..0.02)
+            })
             .collect();
         (xs, r)
     }
 
-    fn model(kind: KernelKind, pseudo: Vec<[f64; 3]>) -> Fitc {
+    fn model(kind: KernelKind, pseudo: Vec<Input>) -> Fitc {
         Fitc {
             kernel: Kernel {
                 kind,
-                theta: [0.01, 0.4, 1.5],
+                theta: [0.01, 0.4, 1.5, 0.6],
             },
             noise: 0.0004,
             pseudo,
@@ -425,7 +438,7 @@ mod tests {
     }
 
     /// The same likelihood from the dense N×N covariance, by the book.
-    fn dense_nll(f: &Fitc, xs: &[[f64; 3]], r: &[f64]) -> f64 {
+    fn dense_nll(f: &Fitc, xs: &[Input], r: &[f64]) -> f64 {
         let (n, m) = (xs.len(), f.pseudo.len());
         let mut kmm = DMatrix::from_fn(m, m, |i, j| f.kernel.k(&f.pseudo[i], &f.pseudo[j]));
         for i in 0..m {
@@ -447,7 +460,7 @@ mod tests {
     #[test]
     fn the_likelihood_equals_the_dense_computation() {
         let (xs, r) = data(60, 1);
-        for kind in [KernelKind::P1, KernelKind::P2] {
+        for kind in [KernelKind::P1, KernelKind::P2, KernelKind::P1Anchor] {
             let f = model(kind, xs.iter().step_by(7).copied().collect());
             let a = f.nll(&xs, &r).unwrap();
             let b = dense_nll(&f, &xs, &r);
@@ -461,14 +474,16 @@ mod tests {
     #[test]
     fn the_gradient_matches_finite_differences() {
         let (xs, r) = data(50, 2);
-        for kind in [KernelKind::P1, KernelKind::P2] {
-            let mut pseudo: Vec<[f64; 3]> = xs.iter().step_by(9).copied().collect();
+        for kind in [KernelKind::P1, KernelKind::P2, KernelKind::P1Anchor] {
+            let mut pseudo: Vec<Input> = xs.iter().step_by(9).copied().collect();
             // Off the data's directions, so the P2 kernel is smooth at them (its angle term has
             // a kink where two directions meet).
             for p in &mut pseudo {
                 p[0] += 0.3;
                 p[1] -= 0.2;
                 p[2] += 0.4;
+                p[3] -= 0.2;
+                p[5] += 0.3;
             }
             let f = model(kind, pseudo);
             let g = f.nll_grad_inputs(&xs, &r).unwrap();
@@ -486,7 +501,7 @@ mod tests {
                     "{kind:?} {what}: {a} vs {b}"
                 );
             };
-            for i in 0..3 {
+            for i in 0..kind.n_theta() {
                 close(
                     g.theta[i],
                     fd(&|m, e| m.kernel.theta[i] *= e.exp()),
@@ -505,7 +520,7 @@ mod tests {
                 down[n] -= h;
                 let d = (f.nll(&xs, &up).unwrap() - f.nll(&xs, &down).unwrap()) / (2.0 * h);
                 close(g.residual[n], d, &format!("r{n}"));
-                for d in 0..3 {
+                for d in 0..6 {
                     let (mut up, mut down) = (xs.clone(), xs.clone());
                     up[n][d] += h;
                     down[n][d] -= h;
@@ -521,21 +536,27 @@ mod tests {
     #[test]
     fn with_every_input_a_pseudo_input_it_predicts_as_the_full_gp() {
         let (xs, r) = data(25, 3);
-        let f = model(KernelKind::P1, xs.clone());
-        let post = f.posterior(&xs, &r).unwrap();
-        let n = xs.len();
-        let mut k = DMatrix::from_fn(n, n, |i, j| f.kernel.k(&xs[i], &xs[j]));
-        for i in 0..n {
-            k[(i, i)] += f.noise;
-        }
-        let chol = k.cholesky().unwrap();
-        for probe in [[2.0, 1.0, 0.8], [-1.0, 3.0, 0.8], [0.5, -2.5, 0.8]] {
-            let ks = DVector::from_iterator(n, xs.iter().map(|x| f.kernel.k(x, &probe)));
-            let mean = ks.dot(&chol.solve(&DVector::from_column_slice(&r)));
-            let var = f.kernel.diag() - ks.dot(&chol.solve(&ks));
-            let (pm, pv) = post.predict(&probe);
-            assert!((pm - mean).abs() < 1e-6, "{pm} vs {mean}");
-            assert!((pv - var).abs() < 1e-6, "{pv} vs {var}");
+        for kind in [KernelKind::P1, KernelKind::P1Anchor] {
+            let f = model(kind, xs.clone());
+            let post = f.posterior(&xs, &r).unwrap();
+            let n = xs.len();
+            let mut k = DMatrix::from_fn(n, n, |i, j| f.kernel.k(&xs[i], &xs[j]));
+            for i in 0..n {
+                k[(i, i)] += f.noise;
+            }
+            let chol = k.cholesky().unwrap();
+            for probe in [
+                [2.0, 1.0, 0.8, 1.0, 2.0, -0.8],
+                [-1.0, 3.0, 0.8, 3.0, 1.0, -0.8],
+                [0.5, -2.5, 0.8, -2.5, 0.5, -0.8],
+            ] {
+                let ks = DVector::from_iterator(n, xs.iter().map(|x| f.kernel.k(x, &probe)));
+                let mean = ks.dot(&chol.solve(&DVector::from_column_slice(&r)));
+                let var = f.kernel.diag() - ks.dot(&chol.solve(&ks));
+                let (pm, pv) = post.predict(&probe);
+                assert!((pm - mean).abs() < 1e-6, "{pm} vs {mean}");
+                assert!((pv - var).abs() < 1e-6, "{pv} vs {var}");
+            }
         }
     }
 

@@ -606,7 +606,13 @@ mod tests {
             let anchors = [[0.2, 0.2, 0.9], [4.0, 0.2, 0.9], [4.0, 4.1, 0.9], [0.2, 4.1, 0.9]];
             let mut ranges: Vec<TimedRange> = ranges
                 .into_iter()
-                .map(|(t, a, z)| TimedRange { t, anchor: anchors[a], z, pair: a })
+                .map(|(t, a, z)| TimedRange {
+                    t,
+                    anchor: anchors[a],
+                    frame: None,
+                    z,
+                    pair: a,
+                })
                 .collect();
             ranges.sort_by(|a, b| a.t.total_cmp(&b.t));
             let steps: Vec<ImuStep> = steps

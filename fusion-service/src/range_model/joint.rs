@@ -29,9 +29,11 @@ use cirrus_protocol::DeviceId;
 use super::fit::{gp_gradient, gp_len, pack_gp, unpack_gp, FitError, Fitted, RangeSample};
 use super::fitc::{Fitc, FitcError};
 use super::imu::{imu_term, Biases, ImuParams, ImuStep};
-use super::kernel::KernelKind;
+use super::kernel::{Input, KernelKind};
 use super::norm;
+#[cfg(test)]
 use super::range_vector;
+use super::{range_input, Rotation};
 
 /// A uniform cubic B-spline over (x, y, θ): segment i covers [t0 + iΔ, t0 + (i + 1)Δ) and
 /// mixes coefficients i … i + 3.
@@ -126,6 +128,8 @@ pub struct TimedRange {
     pub t: f64,
     /// The anchor's antenna (x, y, z), m.
     pub anchor: [f64; 3],
+    /// The anchor's frame (anchor to site) where its attitude is surveyed.
+    pub frame: Option<Rotation>,
     /// The measured range, m.
     pub z: f64,
     /// Index of its tag–anchor pair.
@@ -222,7 +226,7 @@ pub fn samples(segments: &[Segment], tag_height_m: f64) -> Vec<RangeSample> {
         .iter()
         .flat_map(|s| {
             s.ranges.iter().map(|r| RangeSample {
-                x: range_vector(s.spline.at(r.t), tag_height_m, r.anchor),
+                x: range_input(s.spline.at(r.t), tag_height_m, r.anchor, r.frame.as_ref()),
                 z: r.z,
                 pair: r.pair,
             })
@@ -247,7 +251,8 @@ impl Problem<'_> {
     }
 
     fn offsets<'p>(&self, p: &'p [f64]) -> &'p [f64] {
-        &p[gp_len(self.m)..gp_len(self.m) + self.pairs]
+        let off = gp_len(self.kind, self.m);
+        &p[off..off + self.pairs]
     }
 
     /// Where the heading correction (Δθ₀, Δb) of an IMU segment sits in the parameter vector:
@@ -280,14 +285,14 @@ impl Problem<'_> {
     }
 
     /// Inputs and residuals of every range.
-    fn inputs(&self, p: &[f64]) -> (Vec<[f64; 3]>, Vec<f64>) {
+    fn inputs(&self, p: &[f64]) -> (Vec<Input>, Vec<f64>) {
         let offsets = self.offsets(p);
         let mut xs = Vec::with_capacity(self.n);
         let mut r = Vec::with_capacity(self.n);
         for (s, seg) in self.segments.iter().enumerate() {
             for g in &seg.ranges {
                 let (q, _, _) = self.pose(p, s, g.t);
-                let x = range_vector(q, self.p.tag_height_m, g.anchor);
+                let x = range_input(q, self.p.tag_height_m, g.anchor, g.frame.as_ref());
                 r.push(super::residual(g.z, &x, offsets[g.pair]));
                 xs.push(x);
             }
@@ -377,8 +382,8 @@ impl Problem<'_> {
         let (xs, r) = self.inputs(p);
         let g = self.fitc(p).nll_grad_inputs(&xs, &r)?;
         let mut grad = vec![0.0; p.len()];
-        gp_gradient(&g, &mut grad);
-        let off = gp_len(self.m);
+        gp_gradient(self.kind, &g, &mut grad);
+        let off = gp_len(self.kind, self.m);
         let mut n = 0;
         for (s, seg) in self.segments.iter().enumerate() {
             for rg in &seg.ranges {
@@ -392,11 +397,19 @@ impl Problem<'_> {
                 let (sn, cs) = q[2].sin_cos();
                 let nx = norm(x);
                 let (dx, dy) = (rg.anchor[0] - q[0], rg.anchor[1] - q[1]);
-                let gp = [
+                let mut gp = [
                     gx[0] * -cs + gx[1] * sn + gr * dx / nx,
                     gx[0] * -sn + gx[1] * -cs + gr * dy / nx,
                     gx[0] * x[1] - gx[1] * x[0],
                 ];
+                // The anchor's frame: ᴬx = Fᵀ(a − p), so ∂ᴬx_j/∂p_i = −F_ij; the heading does
+                // not enter.
+                if let Some(f) = rg.frame.as_ref().filter(|_| self.kind.uses_anchor_frame()) {
+                    for j in 0..3 {
+                        gp[0] -= gx[3 + j] * f[0][j];
+                        gp[1] -= gx[3 + j] * f[1][j];
+                    }
+                }
                 for k in 0..4 {
                     for d in 0..3 {
                         grad[base + 3 * k + d] += w[k] * gp[d];
@@ -583,6 +596,8 @@ pub struct Segments {
     pub pairs: Vec<(DeviceId, DeviceId)>,
     /// The tag of each segment.
     pub tags: Vec<DeviceId>,
+    /// The anchors' surveyed attitudes (from the captures' headers).
+    pub attitudes: std::collections::BTreeMap<DeviceId, [f64; 3]>,
 }
 
 /// Whether a trajectory over [t0, t1] gets a spline with knots `knot_s` apart: not when it is
@@ -620,6 +635,7 @@ fn tag_ranges(
     tag: DeviceId,
     span: (f64, f64),
     surveyed: &std::collections::BTreeMap<DeviceId, [f64; 3]>,
+    frames: &std::collections::BTreeMap<DeviceId, Rotation>,
     set: &mut super::data::RangeSet,
 ) -> Vec<TimedRange> {
     use cirrus_protocol::capture::Record;
@@ -638,6 +654,7 @@ fn tag_ranges(
                 Some(TimedRange {
                     t: g.t,
                     anchor,
+                    frame: frames.get(&other).copied(),
                     z: g.range_m,
                     pair: set.pair(tag, other),
                 })
@@ -668,6 +685,8 @@ pub fn segments(
     let mut tags_out = Vec::new();
     for capture in captures {
         let surveyed = crate::aoa::data::surveyed(capture);
+        let frames = super::data::frames(capture);
+        set.attitudes.extend(super::data::attitudes(capture));
         for tag in crate::aoa::data::odometry_devices(capture) {
             let fp = FusedParams {
                 tag_height_m,
@@ -703,7 +722,7 @@ pub fn segments(
                 [0, 1, 2].map(|d| a[d] + u * (b[d] - a[d]))
             };
             let spline = Spline::sample(t0, t1, knot_s, at);
-            let ranges = tag_ranges(capture, tag, (t0, t1), &surveyed, &mut set);
+            let ranges = tag_ranges(capture, tag, (t0, t1), &surveyed, &frames, &mut set);
             let mut odometry = Vec::new();
             let mut last_odometry: Option<f64> = None;
             for r in &capture.records {
@@ -766,7 +785,7 @@ pub fn segments(
             if !worth_a_spline(t0, t1, knot_s)? {
                 continue;
             }
-            let ranges = tag_ranges(capture, tag, (t0, t1), &surveyed, &mut set);
+            let ranges = tag_ranges(capture, tag, (t0, t1), &surveyed, &frames, &mut set);
             let Some((spline, biases)) =
                 super::imu::start(&ranges, &imu, tag_height_m, t0, t1, knot_s, imu_params)
             else {
@@ -789,6 +808,7 @@ pub fn segments(
         segments: out,
         pairs: set.pairs,
         tags: tags_out,
+        attitudes: set.attitudes,
     })
 }
 
@@ -843,6 +863,7 @@ mod tests {
             ranges.push(TimedRange {
                 t,
                 anchor: a,
+                frame: None,
                 z: norm(&x) + bias,
                 pair: k % 4,
             });
@@ -982,6 +1003,7 @@ mod tests {
             ranges.push(TimedRange {
                 t,
                 anchor: a,
+                frame: None,
                 z: norm(&range_vector(walk(t), 0.1, a)),
                 pair: k as usize % 4,
             });
@@ -1055,5 +1077,64 @@ mod tests {
                 .chain([5, 9]);
             check_gradient(&pr, &x, picks);
         }
+    }
+
+    /// Eq. 1.7: the same problem with the anchors' frames known (each turned its own way, one
+    /// tipped), the GP's inputs 6-D and θ3 among its parameters.
+    #[test]
+    fn the_anchor_frame_kernels_gradient_matches_finite_differences() {
+        let mut segments = problem_data(3.0);
+        let frames: Vec<Rotation> = [
+            [0.0, 0.0, 0.8],
+            [0.0, 0.2, 2.4],
+            [1.5, 0.0, -2.4],
+            [0.0, -0.3, -0.8],
+        ]
+        .into_iter()
+        .map(cirrus_protocol::capture::attitude_matrix)
+        .collect();
+        for r in &mut segments[0].ranges {
+            r.frame = Some(frames[r.pair]);
+        }
+        let m = 4;
+        let mut x = vec![
+            0.05f64.ln(),
+            0.5f64.ln(),
+            3.0f64.ln(),
+            0.7f64.ln(),
+            0.0004f64.ln(),
+        ];
+        for i in 0..m {
+            let a = 1.3 * i as f64 + 0.4;
+            x.extend([
+                2.0 * a.cos(),
+                2.0 * a.sin(),
+                0.8,
+                1.5 * a.sin(),
+                -2.0 * a.cos(),
+                -0.6,
+            ]);
+        }
+        x.extend([0.01, -0.02, 0.03, 0.0]);
+        let gp = gp_len(KernelKind::P1Anchor, m);
+        assert_eq!(x.len(), gp + 4);
+        let starts = vec![x.len()];
+        x.extend(segments[0].spline.coef.iter().flatten());
+        let pr = Problem {
+            kind: KernelKind::P1Anchor,
+            m,
+            pairs: 4,
+            segments: &segments,
+            p: JointParams::default(),
+            starts: starts.clone(),
+            n: segments[0].ranges.len(),
+        };
+        // Every kernel parameter (θ3 too), the noise, both halves of two pseudo-inputs, every
+        // offset, and a spread of coefficients.
+        let picks = (0..5)
+            .chain(5..17)
+            .chain(gp..gp + 4)
+            .chain((starts[0]..x.len()).step_by(7));
+        check_gradient(&pr, &x, picks);
     }
 }

@@ -28,7 +28,7 @@ use serde::{Deserialize, Serialize};
 
 use fit::{Fitted, RangeSample};
 use fitc::{Fitc, FitcError, Posterior};
-use kernel::{Kernel, KernelKind};
+use kernel::{Input, Kernel, KernelKind};
 
 /// `format` of a model file.
 pub const FORMAT: &str = "cirrus-range-model";
@@ -69,6 +69,17 @@ pub struct PairOffset {
     pub offset: f64,
 }
 
+/// An anchor's surveyed attitude, as the anchor-frame kernel (P1 eq. 1.7) was fitted with it.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AnchorAttitude {
+    /// The anchor.
+    pub anchor: u16,
+    /// Roll, pitch, yaw, radians, Z-Y-X, in the site's surveyed frame (as a capture header's
+    /// `attitude`, docs/capture-format.md).
+    pub attitude: [f64; 3],
+}
+
 /// How the model was made.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct RangeTraining {
@@ -94,20 +105,24 @@ pub struct RangeModelFile {
     pub format: String,
     /// [`VERSION`].
     pub version: u32,
-    /// The angle term.
+    /// The kernel.
     pub kernel: KernelKind,
-    /// θ0, θ1, θ2.
-    pub theta: [f64; 3],
+    /// θ0, θ1, θ2 (and θ3 for `p1-anchor`).
+    pub theta: Vec<f64>,
     /// σ², m².
     pub noise: f64,
-    /// The pseudo-inputs (M).
-    pub pseudo: Vec<[f64; 3]>,
+    /// The pseudo-inputs (M), each of the kernel's dimension (3, or 6 for `p1-anchor`: the
+    /// range vector in the tag's frame, then in the anchor's).
+    pub pseudo: Vec<Vec<f64>>,
     /// The posterior's weights (M).
     pub alpha: Vec<f64>,
     /// The posterior's K⁻¹ − B⁻¹ (M × M, row-major).
     pub p: Vec<Vec<f64>>,
     /// The offsets.
     pub pairs: Vec<PairOffset>,
+    /// The anchors' attitudes (`p1-anchor` only; one for every anchor of `pairs`).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub anchors: Vec<AnchorAttitude>,
     /// Provenance.
     pub training: RangeTraining,
 }
@@ -117,8 +132,13 @@ pub struct RangeModelFile {
 pub struct RangeModel {
     post: Posterior,
     offsets: BTreeMap<(DeviceId, DeviceId), f64>,
+    /// The anchors' frames (anchor to site), for the anchor-frame kernel.
+    frames: BTreeMap<DeviceId, Rotation>,
     file: RangeModelFile,
 }
+
+/// A rotation matrix, row-major.
+pub type Rotation = [[f64; 3]; 3];
 
 /// A range corrected by the model.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -132,14 +152,17 @@ pub struct Correction {
 }
 
 impl RangeModel {
-    /// The model from a fit on `samples`, whose pair indices name `pairs` (tag, anchor).
+    /// The model from a fit on `samples`, whose pair indices name `pairs` (tag, anchor); an
+    /// anchor-frame model keeps the `attitudes` of its anchors.
     pub fn from_fit(
         fitted: &Fitted,
         samples: &[RangeSample],
         pairs: &[(DeviceId, DeviceId)],
+        attitudes: &BTreeMap<DeviceId, [f64; 3]>,
         training: RangeTraining,
     ) -> Result<Self, RangeModelError> {
-        let xs: Vec<[f64; 3]> = samples.iter().map(|s| s.x).collect();
+        let kind = fitted.fitc.kernel.kind;
+        let xs: Vec<Input> = samples.iter().map(|s| s.x).collect();
         let r: Vec<f64> = samples
             .iter()
             .map(|s| s.residual(&fitted.offsets))
@@ -148,10 +171,15 @@ impl RangeModel {
         let file = RangeModelFile {
             format: FORMAT.into(),
             version: VERSION,
-            kernel: fitted.fitc.kernel.kind,
-            theta: fitted.fitc.kernel.theta,
+            kernel: kind,
+            theta: fitted.fitc.kernel.theta[..kind.n_theta()].to_vec(),
             noise: fitted.fitc.noise,
-            pseudo: fitted.fitc.pseudo.clone(),
+            pseudo: fitted
+                .fitc
+                .pseudo
+                .iter()
+                .map(|q| q[..kind.dim()].to_vec())
+                .collect(),
             alpha: post.alpha().iter().copied().collect(),
             p: post
                 .p()
@@ -167,6 +195,21 @@ impl RangeModel {
                     offset: o,
                 })
                 .collect(),
+            anchors: if kind.uses_anchor_frame() {
+                let anchors: std::collections::BTreeSet<DeviceId> =
+                    pairs.iter().map(|&(_, a)| a).collect();
+                anchors
+                    .into_iter()
+                    .filter_map(|a| {
+                        attitudes.get(&a).map(|&attitude| AnchorAttitude {
+                            anchor: a.0,
+                            attitude,
+                        })
+                    })
+                    .collect()
+            } else {
+                Vec::new()
+            },
             training,
         };
         Self::from_file(file)
@@ -193,6 +236,21 @@ impl RangeModel {
                 file.p.first().map_or(0, Vec::len)
             ));
         }
+        let kind = file.kernel;
+        if file.theta.len() != kind.n_theta() {
+            return bad(format!(
+                "kernel {kind:?} has {} parameters but theta has {}",
+                kind.n_theta(),
+                file.theta.len()
+            ));
+        }
+        if let Some(q) = file.pseudo.iter().find(|q| q.len() != kind.dim()) {
+            return bad(format!(
+                "kernel {kind:?} takes {}-dimensional inputs but a pseudo-input has {}",
+                kind.dim(),
+                q.len()
+            ));
+        }
         let finite = file.theta.iter().all(|v| v.is_finite() && *v > 0.0)
             && file.noise.is_finite()
             && file.noise > 0.0
@@ -200,6 +258,11 @@ impl RangeModel {
             && file.alpha.iter().all(|v| v.is_finite())
             && file.p.iter().flatten().all(|v| v.is_finite())
             && file.pairs.iter().all(|p| p.offset.is_finite())
+            && file
+                .anchors
+                .iter()
+                .flat_map(|a| a.attitude)
+                .all(f64::is_finite)
             && file.training.tag_height_m.is_finite();
         if !finite {
             return bad("a parameter is not finite (or θ, σ² not positive)".into());
@@ -213,13 +276,42 @@ impl RangeModel {
                 return bad(format!("pair {}–{} appears twice", p.tag, p.anchor));
             }
         }
+        let mut frames = BTreeMap::new();
+        if !kind.uses_anchor_frame() && !file.anchors.is_empty() {
+            return bad(format!("kernel {kind:?} does not use anchor attitudes"));
+        }
+        for a in &file.anchors {
+            let frame = cirrus_protocol::capture::attitude_matrix(a.attitude);
+            if frames.insert(DeviceId(a.anchor), frame).is_some() {
+                return bad(format!("anchor {} has two attitudes", a.anchor));
+            }
+        }
+        if kind.uses_anchor_frame() {
+            if let Some(p) = file
+                .pairs
+                .iter()
+                .find(|p| !frames.contains_key(&DeviceId(p.anchor)))
+            {
+                return bad(format!(
+                    "kernel {kind:?} needs every anchor's attitude, and anchor {} has none",
+                    p.anchor
+                ));
+            }
+        }
+        let mut theta = [1.0; 4];
+        theta[..kind.n_theta()].copy_from_slice(&file.theta);
         let fitc = Fitc {
-            kernel: Kernel {
-                kind: file.kernel,
-                theta: file.theta,
-            },
+            kernel: Kernel { kind, theta },
             noise: file.noise,
-            pseudo: file.pseudo.clone(),
+            pseudo: file
+                .pseudo
+                .iter()
+                .map(|q| {
+                    let mut x = [0.0; 6];
+                    x[..q.len()].copy_from_slice(q);
+                    x
+                })
+                .collect(),
         };
         let post = Posterior::from_parts(
             fitc,
@@ -229,6 +321,7 @@ impl RangeModel {
         Ok(Self {
             post,
             offsets,
+            frames,
             file,
         })
     }
@@ -249,13 +342,23 @@ impl RangeModel {
         self.offsets.keys().any(|&(t, _)| t == tag)
     }
 
-    /// The correction of a range between `tag` and `anchor` whose range vector in the tag's
-    /// frame is `x`; a pair the model was not fitted on gets no offset.
-    pub fn correct(&self, tag: DeviceId, anchor: DeviceId, x: &[f64; 3]) -> Correction {
+    /// The kernel.
+    pub fn kind(&self) -> KernelKind {
+        self.file.kernel
+    }
+
+    /// The frame (anchor to site) an anchor-frame model knows for `anchor`.
+    pub fn anchor_frame(&self, anchor: DeviceId) -> Option<&Rotation> {
+        self.frames.get(&anchor)
+    }
+
+    /// The correction of a range between `tag` and `anchor` whose GP input is `x`
+    /// ([`range_input`]); a pair the model was not fitted on gets no offset.
+    pub fn correct(&self, tag: DeviceId, anchor: DeviceId, x: &Input) -> Correction {
         self.correct_with(self.offset(tag, anchor), x)
     }
 
-    fn correct_with(&self, o: f64, x: &[f64; 3]) -> Correction {
+    fn correct_with(&self, o: f64, x: &Input) -> Correction {
         let (mu, var) = self.post.predict(x);
         let n = norm(x);
         let expected = n - o + mu;
@@ -291,12 +394,13 @@ impl RangeModel {
 }
 
 /// The residual the GP models: a measured range `z` less the mean ‖x‖ − o (eq. 2.11).
-pub(crate) fn residual(z: f64, x: &[f64; 3], offset: f64) -> f64 {
+pub(crate) fn residual(z: f64, x: &[f64], offset: f64) -> f64 {
     z - (norm(x) - offset)
 }
 
-/// ‖x‖: the geometric range of a range vector.
-pub(crate) fn norm(x: &[f64; 3]) -> f64 {
+/// ‖x‖ of a range vector's first three entries: the geometric range of a range vector or
+/// an [`kernel::Input`].
+pub(crate) fn norm(x: &[f64]) -> f64 {
     (x[0] * x[0] + x[1] * x[1] + x[2] * x[2]).sqrt()
 }
 
@@ -307,25 +411,32 @@ pub struct PairModel<'a> {
     model: &'a RangeModel,
     offset: f64,
     anchor: [f64; 3],
+    frame: Option<&'a Rotation>,
     tag_height_m: f64,
 }
 
 impl<'a> PairModel<'a> {
     /// The pair `tag`–`anchor` of `model`, the anchor's antenna at `anchor_pos` (x, y, z), the
-    /// tag's `tag_height_m` above the floor.
+    /// tag's `tag_height_m` above the floor; `None` when the model is an anchor-frame one that
+    /// does not know this anchor's attitude.
     pub fn new(
         model: &'a RangeModel,
         tag: DeviceId,
         anchor: DeviceId,
         anchor_pos: [f64; 3],
         tag_height_m: f64,
-    ) -> Self {
-        Self {
+    ) -> Option<Self> {
+        let frame = model.anchor_frame(anchor);
+        if model.kind().uses_anchor_frame() && frame.is_none() {
+            return None;
+        }
+        Some(Self {
             model,
             offset: model.offset(tag, anchor),
             anchor: anchor_pos,
+            frame,
             tag_height_m,
-        }
+        })
     }
 }
 
@@ -333,7 +444,7 @@ impl crate::tag_tracker::RangeExpectation for PairModel<'_> {
     fn expect(&self, pose: [f64; 3]) -> (f64, f64) {
         let c = self.model.correct_with(
             self.offset,
-            &range_vector(pose, self.tag_height_m, self.anchor),
+            &range_input(pose, self.tag_height_m, self.anchor, self.frame),
         );
         (c.expected_m, c.std_m)
     }
@@ -345,6 +456,35 @@ pub fn range_vector(pose: [f64; 3], tag_height_m: f64, anchor: [f64; 3]) -> [f64
     let (dx, dy) = (anchor[0] - pose[0], anchor[1] - pose[1]);
     let (s, c) = pose[2].sin_cos();
     [c * dx + s * dy, -s * dx + c * dy, anchor[2] - tag_height_m]
+}
+
+/// The same vector in the frame of an anchor whose `frame` takes its coordinates to the
+/// site's: Rᵀ(p_anchor − p_tag).
+pub fn in_anchor_frame(
+    pose: [f64; 3],
+    tag_height_m: f64,
+    anchor: [f64; 3],
+    frame: &Rotation,
+) -> [f64; 3] {
+    let v = [
+        anchor[0] - pose[0],
+        anchor[1] - pose[1],
+        anchor[2] - tag_height_m,
+    ];
+    [0, 1, 2].map(|j| frame[0][j] * v[0] + frame[1][j] * v[1] + frame[2][j] * v[2])
+}
+
+/// The GP input of a range: [`range_vector`], then [`in_anchor_frame`] when the anchor's
+/// `frame` is known (zeros otherwise, which only the tag-frame kernels accept).
+pub fn range_input(
+    pose: [f64; 3],
+    tag_height_m: f64,
+    anchor: [f64; 3],
+    frame: Option<&Rotation>,
+) -> Input {
+    let r = range_vector(pose, tag_height_m, anchor);
+    let a = frame.map_or([0.0; 3], |f| in_anchor_frame(pose, tag_height_m, anchor, f));
+    [r[0], r[1], r[2], a[0], a[1], a[2]]
 }
 
 #[cfg(test)]
@@ -369,14 +509,137 @@ mod tests {
         assert!(r[0].abs() < 1e-12 && (r[1] + 2.0).abs() < 1e-12);
     }
 
+    #[test]
+    fn the_range_vector_in_an_anchors_frame() {
+        // An anchor at (3, 1, 0.9) facing −x (yaw 180°) has a tag at (1, 1), its antenna at
+        // 0.1 m, straight ahead and 0.8 m below; the vector from the tag to the anchor,
+        // (2, 0, 0.8) in the site's frame, is (−2, 0, 0.8) in the anchor's.
+        let v = |att: [f64; 3]| {
+            let f = cirrus_protocol::capture::attitude_matrix(att);
+            in_anchor_frame([1.0, 1.0, 0.3], 0.1, [3.0, 1.0, 0.9], &f)
+        };
+        let close = |a: [f64; 3], b: [f64; 3]| a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-12);
+        let pi = std::f64::consts::PI;
+        assert!(
+            close(v([0.0, 0.0, pi]), [-2.0, 0.0, 0.8]),
+            "{:?}",
+            v([0.0, 0.0, pi])
+        );
+        // Level and facing +x: the site's own axes.
+        assert!(close(v([0.0; 3]), [2.0, 0.0, 0.8]));
+        // The tag's heading does not enter; its range is the same in either frame.
+        let x = range_input(
+            [1.0, 1.0, 2.0],
+            0.1,
+            [3.0, 1.0, 0.9],
+            Some(&cirrus_protocol::capture::attitude_matrix([0.3, -0.2, 1.0])),
+        );
+        assert!((norm(&x) - norm(&x[3..])).abs() < 1e-12);
+        assert_eq!(
+            range_input([1.0, 1.0, 2.0], 0.1, [3.0, 1.0, 0.9], None)[3..],
+            [0.0; 3]
+        );
+    }
+
+    fn anchor_file() -> RangeModelFile {
+        RangeModelFile {
+            kernel: KernelKind::P1Anchor,
+            theta: vec![0.01, 0.5, 2.0, 0.7],
+            pseudo: vec![
+                vec![1.0, 0.0, 0.8, -1.0, 0.0, -0.8],
+                vec![0.0, 2.0, 0.8, 0.5, 1.9, -0.8],
+            ],
+            anchors: vec![AnchorAttitude {
+                anchor: 1,
+                attitude: [0.0, 0.0, 1.0],
+            }],
+            ..small_file()
+        }
+    }
+
+    #[test]
+    fn an_anchor_frame_model_keeps_its_anchors_attitudes_and_needs_them() {
+        let f = anchor_file();
+        let m = RangeModel::from_file(f.clone()).unwrap();
+        let text = serde_json::to_string(m.file()).unwrap();
+        assert!(text.contains("\"kernel\":\"p1-anchor\""), "{text}");
+        assert_eq!(
+            RangeModel::from_file(serde_json::from_str(&text).unwrap()).unwrap(),
+            m
+        );
+        let frame = m.anchor_frame(DeviceId(1)).unwrap();
+        assert_eq!(
+            *frame,
+            cirrus_protocol::capture::attitude_matrix([0.0, 0.0, 1.0])
+        );
+        // The tag filter's pair: known anchor yes, another anchor no (its range stays
+        // geometric), and the tag-frame models need no attitude.
+        assert!(PairModel::new(&m, DeviceId(9), DeviceId(1), [3.0, 1.0, 0.9], 0.1).is_some());
+        assert!(PairModel::new(&m, DeviceId(9), DeviceId(2), [3.0, 1.0, 0.9], 0.1).is_none());
+        let plain = RangeModel::from_file(small_file()).unwrap();
+        assert!(PairModel::new(&plain, DeviceId(9), DeviceId(2), [3.0, 1.0, 0.9], 0.1).is_some());
+        for (what, broken) in [
+            (
+                "θ3 missing",
+                RangeModelFile {
+                    theta: vec![0.01, 0.5, 2.0],
+                    ..f.clone()
+                },
+            ),
+            (
+                "3-D pseudo-inputs",
+                RangeModelFile {
+                    pseudo: small_file().pseudo,
+                    ..f.clone()
+                },
+            ),
+            (
+                "no attitude for the pair's anchor",
+                RangeModelFile {
+                    anchors: Vec::new(),
+                    ..f.clone()
+                },
+            ),
+            (
+                "an attitude twice",
+                RangeModelFile {
+                    anchors: vec![f.anchors[0], f.anchors[0]],
+                    ..f.clone()
+                },
+            ),
+            (
+                "attitudes for a tag-frame kernel",
+                RangeModelFile {
+                    anchors: f.anchors.clone(),
+                    ..small_file()
+                },
+            ),
+            (
+                "6-D pseudo-inputs for a tag-frame kernel",
+                RangeModelFile {
+                    pseudo: f.pseudo.clone(),
+                    ..small_file()
+                },
+            ),
+        ] {
+            assert!(
+                matches!(
+                    RangeModel::from_file(broken),
+                    Err(RangeModelError::Invalid(_))
+                ),
+                "{what}"
+            );
+        }
+    }
+
     fn small_file() -> RangeModelFile {
         RangeModelFile {
             format: FORMAT.into(),
             version: VERSION,
             kernel: KernelKind::P2,
-            theta: [0.01, 0.5, 2.0],
+            theta: vec![0.01, 0.5, 2.0],
             noise: 0.001,
-            pseudo: vec![[1.0, 0.0, 0.8], [0.0, 2.0, 0.8]],
+            pseudo: vec![vec![1.0, 0.0, 0.8], vec![0.0, 2.0, 0.8]],
             alpha: vec![0.1, -0.2],
             p: vec![vec![1.0, 0.1], vec![0.1, 1.0]],
             pairs: vec![PairOffset {
@@ -384,6 +647,7 @@ mod tests {
                 anchor: 1,
                 offset: 0.05,
             }],
+            anchors: Vec::new(),
             training: RangeTraining::default(),
         }
     }
@@ -397,7 +661,7 @@ mod tests {
         assert_eq!(back, m);
         // The offset applies to its pair only; far from every pseudo-input the bias is −o and
         // the variance is θ0 + σ².
-        let far = [-30.0, -30.0, 0.8];
+        let far = [-30.0, -30.0, 0.8, 0.0, 0.0, 0.0];
         let c = m.correct(DeviceId(9), DeviceId(1), &far);
         assert!((c.bias_m + 0.05).abs() < 1e-6, "{c:?}");
         assert!((c.std_m - (0.01f64 + 0.001).sqrt()).abs() < 1e-6, "{c:?}");
@@ -422,7 +686,7 @@ mod tests {
             (
                 "theta",
                 RangeModelFile {
-                    theta: [0.0, 1.0, 1.0],
+                    theta: vec![0.0, 1.0, 1.0],
                     ..f.clone()
                 },
             ),
@@ -469,7 +733,7 @@ mod tests {
                 let mutated = format!("{}{}{}", &good[..cut], with, &good[cut..]);
                 if let Ok(f) = serde_json::from_str::<RangeModelFile>(&mutated) {
                     if let Ok(m) = RangeModel::from_file(f) {
-                        let c = m.correct(DeviceId(9), DeviceId(1), &[1.0, 1.0, 0.8]);
+                        let c = m.correct(DeviceId(9), DeviceId(1), &[1.0, 1.0, 0.8, 0.0, 0.0, 0.0]);
                         proptest::prop_assert!(c.expected_m.is_finite() && c.std_m.is_finite());
                     }
                 }
