@@ -367,9 +367,10 @@ fn ranges_have_the_configured_statistics() {
 
 #[test]
 fn a_directional_anchor_biases_its_ranges_by_the_direction_in_its_own_frame() {
-    // Device 2 is 4 m along +x from device 1. Facing it (yaw 0) device 1's antenna sees it on
-    // its boresight: 0.045·cos 0 = +4.5 cm. Turned by yaw 90°, it sees device 2 at azimuth
-    // −90°: 0.045·cos(−180°) + 0.02·sin(−90°) = −6.5 cm. Level, so no elevation term.
+    // Device 2 is 4 m along +x from device 1, at its height. Facing it (yaw 0) device 1's
+    // antenna sees it on its boresight: 0.05·cos 0 = +5 cm. Turned by yaw 45°, it sees it at
+    // azimuth −45°: 0.05·cos(−180°) + 0.03·sin(−90°) = −8 cm. Tipped down by 30° (pitch), 30°
+    // above its boresight: 0.05 + 0.03·sin 90° = +8 cm.
     let mut s = pair();
     s.ranging.rate_hz = 20.0;
     s.ranging.std_m = 0.01;
@@ -384,16 +385,19 @@ fn a_directional_anchor_biases_its_ranges_by_the_direction_in_its_own_frame() {
     };
     let d = s.devices[1].pos[0] - s.devices[0].pos[0];
     assert!((mean(s.clone()) - d).abs() < 0.003);
-    for (yaw, bias) in [(0.0, 0.045), (90.0, -0.065)] {
+    for (pitch, yaw, bias) in [(0.0, 0.0, 0.05), (0.0, 45.0, -0.08), (30.0, 0.0, 0.08)] {
         let mut turned = s.clone();
-        turned.devices[0].attitude_deg = Some([0.0, 0.0, yaw]);
+        turned.devices[0].attitude_deg = Some([0.0, pitch, yaw]);
         let got = mean(turned.clone()) - d;
-        assert!((got - bias).abs() < 0.003, "yaw {yaw}: {got}");
+        assert!(
+            (got - bias).abs() < 0.003,
+            "pitch {pitch}, yaw {yaw}: {got}"
+        );
         // The header gives the surveyed attitude, in radians.
         let h = turned.capture_header().unwrap();
         assert_eq!(
             h.devices[0].attitude,
-            Some([0.0, 0.0, f64::to_radians(yaw)])
+            Some([0.0, f64::to_radians(pitch), f64::to_radians(yaw)])
         );
         assert_eq!(h.devices[1].attitude, None);
     }

@@ -573,6 +573,40 @@ fn bad_configuration_exits_64_naming_key_and_file() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("`site`"));
 }
 
+/// An anchor-frame range model (P1 eq. 1.7) keeps its anchors' attitudes in the frame they
+/// were surveyed in: the service takes it only with `map.reference.surveyed`.
+#[test]
+fn an_anchor_frame_range_model_needs_a_surveyed_map() {
+    use cirrus_fusion::range_model::kernel::KernelKind;
+    let model = scratch("anchor-range-model.json");
+    std::fs::write(
+        &model,
+        r#"{"format":"cirrus-range-model","version":1,"kernel":"p1-anchor",
+            "theta":[0.01,0.5,2.0,0.7],"noise":0.001,
+            "pseudo":[[1.0,0.0,0.8,-1.0,0.0,-0.8],[0.0,2.0,0.8,0.5,1.9,-0.8]],
+            "alpha":[0.1,-0.2],"p":[[1.0,0.1],[0.1,1.0]],
+            "pairs":[{"tag":9,"anchor":1,"offset":0.05}],
+            "anchors":[{"anchor":1,"attitude":[0.0,0.0,0.8]}],
+            "training":{"poses":"truth","captures":[],"samples":2,"nll_per_range":0.0,"tag_height_m":0.1}}"#,
+    )
+    .unwrap();
+    let cfg = scratch("anchor-model.toml");
+    let text = "site = \"home\"\n[tags]\nids = [9]\nrange_model = \"anchor-range-model.json\"\n";
+    let e = Config::from_toml_str(text, Some(&cfg), &Overrides::default()).unwrap_err();
+    let shown = e.to_string();
+    assert!(
+        shown.contains("`tags.range_model`") && shown.contains("map.reference.surveyed"),
+        "{shown}"
+    );
+    let surveyed = format!(
+        "{text}[map]\nreference = {{ surveyed = {{ \"1\" = [0.2, 0.2, 0.9], \"2\" = [4.0, 0.2, 0.9], \"3\" = [4.0, 4.1, 0.9] }} }}\n"
+    );
+    let c = Config::from_toml_str(&surveyed, Some(&cfg), &Overrides::default()).unwrap();
+    let m = c.core.tags.range_model.expect("the model");
+    assert_eq!(m.kind(), KernelKind::P1Anchor);
+    assert!(m.anchor_frame(DeviceId(1)).is_some() && m.anchor_frame(DeviceId(2)).is_none());
+}
+
 #[test]
 fn the_commented_example_configuration_parses() {
     let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../deploy/fusion-service.toml");

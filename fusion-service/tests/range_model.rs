@@ -212,3 +212,66 @@ fn a_model_calibrated_from_ranges_and_an_imu_alone_corrects_the_ranges() {
     assert!(out.contains("no odometry in the capture"), "{out}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// `calibrate-range --kernel p1-anchor` (P1 eq. 1.7) with ground truth on the vacuum among
+/// directional anchors, whose attitudes the capture header surveys; refused, naming the anchor,
+/// where the header has none.
+#[test]
+fn the_anchor_frame_kernel_calibrates_with_surveyed_attitudes_and_refuses_without() {
+    let dir = std::env::temp_dir().join(format!("cirrus-range-anchor-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let (c1, t1) = common::vacuum::write_scene_capture(&dir, "vacuum-anchors", 40.0, 41);
+    let (c2, t2) = common::vacuum::write_scene_capture(&dir, "vacuum-anchors", 30.0, 42);
+    let (plain, plain_truth) = common::vacuum::write_capture(&dir, 15.0, 43);
+    let model = dir.join("anchor.json");
+    let calibrate = |capture: &std::path::Path, truth: &std::path::Path| {
+        fusion(&[
+            "calibrate-range".as_ref(),
+            capture.as_os_str(),
+            "--truth".as_ref(),
+            truth.as_os_str(),
+            "--out".as_ref(),
+            model.as_os_str(),
+            "--kernel".as_ref(),
+            "p1-anchor".as_ref(),
+            "--pseudo".as_ref(),
+            "15".as_ref(),
+            "--starts".as_ref(),
+            "1".as_ref(),
+            "--max-ranges".as_ref(),
+            "2000".as_ref(),
+            "--max-iters".as_ref(),
+            "80".as_ref(),
+        ])
+    };
+    let (ok, _, err) = calibrate(&plain, &plain_truth);
+    assert!(!ok && err.contains("has no surveyed attitude"), "{err}");
+    assert!(!model.exists());
+
+    let (ok, _, err) = calibrate(&c1, &t1);
+    assert!(ok, "{err}");
+    let file: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&model).unwrap()).unwrap();
+    assert_eq!(file["kernel"], "p1-anchor");
+    assert_eq!(file["theta"].as_array().unwrap().len(), 4);
+    assert_eq!(file["pseudo"][0].as_array().unwrap().len(), 6);
+    assert_eq!(file["anchors"].as_array().unwrap().len(), 5, "five anchors");
+    let eval = |capture: &std::path::Path, truth: &std::path::Path| {
+        fusion(&[
+            "eval-range".as_ref(),
+            model.as_os_str(),
+            capture.as_os_str(),
+            "--truth".as_ref(),
+            truth.as_os_str(),
+        ])
+    };
+    let (ok, out, err) = eval(&c2, &t2);
+    assert!(ok, "{err}");
+    let s = scores(&out);
+    assert!(s.after < 0.75 * s.before, "{out}");
+    assert!(s.tag_with < 0.8 * s.tag_without, "{out}");
+    // Ranges without the anchors' attitudes cannot be scored by it.
+    let (ok, _, err) = eval(&plain, &plain_truth);
+    assert!(!ok && err.contains("has no surveyed attitude"), "{err}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

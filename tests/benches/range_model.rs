@@ -21,7 +21,7 @@
 use std::time::Instant;
 
 use cirrus_fusion::range_model::data::{add_ranges, RangeSet};
-use cirrus_fusion::range_model::eval::{score, tag_rmse};
+use cirrus_fusion::range_model::eval::score;
 use cirrus_fusion::range_model::fit::{fit, FitParams, Fitted, RangeSample};
 use cirrus_fusion::range_model::imu::ImuParams;
 use cirrus_fusion::range_model::joint::{refine, samples, segments, JointParams};
@@ -30,7 +30,9 @@ use cirrus_fusion::range_model::RangeModel;
 use cirrus_fusion::tag_tracker::TagParams;
 use cirrus_protocol::capture::Capture;
 use cirrus_protocol::DeviceId;
-use cirrus_tests::pipeline::{env_or, range_model, simulate_tags, trajectory_rmse};
+use cirrus_tests::pipeline::{
+    env_or, held_out_tag_rmse, range_model, simulate_tags, trajectory_rmse,
+};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rand_pcg::Pcg64Mcg;
@@ -74,16 +76,8 @@ fn main() {
     );
 
     let base = TagParams::default();
-    let rmse = |model: Option<&RangeModel>, filter: TagParams| -> (f64, f64) {
-        let (mut p, mut h) = (0.0, 0.0);
-        for (c, truth) in &held {
-            let r = tag_rmse(c, TAG, &truth[&TAG], model, filter, TAG_HEIGHT_M, 1)
-                .expect("surveyed anchors");
-            p += r.pos_m.powi(2);
-            h += r.heading_rad.powi(2);
-        }
-        let n = held.len() as f64;
-        ((p / n).sqrt(), (h / n).sqrt().to_degrees())
+    let rmse = |model: Option<&RangeModel>, filter: TagParams| {
+        held_out_tag_rmse(&held, TAG, model, filter, TAG_HEIGHT_M)
     };
     let (p0, h0) = rmse(None, base);
     println!(

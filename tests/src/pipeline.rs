@@ -68,6 +68,38 @@ pub fn range_model(
     .expect("a model")
 }
 
+/// The range + odometry tag filter's RMSE over held-out captures (seed 1 each), position (m)
+/// and heading (°), with `model` or without.
+pub fn held_out_tag_rmse(
+    held: &[(
+        cirrus_protocol::capture::Capture,
+        std::collections::BTreeMap<cirrus_protocol::DeviceId, cirrus_fusion::aoa::data::PoseTrack>,
+    )],
+    tag: cirrus_protocol::DeviceId,
+    model: Option<&cirrus_fusion::range_model::RangeModel>,
+    filter: cirrus_fusion::tag_tracker::TagParams,
+    tag_height_m: f64,
+) -> (f64, f64) {
+    let (mut p, mut h) = (0.0, 0.0);
+    for (c, truth) in held {
+        let r = cirrus_fusion::range_model::eval::tag_rmse(
+            c,
+            tag,
+            &truth[&tag],
+            model,
+            filter,
+            tag_height_m,
+            1,
+        )
+        .expect("surveyed anchors");
+        p += r.pos_m.powi(2);
+        h += r.heading_rad.powi(2);
+    }
+    #[allow(clippy::cast_precision_loss)] // a few captures
+    let n = held.len().max(1) as f64;
+    ((p / n).sqrt(), (h / n).sqrt().to_degrees())
+}
+
 /// The RMSE of estimated trajectories against the truth at their ranges' times: position (m)
 /// and heading (°). Segment i belongs to `truths[i]`, tag `tag`.
 pub fn trajectory_rmse(

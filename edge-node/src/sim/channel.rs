@@ -226,13 +226,14 @@ pub fn tag_body_blockage(alpha: f64) -> f64 {
 }
 
 /// A directional anchor antenna's range bias, metres, toward the unit direction `u` in the
-/// antenna's own frame (x its boresight, z up): its phase centre moves with the direction, by
-/// up to about ±6 cm in azimuth and ±2 cm in elevation (the part P1 eq. 1.7 models with the
-/// range vector in the anchor's frame). Smooth, and the same for every anchor of one model.
+/// antenna's own frame (x its boresight, z up): its phase centre moves with the direction, in
+/// lobes of azimuth and with elevation — about ±5 cm, 11 cm at most; an anchor in a corner
+/// sees it vary with a 3 cm spread over the room (the part P1 eq. 1.7 models with the range
+/// vector in the anchor's frame). Smooth, and the same for every anchor of one model.
 pub fn anchor_range_bias(u: [f64; 3]) -> f64 {
     let az = u[1].atan2(u[0]);
     let el = u[2].clamp(-1.0, 1.0).asin();
-    0.045 * (2.0 * az).cos() + 0.02 * az.sin() + 0.02 * (2.0 * el).sin()
+    0.05 * (4.0 * az).cos() + 0.03 * (2.0 * az).sin() + 0.03 * (3.0 * el).sin()
 }
 
 /// The tag's angle-dependent range bias, metres (thesis P1/P2: systematic, pose-dependent,
