@@ -159,6 +159,10 @@ enum Command {
         /// … and its gyroscope's, rad/s.
         #[arg(long, default_value_t = 0.005)]
         gyr_std: f64,
+        /// Without ground truth: rounds of model fit and joint refinement (default 2 for
+        /// p1-anchor, 1 for the others).
+        #[arg(long)]
+        rounds: Option<usize>,
     },
     /// Score a range model on captures with ground truth: the range error's standard
     /// deviation before and after correction, by the model's predicted confidence.
@@ -289,6 +293,7 @@ fn main() -> ExitCode {
             knot,
             acc_std,
             gyr_std,
+            rounds,
         } => {
             let kernel = match kernel.as_str() {
                 "p1" => cirrus_fusion::range_model::kernel::KernelKind::P1,
@@ -317,6 +322,7 @@ fn main() -> ExitCode {
                         gyr_std,
                         ..Default::default()
                     },
+                    rounds,
                 },
             ))
         }

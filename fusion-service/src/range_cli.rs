@@ -11,7 +11,9 @@ use cirrus_fusion::range_model::data::{add_ranges, attitudes, RangeSet};
 use cirrus_fusion::range_model::eval::{score, tag_rmse, TAG_SETTLE_S};
 use cirrus_fusion::range_model::fit::{fit, FitParams};
 use cirrus_fusion::range_model::imu::{imu_tilts, ImuParams, MAX_TILT_RAD};
-use cirrus_fusion::range_model::joint::{refine, samples, segments, JointParams, Segments};
+use cirrus_fusion::range_model::joint::{
+    calibrate, samples, segments, CalibrateParams, JointParams, Segments,
+};
 use cirrus_fusion::range_model::kernel::KernelKind;
 use cirrus_fusion::range_model::{RangeModel, RangeTraining};
 use cirrus_fusion::tag_tracker::TagParams;
@@ -43,6 +45,20 @@ pub(crate) struct CalibrateOptions {
     pub(crate) knot_s: f64,
     /// Without ground truth: a tag's IMU.
     pub(crate) imu: ImuParams,
+    /// Without ground truth: rounds of model fit + joint refinement (`None`: the kernel's
+    /// default, [`default_rounds`]).
+    pub(crate) rounds: Option<usize>,
+}
+
+/// Rounds without ground truth unless asked: two for the anchor-frame kernel, whose first fit,
+/// on the starting trajectory, switches its anchor term off (docs/range-model.md); one for the
+/// others, which a second round made worse there (bench `range_model_anchor`).
+pub(crate) fn default_rounds(kind: KernelKind) -> usize {
+    if kind.uses_anchor_frame() {
+        2
+    } else {
+        1
+    }
 }
 
 impl CalibrateOptions {
@@ -222,6 +238,9 @@ fn calibrate_without_truth(captures: &[PathBuf], out: &Path, o: &CalibrateOption
     if !(o.knot_s.is_finite() && (0.01..=1.0).contains(&o.knot_s)) {
         bail!("--knot {}: give 0.01–1 s", o.knot_s);
     }
+    if o.rounds == Some(0) {
+        bail!("--rounds 0: give at least one round");
+    }
     for (flag, v) in [("--acc-std", o.imu.acc_std), ("--gyr-std", o.imu.gyr_std)] {
         if !(v.is_finite() && v > 0.0) {
             bail!("{flag} {v}: give a positive standard deviation");
@@ -267,32 +286,29 @@ fn calibrate_without_truth(captures: &[PathBuf], out: &Path, o: &CalibrateOption
         segments.iter().map(|s| s.imu.len()).sum::<usize>(),
         segments.iter().map(|s| s.spline.coef.len()).sum::<usize>()
     );
-    let mut first_samples = samples(&segments, o.tag_height_m);
-    if first_samples.len() > o.max_ranges {
-        first_samples.shuffle(&mut rng);
-        first_samples.truncate(o.max_ranges);
-    }
     let p = o.fit_params();
-    let first = fit(&first_samples, pairs.len(), &p, &mut rng)?;
-    eprintln!(
-        "model fitted to the starting trajectories in {:.1} s: −log likelihood {:.3} per range",
-        started.elapsed().as_secs_f64(),
-        first.nll / first_samples.len() as f64
-    );
     let jp = JointParams {
         tag_height_m: o.tag_height_m,
         max_iters: o.max_iters,
         ..JointParams::default()
     };
-    let joint = refine(&first, segments, &jp)?;
-    eprintln!(
-        "trajectories and model refined together in {:.1} s ({} iterations): objective {:.1} → {:.1}; {}",
-        started.elapsed().as_secs_f64(),
-        joint.iterations,
-        joint.objective.0,
-        joint.objective.1,
-        theta_text(&joint.fitted.fitc)
-    );
+    let rounds = o.rounds.unwrap_or(default_rounds(o.kernel));
+    let cp = CalibrateParams {
+        fit: p,
+        joint: jp,
+        rounds,
+        max_ranges: o.max_ranges,
+    };
+    let joint = calibrate(segments, pairs.len(), &cp, &mut rng, |round, joint| {
+        eprintln!(
+                "round {round} of {rounds}: a model fitted to the trajectories, then trajectories and model refined together, in {:.1} s ({} iterations): objective {:.1} → {:.1}; {}",
+                started.elapsed().as_secs_f64(),
+                joint.iterations,
+                joint.objective.0,
+                joint.objective.1,
+                theta_text(&joint.fitted.fitc)
+            );
+    })?;
     let all = samples(&joint.segments, o.tag_height_m);
     let model = RangeModel::from_fit(
         &joint.fitted,

@@ -22,7 +22,9 @@ use cirrus_fusion::range_model::data::{add_ranges, RangeSet};
 use cirrus_fusion::range_model::eval::score;
 use cirrus_fusion::range_model::fit::{fit, FitParams, Fitted, RangeSample};
 use cirrus_fusion::range_model::imu::ImuParams;
-use cirrus_fusion::range_model::joint::{refine, samples, segments, JointParams};
+use cirrus_fusion::range_model::joint::{
+    calibrate, samples, segments, CalibrateParams, JointParams,
+};
 use cirrus_fusion::range_model::kernel::KernelKind;
 use cirrus_fusion::range_model::RangeModel;
 use cirrus_fusion::tag_tracker::TagParams;
@@ -45,7 +47,7 @@ fn main() {
     let seconds: f64 = env_or("CIRRUS_RANGE_SECONDS", 90.0);
     let starts: usize = env_or("CIRRUS_RANGE_STARTS", 3);
     let iters: u64 = env_or("CIRRUS_RANGE_ITERS", 200);
-    let rounds: usize = env_or("CIRRUS_RANGE_ROUNDS", 1);
+    let rounds: usize = env_or("CIRRUS_RANGE_ROUNDS", 2);
     let with_truth: bool = env_or("CIRRUS_RANGE_TRUTH", true);
     let t = Instant::now();
     let train: Vec<_> = (51..=53)
@@ -150,9 +152,6 @@ fn main() {
     .expect("trajectories");
     let start_secs = t.elapsed().as_secs_f64();
     let truths: Vec<_> = train.iter().map(|(_, t)| t).collect();
-    let mut first_samples = samples(&seg.segments, TAG_HEIGHT_M);
-    first_samples.shuffle(&mut Pcg64Mcg::seed_from_u64(4));
-    first_samples.truncate(MAX_RANGES);
     let mut trajectories = Vec::new();
     let jp = JointParams {
         max_iters: iters,
@@ -160,37 +159,34 @@ fn main() {
     };
     for kind in [KernelKind::P2, KernelKind::P1Anchor] {
         let t = Instant::now();
-        let p = FitParams {
-            kind,
-            starts,
-            ..FitParams::default()
-        };
-        let mut fit_on = first_samples.clone();
-        let mut segs = seg.segments.clone();
-        for round in 1..=rounds {
-            let stage1 = fit(
-                &fit_on,
-                seg.pairs.len(),
-                &p,
-                &mut Pcg64Mcg::seed_from_u64(5),
-            )
-            .expect("a fit");
-            let joint = refine(&stage1, segs, &jp).expect("a joint fit");
-            let secs = start_secs + t.elapsed().as_secs_f64();
-            let all = samples(&joint.segments, TAG_HEIGHT_M);
-            report(
+        let p = CalibrateParams {
+            fit: FitParams {
                 kind,
-                &format!("none (joint MAP, round {round})"),
-                secs,
-                &make(&joint.fitted, &all, &seg.pairs, "joint"),
-            );
-            let (tp, th) = trajectory_rmse(&joint.segments, &truths, TAG);
-            trajectories.push(format!("{kind:?} round {round} {tp:.3} m / {th:.1}°"));
-            segs = joint.segments;
-            fit_on = all;
-            fit_on.shuffle(&mut Pcg64Mcg::seed_from_u64(4));
-            fit_on.truncate(MAX_RANGES);
-        }
+                starts,
+                ..FitParams::default()
+            },
+            joint: jp,
+            rounds,
+            max_ranges: MAX_RANGES,
+        };
+        calibrate(
+            seg.segments.clone(),
+            seg.pairs.len(),
+            &p,
+            &mut Pcg64Mcg::seed_from_u64(5),
+            |round, joint| {
+                let all = samples(&joint.segments, TAG_HEIGHT_M);
+                report(
+                    kind,
+                    &format!("none (joint MAP, round {round})"),
+                    start_secs + t.elapsed().as_secs_f64(),
+                    &make(&joint.fitted, &all, &seg.pairs, "joint"),
+                );
+                let (tp, th) = trajectory_rmse(&joint.segments, &truths, TAG);
+                trajectories.push(format!("{kind:?} round {round} {tp:.3} m / {th:.1}°"));
+            },
+        )
+        .expect("a calibration");
     }
     let (tp0, th0) = trajectory_rmse(&seg.segments, &truths, TAG);
     println!();

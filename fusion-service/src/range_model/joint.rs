@@ -450,6 +450,56 @@ impl Gradient for Problem<'_> {
     }
 }
 
+/// How [`calibrate`] goes.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CalibrateParams {
+    /// Each round's model fit.
+    pub fit: super::fit::FitParams,
+    /// Each round's joint refinement.
+    pub joint: JointParams,
+    /// Rounds, at least one.
+    pub rounds: usize,
+    /// Ranges a round's fit uses at most (a random subset beyond).
+    pub max_ranges: usize,
+}
+
+/// Calibration without ground truth from the segments' starting trajectories, in
+/// `p.rounds` rounds: each fits a model to the current trajectories by maximum likelihood
+/// with random starts, then refines model and trajectories together ([`refine`]); `round`
+/// sees each result.
+///
+/// A later round re-draws the model's starts on the better trajectory the earlier one left:
+/// the first fit sees the ranges through the start's errors (on the vacuum among directional
+/// anchors, 0.15 m), where an anchor antenna's pattern looks like noise, and the anchor-frame
+/// kernel switches its angle term off (θ3 → 90); refining from there does not switch it back
+/// on, while a fit to the refined trajectory (0.04 m) does.
+pub fn calibrate(
+    segments: Vec<Segment>,
+    pairs: usize,
+    p: &CalibrateParams,
+    rng: &mut impl rand::Rng,
+    mut round: impl FnMut(usize, &Joint),
+) -> Result<Joint, FitError> {
+    use rand::seq::SliceRandom;
+    let mut segments = segments;
+    let mut k = 1;
+    loop {
+        let mut on = samples(&segments, p.joint.tag_height_m);
+        if on.len() > p.max_ranges {
+            on.shuffle(rng);
+            on.truncate(p.max_ranges);
+        }
+        let start = super::fit::fit(&on, pairs, &p.fit, rng)?;
+        let result = refine(&start, segments, &p.joint)?;
+        round(k, &result);
+        if k >= p.rounds.max(1) {
+            return Ok(result);
+        }
+        segments = result.segments;
+        k += 1;
+    }
+}
+
 /// Refine `start` (a model fitted to the segments' starting trajectories, whose pairs index
 /// the ranges' `pair`) and the trajectories together.
 pub fn refine(
