@@ -159,7 +159,7 @@ enum Command {
         /// … and its gyroscope's, rad/s.
         #[arg(long, default_value_t = 0.005)]
         gyr_std: f64,
-        /// Without ground truth: rounds of model fit and joint refinement (default 2 for
+        /// Without ground truth: rounds of model fit and joint refinement (default 3 for
         /// p1-anchor, 1 for the others).
         #[arg(long)]
         rounds: Option<usize>,

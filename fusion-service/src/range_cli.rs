@@ -50,12 +50,13 @@ pub(crate) struct CalibrateOptions {
     pub(crate) rounds: Option<usize>,
 }
 
-/// Rounds without ground truth unless asked: two for the anchor-frame kernel, whose first fit,
-/// on the starting trajectory, switches its anchor term off (docs/range-model.md); one for the
-/// others, which a second round made worse there (bench `range_model_anchor`).
+/// Rounds without ground truth unless asked: three for the anchor-frame kernel, whose first
+/// fit, on the starting trajectory, switches its anchor term off (docs/range-model.md: on the
+/// vacuum among directional anchors −24 %, −32 %, −36 % after one, two, three rounds); one for
+/// the others, which a second round made worse there (bench `range_model_anchor`).
 pub(crate) fn default_rounds(kind: KernelKind) -> usize {
     if kind.uses_anchor_frame() {
-        2
+        3
     } else {
         1
     }

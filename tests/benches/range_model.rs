@@ -20,7 +20,6 @@
 
 use std::time::Instant;
 
-use cirrus_fusion::range_model::data::{add_ranges, RangeSet};
 use cirrus_fusion::range_model::eval::score;
 use cirrus_fusion::range_model::fit::{fit, FitParams, Fitted, RangeSample};
 use cirrus_fusion::range_model::imu::ImuParams;
@@ -31,7 +30,7 @@ use cirrus_fusion::tag_tracker::TagParams;
 use cirrus_protocol::capture::Capture;
 use cirrus_protocol::DeviceId;
 use cirrus_tests::pipeline::{
-    env_or, held_out_tag_rmse, range_model, simulate_tags, trajectory_rmse,
+    env_or, held_out_tag_rmse, range_data, range_model, timed_fit, trajectory_rmse, RangeData,
 };
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
@@ -46,27 +45,19 @@ fn main() {
     let seconds: f64 = env_or("CIRRUS_RANGE_SECONDS", 90.0);
     let starts: usize = env_or("CIRRUS_RANGE_STARTS", 3);
     let t = Instant::now();
-    let mut train = RangeSet::default();
-    let mut train_captures = Vec::new();
-    for seed in 51..=53 {
-        let (c, truth) = simulate_tags(SCENE, seconds, seed);
-        add_ranges(&mut train, &c, &truth, TAG_HEIGHT_M, 0.1);
-        train_captures.push((c, truth));
-    }
-    let held: Vec<_> = [61, 62]
-        .into_iter()
-        .map(|s| simulate_tags(SCENE, 60.0, s))
-        .collect();
-    let mut test = RangeSet {
-        pairs: train.pairs.clone(),
-        ..RangeSet::default()
-    };
-    for (c, truth) in &held {
-        add_ranges(&mut test, c, truth, TAG_HEIGHT_M, 0.1);
-    }
-    let mut rng = Pcg64Mcg::seed_from_u64(1);
-    train.samples.shuffle(&mut rng);
-    train.samples.truncate(25_000);
+    let RangeData {
+        train: train_captures,
+        held,
+        set: train,
+        test,
+    } = range_data(
+        SCENE,
+        seconds,
+        (51..=53, [61, 62]),
+        TAG_HEIGHT_M,
+        25_000,
+        &mut Pcg64Mcg::seed_from_u64(1),
+    );
     println!(
         "simulated in {:.1} s: {} training ranges (seeds 51–53, {seconds} s each), {} held-out (seeds 61, 62, 60 s each), {} pairs",
         t.elapsed().as_secs_f64(),
@@ -146,15 +137,7 @@ fn main() {
             starts: k,
             ..FitParams::default()
         };
-        let t = Instant::now();
-        let fitted = fit(
-            &train.samples,
-            train.pairs.len(),
-            &p,
-            &mut Pcg64Mcg::seed_from_u64(2),
-        )
-        .expect("a fit");
-        let secs = t.elapsed().as_secs_f64();
+        let (fitted, secs) = timed_fit(&train, &p);
         let model = make(&fitted, &train.samples, &train.pairs, "truth");
         let s = report(&format!("{kind:?}, ground truth"), m, k, secs, &model);
         if first.is_none() {

@@ -10,17 +10,19 @@
 //! its time, the held-out ranges' error std before and after correction (overall and for the
 //! least and most confident fifth) and the range + odometry tag filter's RMSE on the held-out
 //! captures without and with the model; then calibrates without ground truth (P2 §4: the
-//! filter's trajectories, a model fitted to them, both refined together) with P2 and with the
-//! anchor-frame kernel, scored the same way.
+//! filter's trajectories, a model fitted to them, both refined together, then again from the
+//! refined trajectories: `CIRRUS_RANGE_ROUNDS` rounds, default 3, `joint::calibrate`) with P2
+//! and with the anchor-frame kernel, scored the same way after each round.
+//! `CIRRUS_RANGE_ITERS` sets the joint's L-BFGS iterations per round (default 200);
+//! `CIRRUS_RANGE_TRUTH=false` skips the fits with ground truth.
 
 // Printing the figures is this program's purpose.
 #![allow(clippy::print_stdout)]
 
 use std::time::Instant;
 
-use cirrus_fusion::range_model::data::{add_ranges, RangeSet};
 use cirrus_fusion::range_model::eval::score;
-use cirrus_fusion::range_model::fit::{fit, FitParams, Fitted, RangeSample};
+use cirrus_fusion::range_model::fit::{FitParams, Fitted, RangeSample};
 use cirrus_fusion::range_model::imu::ImuParams;
 use cirrus_fusion::range_model::joint::{
     calibrate, samples, segments, CalibrateParams, JointParams,
@@ -31,9 +33,8 @@ use cirrus_fusion::tag_tracker::TagParams;
 use cirrus_protocol::capture::Capture;
 use cirrus_protocol::DeviceId;
 use cirrus_tests::pipeline::{
-    env_or, held_out_tag_rmse, range_model, simulate_tags, trajectory_rmse,
+    env_or, held_out_tag_rmse, range_data, range_model, timed_fit, trajectory_rmse, RangeData,
 };
-use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rand_pcg::Pcg64Mcg;
 
@@ -47,30 +48,22 @@ fn main() {
     let seconds: f64 = env_or("CIRRUS_RANGE_SECONDS", 90.0);
     let starts: usize = env_or("CIRRUS_RANGE_STARTS", 3);
     let iters: u64 = env_or("CIRRUS_RANGE_ITERS", 200);
-    let rounds: usize = env_or("CIRRUS_RANGE_ROUNDS", 2);
+    let rounds: usize = env_or("CIRRUS_RANGE_ROUNDS", 3);
     let with_truth: bool = env_or("CIRRUS_RANGE_TRUTH", true);
     let t = Instant::now();
-    let train: Vec<_> = (51..=53)
-        .map(|s| simulate_tags(SCENE, seconds, s))
-        .collect();
-    let held: Vec<_> = [61, 62]
-        .into_iter()
-        .map(|s| simulate_tags(SCENE, 60.0, s))
-        .collect();
-    let mut set = RangeSet::default();
-    for (c, truth) in &train {
-        add_ranges(&mut set, c, truth, TAG_HEIGHT_M, 0.1);
-    }
-    let mut test = RangeSet {
-        pairs: set.pairs.clone(),
-        ..RangeSet::default()
-    };
-    for (c, truth) in &held {
-        add_ranges(&mut test, c, truth, TAG_HEIGHT_M, 0.1);
-    }
-    let mut rng = Pcg64Mcg::seed_from_u64(1);
-    set.samples.shuffle(&mut rng);
-    set.samples.truncate(MAX_RANGES);
+    let RangeData {
+        train,
+        held,
+        set,
+        test,
+    } = range_data(
+        SCENE,
+        seconds,
+        (51..=53, [61, 62]),
+        TAG_HEIGHT_M,
+        MAX_RANGES,
+        &mut Pcg64Mcg::seed_from_u64(1),
+    );
     println!(
         "simulated in {:.1} s: {} training ranges (seeds 51–53, {seconds} s each), {} held-out (seeds 61, 62, 60 s each), {} pairs, {} anchors with surveyed attitudes",
         t.elapsed().as_secs_f64(),
@@ -122,15 +115,7 @@ fn main() {
             starts,
             ..FitParams::default()
         };
-        let t = Instant::now();
-        let fitted = fit(
-            &set.samples,
-            set.pairs.len(),
-            &p,
-            &mut Pcg64Mcg::seed_from_u64(2),
-        )
-        .expect("a fit");
-        let secs = t.elapsed().as_secs_f64();
+        let (fitted, secs) = timed_fit(&set, &p);
         report(
             kind,
             "ground truth",

@@ -10,7 +10,8 @@
 //! time, the held-out ranges' error std before and after correction, and the trajectories'
 //! error against the truth. `CIRRUS_RANGE_STARTS` sets the random starts (default 3),
 //! `CIRRUS_RANGE_KNOT` the spline's knot spacing (default 0.1 s, as `calibrate-range`),
-//! `CIRRUS_RANGE_ITERS` the joint's L-BFGS iterations (default 200).
+//! `CIRRUS_RANGE_ITERS` the joint's L-BFGS iterations (default 200), `CIRRUS_RANGE_ROUNDS`
+//! the rounds of model fit and joint refinement (default 1; `joint::calibrate`).
 
 // Printing the figures is this program's purpose.
 #![allow(clippy::print_stdout)]
@@ -18,15 +19,16 @@
 
 use std::time::Instant;
 
-use cirrus_fusion::range_model::data::{add_ranges, RangeSet};
 use cirrus_fusion::range_model::eval::score;
 use cirrus_fusion::range_model::fit::{fit, FitParams, Fitted, RangeSample};
 use cirrus_fusion::range_model::imu::ImuParams;
-use cirrus_fusion::range_model::joint::{refine, samples, segments, JointParams, Segment};
+use cirrus_fusion::range_model::joint::{
+    calibrate, refine, samples, segments, CalibrateParams, JointParams, Segment,
+};
 use cirrus_fusion::range_model::RangeModel;
 use cirrus_protocol::capture::Capture;
 use cirrus_protocol::DeviceId;
-use cirrus_tests::pipeline::{env_or, range_model, simulate_tags, trajectory_rmse};
+use cirrus_tests::pipeline::{env_or, range_data, range_model, trajectory_rmse, RangeData};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rand_pcg::Pcg64Mcg;
@@ -42,28 +44,22 @@ fn main() {
     let starts: usize = env_or("CIRRUS_RANGE_STARTS", 3);
     let knot_s: f64 = env_or("CIRRUS_RANGE_KNOT", 0.1);
     let iters: u64 = env_or("CIRRUS_RANGE_ITERS", 200);
+    let rounds: usize = env_or("CIRRUS_RANGE_ROUNDS", 1);
     let t = Instant::now();
-    let train: Vec<_> = (71..=73)
-        .map(|s| simulate_tags(SCENE, seconds, s))
-        .collect();
-    let held: Vec<_> = [81, 82]
-        .into_iter()
-        .map(|s| simulate_tags(SCENE, 60.0, s))
-        .collect();
-    let mut truth_set = RangeSet::default();
-    for (c, truth) in &train {
-        add_ranges(&mut truth_set, c, truth, TAG_HEIGHT_M, 0.1);
-    }
-    let mut test = RangeSet {
-        pairs: truth_set.pairs.clone(),
-        ..RangeSet::default()
-    };
-    for (c, truth) in &held {
-        add_ranges(&mut test, c, truth, TAG_HEIGHT_M, 0.1);
-    }
     let mut rng = Pcg64Mcg::seed_from_u64(1);
-    truth_set.samples.shuffle(&mut rng);
-    truth_set.samples.truncate(MAX_RANGES);
+    let RangeData {
+        train,
+        held: _,
+        set: truth_set,
+        test,
+    } = range_data(
+        SCENE,
+        seconds,
+        (71..=73, [81, 82]),
+        TAG_HEIGHT_M,
+        MAX_RANGES,
+        &mut rng,
+    );
     println!(
         "simulated in {:.1} s: {} training ranges with true poses (seeds 71–73, {seconds} s each), {} held-out (seeds 81, 82, 60 s each)",
         t.elapsed().as_secs_f64(),
@@ -148,6 +144,31 @@ fn main() {
         &model2,
         &traj_rmse(&joint.segments),
     );
+    // Further rounds: a model fitted afresh to the refined trajectories, refined again.
+    let mut joint = joint;
+    for round in 2..=rounds {
+        let again = calibrate(
+            joint.segments.clone(),
+            seg.pairs.len(),
+            &CalibrateParams {
+                fit: p.clone(),
+                joint: jp,
+                rounds: 1,
+                max_ranges: MAX_RANGES,
+            },
+            &mut rng,
+            |_, _| {},
+        )
+        .expect("a joint fit");
+        let all = samples(&again.segments, TAG_HEIGHT_M);
+        report(
+            &format!("the same, round {round} (a model refitted to the refined trajectories, refined again)"),
+            t.elapsed().as_secs_f64(),
+            &make(&again.fitted, &all, &seg.pairs, "joint"),
+            &traj_rmse(&again.segments),
+        );
+        joint = again;
+    }
     let bias = |segs: &[Segment]| -> String {
         segs.iter()
             .filter_map(|s| s.biases.as_ref())

@@ -68,13 +68,87 @@ pub fn range_model(
     .expect("a model")
 }
 
+/// Simulated tag captures with their truth, as `simulate_tags` gives them.
+pub type TagCaptures = Vec<(
+    cirrus_protocol::capture::Capture,
+    std::collections::BTreeMap<cirrus_protocol::DeviceId, cirrus_fusion::aoa::data::PoseTrack>,
+)>;
+
+/// A range bench's data: training and held-out captures of one scene, and their ranges with
+/// the true poses.
+pub struct RangeData {
+    /// The training captures.
+    pub train: TagCaptures,
+    /// The held-out ones.
+    pub held: TagCaptures,
+    /// The training ranges: at most `max_ranges` of them, a random subset beyond.
+    pub set: cirrus_fusion::range_model::data::RangeSet,
+    /// The held-out ranges, indexed by the training set's pairs.
+    pub test: cirrus_fusion::range_model::data::RangeSet,
+}
+
+/// `scene` simulated `seconds` for each of `train` seeds and 60 s for each of `held`, the
+/// tags' antennas `tag_height_m` up; the training ranges shuffled with `rng`.
+pub fn range_data(
+    scene: &str,
+    seconds: f64,
+    (train, held): (impl IntoIterator<Item = u64>, impl IntoIterator<Item = u64>),
+    tag_height_m: f64,
+    max_ranges: usize,
+    rng: &mut impl rand::Rng,
+) -> RangeData {
+    use cirrus_fusion::range_model::data::{add_ranges, RangeSet};
+    use rand::seq::SliceRandom;
+    let train: TagCaptures = train
+        .into_iter()
+        .map(|s| simulate_tags(scene, seconds, s))
+        .collect();
+    let held: TagCaptures = held
+        .into_iter()
+        .map(|s| simulate_tags(scene, 60.0, s))
+        .collect();
+    let mut set = RangeSet::default();
+    for (c, truth) in &train {
+        add_ranges(&mut set, c, truth, tag_height_m, 0.1);
+    }
+    let mut test = RangeSet {
+        pairs: set.pairs.clone(),
+        ..RangeSet::default()
+    };
+    for (c, truth) in &held {
+        add_ranges(&mut test, c, truth, tag_height_m, 0.1);
+    }
+    set.samples.shuffle(rng);
+    set.samples.truncate(max_ranges);
+    RangeData {
+        train,
+        held,
+        set,
+        test,
+    }
+}
+
+/// A range model fitted to `set` with the random starts of seed 2, and the seconds it took.
+pub fn timed_fit(
+    set: &cirrus_fusion::range_model::data::RangeSet,
+    p: &cirrus_fusion::range_model::fit::FitParams,
+) -> (cirrus_fusion::range_model::fit::Fitted, f64) {
+    use rand::SeedableRng;
+    let t = std::time::Instant::now();
+    let fitted = cirrus_fusion::range_model::fit::fit(
+        &set.samples,
+        set.pairs.len(),
+        p,
+        &mut rand_pcg::Pcg64Mcg::seed_from_u64(2),
+    )
+    .expect("a fit");
+    (fitted, t.elapsed().as_secs_f64())
+}
+
 /// The range + odometry tag filter's RMSE over held-out captures (seed 1 each), position (m)
 /// and heading (°), with `model` or without.
 pub fn held_out_tag_rmse(
-    held: &[(
-        cirrus_protocol::capture::Capture,
-        std::collections::BTreeMap<cirrus_protocol::DeviceId, cirrus_fusion::aoa::data::PoseTrack>,
-    )],
+    held: &TagCaptures,
     tag: cirrus_protocol::DeviceId,
     model: Option<&cirrus_fusion::range_model::RangeModel>,
     filter: cirrus_fusion::tag_tracker::TagParams,
