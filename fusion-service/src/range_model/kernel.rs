@@ -108,14 +108,6 @@ fn cosine(x: &[f64], y: &[f64], nx: f64, ny: f64) -> (f64, f64) {
 }
 
 impl Kernel {
-    /// A tag-frame kernel (P1, P2) with θ0, θ1, θ2.
-    pub fn tag_frame(kind: KernelKind, theta: [f64; 3]) -> Self {
-        Self {
-            kind,
-            theta: [theta[0], theta[1], theta[2], 1.0],
-        }
-    }
-
     fn parts(&self, x: &Input, y: &Input) -> Parts {
         let (nx, ny) = (norm(x), norm(y));
         let (c, one_minus_c) = cosine(x, y, nx, ny);

@@ -717,24 +717,32 @@ mod tests {
 
     proptest::proptest! {
         #![proptest_config(proptest::prelude::ProptestConfig::with_cases(2000))]
-        /// Any text, and any small mutation of a valid file: a model or an error, no panic.
+        /// Any text, and any small mutation of a valid file (of either kind of kernel): a model
+        /// or an error, no panic.
         #[test]
         fn any_model_text_is_loaded_or_refused(
             text in "\\PC{0,200}",
-            at in 0usize..400,
+            at in 0usize..600,
             with in "[-0-9.e\\]\\[,{}\":a-z]{0,3}",
+            anchor_kernel in proptest::bool::ANY,
         ) {
             if let Ok(f) = serde_json::from_str::<RangeModelFile>(&text) {
                 let _ = RangeModel::from_file(f);
             }
-            let good = serde_json::to_string(&small_file()).unwrap();
+            let file = if anchor_kernel { anchor_file() } else { small_file() };
+            let good = serde_json::to_string(&file).unwrap();
             let cut = at.min(good.len());
             if good.is_char_boundary(cut) {
                 let mutated = format!("{}{}{}", &good[..cut], with, &good[cut..]);
                 if let Ok(f) = serde_json::from_str::<RangeModelFile>(&mutated) {
                     if let Ok(m) = RangeModel::from_file(f) {
-                        let c = m.correct(DeviceId(9), DeviceId(1), &[1.0, 1.0, 0.8, 0.0, 0.0, 0.0]);
+                        let c = m.correct(DeviceId(9), DeviceId(1), &[1.0, 1.0, 0.8, 1.0, -1.0, -0.8]);
                         proptest::prop_assert!(c.expected_m.is_finite() && c.std_m.is_finite());
+                        if let Some(p) = PairModel::new(&m, DeviceId(9), DeviceId(1), [3.0, 1.0, 0.9], 0.1) {
+                            use crate::tag_tracker::RangeExpectation;
+                            let (e, sd) = p.expect([1.0, 1.0, 0.3]);
+                            proptest::prop_assert!(e.is_finite() && sd.is_finite());
+                        }
                     }
                 }
             }
