@@ -93,6 +93,24 @@ fn calibrate_without_truth(
     err
 }
 
+/// `eval-range MODEL CAPTURE --truth TRUTH` and `extra` flags: (success, stdout, stderr).
+fn eval_range(
+    model: &std::path::Path,
+    capture: &std::path::Path,
+    truth: &std::path::Path,
+    extra: &[&str],
+) -> (bool, String, String) {
+    let mut args: Vec<&std::ffi::OsStr> = vec![
+        "eval-range".as_ref(),
+        model.as_os_str(),
+        capture.as_os_str(),
+        "--truth".as_ref(),
+        truth.as_os_str(),
+    ];
+    args.extend(extra.iter().map(|a| std::ffi::OsStr::new(*a)));
+    fusion(&args)
+}
+
 #[test]
 fn a_calibrated_model_removes_most_of_the_pose_dependent_error() {
     let dir = std::env::temp_dir().join(format!("cirrus-range-model-{}", std::process::id()));
@@ -122,13 +140,7 @@ fn a_calibrated_model_removes_most_of_the_pose_dependent_error() {
     assert_eq!(file["pseudo"].as_array().unwrap().len(), 15);
     assert_eq!(file["pairs"].as_array().unwrap().len(), 5, "five anchors");
 
-    let (ok, out, err) = fusion(&[
-        "eval-range".as_ref(),
-        model.as_os_str(),
-        c2.as_os_str(),
-        "--truth".as_ref(),
-        t2.as_os_str(),
-    ]);
+    let (ok, out, err) = eval_range(&model, &c2, &t2, &[]);
     assert!(ok, "{err}");
     let s = scores(&out);
     // The target: at least 30 % lower (thesis P1: 0.133 → 0.067–0.100 m); the
@@ -148,13 +160,7 @@ fn a_calibrated_model_removes_most_of_the_pose_dependent_error() {
     let blind = dir.join("blind.json");
     let err = calibrate_without_truth(&c1, &blind, 0.1);
     assert!(err.contains("refined together"), "{err}");
-    let (ok, out, err) = fusion(&[
-        "eval-range".as_ref(),
-        blind.as_os_str(),
-        c2.as_os_str(),
-        "--truth".as_ref(),
-        t2.as_os_str(),
-    ]);
+    let (ok, out, err) = eval_range(&blind, &c2, &t2, &[]);
     assert!(ok, "{err}");
     let b = scores(&out);
     // Sixty iterations here (the bench runs to convergence): most of the gain already.
@@ -163,13 +169,7 @@ fn a_calibrated_model_removes_most_of_the_pose_dependent_error() {
 
     // A damaged model is refused with the reason.
     std::fs::write(&model, "{\"format\": \"cirrus-range-model\"}").unwrap();
-    let (ok, _, err) = fusion(&[
-        "eval-range".as_ref(),
-        model.as_os_str(),
-        c2.as_os_str(),
-        "--truth".as_ref(),
-        t2.as_os_str(),
-    ]);
+    let (ok, _, err) = eval_range(&model, &c2, &t2, &[]);
     assert!(!ok && err.contains("range.json"), "{err}");
     let _ = std::fs::remove_dir_all(&dir);
 }
@@ -195,15 +195,7 @@ fn a_model_calibrated_from_ranges_and_an_imu_alone_corrects_the_ranges() {
         err.contains(" 0 odometry records") && (7990..=8000).contains(&imu),
         "{err}"
     );
-    let (ok, out, err) = fusion(&[
-        "eval-range".as_ref(),
-        blind.as_os_str(),
-        c2.as_os_str(),
-        "--truth".as_ref(),
-        t2.as_os_str(),
-        "--tag-height".as_ref(),
-        "1.0".as_ref(),
-    ]);
+    let (ok, out, err) = eval_range(&blind, &c2, &t2, &["--tag-height", "1.0"]);
     assert!(ok, "{err}");
     let s = scores(&out);
     assert!(s.after < 0.85 * s.before, "{out}");
@@ -256,22 +248,13 @@ fn the_anchor_frame_kernel_calibrates_with_surveyed_attitudes_and_refuses_withou
     assert_eq!(file["theta"].as_array().unwrap().len(), 4);
     assert_eq!(file["pseudo"][0].as_array().unwrap().len(), 6);
     assert_eq!(file["anchors"].as_array().unwrap().len(), 5, "five anchors");
-    let eval = |capture: &std::path::Path, truth: &std::path::Path| {
-        fusion(&[
-            "eval-range".as_ref(),
-            model.as_os_str(),
-            capture.as_os_str(),
-            "--truth".as_ref(),
-            truth.as_os_str(),
-        ])
-    };
-    let (ok, out, err) = eval(&c2, &t2);
+    let (ok, out, err) = eval_range(&model, &c2, &t2, &[]);
     assert!(ok, "{err}");
     let s = scores(&out);
     assert!(s.after < 0.75 * s.before, "{out}");
     assert!(s.tag_with < 0.8 * s.tag_without, "{out}");
     // Ranges without the anchors' attitudes cannot be scored by it.
-    let (ok, _, err) = eval(&plain, &plain_truth);
+    let (ok, _, err) = eval_range(&model, &plain, &plain_truth, &[]);
     assert!(!ok && err.contains("has no surveyed attitude"), "{err}");
     let _ = std::fs::remove_dir_all(&dir);
 }
