@@ -7,7 +7,7 @@ use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use cirrus_fusion::aoa::data::{read_truth, PoseTrack};
-use cirrus_fusion::range_model::data::{add_ranges, attitudes, RangeSet};
+use cirrus_fusion::range_model::data::{self, add_ranges, RangeSet};
 use cirrus_fusion::range_model::eval::{score, tag_rmse, TAG_SETTLE_S};
 use cirrus_fusion::range_model::fit::{fit, FitParams};
 use cirrus_fusion::range_model::imu::{imu_tilts, ImuParams, MAX_TILT_RAD};
@@ -74,41 +74,23 @@ impl CalibrateOptions {
     }
 }
 
-/// The anchors' attitudes an anchor-frame kernel needs: every anchor of `pairs` surveyed, with
-/// one attitude across all `captures` (the model keeps it); nothing for the tag-frame kernels.
-fn anchor_attitudes(
+/// The anchors' attitudes an anchor-frame kernel needs (`data::anchor_attitudes`, with the
+/// capture named); nothing for the tag-frame kernels.
+fn anchor_attitudes<'a>(
     kind: KernelKind,
     pairs: &[(DeviceId, DeviceId)],
-    captures: &[(&Capture, &Path)],
+    captures: impl IntoIterator<Item = &'a Capture>,
+    paths: &[PathBuf],
 ) -> Result<BTreeMap<DeviceId, [f64; 3]>> {
-    let mut out = BTreeMap::new();
     if !kind.uses_anchor_frame() {
-        return Ok(out);
+        return Ok(BTreeMap::new());
     }
-    let anchors: std::collections::BTreeSet<DeviceId> = pairs.iter().map(|&(_, a)| a).collect();
-    for (capture, path) in captures {
-        let here = attitudes(capture);
-        for &a in &anchors {
-            let in_capture = capture.header.devices.iter().any(|d| d.id == a);
-            match (here.get(&a), out.get(&a)) {
-                (None, _) if in_capture => bail!(
-                    "{}: anchor {} has no surveyed attitude; --kernel p1-anchor needs one for every anchor (the header's devices[].attitude, docs/capture-format.md)",
-                    path.display(),
-                    a.0
-                ),
-                (Some(x), Some(y)) if x != y => bail!(
-                    "{}: anchor {}'s attitude {x:?} differs from {y:?} in an earlier capture: an anchor-frame model is for anchors that stay put",
-                    path.display(),
-                    a.0
-                ),
-                (Some(&x), _) => {
-                    out.insert(a, x);
-                }
-                _ => {}
-            }
-        }
-    }
-    Ok(out)
+    data::anchor_attitudes(pairs.iter().map(|&(_, a)| a), captures).map_err(|e| {
+        anyhow::anyhow!(
+            "{}: {e}; --kernel p1-anchor needs one attitude for every anchor, the same in every capture (the header's devices[].attitude, docs/capture-format.md)",
+            paths[e.capture()].display()
+        )
+    })
 }
 
 /// θ as printed.
@@ -180,12 +162,12 @@ pub(crate) fn calibrate_range(
         return calibrate_without_truth(captures, out, o);
     }
     let (mut set, loaded) = ranges(captures, truth, o.tag_height_m)?;
-    let with_paths: Vec<(&Capture, &Path)> = loaded
-        .iter()
-        .zip(captures)
-        .map(|((c, _), p)| (c, p.as_path()))
-        .collect();
-    let attitudes = anchor_attitudes(o.kernel, &set.pairs, &with_paths)?;
+    let attitudes = anchor_attitudes(
+        o.kernel,
+        &set.pairs,
+        loaded.iter().map(|(c, _)| c),
+        captures,
+    )?;
     let mut rng = Pcg64Mcg::seed_from_u64(o.seed);
     if set.samples.len() > o.max_ranges {
         set.samples.shuffle(&mut rng);
@@ -272,12 +254,7 @@ fn calibrate_without_truth(captures: &[PathBuf], out: &Path, o: &CalibrateOption
         ..
     } = segments(&loaded, o.knot_s, o.tag_height_m, &o.imu, &mut rng)
         .context("the starting trajectories")?;
-    let with_paths: Vec<(&Capture, &Path)> = loaded
-        .iter()
-        .zip(captures)
-        .map(|(c, p)| (c, p.as_path()))
-        .collect();
-    let attitudes = anchor_attitudes(o.kernel, &pairs, &with_paths)?;
+    let attitudes = anchor_attitudes(o.kernel, &pairs, &loaded, captures)?;
     let n: usize = segments.iter().map(|s| s.ranges.len()).sum();
     eprintln!(
         "{} starting trajectories of tag(s) {:?} (range + odometry filter, or ranges + IMU): {n} ranges, {} odometry records, {} IMU samples, {} knots",
@@ -344,12 +321,12 @@ pub(crate) fn eval_range(
     if m.kind().uses_anchor_frame() {
         // Each capture's ranges go in with its own header's attitudes: they must be there,
         // and be the ones the model was fitted with.
-        let with_paths: Vec<(&Capture, &Path)> = loaded
-            .iter()
-            .zip(captures)
-            .map(|((c, _), p)| (c, p.as_path()))
-            .collect();
-        let surveyed = anchor_attitudes(m.kind(), &set.pairs, &with_paths)?;
+        let surveyed = anchor_attitudes(
+            m.kind(),
+            &set.pairs,
+            loaded.iter().map(|(c, _)| c),
+            captures,
+        )?;
         for (a, att) in &surveyed {
             let kept = m.file().anchors.iter().find(|k| k.anchor == a.0);
             if kept.is_some_and(|k| k.attitude != *att) {

@@ -21,7 +21,7 @@
 use std::time::Instant;
 
 use cirrus_fusion::range_model::eval::score;
-use cirrus_fusion::range_model::fit::{fit, FitParams, Fitted, RangeSample};
+use cirrus_fusion::range_model::fit::{fit, FitParams};
 use cirrus_fusion::range_model::imu::ImuParams;
 use cirrus_fusion::range_model::joint::{refine, samples, segments, JointParams};
 use cirrus_fusion::range_model::kernel::KernelKind;
@@ -30,7 +30,7 @@ use cirrus_fusion::tag_tracker::TagParams;
 use cirrus_protocol::capture::Capture;
 use cirrus_protocol::DeviceId;
 use cirrus_tests::pipeline::{
-    env_or, held_out_tag_rmse, range_data, range_model, timed_fit, trajectory_rmse, RangeData,
+    env_or, held_out_tag_rmse, range_data, timed_fit, trajectory_rmse, ModelSource, RangeData,
 };
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
@@ -113,18 +113,11 @@ fn main() {
         );
         s
     };
-    let make =
-        |fitted: &Fitted, samples: &[RangeSample], pairs: &[(DeviceId, DeviceId)], poses: &str| {
-            range_model(
-                fitted,
-                samples,
-                pairs,
-                &std::collections::BTreeMap::new(),
-                poses,
-                "vacuum-tag seeds 51-53",
-                TAG_HEIGHT_M,
-            )
-        };
+    let source = ModelSource {
+        captures: "vacuum-tag seeds 51-53",
+        tag_height_m: TAG_HEIGHT_M,
+        attitudes: std::collections::BTreeMap::new(),
+    };
     let mut first = None;
     for (kind, m, k) in [
         (KernelKind::P2, 30, starts),
@@ -138,7 +131,7 @@ fn main() {
             ..FitParams::default()
         };
         let (fitted, secs) = timed_fit(&train, &p);
-        let model = make(&fitted, &train.samples, &train.pairs, "truth");
+        let model = source.model(&fitted, &train.samples, &train.pairs, "truth");
         let s = report(&format!("{kind:?}, ground truth"), m, k, secs, &model);
         if first.is_none() {
             first = Some((model, s));
@@ -171,13 +164,13 @@ fn main() {
     let stage1 = fit(&first_samples, seg.pairs.len(), &p, &mut rng).expect("a fit");
     let secs1 = t.elapsed().as_secs_f64();
     let (tp0, th0) = traj_rmse(&seg.segments);
-    let model1 = make(&stage1, &first_samples, &seg.pairs, "filter");
+    let model1 = source.model(&stage1, &first_samples, &seg.pairs, "filter");
     report("P2, filter's trajectory", 30, starts, secs1, &model1);
     let joint =
         refine(&stage1, seg.segments.clone(), &JointParams::default()).expect("a joint fit");
     let secs = t.elapsed().as_secs_f64();
     let all = samples(&joint.segments, TAG_HEIGHT_M);
-    let model2 = make(&joint.fitted, &all, &seg.pairs, "joint");
+    let model2 = source.model(&joint.fitted, &all, &seg.pairs, "joint");
     report("P2, no ground truth (joint MAP)", 30, starts, secs, &model2);
     let (tp1, th1) = traj_rmse(&joint.segments);
     println!();

@@ -21,8 +21,9 @@
 
 use std::time::Instant;
 
+use cirrus_fusion::range_model::data::anchor_attitudes;
 use cirrus_fusion::range_model::eval::score;
-use cirrus_fusion::range_model::fit::{FitParams, Fitted, RangeSample};
+use cirrus_fusion::range_model::fit::FitParams;
 use cirrus_fusion::range_model::imu::ImuParams;
 use cirrus_fusion::range_model::joint::{
     calibrate, samples, segments, CalibrateParams, JointParams,
@@ -33,7 +34,7 @@ use cirrus_fusion::tag_tracker::TagParams;
 use cirrus_protocol::capture::Capture;
 use cirrus_protocol::DeviceId;
 use cirrus_tests::pipeline::{
-    env_or, held_out_tag_rmse, range_data, range_model, timed_fit, trajectory_rmse, RangeData,
+    env_or, held_out_tag_rmse, range_data, timed_fit, trajectory_rmse, ModelSource, RangeData,
 };
 use rand::SeedableRng;
 use rand_pcg::Pcg64Mcg;
@@ -64,13 +65,22 @@ fn main() {
         MAX_RANGES,
         &mut Pcg64Mcg::seed_from_u64(1),
     );
+    let source = ModelSource {
+        captures: "vacuum-anchors seeds 51-53",
+        tag_height_m: TAG_HEIGHT_M,
+        attitudes: anchor_attitudes(
+            set.pairs.iter().map(|&(_, a)| a),
+            train.iter().map(|(c, _)| c),
+        )
+        .expect("surveyed attitudes"),
+    };
     println!(
         "simulated in {:.1} s: {} training ranges (seeds 51–53, {seconds} s each), {} held-out (seeds 61, 62, 60 s each), {} pairs, {} anchors with surveyed attitudes",
         t.elapsed().as_secs_f64(),
         set.samples.len(),
         test.samples.len(),
         set.pairs.len(),
-        set.attitudes.len()
+        source.attitudes.len()
     );
     let base = TagParams::default();
     let (p0, h0) = held_out_tag_rmse(&held, TAG, None, base, TAG_HEIGHT_M);
@@ -96,18 +106,6 @@ fn main() {
             f.noise.sqrt()
         );
     };
-    let make =
-        |fitted: &Fitted, samples: &[RangeSample], pairs: &[(DeviceId, DeviceId)], poses: &str| {
-            range_model(
-                fitted,
-                samples,
-                pairs,
-                &set.attitudes,
-                poses,
-                "vacuum-anchors seeds 51-53",
-                TAG_HEIGHT_M,
-            )
-        };
     let kinds = [KernelKind::P2, KernelKind::P1, KernelKind::P1Anchor];
     for kind in kinds.into_iter().filter(|_| with_truth) {
         let p = FitParams {
@@ -120,7 +118,7 @@ fn main() {
             kind,
             "ground truth",
             secs,
-            &make(&fitted, &set.samples, &set.pairs, "truth"),
+            &source.model(&fitted, &set.samples, &set.pairs, "truth"),
         );
     }
 
@@ -165,7 +163,7 @@ fn main() {
                     kind,
                     &format!("none (joint MAP, round {round})"),
                     start_secs + t.elapsed().as_secs_f64(),
-                    &make(&joint.fitted, &all, &seg.pairs, "joint"),
+                    &source.model(&joint.fitted, &all, &seg.pairs, "joint"),
                 );
                 let (tp, th) = trajectory_rmse(&joint.segments, &truths, TAG);
                 trajectories.push(format!("{kind:?} round {round} {tp:.3} m / {th:.1}°"));

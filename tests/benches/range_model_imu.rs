@@ -20,7 +20,7 @@
 use std::time::Instant;
 
 use cirrus_fusion::range_model::eval::score;
-use cirrus_fusion::range_model::fit::{fit, FitParams, Fitted, RangeSample};
+use cirrus_fusion::range_model::fit::{fit, FitParams};
 use cirrus_fusion::range_model::imu::ImuParams;
 use cirrus_fusion::range_model::joint::{
     calibrate, refine, samples, segments, CalibrateParams, JointParams, Segment,
@@ -28,7 +28,7 @@ use cirrus_fusion::range_model::joint::{
 use cirrus_fusion::range_model::RangeModel;
 use cirrus_protocol::capture::Capture;
 use cirrus_protocol::DeviceId;
-use cirrus_tests::pipeline::{env_or, range_data, range_model, trajectory_rmse, RangeData};
+use cirrus_tests::pipeline::{env_or, range_data, trajectory_rmse, ModelSource, RangeData};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rand_pcg::Pcg64Mcg;
@@ -66,18 +66,11 @@ fn main() {
         truth_set.samples.len(),
         test.samples.len(),
     );
-    let make =
-        |fitted: &Fitted, samples: &[RangeSample], pairs: &[(DeviceId, DeviceId)], poses: &str| {
-            range_model(
-                fitted,
-                samples,
-                pairs,
-                &std::collections::BTreeMap::new(),
-                poses,
-                "hand-held-tag seeds 71-73",
-                TAG_HEIGHT_M,
-            )
-        };
+    let source = ModelSource {
+        captures: "hand-held-tag seeds 71-73",
+        tag_height_m: TAG_HEIGHT_M,
+        attitudes: std::collections::BTreeMap::new(),
+    };
     let p = FitParams {
         starts,
         ..FitParams::default()
@@ -98,7 +91,7 @@ fn main() {
     };
     let t = Instant::now();
     let reference = fit(&truth_set.samples, truth_set.pairs.len(), &p, &mut rng).expect("a fit");
-    let reference = make(&reference, &truth_set.samples, &truth_set.pairs, "truth");
+    let reference = source.model(&reference, &truth_set.samples, &truth_set.pairs, "truth");
     report(
         "ground-truth poses (P1)",
         t.elapsed().as_secs_f64(),
@@ -121,7 +114,7 @@ fn main() {
     first_samples.shuffle(&mut rng);
     first_samples.truncate(MAX_RANGES);
     let stage1 = fit(&first_samples, seg.pairs.len(), &p, &mut rng).expect("a fit");
-    let model1 = make(&stage1, &first_samples, &seg.pairs, "start");
+    let model1 = source.model(&stage1, &first_samples, &seg.pairs, "start");
     report(
         "starting trajectory (ranges + IMU, no model)",
         t.elapsed().as_secs_f64(),
@@ -137,7 +130,7 @@ fn main() {
     let joint = refine(&stage1, seg.segments.clone(), &jp).expect("a joint fit");
     let secs = t.elapsed().as_secs_f64();
     let all = samples(&joint.segments, TAG_HEIGHT_M);
-    let model2 = make(&joint.fitted, &all, &seg.pairs, "joint");
+    let model2 = source.model(&joint.fitted, &all, &seg.pairs, "joint");
     report(
         "**no ground truth: joint MAP with the IMU (P2 §4)**",
         secs,
@@ -145,30 +138,26 @@ fn main() {
         &traj_rmse(&joint.segments),
     );
     // Further rounds: a model fitted afresh to the refined trajectories, refined again.
-    let mut joint = joint;
-    for round in 2..=rounds {
-        let again = calibrate(
-            joint.segments.clone(),
-            seg.pairs.len(),
-            &CalibrateParams {
-                fit: p.clone(),
-                joint: jp,
-                rounds: 1,
-                max_ranges: MAX_RANGES,
-            },
-            &mut rng,
-            |_, _| {},
-        )
-        .expect("a joint fit");
-        let all = samples(&again.segments, TAG_HEIGHT_M);
-        report(
-            &format!("the same, round {round} (a model refitted to the refined trajectories, refined again)"),
-            t.elapsed().as_secs_f64(),
-            &make(&again.fitted, &all, &seg.pairs, "joint"),
-            &traj_rmse(&again.segments),
-        );
-        joint = again;
-    }
+    let joint = if rounds > 1 {
+        let more = CalibrateParams {
+            fit: p.clone(),
+            joint: jp,
+            rounds: rounds - 1,
+            max_ranges: MAX_RANGES,
+        };
+        calibrate(joint.segments, seg.pairs.len(), &more, &mut rng, |k, again| {
+            let all = samples(&again.segments, TAG_HEIGHT_M);
+            report(
+                &format!("the same, round {} (a model refitted to the refined trajectories, refined again)", k + 1),
+                t.elapsed().as_secs_f64(),
+                &source.model(&again.fitted, &all, &seg.pairs, "joint"),
+                &traj_rmse(&again.segments),
+            );
+        })
+        .expect("a joint fit")
+    } else {
+        joint
+    };
     let bias = |segs: &[Segment]| -> String {
         segs.iter()
             .filter_map(|s| s.biases.as_ref())

@@ -39,33 +39,45 @@ pub fn simulate_tags(
     cirrus_fusion::aoa::data::simulate(sc, seconds).expect("a valid scene")
 }
 
-/// A range model from a bench's fit: its training named after the poses it used ("truth",
-/// "joint", …) and the captures; an anchor-frame fit keeps the anchors' `attitudes`.
-pub fn range_model(
-    fitted: &cirrus_fusion::range_model::fit::Fitted,
-    samples: &[cirrus_fusion::range_model::fit::RangeSample],
-    pairs: &[(cirrus_protocol::DeviceId, cirrus_protocol::DeviceId)],
-    attitudes: &std::collections::BTreeMap<cirrus_protocol::DeviceId, [f64; 3]>,
-    poses: &str,
-    captures: &str,
-    tag_height_m: f64,
-) -> cirrus_fusion::range_model::RangeModel {
-    #[allow(clippy::cast_precision_loss)] // a count of ranges
-    let per_range = fitted.nll / samples.len().max(1) as f64;
-    cirrus_fusion::range_model::RangeModel::from_fit(
-        fitted,
-        samples,
-        pairs,
-        attitudes,
-        cirrus_fusion::range_model::RangeTraining {
-            poses: poses.into(),
-            captures: vec![captures.into()],
-            samples: samples.len(),
-            nll_per_range: per_range,
-            tag_height_m,
-        },
-    )
-    .expect("a model")
+/// What a bench's range models record of their making: the captures they came from (named),
+/// the tags' antenna height, and for an anchor-frame fit the anchors' attitudes.
+#[derive(Debug, Clone)]
+pub struct ModelSource<'a> {
+    /// The training captures, as the model file names them.
+    pub captures: &'a str,
+    /// The tags' antenna height, m.
+    pub tag_height_m: f64,
+    /// The anchors' attitudes (empty for the tag-frame kernels).
+    pub attitudes: std::collections::BTreeMap<cirrus_protocol::DeviceId, [f64; 3]>,
+}
+
+impl ModelSource<'_> {
+    /// The model of a fit on `samples` (pairs `pairs`), its training named after the poses it
+    /// used ("truth", "joint", …).
+    pub fn model(
+        &self,
+        fitted: &cirrus_fusion::range_model::fit::Fitted,
+        samples: &[cirrus_fusion::range_model::fit::RangeSample],
+        pairs: &[(cirrus_protocol::DeviceId, cirrus_protocol::DeviceId)],
+        poses: &str,
+    ) -> cirrus_fusion::range_model::RangeModel {
+        #[allow(clippy::cast_precision_loss)] // a count of ranges
+        let per_range = fitted.nll / samples.len().max(1) as f64;
+        cirrus_fusion::range_model::RangeModel::from_fit(
+            fitted,
+            samples,
+            pairs,
+            &self.attitudes,
+            cirrus_fusion::range_model::RangeTraining {
+                poses: poses.into(),
+                captures: vec![self.captures.into()],
+                samples: samples.len(),
+                nll_per_range: per_range,
+                tag_height_m: self.tag_height_m,
+            },
+        )
+        .expect("a model")
+    }
 }
 
 /// Simulated tag captures with their truth, as `simulate_tags` gives them.

@@ -646,8 +646,6 @@ pub struct Segments {
     pub pairs: Vec<(DeviceId, DeviceId)>,
     /// The tag of each segment.
     pub tags: Vec<DeviceId>,
-    /// The anchors' surveyed attitudes (from the captures' headers).
-    pub attitudes: std::collections::BTreeMap<DeviceId, [f64; 3]>,
 }
 
 /// Whether a trajectory over [t0, t1] gets a spline with knots `knot_s` apart: not when it is
@@ -736,7 +734,6 @@ pub fn segments(
     for capture in captures {
         let surveyed = crate::aoa::data::surveyed(capture);
         let frames = super::data::frames(capture);
-        set.attitudes.extend(super::data::attitudes(capture));
         for tag in crate::aoa::data::odometry_devices(capture) {
             let fp = FusedParams {
                 tag_height_m,
@@ -858,7 +855,6 @@ pub fn segments(
         segments: out,
         pairs: set.pairs,
         tags: tags_out,
-        attitudes: set.attitudes,
     })
 }
 

@@ -122,13 +122,9 @@ impl Kernel {
         }
         let d = nx - ny;
         let [t0, t1, t2, t3] = self.theta;
-        let anchor = if self.kind.uses_anchor_frame() {
-            aa / t3
-        } else {
-            0.0
-        };
         Parts {
-            k: t0 * (-a / t1 - anchor - d * d / t2).exp(),
+            // aa is 0 for the tag-frame kernels.
+            k: t0 * (-a / t1 - aa / t3 - d * d / t2).exp(),
             a,
             d,
             c,
@@ -156,12 +152,10 @@ impl Kernel {
     pub fn k_dtheta(&self, x: &Input, y: &Input) -> (f64, [f64; 4]) {
         let p = self.parts(x, y);
         let [_, t1, t2, t3] = self.theta;
-        let anchor = if self.kind.uses_anchor_frame() {
-            p.k * p.aa / t3
-        } else {
-            0.0
-        };
-        (p.k, [p.k, p.k * p.a / t1, p.k * p.d * p.d / t2, anchor])
+        (
+            p.k,
+            [p.k, p.k * p.a / t1, p.k * p.d * p.d / t2, p.k * p.aa / t3],
+        )
     }
 
     /// The derivative of k(x, y) with respect to x (entries 3–5 zero for the tag-frame
