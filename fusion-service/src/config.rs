@@ -13,6 +13,9 @@
 //! period_s = 1.0
 //! # reference = { origin = 1, x_axis = 2 }
 //! # reference = { surveyed = { "1" = [0.4, 0.4, 1.2], "2" = [4.6, 0.4, 1.2], "3" = [4.6, 3.6, 1.2] } }
+//! # offset_prior_m = 0.05     # fit a range offset per device (off by default)
+//! # range_model_delays = true # with tags.range_model: take the anchors' relative antenna
+//! #                           # delays it found off their ranges to one another
 //!
 //! [tracker]                   # default-mode tracker; any field of TrackerParams
 //! particles = 300
@@ -224,6 +227,7 @@ struct RawMap {
     reference: Option<RawReference>,
     offset_prior_m: Option<f64>,
     survey_std_m: Option<f64>,
+    range_model_delays: Option<bool>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -358,6 +362,7 @@ fn build(raw: Raw, file: Option<&Path>, flags: &Overrides) -> Result<Config, Con
         }
         core.map.survey_std_m = s;
     }
+    let range_model_delays = raw.map.range_model_delays.unwrap_or(true);
     if let Some(r) = raw.map.reference {
         core.map.reference = match (r.origin, r.x_axis, r.surveyed) {
             (Some(o), Some(x), None) if o != x => Reference::Anchored {
@@ -629,6 +634,11 @@ fn build(raw: Raw, file: Option<&Path>, flags: &Overrides) -> Result<Config, Con
                         path.display()
                     ),
                 ));
+            }
+            if range_model_delays {
+                // The anchors' relative antenna delays, as the tags' ranges showed them,
+                // taken off the anchors' ranges to one another.
+                core.map.range_corrections_m = model.anchor_delays();
             }
             core.tags.range_model = Some(std::sync::Arc::new(model));
         }

@@ -745,6 +745,9 @@ impl<R: Rng> Core<R> {
                     v["offset_m"] = json!(o);
                     v["offset_std_m"] = json!(Some(*sd).filter(|v| v.is_finite()));
                 }
+                if let Some(c) = s.range_corrections_m.get(d) {
+                    v["range_correction_m"] = json!(c);
+                }
                 v
             })
             .collect();

@@ -83,6 +83,12 @@ pub struct MapParams {
     /// measurements of this standard deviation, m: with few devices they are what separates
     /// the offsets from the geometry.
     pub survey_std_m: f64,
+    /// Known range offsets per device, m, subtracted from its ranges before the fit (r_ab −
+    /// c_a − c_b): the relative antenna delays a calibrated range model found
+    /// ([`RangeModel::anchor_delays`](crate::range_model::RangeModel::anchor_delays)). They
+    /// are known only up to one constant shared by all, so they are used only when every
+    /// located device has one; otherwise none is.
+    pub range_corrections_m: BTreeMap<DeviceId, f64>,
 }
 
 impl Default for MapParams {
@@ -97,6 +103,7 @@ impl Default for MapParams {
             reference: Reference::Canonical,
             offset_prior_m: None,
             survey_std_m: 0.02,
+            range_corrections_m: BTreeMap::new(),
         }
     }
 }
@@ -121,13 +128,17 @@ pub struct Solution {
     pub positions: BTreeMap<DeviceId, Vector3<f64>>,
     /// 1-σ position uncertainty per device, metres.
     pub std_m: BTreeMap<DeviceId, f64>,
-    /// Fitted minus measured distance per pair (offsets included), metres.
+    /// Fitted minus measured distance per pair (offsets included; measured less the range
+    /// corrections), metres.
     pub residuals: BTreeMap<(DeviceId, DeviceId), f64>,
     /// Per device, its estimated range offset and that estimate's 1-σ uncertainty, metres;
     /// empty unless `MapParams::offset_prior_m` is set.
     pub offsets_m: BTreeMap<DeviceId, (f64, f64)>,
     /// RMS of the residuals, metres.
     pub rms_residual_m: f64,
+    /// The range corrections applied per device, metres: `MapParams::range_corrections_m`
+    /// when every located device had one, else empty.
+    pub range_corrections_m: BTreeMap<DeviceId, f64>,
 }
 
 /// Why no map can be made yet.
@@ -365,6 +376,19 @@ impl NetworkMap {
                 need: need(all),
             });
         }
+        // Known range offsets, all or none: they share an unknown constant.
+        let known = &self.p.range_corrections_m;
+        let corrections: BTreeMap<DeviceId, f64> =
+            if !known.is_empty() && ids.iter().all(|d| known.contains_key(d)) {
+                ids.iter().map(|d| (*d, known[d])).collect()
+            } else {
+                BTreeMap::new()
+            };
+        if !corrections.is_empty() {
+            for (&(a, b), e) in &mut est {
+                e.distance_m -= corrections[&a] + corrections[&b];
+            }
+        }
         let index: BTreeMap<DeviceId, usize> =
             ids.iter().enumerate().map(|(i, &d)| (d, i)).collect();
         // Distances, missing ones by shortest path (Floyd–Warshall) for the start only.
@@ -425,7 +449,8 @@ impl NetworkMap {
             survey: &[],
             survey_std_m: self.p.survey_std_m,
         };
-        let (solution, chi2_plain) = self.refine(&ctx, &plain, x0.clone())?;
+        let (mut solution, chi2_plain) = self.refine(&ctx, &plain, x0.clone())?;
+        solution.range_corrections_m = corrections.clone();
         let Some(prior) = self.p.offset_prior_m else {
             return Ok(solution);
         };
@@ -448,8 +473,9 @@ impl NetworkMap {
             survey: &survey,
             survey_std_m: self.p.survey_std_m,
         };
-        let (offset, chi2_offset) =
+        let (mut offset, chi2_offset) =
             self.refine(&ctx, &with, x.resize_vertically(n * k + n, 0.0))?;
+        offset.range_corrections_m = corrections;
         // The offsets are used only when the ranges and the survey call for them: n more
         // parameters must lower the misfit by more than χ²(n) would by chance (its 99.9 %
         // point, ≈ n + 3√(2n) + 3). Otherwise they would soak up what bodies and noise do to
@@ -571,6 +597,7 @@ impl NetworkMap {
             rms_residual_m: (ss / ctx.est.len() as f64).sqrt(),
             residuals,
             offsets_m,
+            range_corrections_m: BTreeMap::new(),
         };
         Ok((solution, chi2))
     }
@@ -1322,5 +1349,65 @@ mod tests {
                 assert!(((p(i) - p(j)).norm() - dist(i, j)).abs() < 1e-6);
             }
         }
+    }
+
+    #[test]
+    fn known_relative_range_offsets_straighten_the_map_and_apply_only_to_all() {
+        // The five anchors of the simulated vacuum's room, antenna delays of −4.5 to +4.5 cm.
+        let five = [
+            [0.2, 0.2, 0.0],
+            [4.0, 0.2, 0.0],
+            [4.0, 4.1, 0.0],
+            [0.2, 4.1, 0.0],
+            [2.1, 4.1, 0.0],
+        ];
+        let offsets = [0.045, -0.03, 0.037, -0.045, 0.015];
+        // What a range model gives: the offsets less their mean (here 4.4 mm).
+        let mean = offsets.iter().sum::<f64>() / 5.0;
+        let known: BTreeMap<DeviceId, f64> = offsets
+            .iter()
+            .enumerate()
+            .map(|(i, o)| (d(i as u16 + 1), o - mean))
+            .collect();
+        let run = |corrections: BTreeMap<DeviceId, f64>| {
+            fed_with_offsets(
+                &five,
+                &offsets,
+                0.002,
+                MapParams {
+                    range_corrections_m: corrections,
+                    ..MapParams::default()
+                },
+            )
+            .solve()
+            .unwrap()
+        };
+        let plain = run(BTreeMap::new());
+        let corrected = run(known.clone());
+        let (e_plain, e_corrected) = (
+            aligned_error(&plain, &five),
+            aligned_error(&corrected, &five),
+        );
+        // Left: every range 2·4.4 mm long, which moves no device by more than about that.
+        assert!(
+            e_plain > 0.02 && e_corrected < 0.01,
+            "{e_plain} → {e_corrected}"
+        );
+        assert_eq!(corrected.range_corrections_m, known);
+        assert!(plain.range_corrections_m.is_empty());
+        // The corrected ranges fit to about their 2 mm noise: the geometry takes up most of
+        // the common 8.8 mm.
+        assert!(
+            corrected.rms_residual_m < 0.004,
+            "{}",
+            corrected.rms_residual_m
+        );
+        // With one device's correction unknown, the others' mean is no longer the one shared
+        // constant: none is applied.
+        let mut partial = known;
+        partial.remove(&d(5));
+        let without = run(partial);
+        assert!(without.range_corrections_m.is_empty());
+        assert_eq!(without.positions, plain.positions);
     }
 }

@@ -11,7 +11,8 @@
 //!  "residuals": [{"a": 1, "b": 2, "residual_m": 0.002}, …], "rms_residual_m": 0.004}
 //! ```
 //!
-//! Devices may also carry `offset_m` and `offset_std_m` (the map's range offsets). Reading
+//! Devices may also carry `offset_m` and `offset_std_m` (the map's range offsets) and
+//! `range_correction_m` (the range model's relative antenna delay taken off). Reading
 //! checks everything (format, version, site, finite numbers, distinct ids, at least three
 //! devices) and says what is wrong; it never panics on any input. Pure: text in, text out;
 //! the daemon does the file I/O.
@@ -69,6 +70,8 @@ struct FileDevice {
     offset_m: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     offset_std_m: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    range_correction_m: Option<f64>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -109,6 +112,7 @@ pub fn to_json(site: &Name, t: f64, s: &Solution) -> String {
                 std_m: s.std_m.get(d).copied().filter(|v| v.is_finite()),
                 offset_m: s.offsets_m.get(d).map(|o| o.0),
                 offset_std_m: s.offsets_m.get(d).map(|o| o.1).filter(|v| v.is_finite()),
+                range_correction_m: s.range_corrections_m.get(d).copied(),
             })
             .collect(),
         residuals: s
@@ -155,6 +159,7 @@ pub fn from_json(site: &Name, text: &str) -> Result<(Solution, f64), PersistErro
         residuals: BTreeMap::new(),
         rms_residual_m: f.rms_residual_m,
         offsets_m: BTreeMap::new(),
+        range_corrections_m: BTreeMap::new(),
     };
     for d in &f.devices {
         let id = DeviceId(d.id);
@@ -165,6 +170,7 @@ pub fn from_json(site: &Name, text: &str) -> Result<(Solution, f64), PersistErro
             d.std_m,
             d.offset_m,
             d.offset_std_m,
+            d.range_correction_m,
         ];
         if !numbers.iter().flatten().all(|v| v.is_finite()) {
             return bad(format!("device {}: a number is not finite", d.id));
@@ -179,6 +185,9 @@ pub fn from_json(site: &Name, text: &str) -> Result<(Solution, f64), PersistErro
         if let Some(o) = d.offset_m {
             s.offsets_m
                 .insert(id, (o, d.offset_std_m.unwrap_or(f64::NAN)));
+        }
+        if let Some(c) = d.range_correction_m {
+            s.range_corrections_m.insert(id, c);
         }
     }
     for r in &f.residuals {
@@ -213,6 +222,7 @@ mod tests {
             residuals: BTreeMap::new(),
             rms_residual_m: 0.004,
             offsets_m: BTreeMap::new(),
+            range_corrections_m: BTreeMap::new(),
         };
         for (i, p) in [[0.4, 0.4], [4.6, 0.4], [4.6, 3.6], [0.4, 3.6]]
             .iter()
@@ -223,6 +233,7 @@ mod tests {
             s.std_m.insert(d, if i == 0 { f64::NAN } else { 0.01 });
         }
         s.offsets_m.insert(DeviceId(2), (0.045, 0.01));
+        s.range_corrections_m.insert(DeviceId(3), -0.021);
         s.residuals.insert((DeviceId(1), DeviceId(2)), 0.002);
         s.residuals.insert((DeviceId(3), DeviceId(4)), -0.001);
         s
@@ -237,6 +248,7 @@ mod tests {
         assert_eq!(back.positions, s.positions);
         assert_eq!(back.residuals, s.residuals);
         assert_eq!(back.offsets_m, s.offsets_m);
+        assert_eq!(back.range_corrections_m, s.range_corrections_m);
         assert!(
             back.std_m[&DeviceId(1)].is_nan(),
             "a frame-fixed device keeps no std"
@@ -256,6 +268,7 @@ mod tests {
             serde_json::json!({"id": 1, "x": 0.4, "y": 0.4, "z": 0.0, "std_m": null})
         );
         assert_eq!(v["devices"][1]["offset_m"], 0.045);
+        assert_eq!(v["devices"][2]["range_correction_m"], -0.021);
         assert_eq!(
             v["residuals"][0],
             serde_json::json!({"a": 1, "b": 2, "residual_m": 0.002})

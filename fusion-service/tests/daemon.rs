@@ -607,6 +607,35 @@ fn an_anchor_frame_range_model_needs_a_surveyed_map() {
     assert!(m.anchor_frame(DeviceId(1)).is_some() && m.anchor_frame(DeviceId(2)).is_none());
 }
 
+/// A range model's pair offsets carry the anchors' antenna delays: the map takes their
+/// differences off the anchors' ranges to one another, unless told not to.
+#[test]
+fn a_range_model_gives_the_map_its_anchors_relative_delays() {
+    let model = scratch("p2-range-model.json");
+    std::fs::write(
+        &model,
+        r#"{"format":"cirrus-range-model","version":1,"kernel":"p2",
+            "theta":[0.01,0.5,2.0],"noise":0.001,
+            "pseudo":[[1.0,0.0,0.8],[0.0,2.0,0.8]],
+            "alpha":[0.1,-0.2],"p":[[1.0,0.1],[0.1,1.0]],
+            "pairs":[{"tag":9,"anchor":1,"offset":-0.05},{"tag":9,"anchor":2,"offset":-0.01}],
+            "training":{"poses":"truth","captures":[],"samples":2,"nll_per_range":0.0,"tag_height_m":0.1}}"#,
+    )
+    .unwrap();
+    let cfg = scratch("p2-model.toml");
+    let text = "site = \"home\"\n[tags]\nids = [9]\nrange_model = \"p2-range-model.json\"\n";
+    let c = Config::from_toml_str(text, Some(&cfg), &Overrides::default()).unwrap();
+    // Ranges to anchor 1 read 5 cm long, to anchor 2 1 cm: ±2 cm about their mean.
+    let got = &c.core.map.range_corrections_m;
+    assert_eq!(got.len(), 2);
+    assert!((got[&DeviceId(1)] - 0.02).abs() < 1e-9, "{got:?}");
+    assert!((got[&DeviceId(2)] + 0.02).abs() < 1e-9, "{got:?}");
+    let off = format!("{text}[map]\nrange_model_delays = false\n");
+    let c = Config::from_toml_str(&off, Some(&cfg), &Overrides::default()).unwrap();
+    assert!(c.core.map.range_corrections_m.is_empty());
+    assert!(c.core.tags.range_model.is_some());
+}
+
 #[test]
 fn the_commented_example_configuration_parses() {
     let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../deploy/fusion-service.toml");

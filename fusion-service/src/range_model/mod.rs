@@ -374,6 +374,72 @@ impl RangeModel {
         self.offsets.get(&(tag, anchor)).copied().unwrap_or(0.0)
     }
 
+    /// Each anchor's range offset relative to the anchors' mean, m: what a map of the anchors
+    /// can take off their ranges to one another (`MapParams::range_corrections_m`).
+    ///
+    /// A pair's offset o is −(b_t + b_a): the range reads long by an antenna delay at each end
+    /// (plus the pair's mean bias the GP leaves to it). The b are found by least squares with
+    /// Σ b_a = 0 (only differences between anchors are known; the tags' delays take the
+    /// rest), over the anchors that tags connect to the most others: anchors ranged only by
+    /// tags that range none of those have no common constant with them and are left out.
+    pub fn anchor_delays(&self) -> BTreeMap<DeviceId, f64> {
+        // Connected components of the tag–anchor graph (union–find over both ends' ids,
+        // tags and anchors kept apart).
+        let nodes: Vec<(bool, DeviceId)> = self
+            .offsets
+            .keys()
+            .flat_map(|&(t, a)| [(true, t), (false, a)])
+            .collect::<std::collections::BTreeSet<_>>()
+            .into_iter()
+            .collect();
+        let at = |n: (bool, DeviceId)| nodes.binary_search(&n).unwrap_or(0);
+        let mut parent: Vec<usize> = (0..nodes.len()).collect();
+        fn root(parent: &mut [usize], mut i: usize) -> usize {
+            while parent[i] != i {
+                parent[i] = parent[parent[i]];
+                i = parent[i];
+            }
+            i
+        }
+        for &(t, a) in self.offsets.keys() {
+            let (i, j) = (
+                root(&mut parent, at((true, t))),
+                root(&mut parent, at((false, a))),
+            );
+            parent[i] = j;
+        }
+        let mut anchors_in: BTreeMap<usize, usize> = BTreeMap::new();
+        for (i, n) in nodes.iter().enumerate() {
+            if !n.0 {
+                *anchors_in.entry(root(&mut parent, i)).or_default() += 1;
+            }
+        }
+        let Some((&best, _)) = anchors_in
+            .iter()
+            .max_by_key(|(r, c)| (**c, usize::MAX - **r))
+        else {
+            return BTreeMap::new();
+        };
+        let pairs: Vec<(DeviceId, DeviceId, f64)> = self
+            .offsets
+            .iter()
+            .filter(|(&(t, _), _)| root(&mut parent, at((true, t))) == best)
+            .map(|(&(t, a), &o)| (t, a, -o))
+            .collect();
+        // Alternating least squares: each b_a is the mean of (−o − b_t) over its tags and
+        // each b_t of (−o − b_a) over its anchors; a tree of tags and anchors converges in
+        // a few sweeps, and with one tag in one.
+        let mut b_tag: BTreeMap<DeviceId, f64> = pairs.iter().map(|p| (p.0, 0.0)).collect();
+        let mut b_anchor: BTreeMap<DeviceId, f64> = pairs.iter().map(|p| (p.1, 0.0)).collect();
+        for _ in 0..200 {
+            b_anchor = means(pairs.iter().map(|&(t, a, v)| (a, v - b_tag[&t])));
+            b_tag = means(pairs.iter().map(|&(t, a, v)| (t, v - b_anchor[&a])));
+        }
+        #[allow(clippy::cast_precision_loss)] // a count of anchors
+        let mean = b_anchor.values().sum::<f64>() / b_anchor.len() as f64;
+        b_anchor.into_iter().map(|(a, b)| (a, b - mean)).collect()
+    }
+
     /// Save as JSON.
     pub fn save(&self, path: &std::path::Path) -> Result<(), RangeModelError> {
         let text = serde_json::to_string_pretty(&self.file)?;
@@ -394,6 +460,17 @@ impl RangeModel {
 }
 
 /// The residual the GP models: a measured range `z` less the mean ‖x‖ − o (eq. 2.11).
+/// The mean of the values given for each key.
+fn means(items: impl Iterator<Item = (DeviceId, f64)>) -> BTreeMap<DeviceId, f64> {
+    let mut sums: BTreeMap<DeviceId, (f64, f64)> = BTreeMap::new();
+    for (k, v) in items {
+        let e = sums.entry(k).or_default();
+        e.0 += v;
+        e.1 += 1.0;
+    }
+    sums.into_iter().map(|(k, (s, n))| (k, s / n)).collect()
+}
+
 pub(crate) fn residual(z: f64, x: &[f64], offset: f64) -> f64 {
     z - (norm(x) - offset)
 }
@@ -650,6 +727,57 @@ mod tests {
             anchors: Vec::new(),
             training: RangeTraining::default(),
         }
+    }
+
+    #[test]
+    fn the_anchors_relative_delays_come_from_the_pair_offsets() {
+        // Two tags sharing anchors 2 and 3, each pair's offset −(b_t + b_a); a third tag
+        // ranged only anchor 7, which no other tag links to the rest.
+        let b_anchor = [(1, 0.04), (2, -0.01), (3, 0.02), (4, -0.03)];
+        let b_tag = [(9, 0.05), (10, -0.02)];
+        let mut pairs = Vec::new();
+        for (t, bt) in b_tag {
+            for &(a, ba) in &b_anchor {
+                if (t, a) != (9, 4) && (t, a) != (10, 1) {
+                    pairs.push(PairOffset {
+                        tag: t,
+                        anchor: a,
+                        offset: -(bt + ba),
+                    });
+                }
+            }
+        }
+        pairs.push(PairOffset {
+            tag: 11,
+            anchor: 7,
+            offset: 0.3,
+        });
+        let m = RangeModel::from_file(RangeModelFile {
+            pairs,
+            ..small_file()
+        })
+        .unwrap();
+        let got = m.anchor_delays();
+        // Known up to one constant: the anchors' mean (0.005) is taken off.
+        let want: BTreeMap<DeviceId, f64> = b_anchor
+            .iter()
+            .map(|&(a, b)| (DeviceId(a), b - 0.005))
+            .collect();
+        assert_eq!(
+            got.keys().collect::<Vec<_>>(),
+            want.keys().collect::<Vec<_>>()
+        );
+        for (a, w) in &want {
+            assert!(
+                (got[a] - w).abs() < 1e-9,
+                "anchor {}: {} for {w}",
+                a.0,
+                got[a]
+            );
+        }
+        // One tag: its offsets, centred.
+        let one = RangeModel::from_file(small_file()).unwrap();
+        assert_eq!(one.anchor_delays(), BTreeMap::from([(DeviceId(1), 0.0)]));
     }
 
     #[test]

@@ -1,0 +1,179 @@
+//! Self-localization with a range model's anchor delays (docs/fusion.md, "Network map"):
+//! `cargo bench -p cirrus-tests --bench map_delays` (≈ 1 min).
+//!
+//! The simulated vacuum's room (`edge-node/scenes/vacuum-tag.toml`) with uncalibrated antenna
+//! delays on its five anchors (`DELAYS_NS`, −4.5 to +4.5 cm on every range). A P2 range model
+//! (M = 30, one start) is fitted with ground-truth poses on the tag's ranges of two 60 s
+//! captures (seeds 51, 52; 12 000 ranges); its pair offsets give each anchor's delay relative
+//! to the anchors' mean (`RangeModel::anchor_delays`), printed against the truth. Then the
+//! anchors' ranges to one another in each capture are located, three anchors surveyed, without
+//! and with those delays taken off (`MapParams::range_corrections_m`): the worst anchor's
+//! position error. Then the same with a model calibrated without ground truth (P2 §4: the
+//! ranges and the wheel odometry alone, one round of `joint::calibrate`).
+
+// Printing the figures is this program's purpose.
+#![allow(clippy::print_stdout)]
+#![allow(clippy::cast_precision_loss)] // counts
+
+use std::collections::BTreeMap;
+
+use cirrus_fusion::map::{MapParams, NetworkMap, Reference};
+use cirrus_fusion::range_model::data::{add_ranges, RangeSet};
+use cirrus_fusion::range_model::fit::{fit, FitParams};
+use cirrus_fusion::range_model::imu::ImuParams;
+use cirrus_fusion::range_model::joint::{
+    calibrate, samples, segments, CalibrateParams, JointParams,
+};
+use cirrus_fusion::range_model::RangeModel;
+use cirrus_protocol::capture::Capture;
+use cirrus_protocol::capture::Record;
+use cirrus_protocol::DeviceId;
+use cirrus_tests::pipeline::{scene, ModelSource};
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
+
+const DELAYS_NS: [f64; 5] = [0.3, -0.2, 0.25, -0.3, 0.1];
+const TAG: DeviceId = DeviceId(9);
+const TAG_HEIGHT_M: f64 = 0.1;
+
+fn main() {
+    let mut set = RangeSet::default();
+    let mut captures = Vec::new();
+    let mut truth = BTreeMap::new();
+    for seed in [51, 52] {
+        let mut sc = scene("vacuum-tag.toml");
+        sc.seed = seed;
+        for (d, x) in sc.devices.iter_mut().zip(DELAYS_NS) {
+            d.antenna_delay_ns = x;
+        }
+        truth = sc
+            .devices
+            .iter()
+            .map(|d| (DeviceId(d.id), d.pos))
+            .collect::<BTreeMap<_, _>>();
+        let (capture, poses) = cirrus_fusion::aoa::data::simulate(sc, 60.0).expect("a scene");
+        add_ranges(&mut set, &capture, &poses, TAG_HEIGHT_M, 0.1);
+        captures.push(capture);
+    }
+    let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(1);
+    set.samples.shuffle(&mut rng);
+    set.samples.truncate(12_000);
+    let started = std::time::Instant::now();
+    let fitted = fit(
+        &set.samples,
+        set.pairs.len(),
+        &FitParams {
+            starts: 1,
+            ..FitParams::default()
+        },
+        &mut rng,
+    )
+    .expect("a fit");
+    let source = ModelSource {
+        captures: "simulated",
+        tag_height_m: TAG_HEIGHT_M,
+        attitudes: BTreeMap::new(),
+    };
+    let model = source.model(&fitted, &set.samples, &set.pairs, "truth");
+    println!(
+        "P2 model, M = 30, {} ranges of tag {} ({:.0} s)",
+        set.samples.len(),
+        TAG.0,
+        started.elapsed().as_secs_f64()
+    );
+    report(&model, &captures, &truth);
+
+    // Without ground truth (P2 §4, as `calibrate-range` does it): the trajectories from the
+    // ranges and the odometry, the model and the trajectories refined together, one round.
+    let started = std::time::Instant::now();
+    let seg = segments(
+        &captures,
+        0.1,
+        TAG_HEIGHT_M,
+        &ImuParams::default(),
+        &mut rand_pcg::Pcg64Mcg::seed_from_u64(3),
+    )
+    .expect("trajectories");
+    let p = CalibrateParams {
+        fit: FitParams {
+            starts: 1,
+            ..FitParams::default()
+        },
+        joint: JointParams::default(),
+        rounds: 1,
+        max_ranges: 12_000,
+    };
+    let joint = calibrate(
+        seg.segments,
+        seg.pairs.len(),
+        &p,
+        &mut rand_pcg::Pcg64Mcg::seed_from_u64(5),
+        |_, _| {},
+    )
+    .expect("a calibration");
+    let all = samples(&joint.segments, TAG_HEIGHT_M);
+    let model = source.model(&joint.fitted, &all, &seg.pairs, "joint");
+    println!();
+    println!(
+        "P2 model without ground truth (joint MAP with the odometry, one round; {:.0} s)",
+        started.elapsed().as_secs_f64()
+    );
+    report(&model, &captures, &truth);
+}
+
+/// The model's relative delays against the truth, and each capture's map without and with
+/// them.
+fn report(model: &RangeModel, captures: &[Capture], truth: &BTreeMap<DeviceId, [f64; 3]>) {
+    let delays = model.anchor_delays();
+    // The simulator's delay of device i lengthens each of its ranges by c·δᵢ/2.
+    let c = cirrus_protocol::SPEED_OF_LIGHT * 1e-9;
+    let true_m: Vec<f64> = DELAYS_NS.iter().map(|d| c * d / 2.0).collect();
+    let mean = true_m.iter().sum::<f64>() / true_m.len() as f64;
+    println!("| anchor | relative delay, true | from the model |");
+    println!("|---|---|---|");
+    for ((id, got), t) in delays.iter().zip(&true_m) {
+        println!(
+            "| {} | {:+.1} mm | {:+.1} mm |",
+            id.0,
+            1000.0 * (t - mean),
+            1000.0 * got
+        );
+    }
+    for (k, capture) in captures.iter().enumerate() {
+        for (label, corrections) in [
+            ("as ranged", BTreeMap::new()),
+            ("corrected", delays.clone()),
+        ] {
+            let surveyed: BTreeMap<DeviceId, [f64; 3]> =
+                truth.iter().take(3).map(|(d, p)| (*d, *p)).collect();
+            let mut map = NetworkMap::new(MapParams {
+                reference: Reference::Surveyed(surveyed),
+                range_corrections_m: corrections,
+                ..MapParams::default()
+            });
+            let mut n = 0;
+            for r in &capture.records {
+                if let Record::Range(g) = r {
+                    if g.a != TAG && g.b != TAG {
+                        map.add_range(g.a, g.b, g.range_m);
+                        n += 1;
+                    }
+                }
+            }
+            let s = map.solve().expect("a map");
+            let worst = truth
+                .iter()
+                .map(|(id, t)| {
+                    let q = s.positions[id];
+                    ((q.x - t[0]).powi(2) + (q.y - t[1]).powi(2)).sqrt()
+                })
+                .fold(0.0, f64::max);
+            println!(
+                "capture {}: {n} anchor ranges, {label}: worst anchor {:.1} mm, rms residual {:.1} mm",
+                k + 1,
+                1000.0 * worst,
+                1000.0 * s.rms_residual_m
+            );
+        }
+    }
+}
