@@ -12,7 +12,8 @@
 //! ```
 //!
 //! Devices may also carry `offset_m` and `offset_std_m` (the map's range offsets) and
-//! `range_correction_m` (the range model's relative antenna delay taken off). Reading
+//! `range_correction_m` (the range model's relative antenna delay taken off; versions before
+//! it refuse such a file, warn and wait for the ranges). Reading
 //! checks everything (format, version, site, finite numbers, distinct ids, at least three
 //! devices) and says what is wrong; it never panics on any input. Pure: text in, text out;
 //! the daemon does the file I/O.

@@ -155,9 +155,16 @@ async fn subscribed(session: &zenoh::Session) {
     }
 }
 
-/// Publish `payload` on `key`, as an edge node does.
+/// Publish `payload` on `key`, as an edge node does, but waiting for room in the session's
+/// queue rather than dropping (zenoh's default for puts): what the service does with each
+/// message is under test, not zenoh's congestion (a loaded CI machine once lost the two puts
+/// after the megabyte).
 async fn put(session: &zenoh::Session, key: &Key, payload: Vec<u8>) {
-    session.put(key.to_string(), payload).await.unwrap();
+    session
+        .put(key.to_string(), payload)
+        .congestion_control(zenoh::qos::CongestionControl::Block)
+        .await
+        .unwrap();
 }
 
 /// Publish ranges of [`SQUARE`] from both ends of every pair, 10 rounds 0.2 s apart in message
@@ -874,6 +881,7 @@ fn bad_and_flooding_samples_are_dropped_and_counted_and_the_others_still_heard()
         .await;
         session
             .put("cirrus/home/node/1/bogus", vec![1, 2, 3])
+            .congestion_control(zenoh::qos::CongestionControl::Block)
             .await
             .unwrap();
         put(&session, &key(1, 2), vec![1; 1 << 20]).await;

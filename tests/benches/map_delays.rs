@@ -1,14 +1,14 @@
 //! Self-localization with a range model's anchor delays (docs/fusion.md, "Network map"):
-//! `cargo bench -p cirrus-tests --bench map_delays` (≈ 1 min).
+//! `cargo bench -p cirrus-tests --bench map_delays` (≈ 3 min).
 //!
 //! The simulated vacuum's room (`edge-node/scenes/vacuum-tag.toml`) with uncalibrated antenna
 //! delays on its five anchors (`DELAYS_NS`, −4.5 to +4.5 cm on every range). A P2 range model
 //! (M = 30, one start) is fitted with ground-truth poses on the tag's ranges of two 60 s
 //! captures (seeds 51, 52; 12 000 ranges); its pair offsets give each anchor's delay relative
 //! to the anchors' mean (`RangeModel::anchor_delays`), printed against the truth. Then the
-//! anchors' ranges to one another in each capture are located, three anchors surveyed, without
-//! and with those delays taken off (`MapParams::range_corrections_m`): the worst anchor's
-//! position error. Then the same with a model calibrated without ground truth (P2 §4: the
+//! anchors' ranges to one another in each of two other captures (seeds 61, 62, 60 s) are
+//! located, three anchors surveyed, without and with those delays taken off
+//! (`MapParams::range_corrections_m`): the worst anchor's position error. Then the same with a model calibrated without ground truth (P2 §4: the
 //! ranges and the wheel odometry alone, one round of `joint::calibrate`).
 
 // Printing the figures is this program's purpose.
@@ -55,6 +55,20 @@ fn main() {
         add_ranges(&mut set, &capture, &poses, TAG_HEIGHT_M, 0.1);
         captures.push(capture);
     }
+    // The maps are made from captures the model did not see.
+    let held: Vec<Capture> = [61, 62]
+        .into_iter()
+        .map(|seed| {
+            let mut sc = scene("vacuum-tag.toml");
+            sc.seed = seed;
+            for (d, x) in sc.devices.iter_mut().zip(DELAYS_NS) {
+                d.antenna_delay_ns = x;
+            }
+            cirrus_fusion::aoa::data::simulate(sc, 60.0)
+                .expect("a scene")
+                .0
+        })
+        .collect();
     let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(1);
     set.samples.shuffle(&mut rng);
     set.samples.truncate(12_000);
@@ -81,7 +95,7 @@ fn main() {
         TAG.0,
         started.elapsed().as_secs_f64()
     );
-    report(&model, &captures, &truth);
+    report(&model, &held, &truth);
 
     // Without ground truth (P2 §4, as `calibrate-range` does it): the trajectories from the
     // ranges and the odometry, the model and the trajectories refined together, one round.
@@ -118,11 +132,11 @@ fn main() {
         "P2 model without ground truth (joint MAP with the odometry, one round; {:.0} s)",
         started.elapsed().as_secs_f64()
     );
-    report(&model, &captures, &truth);
+    report(&model, &held, &truth);
 }
 
-/// The model's relative delays against the truth, and each capture's map without and with
-/// them.
+/// The model's relative delays against the truth, and each held-out capture's map without
+/// and with them.
 fn report(model: &RangeModel, captures: &[Capture], truth: &BTreeMap<DeviceId, [f64; 3]>) {
     let delays = model.anchor_delays();
     // The simulator's delay of device i lengthens each of its ranges by c·δᵢ/2.

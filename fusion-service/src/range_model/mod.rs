@@ -427,8 +427,9 @@ impl RangeModel {
             .map(|(&(t, a), &o)| (t, a, -o))
             .collect();
         // Alternating least squares: each b_a is the mean of (−o − b_t) over its tags and
-        // each b_t of (−o − b_a) over its anchors; a tree of tags and anchors converges in
-        // a few sweeps, and with one tag in one.
+        // each b_t of (−o − b_a) over its anchors. It converges geometrically (with one tag,
+        // or tags that all range every anchor, in one sweep); a home's few tags and anchors
+        // need far fewer than these sweeps.
         let mut b_tag: BTreeMap<DeviceId, f64> = pairs.iter().map(|p| (p.0, 0.0)).collect();
         let mut b_anchor: BTreeMap<DeviceId, f64> = pairs.iter().map(|p| (p.1, 0.0)).collect();
         for _ in 0..200 {
@@ -459,7 +460,6 @@ impl RangeModel {
     }
 }
 
-/// The residual the GP models: a measured range `z` less the mean ‖x‖ − o (eq. 2.11).
 /// The mean of the values given for each key.
 fn means(items: impl Iterator<Item = (DeviceId, f64)>) -> BTreeMap<DeviceId, f64> {
     let mut sums: BTreeMap<DeviceId, (f64, f64)> = BTreeMap::new();
@@ -471,6 +471,7 @@ fn means(items: impl Iterator<Item = (DeviceId, f64)>) -> BTreeMap<DeviceId, f64
     sums.into_iter().map(|(k, (s, n))| (k, s / n)).collect()
 }
 
+/// The residual the GP models: a measured range `z` less the mean ‖x‖ − o (eq. 2.11).
 pub(crate) fn residual(z: f64, x: &[f64], offset: f64) -> f64 {
     z - (norm(x) - offset)
 }
