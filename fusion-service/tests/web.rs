@@ -170,18 +170,37 @@ fn the_map_shows_the_room_turn_occupied_and_the_track_move() {
 
     // On request, what the filters see: the detail stream carries the particle clouds and the
     // ellipses of the latest target paths, and the page draws them.
+    // The complete frames of a stream read so far (the last one may be cut short).
+    let frames_of = |events: &str| -> Vec<serde_json::Value> {
+        events
+            .lines()
+            .filter_map(|l| l.strip_prefix("data: "))
+            .filter_map(|d| serde_json::from_str(d).ok())
+            .collect()
+    };
+    let ellipses_in =
+        |f: &serde_json::Value| f["detail"]["ellipses"].as_array().map_or(0, Vec::len);
+    // A channel has an ellipse only while its target paths come; the demo's people pause, so
+    // read until a frame shows three (at most 10 s of frames).
     let (status, events) = get(port, "/events/detail", |t| {
-        t.matches("event: state").count() >= 3
+        let n = t.matches("event: state").count();
+        // The newest complete frame (the text after the last newline may be cut short).
+        let newest = t
+            .rsplit_once('\n')
+            .map_or("", |(done, _)| done)
+            .lines()
+            .rev()
+            .find_map(|l| l.strip_prefix("data: "))
+            .and_then(|d| serde_json::from_str::<serde_json::Value>(d).ok());
+        n >= 100 || (n >= 3 && newest.is_some_and(|f| ellipses_in(&f) >= 3))
     });
     assert!(status.contains("200"), "{status}");
-    // The last frame read may be cut short: the complete ones.
-    let detail: Vec<serde_json::Value> = events
-        .lines()
-        .filter_map(|l| l.strip_prefix("data: "))
-        .filter_map(|d| serde_json::from_str(d).ok())
-        .collect();
+    let detail = frames_of(&events);
     assert!(detail.len() >= 2, "{events}");
-    let last = &detail[detail.len() - 1]["detail"];
+    let last = &detail
+        .iter()
+        .max_by_key(|f| ellipses_in(f))
+        .expect("frames")["detail"];
     assert_eq!(last["v"], 1, "{last}");
     let ellipses = last["ellipses"].as_array().unwrap();
     assert!(ellipses.len() >= 3, "{last}");
