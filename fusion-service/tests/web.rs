@@ -157,7 +157,16 @@ fn the_map_shows_the_room_turn_occupied_and_the_track_move() {
             assert_eq!(f[part]["v"], 1, "{part}: {f}");
         }
     }
-    let t = |f: &serde_json::Value| f["tracks"]["tracks"][0]["t"].as_f64();
+    // Time as the nodes' last messages give it: it moves on while people pause (a pausing
+    // person's track may be gone from a frame).
+    let t = |f: &serde_json::Value| {
+        f["nodes"]["nodes"]
+            .as_array()
+            .into_iter()
+            .flatten()
+            .filter_map(|n| n["last_seen"].as_f64())
+            .fold(f64::NEG_INFINITY, f64::max)
+    };
     assert!(
         t(&frames[frames.len() - 1]) > t(&frames[0]),
         "frames move on in time"
