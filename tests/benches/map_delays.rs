@@ -37,38 +37,20 @@ const TAG: DeviceId = DeviceId(9);
 const TAG_HEIGHT_M: f64 = 0.1;
 
 fn main() {
+    let truth: BTreeMap<DeviceId, [f64; 3]> = delayed_scene(0)
+        .devices
+        .iter()
+        .map(|d| (DeviceId(d.id), d.pos))
+        .collect();
     let mut set = RangeSet::default();
     let mut captures = Vec::new();
-    let mut truth = BTreeMap::new();
     for seed in [51, 52] {
-        let mut sc = scene("vacuum-tag.toml");
-        sc.seed = seed;
-        for (d, x) in sc.devices.iter_mut().zip(DELAYS_NS) {
-            d.antenna_delay_ns = x;
-        }
-        truth = sc
-            .devices
-            .iter()
-            .map(|d| (DeviceId(d.id), d.pos))
-            .collect::<BTreeMap<_, _>>();
-        let (capture, poses) = cirrus_fusion::aoa::data::simulate(sc, 60.0).expect("a scene");
+        let (capture, poses) = simulate(seed);
         add_ranges(&mut set, &capture, &poses, TAG_HEIGHT_M, 0.1);
         captures.push(capture);
     }
     // The maps are made from captures the model did not see.
-    let held: Vec<Capture> = [61, 62]
-        .into_iter()
-        .map(|seed| {
-            let mut sc = scene("vacuum-tag.toml");
-            sc.seed = seed;
-            for (d, x) in sc.devices.iter_mut().zip(DELAYS_NS) {
-                d.antenna_delay_ns = x;
-            }
-            cirrus_fusion::aoa::data::simulate(sc, 60.0)
-                .expect("a scene")
-                .0
-        })
-        .collect();
+    let held: Vec<Capture> = [61, 62].into_iter().map(|seed| simulate(seed).0).collect();
     let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(1);
     set.samples.shuffle(&mut rng);
     set.samples.truncate(12_000);
@@ -133,6 +115,26 @@ fn main() {
         started.elapsed().as_secs_f64()
     );
     report(&model, &held, &truth);
+}
+
+/// The room of `vacuum-tag.toml` with `DELAYS_NS` on its anchors, walked with `seed`.
+fn delayed_scene(seed: u64) -> cirrus_edge::sim::Scene {
+    let mut sc = scene("vacuum-tag.toml");
+    sc.seed = seed;
+    for (d, x) in sc.devices.iter_mut().zip(DELAYS_NS) {
+        d.antenna_delay_ns = x;
+    }
+    sc
+}
+
+/// 60 s of [`delayed_scene`]: the capture and the tag's true poses.
+fn simulate(
+    seed: u64,
+) -> (
+    Capture,
+    BTreeMap<DeviceId, cirrus_fusion::aoa::data::PoseTrack>,
+) {
+    cirrus_fusion::aoa::data::simulate(delayed_scene(seed), 60.0).expect("a scene")
 }
 
 /// The model's relative delays against the truth, and each held-out capture's map without
