@@ -139,10 +139,11 @@ async fn get_until(
     }
 }
 
-/// Wait until the service's subscriber on the nodes' keys is known to `session`.
-async fn subscribed(session: &zenoh::Session) {
+/// Wait until the service's subscriber on the nodes' keys of `site` is known to `session`:
+/// zenoh drops a put that no subscriber it knows of matches.
+async fn subscribed(session: &zenoh::Session, site: &str) {
     let publisher = session
-        .declare_publisher("cirrus/home/node/1/range/2")
+        .declare_publisher(format!("cirrus/{site}/node/1/range/2"))
         .await
         .unwrap();
     let listener = publisher.matching_listener().await.unwrap();
@@ -179,7 +180,7 @@ async fn square_map(session: &zenoh::Session, t0: f64) -> (DevicePositions, f64)
         })
         .await
         .unwrap();
-    subscribed(session).await;
+    subscribed(session, "home").await;
     let mut t = t0;
     for round in 0..10 {
         for (i, &(a, pa)) in SQUARE.iter().enumerate() {
@@ -1004,6 +1005,8 @@ fn two_services_split_the_sites_between_them_by_configuration() {
         )
         .unwrap();
         let session = zenoh::open(c).await.unwrap();
+        subscribed(&session, "north").await;
+        subscribed(&session, "south").await;
         // The same four radios at each site, the south's room half as big again.
         let scale = |site: &str| if site == "south" { 1.5 } else { 1.0 };
         let mut sent = 0;
