@@ -1,6 +1,7 @@
 //! Tracking accuracy, thesis mode against default mode, over the simulated scenes: the table of
 //! the README. `cargo bench -p cirrus-tests --bench tracking` (optionally followed by `--`
-//! and scene file names of `edge-node/scenes/`).
+//! and scene file names of `edge-node/scenes/`); `CIRRUS_SEEDS=N` runs N seeds per scene
+//! instead of 3 (the scene's seed and the N − 1 after it).
 
 // Printing the table is this program's purpose.
 #![allow(clippy::print_stdout)]
@@ -26,8 +27,15 @@ fn main() {
         .collect();
     let seconds = 60.0;
     let converge = 10.0;
+    let n: u64 = match std::env::var("CIRRUS_SEEDS") {
+        Ok(v) => match v.parse() {
+            Ok(n) if n >= 1 => n,
+            _ => panic!("CIRRUS_SEEDS must be a whole number, 1 or more, not {v:?}"),
+        },
+        Err(_) => 3,
+    };
     println!(
-        "{seconds} s per scene and seed, 3 seeds, scored at 10 Hz after {converge} s; errors in metres; tracks = distinct ids over the 3 runs"
+        "{seconds} s per scene and seed, {n} seeds, scored at 10 Hz after {converge} s; errors in metres; tracks = distinct ids over the {n} runs"
     );
     println!(
         "| scene | mode | RMSE | median | max | coverage (worst person) | ghost tracks | tracks | false occupancy | map error |"
@@ -48,7 +56,7 @@ fn main() {
                 "default" => std::env::var("CIRRUS_TRACKER").unwrap_or_default(),
                 _ => String::new(),
             };
-            let seeds: Vec<u64> = (0..3).map(|k| sc.seed + k).collect();
+            let seeds: Vec<u64> = (0..n).map(|k| sc.seed + k).collect();
             let s = evaluate_seeds(
                 &sc,
                 &config_for(&sc, mode, &extra),
