@@ -6,7 +6,7 @@
 // Printing the table is this program's purpose.
 #![allow(clippy::print_stdout)]
 
-use cirrus_tests::pipeline::scene;
+use cirrus_tests::pipeline::{env_or, scene};
 use cirrus_tests::tracking::{config_for, evaluate_seeds};
 
 const SCENES: [&str; 8] = [
@@ -27,13 +27,7 @@ fn main() {
         .collect();
     let seconds = 60.0;
     let converge = 10.0;
-    let n: u64 = match std::env::var("CIRRUS_SEEDS") {
-        Ok(v) => match v.parse() {
-            Ok(n) if n >= 1 => n,
-            _ => panic!("CIRRUS_SEEDS must be a whole number, 1 or more, not {v:?}"),
-        },
-        Err(_) => 3,
-    };
+    let n: u64 = env_or("CIRRUS_SEEDS", 3u64).max(1);
     println!(
         "{seconds} s per scene and seed, {n} seeds, scored at 10 Hz after {converge} s; errors in metres; tracks = distinct ids over the {n} runs"
     );
