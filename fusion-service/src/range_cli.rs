@@ -8,7 +8,7 @@ use std::time::Instant;
 use anyhow::{bail, Context, Result};
 use cirrus_fusion::aoa::data::{read_truth, PoseTrack};
 use cirrus_fusion::range_model::data::{self, add_ranges, RangeSet};
-use cirrus_fusion::range_model::eval::{score, tag_rmse, TAG_SETTLE_S};
+use cirrus_fusion::range_model::eval::{imu_tag_rmse, score, tag_rmse, TAG_SETTLE_S};
 use cirrus_fusion::range_model::fit::{fit, FitParams};
 use cirrus_fusion::range_model::imu::{imu_tilts, ImuParams, MAX_TILT_RAD};
 use cirrus_fusion::range_model::joint::{
@@ -360,22 +360,43 @@ pub(crate) fn eval_range(
         );
     }
     println!(
-        "tag filter (ranges + odometry, N = 1000), RMSE position / heading after {TAG_SETTLE_S} s:"
+        "tag filter (ranges + odometry, N = 1000; or ranges + IMU, extended Kalman), RMSE position / heading after {TAG_SETTLE_S} s:"
     );
     let filter = TagParams::default();
+    let imu_filter = cirrus_fusion::imu_tag_filter::ImuFilterParams::default();
     for ((capture, poses), path) in loaded.iter().zip(captures) {
         let with_odometry = cirrus_fusion::aoa::data::odometry_devices(capture);
+        let tilts = imu_tilts(capture);
         for (tag, truth) in poses {
-            if !with_odometry.contains(tag) {
+            let (without, with, kind) = if with_odometry.contains(tag) {
+                (
+                    tag_rmse(capture, *tag, truth, None, filter, tag_height_m, 1)?,
+                    tag_rmse(capture, *tag, truth, Some(&m), filter, tag_height_m, 1)?,
+                    "ranges + odometry",
+                )
+            } else if let Some(tilt) = tilts.get(tag) {
+                if *tilt > MAX_TILT_RAD {
+                    println!(
+                        "  {} tag {}: its IMU reads gravity {:.0}° off its z axis, and the IMU filter takes it as level (not scored)",
+                        path.display(),
+                        tag.0,
+                        tilt.to_degrees()
+                    );
+                    continue;
+                }
+                (
+                    imu_tag_rmse(capture, *tag, truth, None, imu_filter, tag_height_m)?,
+                    imu_tag_rmse(capture, *tag, truth, Some(&m), imu_filter, tag_height_m)?,
+                    "ranges + IMU",
+                )
+            } else {
                 println!(
-                    "  {} tag {}: no odometry in the capture, and the tag filter needs it (not scored)",
+                    "  {} tag {}: neither odometry nor an IMU in the capture, and the tag filter needs one (not scored)",
                     path.display(),
                     tag.0
                 );
                 continue;
-            }
-            let without = tag_rmse(capture, *tag, truth, None, filter, tag_height_m, 1)?;
-            let with = tag_rmse(capture, *tag, truth, Some(&m), filter, tag_height_m, 1)?;
+            };
             if without.count == 0 || with.count == 0 {
                 println!(
                     "  {} tag {}: no estimate to score (shorter than {TAG_SETTLE_S} s, or no truth then)",
@@ -385,7 +406,7 @@ pub(crate) fn eval_range(
                 continue;
             }
             println!(
-                "  {} tag {}: without the model {:.3} m / {:.1}°, with it {:.3} m / {:.1}°",
+                "  {} tag {} ({kind}): without the model {:.3} m / {:.1}°, with it {:.3} m / {:.1}°",
                 path.display(),
                 tag.0,
                 without.pos_m,

@@ -201,7 +201,9 @@ fn a_model_calibrated_from_ranges_and_an_imu_alone_corrects_the_ranges() {
     assert!(s.after < 0.85 * s.before, "{out}");
     assert_eq!(s.bins.len(), 5, "{out}");
     assert!(s.bins[4] > 1.5 * s.bins[0], "{out}");
-    assert!(out.contains("no odometry in the capture"), "{out}");
+    // The tag filter with the IMU (no odometry) follows the tag closer with the model.
+    assert!(out.contains("(ranges + IMU)"), "{out}");
+    assert!(s.tag_with < 0.8 * s.tag_without, "{out}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 

@@ -172,3 +172,45 @@ pub fn tag_rmse(
         count: n,
     })
 }
+
+/// Run the range + IMU tag filter [`crate::imu_tag_filter`] with `params` over `capture`,
+/// with `model` or with the geometric range and [`TagsParams`](crate::tags::TagsParams)'
+/// default std (0.1 m), and score its estimates from [`TAG_SETTLE_S`] after the first record
+/// against `truth`. For tags with an IMU and no odometry; deterministic.
+pub fn imu_tag_rmse(
+    capture: &cirrus_protocol::capture::Capture,
+    tag: cirrus_protocol::DeviceId,
+    truth: &crate::aoa::data::PoseTrack,
+    model: Option<&RangeModel>,
+    params: crate::imu_tag_filter::ImuFilterParams,
+    tag_height_m: f64,
+) -> Result<TagRmse, crate::aoa::data::DataError> {
+    use crate::imu_tag_filter::{track_capture, ImuTrackSetup};
+    use crate::tag_tracker::wrap_pi;
+    use cirrus_protocol::capture::Record;
+
+    let setup = ImuTrackSetup {
+        filter: params,
+        range_model: model,
+        range_std_m: crate::tags::TagsParams::default().range_std_m,
+        tag_height_m,
+    };
+    let t0 = capture.records.first().map_or(0.0, Record::t);
+    let (mut se_p, mut se_h, mut n) = (0.0, 0.0, 0usize);
+    track_capture(capture, tag, &setup, |e| {
+        if e.t - t0 < TAG_SETTLE_S {
+            return;
+        }
+        if let Some(q) = truth.at(e.t, 0.1) {
+            se_p += (e.x - q[0]).powi(2) + (e.y - q[1]).powi(2);
+            se_h += wrap_pi(e.heading - q[2]).powi(2);
+            n += 1;
+        }
+    })?;
+    let k = n.max(1) as f64;
+    Ok(TagRmse {
+        pos_m: (se_p / k).sqrt(),
+        heading_rad: (se_h / k).sqrt(),
+        count: n,
+    })
+}

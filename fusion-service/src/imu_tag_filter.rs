@@ -1,0 +1,999 @@
+//! The tag filter for a tag whose only motion sensor is an IMU (a hand-held tag, thesis P2's
+//! setting): its pose from ranges to anchors and a level IMU, with the IMU's biases in the
+//! state. [`crate::tag_tracker::TagTracker`] fuses wheel odometry; an IMU measures
+//! acceleration, not displacement, so its errors integrate twice and its biases must be
+//! estimated, which a particle filter over (x, y, θ) cannot do (a first try, with the biases
+//! as noise, kept the position but lost the heading by 21–99°: docs/range-model.md).
+//!
+//! - **State**: x = (p_x, p_y, v_x, v_y, θ, b_ax, b_ay, b_g): position and velocity in the
+//!   room's frame, heading, the accelerometer's x and y biases and the gyroscope's z bias.
+//! - **Process** (every IMU sample, the previous sample held): the IMU as in
+//!   [`crate::range_model::imu`] — specific force a = Rᵀ(θ)·p̈ + b_a along the tag's x and y,
+//!   angular rate ω = θ̇ + b_g — inverted: p̈ = R(θ)·(a − b_a), θ̇ = ω − b_g; the sensor's
+//!   noise per sample, an unmodelled acceleration (white, `unmodelled_acc`), and the biases'
+//!   random walks ([`ImuParams`]). Without a recent IMU sample the velocity is held and the
+//!   unmodelled acceleration is `no_imu_acc`.
+//! - **Range update** (extended Kalman): the slant range ‖p − p_A‖ with the measurement's std,
+//!   or with a range model (thesis P1/P2, [`RangeExpectation`]) its pose-dependent mean μ(x, y,
+//!   θ) (Jacobian by central differences) and std σ(pose) times `range_model_inflation`.
+//!   Innovations beyond `gate` standard deviations are not applied (a range through the body).
+//! - **Start**: ranges alone do not show the heading. Once ranges from `min_anchors` anchors
+//!   span `init_window_s`, a least-squares fit of a position and a velocity over them starts
+//!   `headings` hypotheses (a Gaussian sum), one per sector of heading; each weighs by its
+//!   ranges' likelihood (its innovations, capped at the gate), and hypotheses fall away below
+//!   `prune_below` of the best as the tag's accelerations, rotated by the wrong heading,
+//!   disagree with its ranges. When most of the best hypothesis' recent ranges fail the
+//!   gate (`lost_share` of about `lost_window`), the filter starts again.
+//!
+//! A plain state machine: inputs and their times come in, nothing else.
+
+use nalgebra::{SMatrix, SVector};
+
+use crate::range_model::imu::{ImuParams, ImuStep};
+use crate::tag_tracker::{wrap_pi, RangeExpectation, TagEstimate};
+
+type State = SVector<f64, 8>;
+type Cov = SMatrix<f64, 8, 8>;
+type Row = SMatrix<f64, 1, 8>;
+
+const PX: usize = 0;
+const PY: usize = 1;
+const VX: usize = 2;
+const VY: usize = 3;
+const TH: usize = 4;
+const BAX: usize = 5;
+const BAY: usize = 6;
+const BG: usize = 7;
+
+/// Parameters of [`ImuTagFilter`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ImuFilterParams {
+    /// The IMU's noise per sample and its biases' random walks (the same model as the
+    /// calibration's prior; its knot spacing is not used here).
+    pub imu: ImuParams,
+    /// Acceleration the level IMU does not see (a hand's jolts, a tilt's share of gravity),
+    /// white, m/s² per √Hz.
+    pub unmodelled_acc: f64,
+    /// The same without an IMU sample for `max_imu_gap_s`: the velocity is then held.
+    pub no_imu_acc: f64,
+    /// An IMU sample older than this no longer drives the process, s.
+    pub max_imu_gap_s: f64,
+    /// Prior standard deviation of the accelerometer's biases, m/s².
+    pub acc_bias0: f64,
+    /// … of the gyroscope's bias, rad/s.
+    pub gyr_bias0: f64,
+    /// Floor of the starting position's and velocity's standard deviations, m and m/s.
+    pub start_pos_std: f64,
+    /// …
+    pub start_vel_std: f64,
+    /// Ranges for the start: from this many anchors at least …
+    pub min_anchors: usize,
+    /// … over this long, s.
+    pub init_window_s: f64,
+    /// Heading hypotheses at the start (sectors of 360°/n, each a Gaussian of the sector's
+    /// half-width).
+    pub headings: usize,
+    /// A hypothesis whose weight falls below this share of the best one's is dropped.
+    pub prune_below: f64,
+    /// A hypothesis within this heading and …
+    pub merge_heading_rad: f64,
+    /// … this distance of a better one is dropped (two sectors that found the same pose), m.
+    pub merge_pos_m: f64,
+    /// Innovations beyond this many standard deviations are not applied.
+    pub gate: f64,
+    /// The filter starts again when the best hypothesis' share of gated ranges, averaged
+    /// over about `lost_window` ranges (exponentially), exceeds `lost_share`.
+    pub lost_window: f64,
+    /// See `lost_window`.
+    pub lost_share: f64,
+    /// The range model's σ is multiplied by this: consecutive ranges of one anchor from nearly
+    /// one pose share the model's remaining error, which a Kalman update takes as independent.
+    pub range_model_inflation: f64,
+    /// The range model is used only from this long after the start, s, and while the heading
+    /// is known to within `range_model_max_heading_std_rad` (as in
+    /// [`crate::tag_tracker::TagParams`]: the model's bias depends on the heading).
+    pub range_model_after_s: f64,
+    /// See `range_model_after_s`.
+    pub range_model_max_heading_std_rad: f64,
+}
+
+impl Default for ImuFilterParams {
+    fn default() -> Self {
+        Self {
+            imu: ImuParams::default(),
+            unmodelled_acc: 0.1,
+            no_imu_acc: 2.0,
+            max_imu_gap_s: 0.1,
+            acc_bias0: 0.2,
+            gyr_bias0: 0.02,
+            start_pos_std: 0.1,
+            start_vel_std: 0.3,
+            min_anchors: 3,
+            init_window_s: 0.5,
+            headings: 12,
+            prune_below: 1e-4,
+            merge_heading_rad: 5f64.to_radians(),
+            merge_pos_m: 0.1,
+            gate: 4.0,
+            lost_window: 50.0,
+            lost_share: 0.5,
+            range_model_inflation: 2.0,
+            range_model_after_s: 5.0,
+            range_model_max_heading_std_rad: 20f64.to_radians(),
+        }
+    }
+}
+
+/// An input of [`ImuTagFilter`].
+#[derive(Debug, Clone, Copy)]
+pub enum ImuInput<'a> {
+    /// One IMU sample (level: the tag's x and y axes horizontal).
+    Imu(ImuStep),
+    /// A range to an anchor.
+    Range {
+        /// Measurement time, s.
+        t: f64,
+        /// The anchor's position.
+        anchor: [f64; 2],
+        /// Measured range, m.
+        range_m: f64,
+        /// Its standard deviation without a model, m.
+        std_m: f64,
+        /// Height of the anchor's antenna above the tag's, m.
+        height_m: f64,
+        /// The range model of this tag–anchor pair; `None`: the geometric range with `std_m`.
+        model: Option<&'a dyn RangeExpectation>,
+    },
+}
+
+#[derive(Debug, Clone)]
+struct Hypothesis {
+    x: State,
+    p: Cov,
+    /// Log weight, the best one's 0 after every update.
+    log_w: f64,
+    /// Share of gated ranges, exponentially averaged over `lost_window` ranges.
+    gated: f64,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Pending {
+    t: f64,
+    anchor: [f64; 2],
+    height_m: f64,
+    range_m: f64,
+}
+
+/// Counters.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct ImuFilterCounts {
+    /// Range updates applied (in the best hypothesis).
+    pub ranges: u64,
+    /// Ranges beyond the gate (in the best hypothesis).
+    pub gated: u64,
+    /// Starts (the first, and one after each loss).
+    pub starts: u64,
+}
+
+/// The filter.
+#[derive(Debug, Clone)]
+pub struct ImuTagFilter {
+    p: ImuFilterParams,
+    hyps: Vec<Hypothesis>,
+    pending: Vec<Pending>,
+    /// Time the state is at.
+    t: f64,
+    /// The latest IMU sample.
+    imu: Option<ImuStep>,
+    /// The IMU's sample period, s (the latest gap between samples).
+    imu_period: f64,
+    /// Time of the latest start.
+    started: f64,
+    /// Counters.
+    pub counts: ImuFilterCounts,
+}
+
+impl ImuTagFilter {
+    /// A filter waiting for its first ranges.
+    pub fn new(p: ImuFilterParams) -> Self {
+        Self {
+            p,
+            hyps: Vec::new(),
+            pending: Vec::new(),
+            t: f64::NAN,
+            imu: None,
+            imu_period: 0.005,
+            started: f64::NAN,
+            counts: ImuFilterCounts::default(),
+        }
+    }
+
+    /// The parameters.
+    pub fn params(&self) -> &ImuFilterParams {
+        &self.p
+    }
+
+    /// Heading hypotheses alive (0 before the start).
+    pub fn hypotheses(&self) -> usize {
+        self.hyps.len()
+    }
+
+    /// The estimated biases (accelerometer x, y in m/s², gyroscope in rad/s) of the best
+    /// hypothesis; `None` before the start.
+    pub fn biases(&self) -> Option<[f64; 3]> {
+        self.best().map(|h| [h.x[BAX], h.x[BAY], h.x[BG]])
+    }
+
+    /// The estimated velocity in the room's frame, m/s; `None` before the start.
+    pub fn velocity(&self) -> Option<[f64; 2]> {
+        self.best().map(|h| [h.x[VX], h.x[VY]])
+    }
+
+    /// Feed one input; the estimate after it, once started.
+    pub fn update(&mut self, input: ImuInput<'_>) -> Option<TagEstimate> {
+        match input {
+            ImuInput::Imu(s) => {
+                if !(s.t.is_finite() && s.acc.iter().all(|v| v.is_finite()) && s.gyr.is_finite()) {
+                    return self.estimate();
+                }
+                if !self.hyps.is_empty() {
+                    self.advance(s.t);
+                }
+                if let Some(l) = self.imu {
+                    let gap = s.t - l.t;
+                    if gap > 0.0 && gap <= self.p.max_imu_gap_s {
+                        self.imu_period = gap;
+                    }
+                }
+                if self.imu.is_none_or(|l| s.t >= l.t) {
+                    self.imu = Some(s);
+                }
+            }
+            ImuInput::Range {
+                t,
+                anchor,
+                range_m,
+                std_m,
+                height_m,
+                model,
+            } => {
+                if !(t.is_finite()
+                    && range_m.is_finite()
+                    && height_m.is_finite()
+                    && anchor.iter().all(|v| v.is_finite()))
+                {
+                    return self.estimate();
+                }
+                if self.hyps.is_empty() {
+                    self.pending.push(Pending {
+                        t,
+                        anchor,
+                        height_m,
+                        range_m,
+                    });
+                    self.try_start();
+                } else {
+                    // A range without a model and a std ≤ 0 is not applied (`range`).
+                    self.advance(t);
+                    self.range(anchor, range_m, std_m, height_m, model);
+                }
+            }
+        }
+        self.estimate()
+    }
+
+    /// The estimate: the best hypothesis' position and heading; the standard deviations
+    /// include the other hypotheses' spread about it. `None` before the start.
+    pub fn estimate(&self) -> Option<TagEstimate> {
+        let b = self.best()?;
+        let total: f64 = self.hyps.iter().map(|h| h.log_w.exp()).sum();
+        let (mut pos_var, mut th_var) = (0.0, 0.0);
+        for h in &self.hyps {
+            let w = h.log_w.exp() / total;
+            let d = [h.x[PX] - b.x[PX], h.x[PY] - b.x[PY]];
+            pos_var += w * (h.p[(PX, PX)] + h.p[(PY, PY)] + d[0] * d[0] + d[1] * d[1]);
+            th_var += w * (h.p[(TH, TH)] + wrap_pi(h.x[TH] - b.x[TH]).powi(2));
+        }
+        Some(TagEstimate {
+            t: self.t,
+            x: b.x[PX],
+            y: b.x[PY],
+            heading: wrap_pi(b.x[TH]),
+            pos_std_m: pos_var.sqrt(),
+            heading_std_rad: th_var.sqrt(),
+        })
+    }
+
+    fn best(&self) -> Option<&Hypothesis> {
+        self.hyps.iter().max_by(|a, b| a.log_w.total_cmp(&b.log_w))
+    }
+
+    /// Start from the pending ranges once they cover `min_anchors` anchors over
+    /// `init_window_s`: position and velocity by Gauss–Newton, one hypothesis per heading.
+    fn try_start(&mut self) {
+        let Some(last) = self.pending.last().map(|r| r.t) else {
+            return;
+        };
+        let window = self.p.init_window_s;
+        self.pending.retain(|r| last - r.t <= window && r.t <= last);
+        let first = self.pending.iter().map(|r| r.t).fold(last, f64::min);
+        let mut anchors: Vec<[f64; 2]> = Vec::new();
+        for r in &self.pending {
+            if !anchors.iter().any(|a| a == &r.anchor) {
+                anchors.push(r.anchor);
+            }
+        }
+        if anchors.len() < self.p.min_anchors.max(3) || last - first < 0.8 * window {
+            return;
+        }
+        let Some((pos, vel, cov)) = fit_start(&self.pending, &anchors, last) else {
+            return;
+        };
+        let n = self.p.headings.max(1);
+        #[allow(clippy::cast_precision_loss)] // a handful of hypotheses
+        let sector = std::f64::consts::TAU / n as f64;
+        let pos_var = [
+            cov[0].max(self.p.start_pos_std.powi(2)),
+            cov[1].max(self.p.start_pos_std.powi(2)),
+        ];
+        let vel_var = [
+            cov[2].max(self.p.start_vel_std.powi(2)),
+            cov[3].max(self.p.start_vel_std.powi(2)),
+        ];
+        self.hyps = (0..n)
+            .map(|k| {
+                #[allow(clippy::cast_precision_loss)]
+                let th = -std::f64::consts::PI + (k as f64 + 0.5) * sector;
+                let mut x = State::zeros();
+                x[PX] = pos[0];
+                x[PY] = pos[1];
+                x[VX] = vel[0];
+                x[VY] = vel[1];
+                x[TH] = th;
+                let mut p = Cov::zeros();
+                p[(PX, PX)] = pos_var[0];
+                p[(PY, PY)] = pos_var[1];
+                p[(VX, VX)] = vel_var[0];
+                p[(VY, VY)] = vel_var[1];
+                p[(TH, TH)] = (sector / 2.0).powi(2);
+                p[(BAX, BAX)] = self.p.acc_bias0.powi(2);
+                p[(BAY, BAY)] = self.p.acc_bias0.powi(2);
+                p[(BG, BG)] = self.p.gyr_bias0.powi(2);
+                Hypothesis {
+                    x,
+                    p,
+                    log_w: 0.0,
+                    gated: 0.0,
+                }
+            })
+            .collect();
+        self.t = last;
+        self.started = last;
+        self.pending.clear();
+        self.counts.starts += 1;
+    }
+
+    /// Run the process from the state's time to `t`.
+    fn advance(&mut self, t: f64) {
+        let dt = t - self.t;
+        if dt.is_nan() || dt <= 0.0 {
+            return;
+        }
+        let imu = self
+            .imu
+            .filter(|s| t - s.t <= self.p.max_imu_gap_s && s.t <= t);
+        let p = &self.p;
+        let sample_dt = self.imu_period;
+        for h in &mut self.hyps {
+            propagate(h, imu.as_ref(), dt, p, sample_dt);
+        }
+        self.t = t;
+    }
+
+    fn range(
+        &mut self,
+        anchor: [f64; 2],
+        range_m: f64,
+        std_m: f64,
+        height_m: f64,
+        model: Option<&dyn RangeExpectation>,
+    ) {
+        let settled = self.t - self.started >= self.p.range_model_after_s;
+        let sure = self
+            .estimate()
+            .is_some_and(|e| e.heading_std_rad < self.p.range_model_max_heading_std_rad);
+        let model = model.filter(|_| settled && sure);
+        let best = self
+            .hyps
+            .iter()
+            .enumerate()
+            .max_by(|a, b| a.1.log_w.total_cmp(&b.1.log_w))
+            .map(|(i, _)| i);
+        let gate2 = self.p.gate * self.p.gate;
+        let decay = 1.0 / self.p.lost_window.max(1.0);
+        for (i, h) in self.hyps.iter_mut().enumerate() {
+            let (expected, jac, r_var) = match model {
+                Some(m) => {
+                    let pose = [h.x[PX], h.x[PY], h.x[TH]];
+                    let (mu, s) = m.expect(pose);
+                    let mut jac = Row::zeros();
+                    for (d, idx) in [PX, PY, TH].into_iter().enumerate() {
+                        let step = 1e-4;
+                        let (mut up, mut down) = (pose, pose);
+                        up[d] += step;
+                        down[d] -= step;
+                        jac[idx] = (m.expect(up).0 - m.expect(down).0) / (2.0 * step);
+                    }
+                    (mu, jac, (s * self.p.range_model_inflation).powi(2))
+                }
+                None => {
+                    let (dx, dy) = (h.x[PX] - anchor[0], h.x[PY] - anchor[1]);
+                    let r = dx.hypot(dy).hypot(height_m).max(1e-6);
+                    let mut jac = Row::zeros();
+                    jac[PX] = dx / r;
+                    jac[PY] = dy / r;
+                    (r, jac, std_m * std_m)
+                }
+            };
+            if !(expected.is_finite() && r_var > 0.0 && r_var.is_finite()) {
+                continue;
+            }
+            let nu = range_m - expected;
+            let ph = h.p * jac.transpose();
+            let s = (jac * ph)[(0, 0)] + r_var;
+            let d2 = nu * nu / s;
+            h.log_w += -0.5 * d2.min(gate2) - 0.5 * s.ln();
+            h.gated *= 1.0 - decay;
+            if d2 > gate2 {
+                h.gated += decay;
+                if Some(i) == best {
+                    self.counts.gated += 1;
+                }
+                continue;
+            }
+            if Some(i) == best {
+                self.counts.ranges += 1;
+            }
+            let k = ph / s;
+            h.x += k * nu;
+            h.x[TH] = wrap_pi(h.x[TH]);
+            // Joseph form: stays symmetric and positive.
+            let ikh = Cov::identity() - k * jac;
+            h.p = ikh * h.p * ikh.transpose() + k * k.transpose() * r_var;
+        }
+        // Normalise, prune, and start again when the best hypothesis has lost its ranges.
+        let top = self
+            .hyps
+            .iter()
+            .map(|h| h.log_w)
+            .fold(f64::NEG_INFINITY, f64::max);
+        let floor = self.p.prune_below.max(f64::MIN_POSITIVE).ln();
+        for h in &mut self.hyps {
+            h.log_w -= top;
+        }
+        self.hyps
+            .retain(|h| h.log_w >= floor && h.log_w.is_finite());
+        self.hyps.sort_by(|a, b| b.log_w.total_cmp(&a.log_w));
+        let mut kept: Vec<Hypothesis> = Vec::with_capacity(self.hyps.len());
+        for h in self.hyps.drain(..) {
+            let twin = kept.iter().any(|k| {
+                wrap_pi(k.x[TH] - h.x[TH]).abs() < self.p.merge_heading_rad
+                    && (k.x[PX] - h.x[PX]).hypot(k.x[PY] - h.x[PY]) < self.p.merge_pos_m
+            });
+            if !twin {
+                kept.push(h);
+            }
+        }
+        self.hyps = kept;
+        if self.best().is_none_or(|h| h.gated > self.p.lost_share) {
+            self.hyps.clear();
+            self.pending.clear();
+        }
+    }
+}
+
+/// One process step of `dt` with the IMU sample `imu` held (or none).
+fn propagate(
+    h: &mut Hypothesis,
+    imu: Option<&ImuStep>,
+    dt: f64,
+    p: &ImuFilterParams,
+    sample_dt: f64,
+) {
+    let x = &mut h.x;
+    let mut f = Cov::identity();
+    f[(PX, VX)] = dt;
+    f[(PY, VY)] = dt;
+    let mut q = Cov::zeros();
+    let white_acc = |q: &mut Cov, density2: f64| {
+        // Continuous white acceleration of `density2` (m²/s³) per axis.
+        for (pi, vi) in [(PX, VX), (PY, VY)] {
+            q[(pi, pi)] += density2 * dt.powi(3) / 3.0;
+            q[(pi, vi)] += density2 * dt.powi(2) / 2.0;
+            q[(vi, pi)] += density2 * dt.powi(2) / 2.0;
+            q[(vi, vi)] += density2 * dt;
+        }
+    };
+    match imu {
+        Some(s) => {
+            let (sn, cs) = x[TH].sin_cos();
+            let (bx, by) = (s.acc[0] - x[BAX], s.acc[1] - x[BAY]);
+            let aw = [cs * bx - sn * by, sn * bx + cs * by];
+            let half = 0.5 * dt * dt;
+            x[PX] += x[VX] * dt + half * aw[0];
+            x[PY] += x[VY] * dt + half * aw[1];
+            x[VX] += aw[0] * dt;
+            x[VY] += aw[1] * dt;
+            x[TH] = wrap_pi(x[TH] + (s.gyr - x[BG]) * dt);
+            // ∂aw/∂θ = (−aw_y, aw_x); ∂aw/∂b_a = −R(θ).
+            let d_th = [-aw[1], aw[0]];
+            let rot = [[cs, -sn], [sn, cs]];
+            for (axis, (pi, vi)) in [(PX, VX), (PY, VY)].into_iter().enumerate() {
+                f[(pi, TH)] = half * d_th[axis];
+                f[(vi, TH)] = dt * d_th[axis];
+                f[(pi, BAX)] = -half * rot[axis][0];
+                f[(pi, BAY)] = -half * rot[axis][1];
+                f[(vi, BAX)] = -dt * rot[axis][0];
+                f[(vi, BAY)] = -dt * rot[axis][1];
+            }
+            f[(TH, BG)] = -dt;
+            // The sensor's white noise: its per-sample variance over a sample period.
+            let acc2 = p.imu.acc_std.powi(2) * sample_dt + p.unmodelled_acc.powi(2);
+            white_acc(&mut q, acc2);
+            q[(TH, TH)] += p.imu.gyr_std.powi(2) * sample_dt * dt;
+        }
+        None => {
+            x[PX] += x[VX] * dt;
+            x[PY] += x[VY] * dt;
+            white_acc(&mut q, p.no_imu_acc.powi(2));
+            q[(TH, TH)] += (p.imu.gyr_std.powi(2) * sample_dt + 1e-4) * dt;
+        }
+    }
+    q[(BAX, BAX)] += p.imu.acc_bias_walk.powi(2) * dt;
+    q[(BAY, BAY)] += p.imu.acc_bias_walk.powi(2) * dt;
+    q[(BG, BG)] += p.imu.gyr_bias_walk.powi(2) * dt;
+    h.p = f * h.p * f.transpose() + q;
+}
+
+/// Least-squares position (at `t_ref`) and velocity from `ranges` (Gauss–Newton from the
+/// anchors' centroid); the variances of (p_x, p_y, v_x, v_y) from the residuals.
+fn fit_start(
+    ranges: &[Pending],
+    anchors: &[[f64; 2]],
+    t_ref: f64,
+) -> Option<([f64; 2], [f64; 2], [f64; 4])> {
+    #[allow(clippy::cast_precision_loss)]
+    let n_a = anchors.len() as f64;
+    let mut z = SVector::<f64, 4>::new(
+        anchors.iter().map(|a| a[0]).sum::<f64>() / n_a,
+        anchors.iter().map(|a| a[1]).sum::<f64>() / n_a,
+        0.0,
+        0.0,
+    );
+    let residuals =
+        |z: &SVector<f64, 4>, jtj: &mut SMatrix<f64, 4, 4>, jtr: &mut SVector<f64, 4>| {
+            *jtj = SMatrix::zeros();
+            *jtr = SVector::zeros();
+            let mut ss = 0.0;
+            for r in ranges {
+                let dt = r.t - t_ref;
+                let (px, py) = (z[0] + z[2] * dt, z[1] + z[3] * dt);
+                let (dx, dy) = (px - r.anchor[0], py - r.anchor[1]);
+                let d = dx.hypot(dy).hypot(r.height_m).max(1e-6);
+                let e = d - r.range_m;
+                let j = SVector::<f64, 4>::new(dx / d, dy / d, dx / d * dt, dy / d * dt);
+                *jtj += j * j.transpose();
+                *jtr += j * e;
+                ss += e * e;
+            }
+            ss
+        };
+    let (mut jtj, mut jtr) = (SMatrix::zeros(), SVector::zeros());
+    for _ in 0..30 {
+        residuals(&z, &mut jtj, &mut jtr);
+        // A little damping: a velocity over half a second is poorly determined.
+        let mut a = jtj;
+        for i in 0..4 {
+            a[(i, i)] += 1e-6 + if i >= 2 { 1e-3 } else { 0.0 };
+        }
+        let step = a.cholesky()?.solve(&jtr);
+        z -= step;
+        if step.norm() < 1e-7 {
+            break;
+        }
+    }
+    let ss = residuals(&z, &mut jtj, &mut jtr);
+    #[allow(clippy::cast_precision_loss)]
+    let dof = (ranges.len() as f64 - 4.0).max(1.0);
+    let cov = (jtj + SMatrix::<f64, 4, 4>::identity() * 1e-3).try_inverse()? * (ss / dof);
+    if !z.iter().all(|v| v.is_finite()) {
+        return None;
+    }
+    Some((
+        [z[0], z[1]],
+        [z[2], z[3]],
+        [cov[(0, 0)], cov[(1, 1)], cov[(2, 2)], cov[(3, 3)]],
+    ))
+}
+
+/// How [`track_capture`] runs the filter.
+#[derive(Debug, Clone, Copy)]
+pub struct ImuTrackSetup<'a> {
+    /// The filter.
+    pub filter: ImuFilterParams,
+    /// With a range model: the ranges of the tags it knows weigh by its mean and std.
+    pub range_model: Option<&'a crate::range_model::RangeModel>,
+    /// Standard deviation of every range without a model, m.
+    pub range_std_m: f64,
+    /// Height of the tag's antenna above the floor, m.
+    pub tag_height_m: f64,
+}
+
+/// Run the filter over `capture` for `tag`: its IMU samples (x and y of the accelerometer, z
+/// of the gyroscope) and its ranges to the anchors the capture's header surveys. `estimate`
+/// sees the estimate after every input once the filter has started. The filter, for its
+/// counters.
+pub fn track_capture(
+    capture: &cirrus_protocol::capture::Capture,
+    tag: cirrus_protocol::DeviceId,
+    setup: &ImuTrackSetup<'_>,
+    mut estimate: impl FnMut(&TagEstimate),
+) -> Result<ImuTagFilter, crate::aoa::data::DataError> {
+    use crate::aoa::data::DataError;
+    use crate::range_model::PairModel;
+    use cirrus_protocol::capture::Record;
+
+    let surveyed = crate::aoa::data::surveyed(capture);
+    let mut f = ImuTagFilter::new(setup.filter);
+    let model = setup.range_model.filter(|m| m.knows_tag(tag));
+    let mut pairs = std::collections::BTreeMap::new();
+    for r in &capture.records {
+        let e = match r {
+            Record::Imu(i) if i.device == tag => f.update(ImuInput::Imu(ImuStep {
+                t: i.t,
+                acc: [i.acc[0], i.acc[1]],
+                gyr: i.gyr[2],
+            })),
+            Record::Range(g) if g.a == tag || g.b == tag => {
+                let other = if g.a == tag { g.b } else { g.a };
+                let q = *surveyed.get(&other).ok_or(DataError::NoPosition(other))?;
+                let pair = pairs.entry(other).or_insert_with(|| {
+                    model.and_then(|m| PairModel::new(m, tag, other, q, setup.tag_height_m))
+                });
+                f.update(ImuInput::Range {
+                    t: g.t,
+                    anchor: [q[0], q[1]],
+                    range_m: g.range_m,
+                    std_m: setup.range_std_m,
+                    height_m: q[2] - setup.tag_height_m,
+                    model: pair.as_ref().map(|p| p as &dyn RangeExpectation),
+                })
+            }
+            _ => continue,
+        };
+        if let Some(e) = e {
+            estimate(&e);
+        }
+    }
+    Ok(f)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+    use rand_distr::{Distribution, StandardNormal};
+    use rand_pcg::Pcg64Mcg;
+
+    const ANCHORS: [[f64; 2]; 5] = [[0.2, 0.2], [4.0, 0.2], [4.0, 4.1], [0.2, 4.1], [2.1, 4.1]];
+    /// Anchors' antennas above the tag's, m.
+    const HEIGHT: f64 = -0.1;
+    const BIAS: [f64; 3] = [0.08, -0.05, 0.012];
+
+    /// A figure of eight about the room's centre (1.4 m × 1.0 m, 0.6–1.0 m/s), the tag
+    /// swaying ±0.3 rad about the walking direction, `phase` rad along: position, velocity,
+    /// acceleration, heading, heading rate at `t`; from `turn_t` on the whole walk is turned
+    /// by π about the centre (the IMU reads the same, the ranges do not: another tag's).
+    struct Walk {
+        phase: f64,
+        turn_t: f64,
+    }
+
+    impl Walk {
+        fn new(phase: f64) -> Self {
+            Self {
+                phase,
+                turn_t: f64::INFINITY,
+            }
+        }
+
+        #[allow(clippy::type_complexity)]
+        fn at(&self, t: f64) -> ([f64; 2], [f64; 2], [f64; 2], f64, f64) {
+            let w = 0.4;
+            let a = self.phase + w * t;
+            let k = if t >= self.turn_t { -1.0 } else { 1.0 };
+            let pos = [2.1 + k * 1.4 * a.sin(), 2.15 + k * 1.0 * (2.0 * a).sin()];
+            let vel = [k * 1.4 * w * a.cos(), k * 2.0 * w * (2.0 * a).cos()];
+            let acc = [
+                -k * 1.4 * w * w * a.sin(),
+                -k * 4.0 * w * w * (2.0 * a).sin(),
+            ];
+            // Turned by π with the velocity.
+            let th = vel[1].atan2(vel[0]) + 0.3 * (0.9 * t).sin();
+            let dth = (vel[0] * acc[1] - vel[1] * acc[0]) / (vel[0].powi(2) + vel[1].powi(2))
+                + 0.27 * (0.9 * t).cos();
+            (pos, vel, acc, th, dth)
+        }
+    }
+
+    /// A pose-dependent bias of the kind the range model learns: 0.1·cos α, α the anchor's
+    /// direction in the tag's frame.
+    fn bias(pose: [f64; 3], anchor: [f64; 2]) -> f64 {
+        0.1 * ((anchor[1] - pose[1]).atan2(anchor[0] - pose[0]) - pose[2]).cos()
+    }
+
+    #[derive(Debug)]
+    struct Exact {
+        anchor: [f64; 2],
+    }
+
+    impl RangeExpectation for Exact {
+        fn expect(&self, pose: [f64; 3]) -> (f64, f64) {
+            let r = (pose[0] - self.anchor[0])
+                .hypot(pose[1] - self.anchor[1])
+                .hypot(HEIGHT);
+            (r + bias(pose, self.anchor), 0.03)
+        }
+    }
+
+    struct Run {
+        /// Position and heading RMSE after 10 s, m and rad.
+        rmse: (f64, f64),
+        filter: ImuTagFilter,
+    }
+
+    /// `seconds` of `walk`: a 200 Hz IMU with `BIAS` and noise (0.05 m/s², 0.005 rad/s), 100
+    /// ranges a second in turn to the five anchors with 3 cm noise and `biased` by `bias`;
+    /// the filter told of that bias with `model`. `extra` is fed at its time.
+    #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)] // sample counts
+    fn run(
+        walk: &Walk,
+        seconds: f64,
+        biased: bool,
+        model: bool,
+        extra: Option<(f64, [f64; 2], f64)>,
+        p: ImuFilterParams,
+    ) -> Run {
+        let mut rng = Pcg64Mcg::seed_from_u64(7);
+        let mut n = || -> f64 { StandardNormal.sample(&mut rng) };
+        let mut f = ImuTagFilter::new(p);
+        let exact: Vec<Exact> = ANCHORS.iter().map(|&anchor| Exact { anchor }).collect();
+        let (mut se_p, mut se_h, mut k) = (0.0, 0.0, 0usize);
+        let mut extra = extra;
+        for i in 0..(seconds * 200.0) as usize {
+            let t = i as f64 / 200.0;
+            let (pos, _, acc, th, dth) = walk.at(t);
+            let (s, c) = th.sin_cos();
+            let imu = ImuStep {
+                t,
+                acc: [
+                    c * acc[0] + s * acc[1] + BIAS[0] + 0.05 * n(),
+                    -s * acc[0] + c * acc[1] + BIAS[1] + 0.05 * n(),
+                ],
+                gyr: dth + BIAS[2] + 0.005 * n(),
+            };
+            f.update(ImuInput::Imu(imu));
+            if i % 2 == 1 {
+                let a = (i / 2) % ANCHORS.len();
+                let anchor = ANCHORS[a];
+                let mut r =
+                    (pos[0] - anchor[0]).hypot(pos[1] - anchor[1]).hypot(HEIGHT) + 0.03 * n();
+                if biased {
+                    r += bias([pos[0], pos[1], th], anchor);
+                }
+                let e = f.update(ImuInput::Range {
+                    t,
+                    anchor,
+                    range_m: r,
+                    std_m: 0.1,
+                    height_m: HEIGHT,
+                    model: model.then_some(&exact[a] as &dyn RangeExpectation),
+                });
+                if let (Some(e), true) = (e, t >= 10.0) {
+                    se_p += (e.x - pos[0]).powi(2) + (e.y - pos[1]).powi(2);
+                    se_h += wrap_pi(e.heading - th).powi(2);
+                    k += 1;
+                }
+            }
+            if let Some((te, anchor, r)) = extra.filter(|x| x.0 <= t) {
+                f.update(ImuInput::Range {
+                    t: te,
+                    anchor,
+                    range_m: r,
+                    std_m: 0.1,
+                    height_m: HEIGHT,
+                    model: None,
+                });
+                extra = None;
+            }
+        }
+        let k = k.max(1) as f64;
+        Run {
+            rmse: ((se_p / k).sqrt(), (se_h / k).sqrt()),
+            filter: f,
+        }
+    }
+
+    #[test]
+    fn follows_a_walk_and_finds_its_heading_and_the_imus_biases() {
+        // Start headings in different sectors of the hypotheses, one near a sector's edge.
+        for phase in [0.1, 2.0, -2.6, std::f64::consts::FRAC_PI_6 - 0.01] {
+            let r = run(
+                &Walk::new(phase),
+                30.0,
+                false,
+                false,
+                None,
+                ImuFilterParams::default(),
+            );
+            let (pos, th) = r.rmse;
+            // About the ranges' noise over five anchors (3 cm / √5 per fix, smoothed).
+            assert!(pos < 0.03, "phase {phase}: position RMSE {pos} m");
+            assert!(
+                th < 3f64.to_radians(),
+                "phase {phase}: heading RMSE {}°",
+                th.to_degrees()
+            );
+            let b = r.filter.biases().expect("started");
+            // The accelerometer's biases to 0.01 m/s²; the gyroscope's, which only the slow
+            // drift of the heading shows, to 0.003 rad/s (a quarter of it).
+            assert!(
+                (b[0] - BIAS[0]).abs() < 0.01 && (b[1] - BIAS[1]).abs() < 0.01,
+                "{b:?}"
+            );
+            assert!((b[2] - BIAS[2]).abs() < 0.003, "{b:?}");
+            assert_eq!(r.filter.counts.starts, 1);
+            // The wrong sectors have fallen away (twins merged).
+            assert!(r.filter.hypotheses() <= 2, "{}", r.filter.hypotheses());
+            let v = r.filter.velocity().expect("started");
+            let (_, truth, ..) = Walk::new(phase).at(30.0 - 0.005);
+            assert!(
+                (v[0] - truth[0]).hypot(v[1] - truth[1]) < 0.05,
+                "{v:?} vs {truth:?}"
+            );
+        }
+    }
+
+    #[test]
+    fn a_range_model_removes_a_pose_dependent_bias() {
+        let walk = Walk::new(0.4);
+        let p = ImuFilterParams::default();
+        let plain = run(&walk, 30.0, true, false, None, p);
+        let with = run(&walk, 30.0, true, true, None, p);
+        let unbiased = run(&walk, 30.0, false, false, None, p);
+        // ±0.1 m of bias, depending on the heading, pulls the plain filter off; the model
+        // that knows it brings the error back to the unbiased ranges' (3 cm noise).
+        assert!(
+            plain.rmse.0 > 1.5 * unbiased.rmse.0,
+            "{} vs {}",
+            plain.rmse.0,
+            unbiased.rmse.0
+        );
+        assert!(
+            with.rmse.0 < 0.7 * plain.rmse.0,
+            "{} vs {}",
+            with.rmse.0,
+            plain.rmse.0
+        );
+        assert!(
+            with.rmse.0 < 1.3 * unbiased.rmse.0 + 0.003,
+            "{} vs {}",
+            with.rmse.0,
+            unbiased.rmse.0
+        );
+    }
+
+    #[test]
+    fn a_range_beyond_the_gate_is_not_applied() {
+        let walk = Walk::new(0.4);
+        let p = ImuFilterParams::default();
+        let before = run(&walk, 12.0, false, false, None, p);
+        // One range 1.5 m too long to the first anchor, at the run's last instant (11.995 s).
+        let (pos, ..) = walk.at(11.995);
+        let r = (pos[0] - ANCHORS[0][0])
+            .hypot(pos[1] - ANCHORS[0][1])
+            .hypot(HEIGHT)
+            + 1.5;
+        let after = run(&walk, 12.0, false, false, Some((11.995, ANCHORS[0], r)), p);
+        let (a, b) = (
+            before.filter.estimate().expect("started"),
+            after.filter.estimate().expect("started"),
+        );
+        assert!((a.x - b.x).hypot(a.y - b.y) < 0.01, "{a:?} vs {b:?}");
+        assert_eq!(after.filter.counts.gated, before.filter.counts.gated + 1);
+    }
+
+    #[test]
+    fn starts_again_when_the_ranges_no_longer_fit() {
+        // From 15 s the ranges are those of the walk turned by π about the room's centre:
+        // up to 2.4 m from where the IMU says the tag is. Most ranges fail the gate, the
+        // filter gives up and starts again.
+        let walk = Walk {
+            turn_t: 15.0,
+            ..Walk::new(0.4)
+        };
+        let r = run(&walk, 40.0, false, false, None, ImuFilterParams::default());
+        assert_eq!(r.filter.counts.starts, 2);
+        let e = r.filter.estimate().expect("started again");
+        let (pos, _, _, th, _) = walk.at(e.t);
+        assert!(
+            (e.x - pos[0]).hypot(e.y - pos[1]) < 0.05,
+            "{e:?} vs {pos:?}"
+        );
+        assert!(
+            wrap_pi(e.heading - th).abs() < 5f64.to_radians(),
+            "{e:?} vs {th}"
+        );
+    }
+
+    #[test]
+    fn waits_for_three_anchors_and_ignores_non_finite_input() {
+        let mut f = ImuTagFilter::new(ImuFilterParams::default());
+        for i in 0..200 {
+            let t = f64::from(i) * 0.01;
+            let anchor = ANCHORS[i as usize % 2];
+            assert!(f
+                .update(ImuInput::Range {
+                    t,
+                    anchor,
+                    range_m: 2.0,
+                    std_m: 0.1,
+                    height_m: 0.0,
+                    model: None,
+                })
+                .is_none());
+        }
+        let mut f = ImuTagFilter::new(ImuFilterParams::default());
+        let walk = Walk::new(0.0);
+        for i in 0..150 {
+            let t = f64::from(i) * 0.01;
+            let anchor = ANCHORS[i as usize % 5];
+            let (pos, ..) = walk.at(t);
+            let r = (pos[0] - anchor[0]).hypot(pos[1] - anchor[1]);
+            f.update(ImuInput::Range {
+                t,
+                anchor,
+                range_m: r,
+                std_m: 0.1,
+                height_m: 0.0,
+                model: None,
+            });
+        }
+        let e = f.estimate().expect("started from five anchors");
+        for bad in [
+            ImuInput::Imu(ImuStep {
+                t: 1.6,
+                acc: [f64::NAN, 0.0],
+                gyr: 0.0,
+            }),
+            ImuInput::Range {
+                t: 1.6,
+                anchor: ANCHORS[0],
+                range_m: f64::INFINITY,
+                std_m: 0.1,
+                height_m: 0.0,
+                model: None,
+            },
+            ImuInput::Range {
+                t: f64::NAN,
+                anchor: ANCHORS[0],
+                range_m: 1.0,
+                std_m: 0.1,
+                height_m: 0.0,
+                model: None,
+            },
+        ] {
+            assert_eq!(f.update(bad), Some(e));
+        }
+    }
+}
