@@ -58,6 +58,11 @@ pub struct ImuFilterParams {
     pub no_imu_acc: f64,
     /// An IMU sample older than this no longer drives the process, s.
     pub max_imu_gap_s: f64,
+    /// Heading noise while no IMU sample drives the process, rad per √s (the hand may turn).
+    pub no_imu_turn: f64,
+    /// With no input for this long, or an input this far back in time, the filter starts
+    /// again, s.
+    pub max_gap_s: f64,
     /// Prior standard deviation of the accelerometer's biases, m/s².
     pub acc_bias0: f64,
     /// … of the gyroscope's bias, rad/s.
@@ -104,6 +109,8 @@ impl Default for ImuFilterParams {
             unmodelled_acc: 0.1,
             no_imu_acc: 2.0,
             max_imu_gap_s: 0.1,
+            no_imu_turn: 0.5,
+            max_gap_s: 2.0,
             acc_bias0: 0.2,
             gyr_bias0: 0.02,
             start_pos_std: 0.1,
@@ -236,6 +243,7 @@ impl ImuTagFilter {
                 if !(s.t.is_finite() && s.acc.iter().all(|v| v.is_finite()) && s.gyr.is_finite()) {
                     return self.estimate();
                 }
+                self.check_gap(s.t);
                 if !self.hyps.is_empty() {
                     self.advance(s.t);
                 }
@@ -245,7 +253,11 @@ impl ImuTagFilter {
                         self.imu_period = gap;
                     }
                 }
-                if self.imu.is_none_or(|l| s.t >= l.t) {
+                // A sample older than the latest is dropped, unless the clock went back.
+                if self
+                    .imu
+                    .is_none_or(|l| s.t >= l.t || l.t - s.t > self.p.max_imu_gap_s)
+                {
                     self.imu = Some(s);
                 }
             }
@@ -264,6 +276,7 @@ impl ImuTagFilter {
                 {
                     return self.estimate();
                 }
+                self.check_gap(t);
                 if self.hyps.is_empty() {
                     self.pending.push(Pending {
                         t,
@@ -273,7 +286,8 @@ impl ImuTagFilter {
                     });
                     self.try_start();
                 } else {
-                    // A range without a model and a std ≤ 0 is not applied (`range`).
+                    // Without a model, a range whose std is not positive is not applied
+                    // (`range`).
                     self.advance(t);
                     self.range(anchor, range_m, std_m, height_m, model);
                 }
@@ -304,14 +318,51 @@ impl ImuTagFilter {
         })
     }
 
+    /// Covariance of (x, y, θ): the best hypothesis' plus the others' spread about it (as in
+    /// [`Self::estimate`]); `None` before the start.
+    pub fn covariance(&self) -> Option<[[f64; 3]; 3]> {
+        let b = self.best()?;
+        let total: f64 = self.hyps.iter().map(|h| h.log_w.exp()).sum();
+        let idx = [PX, PY, TH];
+        let mut c = [[0.0; 3]; 3];
+        for h in &self.hyps {
+            let w = h.log_w.exp() / total;
+            let d = [
+                h.x[PX] - b.x[PX],
+                h.x[PY] - b.x[PY],
+                wrap_pi(h.x[TH] - b.x[TH]),
+            ];
+            for i in 0..3 {
+                for j in 0..3 {
+                    c[i][j] += w * (h.p[(idx[i], idx[j])] + d[i] * d[j]);
+                }
+            }
+        }
+        Some(c)
+    }
+
+    /// Start again after `max_gap_s` without input, or at an input that far back in time.
+    fn check_gap(&mut self, t: f64) {
+        if !self.hyps.is_empty() && (t - self.t).abs() > self.p.max_gap_s {
+            self.restart();
+        }
+    }
+
+    fn restart(&mut self) {
+        self.hyps.clear();
+        self.pending.clear();
+        self.imu = None;
+    }
+
     fn best(&self) -> Option<&Hypothesis> {
         self.hyps.iter().max_by(|a, b| a.log_w.total_cmp(&b.log_w))
     }
 
-    /// Start from the pending ranges once they cover `min_anchors` anchors over
-    /// `init_window_s`: position and velocity by Gauss–Newton, one hypothesis per heading.
+    /// Start from the pending ranges (those of the last `init_window_s`) once they come from
+    /// `min_anchors` anchors (3 at least) and span 80 % of the window: position and velocity
+    /// by Gauss–Newton, one hypothesis per heading sector.
     fn try_start(&mut self) {
-        let Some(last) = self.pending.last().map(|r| r.t) else {
+        let Some(last) = self.pending.iter().map(|r| r.t).reduce(f64::max) else {
             return;
         };
         let window = self.p.init_window_s;
@@ -329,6 +380,9 @@ impl ImuTagFilter {
         let Some((pos, vel, cov)) = fit_start(&self.pending, &anchors, last) else {
             return;
         };
+        if !cov.iter().all(|v| v.is_finite()) {
+            return;
+        }
         let n = self.p.headings.max(1);
         #[allow(clippy::cast_precision_loss)] // a handful of hypotheses
         let sector = std::f64::consts::TAU / n as f64;
@@ -428,14 +482,28 @@ impl ImuTagFilter {
                 }
                 None => {
                     let (dx, dy) = (h.x[PX] - anchor[0], h.x[PY] - anchor[1]);
-                    let r = dx.hypot(dy).hypot(height_m).max(1e-6);
+                    // Non-finite states give a non-finite r (max would hide a NaN).
+                    let r = if dx.is_finite() && dy.is_finite() {
+                        dx.hypot(dy).hypot(height_m).max(1e-6)
+                    } else {
+                        f64::NAN
+                    };
                     let mut jac = Row::zeros();
                     jac[PX] = dx / r;
                     jac[PY] = dy / r;
+                    if std_m.is_nan() || std_m <= 0.0 {
+                        continue;
+                    }
                     (r, jac, std_m * std_m)
                 }
             };
-            if !(expected.is_finite() && r_var > 0.0 && r_var.is_finite()) {
+            if !(expected.is_finite()
+                && r_var > 0.0
+                && r_var.is_finite()
+                && jac.iter().all(|v| v.is_finite()))
+            {
+                // A state or model gone wrong: the hypothesis is dropped below.
+                h.log_w = f64::NEG_INFINITY;
                 continue;
             }
             let nu = range_m - expected;
@@ -468,11 +536,14 @@ impl ImuTagFilter {
             .map(|h| h.log_w)
             .fold(f64::NEG_INFINITY, f64::max);
         let floor = self.p.prune_below.max(f64::MIN_POSITIVE).ln();
-        for h in &mut self.hyps {
-            h.log_w -= top;
+        if top.is_finite() {
+            for h in &mut self.hyps {
+                h.log_w -= top;
+            }
         }
-        self.hyps
-            .retain(|h| h.log_w >= floor && h.log_w.is_finite());
+        self.hyps.retain(|h| {
+            h.log_w >= floor && h.log_w.is_finite() && h.x.iter().all(|v| v.is_finite())
+        });
         self.hyps.sort_by(|a, b| b.log_w.total_cmp(&a.log_w));
         let mut kept: Vec<Hypothesis> = Vec::with_capacity(self.hyps.len());
         for h in self.hyps.drain(..) {
@@ -486,8 +557,7 @@ impl ImuTagFilter {
         }
         self.hyps = kept;
         if self.best().is_none_or(|h| h.gated > self.p.lost_share) {
-            self.hyps.clear();
-            self.pending.clear();
+            self.restart();
         }
     }
 }
@@ -546,7 +616,7 @@ fn propagate(
             x[PX] += x[VX] * dt;
             x[PY] += x[VY] * dt;
             white_acc(&mut q, p.no_imu_acc.powi(2));
-            q[(TH, TH)] += (p.imu.gyr_std.powi(2) * sample_dt + 1e-4) * dt;
+            q[(TH, TH)] += p.no_imu_turn.powi(2) * dt;
         }
     }
     q[(BAX, BAX)] += p.imu.acc_bias_walk.powi(2) * dt;
@@ -853,7 +923,7 @@ mod tests {
             );
             assert!((b[2] - BIAS[2]).abs() < 0.003, "{b:?}");
             assert_eq!(r.filter.counts.starts, 1);
-            // The wrong sectors have fallen away (twins merged).
+            // The wrong sectors have fallen away (a twin of a better one dropped).
             assert!(r.filter.hypotheses() <= 2, "{}", r.filter.hypotheses());
             let v = r.filter.velocity().expect("started");
             let (_, truth, ..) = Walk::new(phase).at(30.0 - 0.005);
@@ -909,7 +979,8 @@ mod tests {
             before.filter.estimate().expect("started"),
             after.filter.estimate().expect("started"),
         );
-        assert!((a.x - b.x).hypot(a.y - b.y) < 0.01, "{a:?} vs {b:?}");
+        // Not applied at all: the same state as without it.
+        assert_eq!((a.x, a.y, a.heading), (b.x, b.y, b.heading));
         assert_eq!(after.filter.counts.gated, before.filter.counts.gated + 1);
     }
 
@@ -995,5 +1066,80 @@ mod tests {
         ] {
             assert_eq!(f.update(bad), Some(e));
         }
+    }
+
+    /// Ranges from the five anchors to `walk` at 100 Hz over [t0, t1), no IMU.
+    fn ranges(f: &mut ImuTagFilter, walk: &Walk, t0: f64, t1: f64) -> Option<TagEstimate> {
+        let mut e = None;
+        let mut i = 0usize;
+        loop {
+            #[allow(clippy::cast_precision_loss)]
+            let t = t0 + i as f64 * 0.01;
+            if t >= t1 {
+                return e;
+            }
+            let anchor = ANCHORS[i % 5];
+            let (pos, ..) = walk.at(t);
+            e = f.update(ImuInput::Range {
+                t,
+                anchor,
+                range_m: (pos[0] - anchor[0]).hypot(pos[1] - anchor[1]),
+                std_m: 0.1,
+                height_m: 0.0,
+                model: None,
+            });
+            i += 1;
+        }
+    }
+
+    #[test]
+    fn starts_again_after_a_silence_or_a_clock_step() {
+        let walk = Walk::new(0.3);
+        let mut f = ImuTagFilter::new(ImuFilterParams::default());
+        assert!(ranges(&mut f, &walk, 0.0, 3.0).is_some());
+        assert_eq!(f.counts.starts, 1);
+        // Ten seconds of silence: the state is too old to carry on from.
+        assert!(ranges(&mut f, &walk, 13.0, 13.1).is_none());
+        assert!(ranges(&mut f, &walk, 13.1, 14.0).is_some());
+        assert_eq!(f.counts.starts, 2);
+        // The clock goes back by 10 s (a restarted source).
+        assert!(ranges(&mut f, &walk, 4.0, 4.1).is_none());
+        let e = ranges(&mut f, &walk, 4.1, 5.0).expect("started again");
+        assert_eq!(f.counts.starts, 3);
+        let (pos, ..) = walk.at(e.t);
+        assert!((e.x - pos[0]).hypot(e.y - pos[1]) < 0.2, "{e:?} vs {pos:?}");
+    }
+
+    #[derive(Debug)]
+    struct Broken;
+
+    impl RangeExpectation for Broken {
+        fn expect(&self, _: [f64; 3]) -> (f64, f64) {
+            (f64::NAN, 0.03)
+        }
+    }
+
+    #[test]
+    fn a_model_that_returns_nan_drops_its_hypotheses_and_the_filter_starts_again() {
+        let walk = Walk::new(0.3);
+        let p = ImuFilterParams {
+            range_model_after_s: 0.0,
+            range_model_max_heading_std_rad: f64::INFINITY,
+            ..ImuFilterParams::default()
+        };
+        let mut f = ImuTagFilter::new(p);
+        let e = ranges(&mut f, &walk, 0.0, 2.0).expect("started");
+        assert!(f
+            .update(ImuInput::Range {
+                t: e.t + 0.01,
+                anchor: ANCHORS[0],
+                range_m: 2.0,
+                std_m: 0.1,
+                height_m: 0.0,
+                model: Some(&Broken),
+            })
+            .is_none());
+        assert!(ranges(&mut f, &walk, e.t + 0.02, e.t + 1.0).is_some());
+        assert_eq!(f.counts.starts, 2);
     }
 }

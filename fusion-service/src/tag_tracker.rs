@@ -178,11 +178,11 @@ pub trait RangeExpectation: std::fmt::Debug {
 pub struct TagEstimate {
     /// Time of the latest input, s.
     pub t: f64,
-    /// Mean position, m.
+    /// Position, m: the particles' mean ([`crate::imu_tag_filter`]: its best hypothesis').
     pub x: f64,
-    /// Mean position, m.
+    /// …
     pub y: f64,
-    /// Circular mean heading, rad in (−π, π].
+    /// Heading, rad in (−π, π]: the particles' circular mean (the best hypothesis').
     pub heading: f64,
     /// Standard deviation of the position (root of the covariance's trace), m.
     pub pos_std_m: f64,

@@ -8,7 +8,8 @@
 //! ground-truth poses (the reference), fitted to the starting trajectory (ranges + IMU, no
 //! model), and refined jointly with the trajectories and the IMU's biases (P2 eq. 2.14): the
 //! time, the held-out ranges' error std before and after correction, and the trajectories'
-//! error against the truth. `CIRRUS_RANGE_STARTS` sets the random starts (default 3),
+//! error against the truth, and the range + IMU tag filter's RMSE on the held-out captures
+//! without a model and with each. `CIRRUS_RANGE_STARTS` sets the random starts (default 3),
 //! `CIRRUS_RANGE_KNOT` the spline's knot spacing (default 0.1 s, as `calibrate-range`),
 //! `CIRRUS_RANGE_ITERS` the joint's L-BFGS iterations (default 200), `CIRRUS_RANGE_ROUNDS`
 //! the rounds of model fit and joint refinement (default 1; `joint::calibrate`).
@@ -19,6 +20,7 @@
 
 use std::time::Instant;
 
+use cirrus_fusion::imu_tag_filter::ImuFilterParams;
 use cirrus_fusion::range_model::eval::score;
 use cirrus_fusion::range_model::fit::{fit, FitParams};
 use cirrus_fusion::range_model::imu::ImuParams;
@@ -28,7 +30,9 @@ use cirrus_fusion::range_model::joint::{
 use cirrus_fusion::range_model::RangeModel;
 use cirrus_protocol::capture::Capture;
 use cirrus_protocol::DeviceId;
-use cirrus_tests::pipeline::{env_or, range_data, trajectory_rmse, ModelSource, RangeData};
+use cirrus_tests::pipeline::{
+    env_or, held_out_imu_tag_rmse, range_data, trajectory_rmse, ModelSource, RangeData,
+};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rand_pcg::Pcg64Mcg;
@@ -49,7 +53,7 @@ fn main() {
     let mut rng = Pcg64Mcg::seed_from_u64(1);
     let RangeData {
         train,
-        held: _,
+        held,
         set: truth_set,
         test,
     } = range_data(
@@ -75,18 +79,28 @@ fn main() {
         starts,
         ..FitParams::default()
     };
+    let filter = ImuFilterParams::default();
+    let tag_rmse = |model: Option<&RangeModel>| {
+        let (p, h) = held_out_imu_tag_rmse(&held, TAG, model, filter, TAG_HEIGHT_M);
+        format!("{p:.3} m / {h:.1}°")
+    };
+    println!(
+        "tag filter (ranges + IMU, extended Kalman) without a model (geometric ranges, std 0.1 m), held out, after 10 s: {}",
+        tag_rmse(None)
+    );
     println!();
-    println!("| model (P2 kernel, M = 30) | time | held-out range error std before → after | mean before → after | trajectory RMSE |");
-    println!("|---|---|---|---|---|");
+    println!("| model (P2 kernel, M = 30) | time | held-out range error std before → after | mean before → after | trajectory RMSE | tag filter RMSE with the model |");
+    println!("|---|---|---|---|---|---|");
     let report = |label: &str, secs: f64, model: &RangeModel, traj: &str| {
         let s = score(model, &test, 5);
         println!(
-            "| {label} | {secs:.0} s | {:.3} → {:.3} m ({:+.0} %) | {:+.3} → {:+.3} m | {traj} |",
+            "| {label} | {secs:.0} s | {:.3} → {:.3} m ({:+.0} %) | {:+.3} → {:+.3} m | {traj} | {} |",
             s.before_std_m,
             s.after_std_m,
             100.0 * (s.after_std_m / s.before_std_m - 1.0),
             s.before_mean_m,
             s.after_mean_m,
+            tag_rmse(Some(model)),
         );
     };
     let t = Instant::now();

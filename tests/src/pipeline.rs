@@ -186,6 +186,34 @@ pub fn held_out_tag_rmse(
     ((p / n).sqrt(), (h / n).sqrt().to_degrees())
 }
 
+/// The range + IMU tag filter's RMSE over held-out captures, position (m) and heading (°),
+/// with `model` or without.
+pub fn held_out_imu_tag_rmse(
+    held: &TagCaptures,
+    tag: cirrus_protocol::DeviceId,
+    model: Option<&cirrus_fusion::range_model::RangeModel>,
+    filter: cirrus_fusion::imu_tag_filter::ImuFilterParams,
+    tag_height_m: f64,
+) -> (f64, f64) {
+    let (mut p, mut h) = (0.0, 0.0);
+    for (c, truth) in held {
+        let r = cirrus_fusion::range_model::eval::imu_tag_rmse(
+            c,
+            tag,
+            &truth[&tag],
+            model,
+            filter,
+            tag_height_m,
+        )
+        .expect("surveyed anchors");
+        p += r.pos_m.powi(2);
+        h += r.heading_rad.powi(2);
+    }
+    #[allow(clippy::cast_precision_loss)] // a few captures
+    let n = held.len().max(1) as f64;
+    ((p / n).sqrt(), (h / n).sqrt().to_degrees())
+}
+
 /// The RMSE of estimated trajectories against the truth at their ranges' times: position (m)
 /// and heading (°). Segment i belongs to `truths[i]`, tag `tag`.
 pub fn trajectory_rmse(
