@@ -4,7 +4,7 @@
 //! serial) or capture records ([`NodeCore::update_record`], replay and sim); both become
 //! [`Input`]s for [`NodeCore::update`], which runs the CIR filter banks, publishes ranges (DS-TWR
 //! timestamps are turned into a time of flight on the way in), cuts angle-of-arrival windows for
-//! tags, and returns [`Publication`]s — a key of the keyspace and its encoded payload. The daemon only moves those to zenoh. No I/O, no clock: the same core runs on a live
+//! tags, passes on tags' odometry and IMU samples, and returns [`Publication`]s — a key of the keyspace and its encoded payload. The daemon only moves those to zenoh. No I/O, no clock: the same core runs on a live
 //! radio, in replay and in tests.
 
 use std::collections::{BTreeMap, BTreeSet};
@@ -58,6 +58,17 @@ pub enum Input<'a> {
         /// Interval length, seconds, when the source knows it.
         dt_s: Option<f64>,
     },
+    /// One IMU sample of `device` at `t`, in the tag's frame (x forward, y left, z up).
+    Imu {
+        /// Sample time.
+        t: f64,
+        /// The tag.
+        device: DeviceId,
+        /// Specific force, m/s².
+        acc: [f64; 3],
+        /// Angular rate, rad/s.
+        gyr: [f64; 3],
+    },
 }
 
 /// A message ready for zenoh.
@@ -74,7 +85,8 @@ pub struct Publication {
 pub struct NodeSettings {
     /// Site name.
     pub site: Name,
-    /// Devices configured as tags: they publish CIR windows and odometry, not target paths.
+    /// Devices configured as tags: they publish CIR windows (and their odometry and IMU
+    /// samples), not target paths.
     pub tags: BTreeSet<DeviceId>,
     /// The radio configuration.
     pub radio: Radio,
@@ -99,6 +111,8 @@ pub struct NodeCounts {
     pub short_windows: u64,
     /// Odometry messages published.
     pub odometry: u64,
+    /// IMU samples published.
+    pub imu: u64,
     /// Messages that could not be encoded (non-finite values from the radio).
     pub unencodable: u64,
 }
@@ -258,6 +272,30 @@ impl NodeCore {
                     self.counts.odometry += 1;
                 }
             }
+            Input::Imu {
+                t,
+                device,
+                acc,
+                gyr,
+            } => {
+                #[allow(clippy::cast_possible_truncation)]
+                let msg = mesh::Imu {
+                    t,
+                    device,
+                    acc: acc.map(|v| v as f32),
+                    gyr: gyr.map(|v| v as f32),
+                };
+                if self.push(
+                    Key::Imu {
+                        site: self.s.site.clone(),
+                        device,
+                    },
+                    &msg,
+                    out,
+                ) {
+                    self.counts.imu += 1;
+                }
+            }
         }
     }
 
@@ -297,8 +335,15 @@ impl NodeCore {
                     out,
                 );
             }
-            // IMU samples are recorded, not published: no key carries them yet.
-            Record::Imu(_) => {}
+            Record::Imu(i) => self.update(
+                Input::Imu {
+                    t: i.t,
+                    device: i.device,
+                    acc: i.acc,
+                    gyr: i.gyr,
+                },
+                out,
+            ),
         }
     }
 
@@ -444,7 +489,7 @@ pub fn window(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use cirrus_protocol::link::{DsTwr, FirmwareRange};
+    use cirrus_protocol::link::{DsTwr, FirmwareRange, ImuSample};
     use cirrus_protocol::DeviceTime;
 
     fn core(tags: &[u16]) -> NodeCore {
@@ -591,5 +636,66 @@ mod tests {
         );
         assert_eq!(out.len(), 3);
         assert_eq!(c.counts().unencodable, 1);
+    }
+
+    #[test]
+    fn imu_samples_are_published_on_the_tags_imu_key() {
+        let mut c = core(&[9]);
+        let mut out = Vec::new();
+        // Serial: stamped with the arrival time, as odometry is, and returned for recording.
+        let sample = ImuSample {
+            device: DeviceId(9),
+            acc: [0.5, -1.0, 9.81],
+            gyr: [0.0, 0.01, 4.5],
+        };
+        let record = c.update_link(3.25, LinkMessage::Imu(sample), &mut out);
+        assert!(matches!(record, Some(Record::Imu(r)) if r.t == 3.25 && r.device == DeviceId(9)));
+        assert_eq!(out.len(), 1);
+        assert_eq!(out[0].key.to_string(), "cirrus/home/node/9/imu");
+        assert_eq!(
+            out[0].key,
+            Key::Imu {
+                site: Name::new("home").unwrap(),
+                device: DeviceId(9),
+            }
+        );
+        let m: mesh::Imu = mesh::decode(&out[0].payload).unwrap();
+        assert_eq!(
+            m,
+            mesh::Imu {
+                t: 3.25,
+                device: DeviceId(9),
+                acc: sample.acc,
+                gyr: sample.gyr,
+            }
+        );
+        // A capture record (replay, sim), on any device's key.
+        c.update_record(
+            &Record::Imu(capture::ImuRecord {
+                t: 4.0,
+                device: DeviceId(7),
+                acc: [0.0, 0.0, 9.81],
+                gyr: [0.0, 0.0, 0.02],
+            }),
+            None,
+            &mut out,
+        );
+        assert_eq!(out[1].key.to_string(), "cirrus/home/node/7/imu");
+        let m: mesh::Imu = mesh::decode(&out[1].payload).unwrap();
+        assert_eq!((m.t, m.device), (4.0, DeviceId(7)));
+        assert_eq!((m.acc, m.gyr), ([0.0, 0.0, 9.81], [0.0, 0.0, 0.02]));
+        assert_eq!(c.counts().imu, 2);
+        // A non-finite sample is counted, never published.
+        c.update(
+            Input::Imu {
+                t: 4.01,
+                device: DeviceId(9),
+                acc: [f64::NAN, 0.0, 9.81],
+                gyr: [0.0; 3],
+            },
+            &mut out,
+        );
+        assert_eq!(out.len(), 2);
+        assert_eq!((c.counts().imu, c.counts().unencodable), (2, 1));
     }
 }

@@ -13,6 +13,7 @@ fuzz_target!(|data: &[u8]| {
     let _ = mesh::decode::<mesh::Range>(data);
     let _ = mesh::decode::<mesh::CirWindow>(data);
     let _ = mesh::decode::<mesh::Odometry>(data);
+    let _ = mesh::decode::<mesh::Imu>(data);
     let _ = mesh::from_json::<mesh::NodeStatus>(data);
     let _ = mesh::from_json::<mesh::DevicePositions>(data);
     let _ = mesh::from_json::<mesh::Track>(data);

@@ -5,6 +5,7 @@
 //! cirrus/<site>/node/<device>/range/<peer>   Range        postcard
 //! cirrus/<site>/node/<device>/cir/<tx>       CirWindow    postcard
 //! cirrus/<site>/node/<device>/odom           Odometry     postcard
+//! cirrus/<site>/node/<device>/imu            Imu          postcard
 //! cirrus/<site>/node/<device>/status         NodeStatus   JSON (also a queryable)
 //! cirrus/<site>/node/<device>/alive          liveliness token
 //! cirrus/<site>/map/devices                  DevicePositions JSON
@@ -64,6 +65,13 @@ pub enum Key {
     },
     /// Odometry of the tag `device`.
     Odometry {
+        /// Site.
+        site: Name,
+        /// The tag.
+        device: DeviceId,
+    },
+    /// IMU samples of the tag `device`.
+    Imu {
         /// Site.
         site: Name,
         /// The tag.
@@ -161,6 +169,7 @@ impl Key {
             | Key::Range { site, .. }
             | Key::Cir { site, .. }
             | Key::Odometry { site, .. }
+            | Key::Imu { site, .. }
             | Key::Status { site, .. }
             | Key::Alive { site, .. }
             | Key::DeviceMap { site }
@@ -180,6 +189,7 @@ impl fmt::Display for Key {
             Key::Range { device, peer, .. } => write!(f, "node/{device}/range/{peer}"),
             Key::Cir { device, tx, .. } => write!(f, "node/{device}/cir/{tx}"),
             Key::Odometry { device, .. } => write!(f, "node/{device}/odom"),
+            Key::Imu { device, .. } => write!(f, "node/{device}/imu"),
             Key::Status { device, .. } => write!(f, "node/{device}/status"),
             Key::Alive { device, .. } => write!(f, "node/{device}/alive"),
             Key::DeviceMap { .. } => f.write_str("map/devices"),
@@ -262,6 +272,10 @@ impl FromStr for Key {
                 tx: device("tx", tx)?,
             },
             ["node", d, "odom"] => Key::Odometry {
+                site,
+                device: device("device", d)?,
+            },
+            ["node", d, "imu"] => Key::Imu {
                 site,
                 device: device("device", d)?,
             },
@@ -398,6 +412,13 @@ mod tests {
                 "cirrus/home/node/9/odom",
             ),
             (
+                Key::Imu {
+                    site: s.clone(),
+                    device: DeviceId(9),
+                },
+                "cirrus/home/node/9/imu",
+            ),
+            (
                 Key::Status {
                     site: s.clone(),
                     device: DeviceId(0),
@@ -458,6 +479,7 @@ mod tests {
             "cirrus/home/node/07/odom",
             "cirrus/home/node/+7/odom",
             "cirrus/home/node//odom",
+            "cirrus/home/node/09/imu",
         ] {
             assert!(
                 matches!(bad.parse::<Key>(), Err(KeyError::Id { what: "device", .. })),

@@ -2,7 +2,7 @@
 //! service to home automation.
 //!
 //! Two encodings, chosen by who reads the key (see `docs/mesh-messages.md`):
-//! - **High-rate node keys** (`…/node/<id>/tp|range|cir|odom`) carry [`NodeMessage`]s as one
+//! - **High-rate node keys** (`…/node/<id>/tp|range|cir|odom|imu`) carry [`NodeMessage`]s as one
 //!   format-version byte ([`MESH_VERSION`]) followed by the postcard body. Compact, for the
 //!   hundreds of messages per second per node.
 //! - **Keys home automation reads** (status, map, tracks, tag poses, presence, state answers)
@@ -158,6 +158,19 @@ pub struct Odometry {
     pub dt_s: f32,
 }
 
+/// One inertial sample of a tag, on the mesh clock.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Imu {
+    /// Sample time.
+    pub t: f64,
+    /// The tag.
+    pub device: DeviceId,
+    /// Specific force, m/s², in the tag's frame (x forward, y left, z up).
+    pub acc: [f32; 3],
+    /// Angular rate, rad/s, in the tag's frame.
+    pub gyr: [f32; 3],
+}
+
 fn distinct(field: &'static str, a: DeviceId, b: DeviceId) -> Result<(), Invalid> {
     if a == b {
         Err(Invalid::new(field, "a channel needs two different devices"))
@@ -212,6 +225,16 @@ impl NodeMessage for Odometry {
             return Err(Invalid::new("dt_s", "an interval cannot be negative"));
         }
         Ok(())
+    }
+}
+
+impl NodeMessage for Imu {
+    fn validate(&self) -> Result<(), Invalid> {
+        Invalid::finite("t", self.t)?;
+        self.acc
+            .iter()
+            .try_for_each(|&v| Invalid::finite("acc", v))?;
+        self.gyr.iter().try_for_each(|&v| Invalid::finite("gyr", v))
     }
 }
 

@@ -827,8 +827,8 @@ impl SimRadio {
     }
 
     /// Hand `out` every radio event that happened before `elapsed` seconds since the shared
-    /// start: CIRs the device received, ranges it initiated, its own odometry. Ground truth is
-    /// not radio output and is left out.
+    /// start: CIRs the device received, ranges it initiated, its own odometry and IMU samples.
+    /// Ground truth is not radio output and is left out.
     pub fn poll(&mut self, elapsed: f64, out: &mut impl FnMut(Event)) {
         let device = self.device;
         let mine = |id: DeviceId| device.is_none_or(|d| d == id);

@@ -11,13 +11,14 @@ use cirrus_protocol::mesh::{
 };
 use proptest::prelude::*;
 
-use super::strategies::{cir_window, link_message, target_path};
+use super::strategies::{cir_window, link_message, mesh_imu, target_path};
 
 fn mesh_decoders(bytes: &[u8]) {
     let _ = mesh::decode::<TargetPath>(bytes);
     let _ = mesh::decode::<Range>(bytes);
     let _ = mesh::decode::<CirWindow>(bytes);
     let _ = mesh::decode::<mesh::Odometry>(bytes);
+    let _ = mesh::decode::<mesh::Imu>(bytes);
     let _ = mesh::from_json::<NodeStatus>(bytes);
     let _ = mesh::from_json::<DevicePositions>(bytes);
     let _ = mesh::from_json::<Track>(bytes);
@@ -80,9 +81,14 @@ proptest! {
     fn mesh_decoders_take_mutated_messages(
         tp in target_path(),
         w in cir_window(),
+        imu in mesh_imu(),
         flips in proptest::collection::vec((any::<proptest::sample::Index>(), any::<u8>()), 1..4),
     ) {
-        for mut bytes in [mesh::encode(&tp).unwrap(), mesh::encode(&w).unwrap()] {
+        for mut bytes in [
+            mesh::encode(&tp).unwrap(),
+            mesh::encode(&w).unwrap(),
+            mesh::encode(&imu).unwrap(),
+        ] {
             for (at, x) in &flips {
                 let at = at.index(bytes.len());
                 bytes[at] ^= x;

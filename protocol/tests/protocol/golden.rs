@@ -259,6 +259,25 @@ fn mesh_odometry() {
 }
 
 #[test]
+fn mesh_imu() {
+    let m = mesh::Imu {
+        t: 1.5,
+        device: DeviceId(300),
+        acc: [0.5, -1.0, 9.81],
+        gyr: [0.0, 0.01, 4.5],
+    };
+    let expected = hex(concat!(
+        "01 ",                                  // version
+        "00 00 00 00 00 00 f8 3f ",             // t 1.5
+        "ac 02 ",                               // device 300 = 0x2c | 0x80, 300 >> 7 = 2
+        "00 00 00 3f 00 00 80 bf c3 f5 1c 41 ", // acc 0.5, −1.0, 9.81 (0x411cf5c3)
+        "00 00 00 00 0a d7 23 3c 00 00 90 40",  // gyr 0.0, 0.01 (0x3c23d70a), 4.5
+    ));
+    assert_eq!(mesh::encode(&m).unwrap(), expected);
+    assert_eq!(mesh::decode::<mesh::Imu>(&expected).unwrap(), m);
+}
+
+#[test]
 fn json_messages() {
     use mesh::{
         DevicePosition, DevicePositions, LinkCounts, NodeStatus, RadioInfo, RejectionCounts,

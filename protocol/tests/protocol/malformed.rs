@@ -167,6 +167,58 @@ fn mesh_non_finite_values_are_refused_both_ways() {
 }
 
 #[test]
+fn mesh_imu_faults() {
+    // t 1.5, device 9, acc [0, 0, 9.81], gyr [0, 0, 0.02].
+    let good = hex(concat!(
+        "01 00 00 00 00 00 00 f8 3f 09 ",
+        "00 00 00 00 00 00 00 00 c3 f5 1c 41 ",
+        "00 00 00 00 00 00 00 00 0a d7 a3 3c",
+    ));
+    assert!(mesh::decode::<mesh::Imu>(&good).is_ok());
+    // A saturated or broken sensor: NaN (0x7fc00000) in the gyro's x, +inf in the
+    // accelerometer's z. Refused on the way in, naming the field.
+    let mut nan_gyr = good.clone();
+    nan_gyr[22..26].copy_from_slice(&hex("00 00 c0 7f"));
+    assert!(
+        matches!(
+            mesh::decode::<mesh::Imu>(&nan_gyr),
+            Err(MeshError::Invalid(Invalid { field: "gyr", .. }))
+        ),
+        "{:?}",
+        mesh::decode::<mesh::Imu>(&nan_gyr)
+    );
+    let mut inf_acc = good.clone();
+    inf_acc[18..22].copy_from_slice(&hex("00 00 80 7f"));
+    assert!(matches!(
+        mesh::decode::<mesh::Imu>(&inf_acc),
+        Err(MeshError::Invalid(Invalid { field: "acc", .. }))
+    ));
+    // ... and on the way out.
+    let m = mesh::Imu {
+        t: f64::INFINITY,
+        device: DeviceId(9),
+        acc: [0.0, 0.0, 9.81],
+        gyr: [0.0; 3],
+    };
+    assert!(matches!(
+        mesh::encode(&m),
+        Err(MeshError::Invalid(Invalid { field: "t", .. }))
+    ));
+    // Cut short: a sample with only the accelerometer.
+    assert!(matches!(
+        mesh::decode::<mesh::Imu>(&good[..22]),
+        Err(MeshError::Body(_))
+    ));
+    // A longer message on the IMU key: bytes left over.
+    let mut longer = good.clone();
+    longer.extend([0, 0]);
+    assert_eq!(
+        mesh::decode::<mesh::Imu>(&longer),
+        Err(MeshError::TrailingBytes(2))
+    );
+}
+
+#[test]
 fn json_faults() {
     // No version: a hand-written message from a script that skipped the contract.
     assert!(matches!(

@@ -50,6 +50,11 @@ proptest! {
     }
 
     #[test]
+    fn imu(m in mesh_imu()) {
+        prop_assert_eq!(mesh::decode::<mesh::Imu>(&mesh::encode(&m).unwrap()).unwrap(), m);
+    }
+
+    #[test]
     fn occupancy_json(zone in name(), occupied in any::<bool>(), count in any::<u32>(), since in f64_finite()) {
         let m = Occupancy { zone, occupied, count, since };
         prop_assert_eq!(mesh::from_json::<Occupancy>(&mesh::to_json(&m).unwrap()).unwrap(), m);

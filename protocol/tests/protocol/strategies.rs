@@ -208,3 +208,18 @@ pub(crate) fn mesh_odometry() -> impl Strategy<Value = mesh::Odometry> {
             dt_s,
         })
 }
+
+pub(crate) fn mesh_imu() -> impl Strategy<Value = mesh::Imu> {
+    (
+        f64_finite(),
+        device(),
+        [f32_finite(), f32_finite(), f32_finite()],
+        [f32_finite(), f32_finite(), f32_finite()],
+    )
+        .prop_map(|(t, device, acc, gyr)| mesh::Imu {
+            t,
+            device,
+            acc,
+            gyr,
+        })
+}
