@@ -19,8 +19,8 @@ use std::collections::BTreeMap;
 use std::sync::Arc;
 
 use cirrus_protocol::mesh::{
-    self, CirWindow, DevicePosition, DevicePositions, NodeStatus, Occupancy, Odometry, TagPose,
-    TargetPath, Track,
+    self, CirWindow, DevicePosition, DevicePositions, Imu, NodeStatus, Occupancy, Odometry,
+    TagPose, TargetPath, Track,
 };
 use cirrus_protocol::{DeviceId, Name};
 use rand::Rng;
@@ -123,6 +123,8 @@ pub enum Input {
     CirWindow(CirWindow),
     /// Wheel odometry of a tag.
     Odometry(Odometry),
+    /// An IMU sample of a tag.
+    Imu(Imu),
     /// What [`Output::AoaTraining`] job `job` made, or why it made nothing.
     AoaTrained {
         /// The job's id.
@@ -337,6 +339,7 @@ impl<R: Rng> Core<R> {
             Input::Range(r) if !self.admit(r.a, r.t, out) => {}
             Input::CirWindow(w) if !self.admit(w.rx, w.t, out) => {}
             Input::Odometry(o) if !self.admit(o.device, o.t, out) => {}
+            Input::Imu(m) if !self.admit(m.device, m.t, out) => {}
             Input::TargetPath(tp) if self.repeated_tp(&tp) => self.counts.duplicate += 1,
             Input::Range(r) if self.repeated_range(&r) => self.counts.duplicate += 1,
             Input::TargetPath(tp) => {
@@ -367,6 +370,11 @@ impl<R: Rng> Core<R> {
                 self.seen(o.device, o.t, |_| {});
                 self.tags.odometry(&o, &mut self.rng);
                 self.clock(o.t, out);
+            }
+            Input::Imu(m) => {
+                self.seen(m.device, m.t, |_| {});
+                self.tags.imu(&m, &mut self.rng);
+                self.clock(m.t, out);
             }
             Input::AoaTrained { job, outcome } => {
                 if let Some((verdict, accepted)) = self.tags.trained(job, outcome) {

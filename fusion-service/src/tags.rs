@@ -1,6 +1,8 @@
 //! The site's tags in the fusion core: one [`TagTracker`] per configured tag, fed with the
 //! tag's wheel odometry, its ranges to located anchors and — with an angle-of-arrival model —
-//! the AOA distribution of every CIR window it received from a located anchor. Ranges that
+//! the AOA distribution of every CIR window it received from a located anchor. A tag that
+//! sends IMU samples also gets an [`ImuTagFilter`] (ranges + IMU, its biases estimated); while
+//! the tag sends no odometry, its pose is that filter's once it has started. Ranges that
 //! involve a tag never reach the network map (a tag moves; the map is of fixed radios).
 //!
 //! A model is used only while it is trusted: from the start if its metadata's validation
@@ -12,7 +14,7 @@
 use std::collections::BTreeMap;
 use std::sync::Arc;
 
-use cirrus_protocol::mesh::{CirWindow, Odometry, Range, TagPose};
+use cirrus_protocol::mesh::{CirWindow, Imu, Odometry, Range, TagPose};
 use cirrus_protocol::DeviceId;
 use rand::Rng;
 use serde_json::{json, Value};
@@ -22,6 +24,8 @@ use crate::aoa::features;
 use crate::aoa::learn::{Job, LearnParams, Learner, Outcome, Verdict};
 use crate::aoa::model::AoaNet;
 use crate::aoa::train::Sample;
+use crate::imu_tag_filter::{ImuFilterParams, ImuInput, ImuTagFilter};
+use crate::range_model::imu::ImuStep;
 use crate::range_model::{PairModel, RangeModel};
 use crate::tag_tracker::{TagInput, TagParams, TagTracker};
 use crate::thesis_tracker::Area;
@@ -33,6 +37,8 @@ pub struct TagsParams {
     pub ids: Vec<DeviceId>,
     /// The tag filter.
     pub filter: TagParams,
+    /// The filter of tags with an IMU.
+    pub imu_filter: ImuFilterParams,
     /// Standard deviation used for a range whose message gives none, m.
     pub range_std_m: f64,
     /// A tag without input for this long is no longer reported, s.
@@ -59,6 +65,7 @@ impl Default for TagsParams {
         Self {
             ids: Vec::new(),
             filter: TagParams::default(),
+            imu_filter: ImuFilterParams::default(),
             range_std_m: 0.1,
             stale_s: 5.0,
             height_m: 0.1,
@@ -79,6 +86,8 @@ pub struct TagCounts {
     pub ranges: u64,
     /// Odometry records applied.
     pub odometry: u64,
+    /// IMU samples applied.
+    pub imu: u64,
     /// Inputs dropped: no map yet, the anchor not located, no model in use and no learning,
     /// or bad values.
     pub dropped: u64,
@@ -88,6 +97,8 @@ struct TagState {
     filter: TagTracker,
     /// Range + odometry only, labelling windows for learning.
     label: Option<TagTracker>,
+    /// Ranges + IMU, from the tag's first IMU sample on.
+    imu: Option<ImuTagFilter>,
     first_input: f64,
     last_input: f64,
     last_odometry: Option<f64>,
@@ -202,6 +213,7 @@ impl Tags {
         let s = self.tags.entry(tag).or_insert_with(|| TagState {
             filter: TagTracker::new(filter, area, rng),
             label: learning.then(|| TagTracker::new(label_filter(filter), area, rng)),
+            imu: None,
             first_input: t,
             last_input: t,
             last_odometry: None,
@@ -256,6 +268,27 @@ impl Tags {
                 s.filter.update(input, rng);
                 if let Some(l) = s.label.as_mut() {
                     l.update(input, rng);
+                }
+                if let (
+                    Some(f),
+                    TagInput::Range {
+                        t,
+                        anchor,
+                        range_m,
+                        std_m,
+                        height_m,
+                        model,
+                    },
+                ) = (s.imu.as_mut(), input)
+                {
+                    f.update(ImuInput::Range {
+                        t,
+                        anchor,
+                        range_m,
+                        std_m,
+                        height_m,
+                        model,
+                    });
                 }
                 self.counts.ranges += 1;
             }
@@ -349,31 +382,72 @@ impl Tags {
         }
     }
 
-    /// The pose of every tag heard from within `stale_s` of `t`.
-    pub fn poses(&self, t: f64) -> Vec<TagPose> {
+    /// One IMU sample of a tag (level: the accelerometer's x and y, the gyroscope's z are
+    /// used).
+    pub fn imu(&mut self, m: &Imu, rng: &mut impl Rng) {
+        let step = ImuStep {
+            t: m.t,
+            acc: [f64::from(m.acc[0]), f64::from(m.acc[1])],
+            gyr: f64::from(m.gyr[2]),
+        };
+        if !(step.t.is_finite() && step.acc.iter().all(|v| v.is_finite()) && step.gyr.is_finite()) {
+            self.counts.dropped += 1;
+            return;
+        }
+        let p = self.p.imu_filter;
+        match self.entry(m.device, m.t, rng) {
+            Some(s) => {
+                s.imu
+                    .get_or_insert_with(|| ImuTagFilter::new(p))
+                    .update(ImuInput::Imu(step));
+                self.counts.imu += 1;
+            }
+            None => self.counts.dropped += 1,
+        }
+    }
+
+    /// The pose of every tag heard from within `stale_s` of `t`, and the filter it is from
+    /// (`"particles"` or `"imu"`).
+    fn poses_from(&self, t: f64) -> Vec<(TagPose, &'static str)> {
         self.tags
             .iter()
             .filter(|(_, s)| t - s.last_input <= self.p.stale_s)
             .map(|(id, s)| {
-                let e = s.filter.estimate();
-                TagPose {
-                    tag: *id,
-                    t,
-                    x: e.x,
-                    y: e.y,
-                    heading_rad: e.heading,
-                    cov: s.filter.covariance(),
-                }
+                let imu = s
+                    .imu
+                    .as_ref()
+                    .filter(|_| s.last_odometry.is_none())
+                    .and_then(|f| Some((f.estimate()?, f.covariance()?)));
+                let (e, cov, from) = match imu {
+                    Some((e, cov)) => (e, cov, "imu"),
+                    None => (s.filter.estimate(), s.filter.covariance(), "particles"),
+                };
+                (
+                    TagPose {
+                        tag: *id,
+                        t,
+                        x: e.x,
+                        y: e.y,
+                        heading_rad: e.heading,
+                        cov,
+                    },
+                    from,
+                )
             })
             .collect()
+    }
+
+    /// The pose of every tag heard from within `stale_s` of `t`.
+    pub fn poses(&self, t: f64) -> Vec<TagPose> {
+        self.poses_from(t).into_iter().map(|(p, _)| p).collect()
     }
 
     /// `state/tags`: every tag's pose, and whether a model is loaded.
     pub fn state(&self, t: f64, site: &str) -> Value {
         let tags: Vec<Value> = self
-            .poses(t)
+            .poses_from(t)
             .iter()
-            .map(|p| json!({"id": p.tag.0, "t": p.t, "x": p.x, "y": p.y, "heading": p.heading_rad, "cov": p.cov}))
+            .map(|(p, from)| json!({"id": p.tag.0, "t": p.t, "x": p.x, "y": p.y, "heading": p.heading_rad, "cov": p.cov, "filter": from}))
             .collect();
         let c = self.counts;
         let model = self.net.as_ref().map(|n| {
@@ -384,7 +458,7 @@ impl Tags {
         json!({"v": 1, "site": site, "model": model,
                "learning": self.learner.as_ref().map(Learner::status_json),
                "tags": tags,
-               "updates": {"aoa": c.aoa, "ranges": c.ranges, "odometry": c.odometry, "dropped": c.dropped}})
+               "updates": {"aoa": c.aoa, "ranges": c.ranges, "odometry": c.odometry, "imu": c.imu, "dropped": c.dropped}})
     }
 }
 
@@ -395,5 +469,125 @@ fn label_filter(f: TagParams) -> TagParams {
         use_aoa: false,
         use_range: true,
         ..f
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+    use rand_pcg::Pcg64Mcg;
+
+    const ANCHORS: [(u16, [f64; 3]); 4] = [
+        (1, [0.0, 0.0, 0.0]),
+        (2, [4.0, 0.0, 0.0]),
+        (3, [4.0, 4.0, 0.0]),
+        (4, [0.0, 4.0, 0.0]),
+    ];
+
+    /// Tag 9 walking along +x at 0.5 m/s from (1, 2) for `seconds`: IMU samples at 200 Hz
+    /// (level, facing +x, at rest but for a bias), a range to each anchor every 40 ms, and
+    /// with `odometry` wheel odometry every 15 ms too. The tags and the tag's true position.
+    #[allow(clippy::cast_possible_truncation)] // the mesh's f32 fields
+    fn walk(seconds: f64, odometry: bool) -> (Tags, [f64; 2]) {
+        let mut rng = Pcg64Mcg::seed_from_u64(3);
+        let mut tags = Tags::new(
+            TagsParams {
+                ids: vec![DeviceId(9)],
+                height_m: 0.0,
+                ..TagsParams::default()
+            },
+            None,
+        );
+        tags.set_area(Area {
+            min: [-0.5, -0.5],
+            max: [4.5, 4.5],
+        });
+        let anchor = |d: DeviceId| ANCHORS.iter().find(|a| a.0 == d.0).map(|a| a.1);
+        let mut pos = [1.0, 2.0];
+        for i in 0..(seconds * 200.0) as u32 {
+            let t = f64::from(i) / 200.0;
+            pos = [1.0 + 0.5 * t, 2.0];
+            tags.imu(
+                &Imu {
+                    t,
+                    device: DeviceId(9),
+                    acc: [0.03, -0.02, 9.81],
+                    gyr: [0.0, 0.0, 0.004],
+                },
+                &mut rng,
+            );
+            if odometry && i % 3 == 0 {
+                tags.odometry(
+                    &Odometry {
+                        t,
+                        device: DeviceId(9),
+                        dp_m: (0.5 * 0.015) as f32,
+                        dtheta_rad: 0.0,
+                        dt_s: 0.015,
+                    },
+                    &mut rng,
+                );
+            }
+            if i % 8 == 0 {
+                for &(d, a) in &ANCHORS {
+                    tags.range(
+                        &Range {
+                            t,
+                            a: DeviceId(d),
+                            b: DeviceId(9),
+                            range_m: (pos[0] - a[0]).hypot(pos[1] - a[1]) as f32,
+                            std_m: 0.05,
+                        },
+                        anchor,
+                        &mut rng,
+                    );
+                }
+            }
+        }
+        (tags, pos)
+    }
+
+    #[test]
+    fn a_tag_with_an_imu_and_no_odometry_is_placed_by_the_imu_filter() {
+        let (tags, pos) = walk(6.0, false);
+        let c = tags.counts();
+        assert_eq!(c.imu, 1200);
+        assert_eq!(c.dropped, 0);
+        let s = tags.state(6.0, "home");
+        assert_eq!(s["tags"][0]["filter"], "imu", "{s}");
+        assert_eq!(s["updates"]["imu"], 1200, "{s}");
+        let p = &tags.poses(6.0)[0];
+        assert!(
+            (p.x - pos[0]).hypot(p.y - pos[1]) < 0.05,
+            "{p:?} vs {pos:?}"
+        );
+        // The IMU filter's covariance: symmetric, its position part small once started.
+        assert!((p.cov[0][1] - p.cov[1][0]).abs() < 1e-12);
+        assert!(p.cov[0][0] > 0.0 && p.cov[0][0] < 0.01, "{:?}", p.cov);
+        // A bad sample is dropped and counted.
+        let mut tags = tags;
+        tags.imu(
+            &Imu {
+                t: 6.0,
+                device: DeviceId(9),
+                acc: [f32::NAN, 0.0, 9.81],
+                gyr: [0.0; 3],
+            },
+            &mut Pcg64Mcg::seed_from_u64(1),
+        );
+        assert_eq!(tags.counts().dropped, 1);
+    }
+
+    #[test]
+    fn a_tag_with_odometry_stays_with_the_particle_filter() {
+        let (tags, pos) = walk(6.0, true);
+        let s = tags.state(6.0, "home");
+        assert_eq!(s["tags"][0]["filter"], "particles", "{s}");
+        let p = &tags.poses(6.0)[0];
+        assert!(
+            (p.x - pos[0]).hypot(p.y - pos[1]) < 0.15,
+            "{p:?} vs {pos:?}"
+        );
     }
 }

@@ -66,6 +66,13 @@ pub fn decode(key: &Key, payload: &[u8]) -> Result<Option<Input>, WireError> {
             }
             Ok(Some(Input::Odometry(o)))
         }
+        Key::Imu { device, .. } => {
+            let m: mesh::Imu = mesh::decode(payload).map_err(bad)?;
+            if m.device != *device {
+                return Err(mismatch());
+            }
+            Ok(Some(Input::Imu(m)))
+        }
         Key::Status { device, .. } => {
             let s: NodeStatus = mesh::from_json(payload).map_err(bad)?;
             if s.device != *device {

@@ -847,6 +847,78 @@ fn a_tags_ranges_and_odometry_become_its_pose_and_stay_out_of_the_map() {
 }
 
 #[test]
+fn a_tag_with_an_imu_and_no_odometry_is_placed_by_the_imu_filter() {
+    use cirrus_protocol::mesh::Imu;
+    let port = free_port();
+    runtime().block_on(async {
+        let service = Service::start(&toml(port, "[tags]\nids = [9]\n"), port).await;
+        let session = zenoh::open(client_config(port)).await.unwrap();
+        let sent = Instant::now();
+        let (_, t_last) = square_map(&session, 1000.0).await;
+        // The tag walks along +x at 0.5 m/s from (1, 1.5): a level IMU at 200 Hz (reading
+        // only its biases: no acceleration), a range to each radio every 40 ms.
+        let t0 = t_last + sent.elapsed().as_secs_f64() + 0.5;
+        let mut pos = [1.0, 1.5];
+        let n: u32 = 800;
+        for k in 0..n {
+            let t = t0 + f64::from(k) * 0.005;
+            pos[0] = 1.0 + 0.5 * (t - t0);
+            let m = Imu {
+                t,
+                device: DeviceId(9),
+                acc: [0.03, -0.02, 9.81],
+                gyr: [0.0, 0.0, 0.004],
+            };
+            let key = Key::Imu {
+                site: site(),
+                device: DeviceId(9),
+            };
+            put(&session, &key, mesh::encode(&m).unwrap()).await;
+            if k % 8 == 0 {
+                for &(d, p) in &SQUARE {
+                    #[allow(clippy::cast_possible_truncation)]
+                    let r = mesh::Range {
+                        t,
+                        a: DeviceId(d),
+                        b: DeviceId(9),
+                        range_m: dist(p, pos) as f32,
+                        std_m: 0.05,
+                    };
+                    let key = Key::Range {
+                        site: site(),
+                        device: DeviceId(d),
+                        peer: DeviceId(9),
+                    };
+                    put(&session, &key, mesh::encode(&r).unwrap()).await;
+                }
+            }
+        }
+        let tags = get_until(
+            &session,
+            "cirrus/home/state/tags",
+            Duration::from_secs(10),
+            |r| {
+                r.first()
+                    .is_some_and(|(_, j)| j["updates"]["imu"].as_u64() >= Some(u64::from(n)))
+            },
+        )
+        .await;
+        let s = &tags[0].1;
+        assert_eq!(s["updates"]["imu"], n, "{s}");
+        let tag = &s["tags"][0];
+        assert_eq!(tag["id"], 9, "{s}");
+        assert_eq!(tag["filter"], "imu", "{s}");
+        let (x, y) = (tag["x"].as_f64().unwrap(), tag["y"].as_f64().unwrap());
+        assert!(
+            dist([x, y], pos) < 0.1,
+            "({x:.2}, {y:.2}), the tag at {pos:?}: {s}"
+        );
+        session.close().await.unwrap();
+        service.stop().await;
+    });
+}
+
+#[test]
 // The flood's figures are printed for the record (`-- --nocapture`).
 #[allow(clippy::print_stdout)]
 fn bad_and_flooding_samples_are_dropped_and_counted_and_the_others_still_heard() {
