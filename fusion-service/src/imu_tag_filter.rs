@@ -153,6 +153,30 @@ pub enum ImuInput<'a> {
     },
 }
 
+impl<'a> ImuInput<'a> {
+    /// The particle filter's range input as this filter's; `None` for its other inputs.
+    pub fn range_of(input: crate::tag_tracker::TagInput<'a>) -> Option<Self> {
+        match input {
+            crate::tag_tracker::TagInput::Range {
+                t,
+                anchor,
+                range_m,
+                std_m,
+                height_m,
+                model,
+            } => Some(Self::Range {
+                t,
+                anchor,
+                range_m,
+                std_m,
+                height_m,
+                model,
+            }),
+            _ => None,
+        }
+    }
+}
+
 #[derive(Debug, Clone)]
 struct Hypothesis {
     x: State,

@@ -269,26 +269,8 @@ impl Tags {
                 if let Some(l) = s.label.as_mut() {
                     l.update(input, rng);
                 }
-                if let (
-                    Some(f),
-                    TagInput::Range {
-                        t,
-                        anchor,
-                        range_m,
-                        std_m,
-                        height_m,
-                        model,
-                    },
-                ) = (s.imu.as_mut(), input)
-                {
-                    f.update(ImuInput::Range {
-                        t,
-                        anchor,
-                        range_m,
-                        std_m,
-                        height_m,
-                        model,
-                    });
+                if let (Some(f), Some(r)) = (s.imu.as_mut(), ImuInput::range_of(input)) {
+                    f.update(r);
                 }
                 self.counts.ranges += 1;
             }

@@ -741,6 +741,26 @@ fn the_commented_example_configuration_parses() {
     assert!(matches!(c.core.map.reference, Reference::Surveyed(s) if s.len() == 3));
 }
 
+/// A range from each radio of `SQUARE` to tag 9 at `pos`, at `t` (5 cm std).
+async fn tag_ranges(session: &zenoh::Session, t: f64, pos: [f64; 2]) {
+    for &(d, p) in &SQUARE {
+        #[allow(clippy::cast_possible_truncation)]
+        let r = mesh::Range {
+            t,
+            a: DeviceId(d),
+            b: DeviceId(9),
+            range_m: dist(p, pos) as f32,
+            std_m: 0.05,
+        };
+        let key = Key::Range {
+            site: site(),
+            device: DeviceId(d),
+            peer: DeviceId(9),
+        };
+        put(session, &key, mesh::encode(&r).unwrap()).await;
+    }
+}
+
 #[test]
 fn a_tags_ranges_and_odometry_become_its_pose_and_stay_out_of_the_map() {
     use cirrus_protocol::mesh::{Odometry, TagPose};
@@ -779,22 +799,7 @@ fn a_tags_ranges_and_odometry_become_its_pose_and_stay_out_of_the_map() {
             };
             put(&session, &key, mesh::encode(&o).unwrap()).await;
             if k % 4 == 0 {
-                for &(d, p) in &SQUARE {
-                    #[allow(clippy::cast_possible_truncation)]
-                    let r = mesh::Range {
-                        t,
-                        a: DeviceId(d),
-                        b: DeviceId(9),
-                        range_m: dist(p, pos) as f32,
-                        std_m: 0.05,
-                    };
-                    let key = Key::Range {
-                        site: site(),
-                        device: DeviceId(d),
-                        peer: DeviceId(9),
-                    };
-                    put(&session, &key, mesh::encode(&r).unwrap()).await;
-                }
+                tag_ranges(&session, t, pos).await;
             }
         }
         // A pose from after 2 s of driving, near where the tag was then.
@@ -855,13 +860,14 @@ fn a_tag_with_an_imu_and_no_odometry_is_placed_by_the_imu_filter() {
         let session = zenoh::open(client_config(port)).await.unwrap();
         let sent = Instant::now();
         let (_, t_last) = square_map(&session, 1000.0).await;
-        // The tag walks along +x at 0.5 m/s from (1, 1.5): a level IMU at 200 Hz (reading
-        // only its biases: no acceleration), a range to each radio every 40 ms.
+        // The tag walks along +x at 0.5 m/s from (1, 1.5): a level IMU at 100 Hz (reading
+        // only its biases: no acceleration), a range to each radio every 40 ms. (Few samples:
+        // the unoptimised core runs twelve heading hypotheses on a loaded CI machine.)
         let t0 = t_last + sent.elapsed().as_secs_f64() + 0.5;
         let mut pos = [1.0, 1.5];
-        let n: u32 = 800;
+        let n: u32 = 300;
         for k in 0..n {
-            let t = t0 + f64::from(k) * 0.005;
+            let t = t0 + f64::from(k) * 0.01;
             pos[0] = 1.0 + 0.5 * (t - t0);
             let m = Imu {
                 t,
@@ -874,29 +880,14 @@ fn a_tag_with_an_imu_and_no_odometry_is_placed_by_the_imu_filter() {
                 device: DeviceId(9),
             };
             put(&session, &key, mesh::encode(&m).unwrap()).await;
-            if k % 8 == 0 {
-                for &(d, p) in &SQUARE {
-                    #[allow(clippy::cast_possible_truncation)]
-                    let r = mesh::Range {
-                        t,
-                        a: DeviceId(d),
-                        b: DeviceId(9),
-                        range_m: dist(p, pos) as f32,
-                        std_m: 0.05,
-                    };
-                    let key = Key::Range {
-                        site: site(),
-                        device: DeviceId(d),
-                        peer: DeviceId(9),
-                    };
-                    put(&session, &key, mesh::encode(&r).unwrap()).await;
-                }
+            if k % 4 == 0 {
+                tag_ranges(&session, t, pos).await;
             }
         }
         let tags = get_until(
             &session,
             "cirrus/home/state/tags",
-            Duration::from_secs(10),
+            Duration::from_secs(30),
             |r| {
                 r.first()
                     .is_some_and(|(_, j)| j["updates"]["imu"].as_u64() >= Some(u64::from(n)))

@@ -166,24 +166,9 @@ pub fn held_out_tag_rmse(
     filter: cirrus_fusion::tag_tracker::TagParams,
     tag_height_m: f64,
 ) -> (f64, f64) {
-    let (mut p, mut h) = (0.0, 0.0);
-    for (c, truth) in held {
-        let r = cirrus_fusion::range_model::eval::tag_rmse(
-            c,
-            tag,
-            &truth[&tag],
-            model,
-            filter,
-            tag_height_m,
-            1,
-        )
-        .expect("surveyed anchors");
-        p += r.pos_m.powi(2);
-        h += r.heading_rad.powi(2);
-    }
-    #[allow(clippy::cast_precision_loss)] // a few captures
-    let n = held.len().max(1) as f64;
-    ((p / n).sqrt(), (h / n).sqrt().to_degrees())
+    held_out_rmse(held, tag, |c, truth| {
+        cirrus_fusion::range_model::eval::tag_rmse(c, tag, truth, model, filter, tag_height_m, 1)
+    })
 }
 
 /// The range + IMU tag filter's RMSE over held-out captures, position (m) and heading (°),
@@ -195,17 +180,26 @@ pub fn held_out_imu_tag_rmse(
     filter: cirrus_fusion::imu_tag_filter::ImuFilterParams,
     tag_height_m: f64,
 ) -> (f64, f64) {
+    held_out_rmse(held, tag, |c, truth| {
+        cirrus_fusion::range_model::eval::imu_tag_rmse(c, tag, truth, model, filter, tag_height_m)
+    })
+}
+
+/// The RMS over `held` of what `score` gives for each capture and `tag`'s truth.
+fn held_out_rmse(
+    held: &TagCaptures,
+    tag: cirrus_protocol::DeviceId,
+    score: impl Fn(
+        &cirrus_protocol::capture::Capture,
+        &cirrus_fusion::aoa::data::PoseTrack,
+    ) -> Result<
+        cirrus_fusion::range_model::eval::TagRmse,
+        cirrus_fusion::aoa::data::DataError,
+    >,
+) -> (f64, f64) {
     let (mut p, mut h) = (0.0, 0.0);
     for (c, truth) in held {
-        let r = cirrus_fusion::range_model::eval::imu_tag_rmse(
-            c,
-            tag,
-            &truth[&tag],
-            model,
-            filter,
-            tag_height_m,
-        )
-        .expect("surveyed anchors");
+        let r = score(c, &truth[&tag]).expect("surveyed anchors");
         p += r.pos_m.powi(2);
         h += r.heading_rad.powi(2);
     }

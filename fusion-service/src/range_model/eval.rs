@@ -110,6 +110,54 @@ pub struct TagRmse {
     pub count: usize,
 }
 
+/// The squared errors of a tag filter's estimates against the truth, from [`TAG_SETTLE_S`]
+/// after the capture's first record.
+struct Scoring<'a> {
+    truth: &'a crate::aoa::data::PoseTrack,
+    t0: f64,
+    se_pos: f64,
+    se_heading: f64,
+    n: usize,
+}
+
+impl<'a> Scoring<'a> {
+    fn new(
+        capture: &cirrus_protocol::capture::Capture,
+        truth: &'a crate::aoa::data::PoseTrack,
+    ) -> Self {
+        Self {
+            truth,
+            t0: capture
+                .records
+                .first()
+                .map_or(0.0, cirrus_protocol::capture::Record::t),
+            se_pos: 0.0,
+            se_heading: 0.0,
+            n: 0,
+        }
+    }
+
+    fn add(&mut self, e: &crate::tag_tracker::TagEstimate) {
+        if e.t - self.t0 < TAG_SETTLE_S {
+            return;
+        }
+        if let Some(q) = self.truth.at(e.t, 0.1) {
+            self.se_pos += (e.x - q[0]).powi(2) + (e.y - q[1]).powi(2);
+            self.se_heading += crate::tag_tracker::wrap_pi(e.heading - q[2]).powi(2);
+            self.n += 1;
+        }
+    }
+
+    fn rmse(&self) -> TagRmse {
+        let k = self.n.max(1) as f64;
+        TagRmse {
+            pos_m: (self.se_pos / k).sqrt(),
+            heading_rad: (self.se_heading / k).sqrt(),
+            count: self.n,
+        }
+    }
+}
+
 /// Seconds after a capture's first record before [`tag_rmse`] scores: the filter starts
 /// from particles spread over the whole area.
 pub const TAG_SETTLE_S: f64 = 10.0;
@@ -128,7 +176,7 @@ pub fn tag_rmse(
     seed: u64,
 ) -> Result<TagRmse, crate::aoa::data::DataError> {
     use crate::aoa::fused::{track_capture, TrackSetup};
-    use crate::tag_tracker::{wrap_pi, Process, TagParams};
+    use crate::tag_tracker::{Process, TagParams};
     use cirrus_protocol::capture::Record;
     use rand::SeedableRng;
 
@@ -152,25 +200,10 @@ pub fn tag_rmse(
         tag_height_m,
         ..TrackSetup::new(filter)
     };
-    let t0 = capture.records.first().map_or(0.0, Record::t);
-    let (mut se_p, mut se_h, mut n) = (0.0, 0.0, 0usize);
+    let mut scoring = Scoring::new(capture, truth);
     let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(seed);
-    track_capture(capture, tag, &setup, &mut rng, |e| {
-        if e.t - t0 < TAG_SETTLE_S {
-            return;
-        }
-        if let Some(q) = truth.at(e.t, 0.1) {
-            se_p += (e.x - q[0]).powi(2) + (e.y - q[1]).powi(2);
-            se_h += wrap_pi(e.heading - q[2]).powi(2);
-            n += 1;
-        }
-    })?;
-    let k = n.max(1) as f64;
-    Ok(TagRmse {
-        pos_m: (se_p / k).sqrt(),
-        heading_rad: (se_h / k).sqrt(),
-        count: n,
-    })
+    track_capture(capture, tag, &setup, &mut rng, |e| scoring.add(e))?;
+    Ok(scoring.rmse())
 }
 
 /// Run the range + IMU tag filter [`crate::imu_tag_filter`] with `params` over `capture`,
@@ -186,8 +219,6 @@ pub fn imu_tag_rmse(
     tag_height_m: f64,
 ) -> Result<TagRmse, crate::aoa::data::DataError> {
     use crate::imu_tag_filter::{track_capture, ImuTrackSetup};
-    use crate::tag_tracker::wrap_pi;
-    use cirrus_protocol::capture::Record;
 
     let setup = ImuTrackSetup {
         filter: params,
@@ -195,22 +226,7 @@ pub fn imu_tag_rmse(
         range_std_m: crate::tags::TagsParams::default().range_std_m,
         tag_height_m,
     };
-    let t0 = capture.records.first().map_or(0.0, Record::t);
-    let (mut se_p, mut se_h, mut n) = (0.0, 0.0, 0usize);
-    track_capture(capture, tag, &setup, |e| {
-        if e.t - t0 < TAG_SETTLE_S {
-            return;
-        }
-        if let Some(q) = truth.at(e.t, 0.1) {
-            se_p += (e.x - q[0]).powi(2) + (e.y - q[1]).powi(2);
-            se_h += wrap_pi(e.heading - q[2]).powi(2);
-            n += 1;
-        }
-    })?;
-    let k = n.max(1) as f64;
-    Ok(TagRmse {
-        pos_m: (se_p / k).sqrt(),
-        heading_rad: (se_h / k).sqrt(),
-        count: n,
-    })
+    let mut scoring = Scoring::new(capture, truth);
+    track_capture(capture, tag, &setup, |e| scoring.add(e))?;
+    Ok(scoring.rmse())
 }
