@@ -324,26 +324,19 @@ impl ImuTagFilter {
     /// include the other hypotheses' spread about it. `None` before the start.
     pub fn estimate(&self) -> Option<TagEstimate> {
         let b = self.best()?;
-        let total: f64 = self.hyps.iter().map(|h| h.log_w.exp()).sum();
-        let (mut pos_var, mut th_var) = (0.0, 0.0);
-        for h in &self.hyps {
-            let w = h.log_w.exp() / total;
-            let d = [h.x[PX] - b.x[PX], h.x[PY] - b.x[PY]];
-            pos_var += w * (h.p[(PX, PX)] + h.p[(PY, PY)] + d[0] * d[0] + d[1] * d[1]);
-            th_var += w * (h.p[(TH, TH)] + wrap_pi(h.x[TH] - b.x[TH]).powi(2));
-        }
+        let c = self.covariance()?;
         Some(TagEstimate {
             t: self.t,
             x: b.x[PX],
             y: b.x[PY],
             heading: wrap_pi(b.x[TH]),
-            pos_std_m: pos_var.sqrt(),
-            heading_std_rad: th_var.sqrt(),
+            pos_std_m: (c[0][0] + c[1][1]).sqrt(),
+            heading_std_rad: c[2][2].sqrt(),
         })
     }
 
-    /// Covariance of (x, y, θ): the best hypothesis' plus the others' spread about it (as in
-    /// [`Self::estimate`]); `None` before the start.
+    /// Covariance of (x, y, θ): the best hypothesis' plus the others' spread about it, each
+    /// weighed by its weight; `None` before the start.
     pub fn covariance(&self) -> Option<[[f64; 3]; 3]> {
         let b = self.best()?;
         let total: f64 = self.hyps.iter().map(|h| h.log_w.exp()).sum();
