@@ -6,7 +6,7 @@ use std::time::Instant;
 use anyhow::{bail, Context, Result};
 use cirrus_fusion::aoa::data::{label, read_truth, tag_cirs, TagCir};
 use cirrus_fusion::aoa::eval::{score, AoaScores};
-use cirrus_fusion::aoa::fused::{fused_poses, FusedParams};
+use cirrus_fusion::aoa::fused::{fused_poses, imu_fused_poses, FusedParams};
 use cirrus_fusion::aoa::model::AoaNet;
 use cirrus_fusion::aoa::train::{train, EpochReport, Provenance, Sample, TrainParams};
 use cirrus_protocol::capture::{read_str, Capture, OnBadLine};
@@ -65,21 +65,40 @@ fn labelled(
             (poses, tags)
         }
         Labels::Fused => {
-            // The tags are the devices with wheel odometry.
-            let tags = cirrus_fusion::aoa::data::odometry_devices(&capture);
+            // The tags are the devices with wheel odometry, labelled by the range + odometry
+            // filter, and those with an IMU and no odometry, by the range + IMU filter.
+            let wheels = cirrus_fusion::aoa::data::odometry_devices(&capture);
+            let mut imus = cirrus_fusion::range_model::joint::imu_devices(&capture);
+            for (d, tilt) in cirrus_fusion::range_model::imu::imu_tilts(&capture) {
+                if tilt > cirrus_fusion::range_model::imu::MAX_TILT_RAD && !wheels.contains(&d) {
+                    eprintln!(
+                        "{}: tag {}'s IMU reads gravity {:.0}° off its z axis, and the range + IMU filter takes it as level: not labelled",
+                        capture_path.display(),
+                        d.0,
+                        tilt.to_degrees()
+                    );
+                    imus.remove(&d);
+                }
+            }
             let mut rng = Pcg64Mcg::seed_from_u64(seed ^ 0x5eed);
             let mut poses = std::collections::BTreeMap::new();
-            for &t in &tags {
-                let track = fused_poses(&capture, t, &FusedParams::default(), &mut rng)
-                    .with_context(|| format!("{}", capture_path.display()))?;
+            let p = FusedParams::default();
+            for &t in wheels.union(&imus) {
+                let track = if wheels.contains(&t) {
+                    fused_poses(&capture, t, &p, &mut rng)
+                } else {
+                    imu_fused_poses(&capture, t, &p)
+                };
+                let track = track.with_context(|| format!("{}", capture_path.display()))?;
                 poses.insert(t, track);
             }
-            (poses, tags.into_iter().collect())
+            let tags = poses.keys().copied().collect();
+            (poses, tags)
         }
     };
     if tags.is_empty() {
         bail!(
-            "{}: no tag in it (truth lines of type \"tag\", or odometry records)",
+            "{}: no tag in it (truth lines of type \"tag\", or odometry or IMU records)",
             capture_path.display()
         );
     }

@@ -50,7 +50,8 @@
 //! #                           # range_std_m = 0.1 for ranges that carry none; height_m = 0.1
 //! #                           # (the tag's antenna), anchor_height_m (where the map is 2-D)
 //! # aoa_evidence_hz = 10.0    # AOA evidence metered per second (0: aoa_tempering per CIR);
-//! #                           # aoa_floor = 0.3, resample_below = 0.5
+//! #                           # aoa_floor = 0.3 (these three: the IMU filter's too),
+//! #                           # resample_below = 0.5
 //! # range_model = "vacuum-range.json"  # pose-dependent range bias and noise
 //! #                           # (calibrate-range, docs/range-model.md); absent: geometric
 //! # range_model_tempering = 0.05 # exponent of the model's range likelihood
@@ -558,6 +559,12 @@ fn build(raw: Raw, file: Option<&Path>, flags: &Overrides) -> Result<Config, Con
         }
         f.use_aoa = t.aoa.unwrap_or(true);
         f.use_range = t.ranges.unwrap_or(true);
+        // The IMU tags' filter weighs AOA evidence the same way.
+        let imu = &mut core.tags.imu_filter;
+        imu.use_aoa = f.use_aoa;
+        imu.aoa_floor = f.aoa_floor;
+        imu.aoa_tempering = f.aoa_tempering;
+        imu.aoa_evidence_hz = f.aoa_evidence_hz;
         if let Some(r) = t.range_std_m {
             if !positive(r) {
                 return Err(in_file("tags.range_std_m", "must be positive".into()));

@@ -24,11 +24,21 @@
 //!   `prune_below` of the best as the tag's accelerations, rotated by the wrong heading,
 //!   disagree with its ranges. When most of the best hypothesis' recent ranges fail the
 //!   gate (`lost_share` of about `lost_window`), the filter starts again.
+//! - **AOA update** (thesis P4's network, a distribution over the angle at which the tag sees
+//!   the anchor): assumed-density filtering. Each hypothesis' state gives the angle a
+//!   Gaussian prior; times the distribution (floored and tempered as in
+//!   [`crate::tag_tracker::TagParams`]) on its bins, that is the angle's posterior, whose mean
+//!   and variance a Gaussian measurement of the angle reproduces — applied as an extended
+//!   Kalman update. The hypothesis weighs by the prior's expectation of the likelihood, so a
+//!   wrong heading loses weight at once: the AOA sees the heading that ranges do not.
 //!
 //! A plain state machine: inputs and their times come in, nothing else.
 
 use nalgebra::{SMatrix, SVector};
 
+use std::f64::consts::TAU;
+
+use crate::aoa::dist::bin_centre;
 use crate::range_model::imu::{ImuParams, ImuStep};
 use crate::tag_tracker::{wrap_pi, RangeExpectation, TagEstimate};
 
@@ -100,6 +110,22 @@ pub struct ImuFilterParams {
     pub range_model_after_s: f64,
     /// See `range_model_after_s`.
     pub range_model_max_heading_std_rad: f64,
+    /// Use angle-of-arrival updates.
+    pub use_aoa: bool,
+    /// Share of a uniform distribution mixed into every AOA distribution (as in
+    /// [`crate::tag_tracker::TagParams`]): one confident mistake cannot move the state far.
+    pub aoa_floor: f64,
+    /// Full AOA updates' worth of evidence per second, however many CIRs arrive: each
+    /// distribution is raised to this times the time since the previous AOA update (at most
+    /// 1), as in [`crate::tag_tracker::TagParams`]; a network's mistakes repeat from one CIR to
+    /// the next. `None`: every distribution raised to `aoa_tempering`.
+    pub aoa_evidence_hz: Option<f64>,
+    /// See `aoa_evidence_hz`.
+    pub aoa_tempering: f64,
+    /// The AOA moves the state only while the prior standard deviation of the angle is below
+    /// this (rad): beyond it the angle's prior wraps around the circle and is no Gaussian on a
+    /// line; the hypothesis still weighs by the distribution.
+    pub aoa_max_prior_std_rad: f64,
 }
 
 impl Default for ImuFilterParams {
@@ -127,6 +153,11 @@ impl Default for ImuFilterParams {
             range_model_inflation: 2.0,
             range_model_after_s: 5.0,
             range_model_max_heading_std_rad: 20f64.to_radians(),
+            use_aoa: true,
+            aoa_floor: 0.3,
+            aoa_evidence_hz: Some(10.0),
+            aoa_tempering: 1.0,
+            aoa_max_prior_std_rad: 45f64.to_radians(),
         }
     }
 }
@@ -151,12 +182,25 @@ pub enum ImuInput<'a> {
         /// The range model of this tag–anchor pair; `None`: the geometric range with `std_m`.
         model: Option<&'a dyn RangeExpectation>,
     },
+    /// The network's distribution of the angle at which the tag sees `anchor`, in the tag's
+    /// frame (thesis P4 eq. 4.24).
+    Aoa {
+        /// Reception time, s.
+        t: f64,
+        /// The transmitting anchor's position.
+        anchor: [f64; 2],
+        /// Probabilities over the bins of [0, 2π), summing to 1.
+        dist: &'a [f32],
+    },
 }
 
 impl<'a> ImuInput<'a> {
-    /// The particle filter's range input as this filter's; `None` for its other inputs.
-    pub fn range_of(input: crate::tag_tracker::TagInput<'a>) -> Option<Self> {
+    /// The particle filter's range or AOA input as this filter's; `None` for odometry.
+    pub fn of(input: crate::tag_tracker::TagInput<'a>) -> Option<Self> {
         match input {
+            crate::tag_tracker::TagInput::Aoa { t, anchor, dist } => {
+                Some(Self::Aoa { t, anchor, dist })
+            }
             crate::tag_tracker::TagInput::Range {
                 t,
                 anchor,
@@ -202,6 +246,8 @@ pub struct ImuFilterCounts {
     pub ranges: u64,
     /// Ranges beyond the gate (in the best hypothesis).
     pub gated: u64,
+    /// AOA updates that moved the best hypothesis.
+    pub aoa: u64,
     /// Starts (the first, and one after each loss).
     pub starts: u64,
 }
@@ -220,6 +266,8 @@ pub struct ImuTagFilter {
     imu_period: f64,
     /// Time of the latest start.
     started: f64,
+    /// Time of the latest AOA input.
+    last_aoa: Option<f64>,
     /// Counters.
     pub counts: ImuFilterCounts,
 }
@@ -235,6 +283,7 @@ impl ImuTagFilter {
             imu: None,
             imu_period: 0.005,
             started: f64::NAN,
+            last_aoa: None,
             counts: ImuFilterCounts::default(),
         }
     }
@@ -314,6 +363,32 @@ impl ImuTagFilter {
                     // (`range`).
                     self.advance(t);
                     self.range(anchor, range_m, std_m, height_m, model);
+                }
+            }
+            ImuInput::Aoa { t, anchor, dist } => {
+                if !(t.is_finite()
+                    && anchor.iter().all(|v| v.is_finite())
+                    && !dist.is_empty()
+                    && dist.iter().all(|q| q.is_finite() && *q >= 0.0))
+                {
+                    return self.estimate();
+                }
+                self.check_gap(t);
+                // Before the start there is no pose to see the anchor from.
+                if self.hyps.is_empty() || !self.p.use_aoa {
+                    return self.estimate();
+                }
+                self.advance(t);
+                let kappa = match self.p.aoa_evidence_hz {
+                    Some(hz) => {
+                        let dt = self.last_aoa.map_or(0.0, |l| (t - l).max(0.0));
+                        (hz * dt).min(1.0)
+                    }
+                    None => self.p.aoa_tempering,
+                };
+                self.last_aoa = Some(self.last_aoa.map_or(t, |l| l.max(t)));
+                if kappa > 0.0 {
+                    self.aoa(anchor, dist, kappa);
                 }
             }
         }
@@ -474,12 +549,7 @@ impl ImuTagFilter {
             .estimate()
             .is_some_and(|e| e.heading_std_rad < self.p.range_model_max_heading_std_rad);
         let model = model.filter(|_| settled && sure);
-        let best = self
-            .hyps
-            .iter()
-            .enumerate()
-            .max_by(|a, b| a.1.log_w.total_cmp(&b.1.log_w))
-            .map(|(i, _)| i);
+        let best = self.best_index();
         let gate2 = self.p.gate * self.p.gate;
         let decay = 1.0 / self.p.lost_window.max(1.0);
         for (i, h) in self.hyps.iter_mut().enumerate() {
@@ -546,7 +616,97 @@ impl ImuTagFilter {
             let ikh = Cov::identity() - k * jac;
             h.p = ikh * h.p * ikh.transpose() + k * k.transpose() * r_var;
         }
-        // Normalise, prune, and start again when the best hypothesis has lost its ranges.
+        self.settle();
+    }
+
+    /// An AOA update of every hypothesis with `dist` raised to `kappa` (module docs).
+    fn aoa(&mut self, anchor: [f64; 2], dist: &[f32], kappa: f64) {
+        let nb = dist.len();
+        #[allow(clippy::cast_precision_loss)] // 256 bins
+        let (nbf, bin) = (nb as f64, TAU / nb as f64);
+        let floor = self.p.aoa_floor.clamp(0.0, 1.0);
+        // The likelihood of each bin relative to a uniform distribution's, floored, tempered.
+        let lik: Vec<f64> = dist
+            .iter()
+            .map(|&q| ((1.0 - floor) * f64::from(q) * nbf + floor).powf(kappa))
+            .collect();
+        if !lik.iter().all(|l| l.is_finite()) {
+            return;
+        }
+        // A bin is no finer than its width: the variance of a uniform spread over it.
+        let quantum = bin * bin / 12.0;
+        let max_prior = self.p.aoa_max_prior_std_rad.powi(2);
+        let best = self.best_index();
+        for (i, h) in self.hyps.iter_mut().enumerate() {
+            let (dx, dy) = (anchor[0] - h.x[PX], anchor[1] - h.x[PY]);
+            let r2 = dx * dx + dy * dy;
+            // At the anchor (or from a non-finite state) the angle is not defined.
+            if !(r2 > 1e-4 && r2.is_finite()) {
+                continue;
+            }
+            let predicted = dy.atan2(dx) - h.x[TH];
+            let mut jac = Row::zeros();
+            jac[PX] = dy / r2;
+            jac[PY] = -dx / r2;
+            jac[TH] = -1.0;
+            let ph = h.p * jac.transpose();
+            let prior = (jac * ph)[(0, 0)];
+            if !(prior.is_finite() && prior > 0.0) {
+                continue;
+            }
+            let grid = prior + quantum;
+            // The angle's prior and posterior on the bins, as offsets from the predicted
+            // angle: their weights' sums and first and second moments.
+            let (mut g0, mut g1, mut g2) = (0.0, 0.0, 0.0);
+            let (mut w0, mut w1, mut w2) = (0.0, 0.0, 0.0);
+            for (b, l) in lik.iter().enumerate() {
+                let d = wrap_pi(bin_centre(b, nb) - predicted);
+                let g = (-0.5 * d * d / grid).exp();
+                g0 += g;
+                g1 += g * d;
+                g2 += g * d * d;
+                w0 += g * l;
+                w1 += g * l * d;
+                w2 += g * l * d * d;
+            }
+            if !(g0 > 0.0 && w0 > 0.0) {
+                continue;
+            }
+            // The prior's expectation of the likelihood.
+            h.log_w += (w0 / g0).ln();
+            let (m0, v0) = (g1 / g0, g2 / g0 - (g1 / g0).powi(2));
+            let mean = w1 / w0;
+            let var = (w2 / w0 - mean * mean).max(quantum);
+            if grid > max_prior || var >= v0 * (1.0 - 1e-9) {
+                continue;
+            }
+            // The Gaussian measurement z ~ N(angle, r) whose update of the prior N(m0, v0)
+            // gives the posterior N(mean, var): 1/var = 1/v0 + 1/r, mean = m0 + v0/(v0 + r)·(z − m0).
+            let r_var = v0 * var / (v0 - var);
+            let nu = m0 + (mean - m0) * (v0 + r_var) / v0;
+            let k = ph / (prior + r_var);
+            h.x += k * nu;
+            h.x[TH] = wrap_pi(h.x[TH]);
+            let ikh = Cov::identity() - k * jac;
+            h.p = ikh * h.p * ikh.transpose() + k * k.transpose() * r_var;
+            if Some(i) == best {
+                self.counts.aoa += 1;
+            }
+        }
+        self.settle();
+    }
+
+    fn best_index(&self) -> Option<usize> {
+        self.hyps
+            .iter()
+            .enumerate()
+            .max_by(|a, b| a.1.log_w.total_cmp(&b.1.log_w))
+            .map(|(i, _)| i)
+    }
+
+    /// Normalise the weights, prune, drop twins, and start again when the best hypothesis has
+    /// lost its ranges.
+    fn settle(&mut self) {
         let top = self
             .hyps
             .iter()
@@ -714,10 +874,29 @@ pub struct ImuTrackSetup<'a> {
     pub range_std_m: f64,
     /// Height of the tag's antenna above the floor, m.
     pub tag_height_m: f64,
+    /// With an AOA network: the distribution of every CIR window the tag received.
+    pub net: Option<&'a crate::aoa::model::AoaNet>,
+}
+
+impl<'a> ImuTrackSetup<'a> {
+    /// `filter` without a range model or a network, ranges of [`TagsParams`]' default std
+    /// (0.1 m), the tag's antenna `tag_height_m` above the floor.
+    ///
+    /// [`TagsParams`]: crate::tags::TagsParams
+    pub fn new(filter: ImuFilterParams, tag_height_m: f64) -> Self {
+        Self {
+            filter,
+            range_model: None,
+            range_std_m: crate::tags::TagsParams::default().range_std_m,
+            tag_height_m,
+            net: None,
+        }
+    }
 }
 
 /// Run the filter over `capture` for `tag`: its IMU samples (x and y of the accelerometer, z
-/// of the gyroscope) and its ranges to the anchors the capture's header surveys. `estimate`
+/// of the gyroscope), its ranges to the anchors the capture's header surveys and, with a
+/// network, the AOA distributions of the CIRs it received from them. `estimate`
 /// sees the estimate after every input once the filter has started. The filter, for its
 /// counters.
 pub fn track_capture(
@@ -733,6 +912,7 @@ pub fn track_capture(
     let surveyed = crate::aoa::data::surveyed(capture);
     let mut f = ImuTagFilter::new(setup.filter);
     let model = setup.range_model.filter(|m| m.knows_tag(tag));
+    let mut dists = crate::aoa::fused::CirDists::new(capture, tag, setup.net)?;
     let mut pairs = std::collections::BTreeMap::new();
     for r in &capture.records {
         let e = match r {
@@ -754,6 +934,15 @@ pub fn track_capture(
                     std_m: setup.range_std_m,
                     height_m: q[2] - setup.tag_height_m,
                     model: pair.as_ref().map(|p| p as &dyn RangeExpectation),
+                })
+            }
+            Record::Cir(c) if c.rx == tag => {
+                let Some(d) = dists.next(c) else { continue };
+                let q = *surveyed.get(&c.tx).ok_or(DataError::NoPosition(c.tx))?;
+                f.update(ImuInput::Aoa {
+                    t: c.t,
+                    anchor: [q[0], q[1]],
+                    dist: &d,
                 })
             }
             _ => continue,
@@ -1083,6 +1272,24 @@ mod tests {
         ] {
             assert_eq!(f.update(bad), Some(e));
         }
+        let mut nan = vec![1.0 / 256.0; 256];
+        nan[3] = f32::NAN;
+        let mut negative = vec![1.0 / 256.0; 256];
+        negative[3] = -0.5;
+        for dist in [&nan[..], &negative[..], &[]] {
+            let bad = ImuInput::Aoa {
+                t: 1.6,
+                anchor: ANCHORS[1],
+                dist,
+            };
+            assert_eq!(f.update(bad), Some(e));
+        }
+        let bad = ImuInput::Aoa {
+            t: 1.6,
+            anchor: [f64::NAN, 0.0],
+            dist: &[1.0 / 256.0; 256],
+        };
+        assert_eq!(f.update(bad), Some(e));
     }
 
     /// Ranges from the five anchors to `walk` at 100 Hz over [t0, t1), no IMU.
@@ -1158,5 +1365,172 @@ mod tests {
             .is_none());
         assert!(ranges(&mut f, &walk, e.t + 0.02, e.t + 1.0).is_some());
         assert_eq!(f.counts.starts, 2);
+    }
+
+    /// A discretised von Mises–like Gaussian over 256 bins of [0, 2π): N(`mean`, `std`²)
+    /// wrapped, normalised to sum 1.
+    fn gaussian_dist(mean: f64, std: f64) -> Vec<f32> {
+        let v: Vec<f64> = (0..256)
+            .map(|b| {
+                let d = wrap_pi(bin_centre(b, 256) - mean);
+                (-0.5 * d * d / (std * std)).exp()
+            })
+            .collect();
+        let sum: f64 = v.iter().sum();
+        #[allow(clippy::cast_possible_truncation)] // probabilities
+        v.iter().map(|x| (x / sum) as f32).collect()
+    }
+
+    /// A started filter of one hypothesis per heading in `headings`, at (1, 1), its position
+    /// known to 0.1 mm and its heading to `th_std`; every AOA distribution at full weight and
+    /// without a floor; no twins dropped.
+    fn posed(headings: &[f64], th_std: f64) -> ImuTagFilter {
+        let mut f = ImuTagFilter::new(ImuFilterParams {
+            aoa_floor: 0.0,
+            aoa_evidence_hz: None,
+            merge_heading_rad: 0.0,
+            ..ImuFilterParams::default()
+        });
+        f.hyps = headings
+            .iter()
+            .map(|&th| {
+                let mut x = State::zeros();
+                x[PX] = 1.0;
+                x[PY] = 1.0;
+                x[TH] = th;
+                let mut p = Cov::identity() * 1e-8;
+                p[(TH, TH)] = th_std * th_std;
+                Hypothesis {
+                    x,
+                    p,
+                    log_w: 0.0,
+                    gated: 0.0,
+                }
+            })
+            .collect();
+        f.t = 0.0;
+        f.started = 0.0;
+        f
+    }
+
+    #[test]
+    fn an_aoa_update_is_the_product_of_the_heading_prior_and_the_distribution() {
+        // The tag at (1, 1) heading 0.3 rad, known to 10°; the anchor straight along +x, so
+        // the predicted angle is −0.3 rad. A distribution N(−0.3 + 8°, (5°)²) says the
+        // heading is 8° less, to 5°: the posterior of two Gaussians has mean 8°·100/125 =
+        // 6.4° below 0.3 rad and variance 100·25/125 = 20 deg².
+        let deg = 1f64.to_radians();
+        let mut f = posed(&[0.3], 10.0 * deg);
+        let dist = gaussian_dist(-0.3 + 8.0 * deg, 5.0 * deg);
+        f.update(ImuInput::Aoa {
+            t: 0.0,
+            anchor: [3.0, 1.0],
+            dist: &dist,
+        });
+        let h = &f.hyps[0];
+        let mean = (h.x[TH] - 0.3) / deg;
+        let std = h.p[(TH, TH)].sqrt() / deg;
+        assert!((mean + 6.4).abs() < 0.1, "{mean}°");
+        assert!((std - 20f64.sqrt()).abs() < 0.05 * 20f64.sqrt(), "{std}°");
+        // The position, known to 0.1 mm, stays.
+        assert!((h.x[PX] - 1.0).abs() < 1e-6 && (h.x[PY] - 1.0).abs() < 1e-6);
+        assert_eq!(f.counts.aoa, 1);
+    }
+
+    #[test]
+    fn an_aoa_update_weighs_each_heading_by_the_distributions_expectation() {
+        // Two hypotheses 20° apart, the distribution 8° and 28° from their predicted angles:
+        // the expectation of N(α; μ, σa²) under N(α; α̂, σ0²) is N(μ − α̂; 0, σ0² + σa²), so
+        // their log weights part by (28² − 8²)/(2·125) = 2.88.
+        let deg = 1f64.to_radians();
+        let mut f = posed(&[0.3, 0.3 + 20.0 * deg], 10.0 * deg);
+        let dist = gaussian_dist(-0.3 + 8.0 * deg, 5.0 * deg);
+        f.update(ImuInput::Aoa {
+            t: 0.0,
+            anchor: [3.0, 1.0],
+            dist: &dist,
+        });
+        assert_eq!(f.hyps.len(), 2);
+        let gap = f.hyps[0].log_w - f.hyps[1].log_w;
+        assert!((gap - 2.88).abs() < 0.02, "{gap}");
+        assert!((f.hyps[0].x[TH] - 0.3).abs() < 10.0 * deg);
+    }
+
+    #[test]
+    fn a_uniform_distribution_changes_nothing() {
+        let mut f = posed(&[0.3, 1.3], 0.2);
+        let before: Vec<(State, Cov, f64)> = f.hyps.iter().map(|h| (h.x, h.p, h.log_w)).collect();
+        f.update(ImuInput::Aoa {
+            t: 0.0,
+            anchor: [3.0, 1.0],
+            dist: &[1.0 / 256.0; 256],
+        });
+        let after: Vec<(State, Cov, f64)> = f.hyps.iter().map(|h| (h.x, h.p, h.log_w)).collect();
+        assert_eq!(before, after);
+        assert_eq!(f.counts.aoa, 0);
+    }
+
+    /// A tag standing still at (1.5, 2.5) heading `th` for `seconds`: a 200 Hz IMU reading
+    /// its biases and noise, 100 ranges a second in turn to the five anchors (3 cm noise)
+    /// and, with `aoa`, as many AOA distributions — N(true angle, (5°)²), one in five instead
+    /// about a wrong angle — evidence metered as by default.
+    #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)] // sample counts
+    fn standing(th: f64, seconds: f64, aoa: bool) -> ImuTagFilter {
+        let mut rng = Pcg64Mcg::seed_from_u64(11);
+        let mut f = ImuTagFilter::new(ImuFilterParams::default());
+        let pos = [1.5, 2.5];
+        for i in 0..(seconds * 200.0) as usize {
+            let t = i as f64 / 200.0;
+            let mut n = || -> f64 { StandardNormal.sample(&mut rng) };
+            f.update(ImuInput::Imu(ImuStep {
+                t,
+                acc: [BIAS[0] + 0.05 * n(), BIAS[1] + 0.05 * n()],
+                gyr: BIAS[2] + 0.005 * n(),
+            }));
+            if i % 2 == 1 {
+                let anchor = ANCHORS[(i / 2) % 5];
+                let r = (pos[0] - anchor[0]).hypot(pos[1] - anchor[1]).hypot(HEIGHT) + 0.03 * n();
+                f.update(ImuInput::Range {
+                    t,
+                    anchor,
+                    range_m: r,
+                    std_m: 0.1,
+                    height_m: HEIGHT,
+                    model: None,
+                });
+                if aoa {
+                    let angle = (anchor[1] - pos[1]).atan2(anchor[0] - pos[0]) - th;
+                    let centre = if (i / 2) % 5 == 0 { angle + 2.0 } else { angle };
+                    let dist = gaussian_dist(centre, 5f64.to_radians());
+                    f.update(ImuInput::Aoa {
+                        t,
+                        anchor,
+                        dist: &dist,
+                    });
+                }
+            }
+        }
+        f
+    }
+
+    #[test]
+    fn the_aoa_finds_the_heading_of_a_tag_that_stands_still() {
+        // Standing still, neither the ranges nor the IMU show the heading; the AOA does,
+        // even with a fifth of its distributions confidently wrong.
+        for th in [-2.0, 0.4, 2.9] {
+            let without = standing(th, 10.0, false).estimate().expect("started");
+            assert!(
+                without.heading_std_rad > 30f64.to_radians(),
+                "{}°",
+                without.heading_std_rad.to_degrees()
+            );
+            let f = standing(th, 10.0, true);
+            let e = f.estimate().expect("started");
+            let err = wrap_pi(e.heading - th).abs().to_degrees();
+            assert!(err < 3.0, "heading {th}: {err}° off");
+            assert!(e.heading_std_rad < 3f64.to_radians(), "{e:?}");
+            assert!((e.x - 1.5).hypot(e.y - 2.5) < 0.05, "{e:?}");
+            assert_eq!(f.hypotheses(), 1);
+        }
     }
 }

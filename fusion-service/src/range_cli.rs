@@ -363,7 +363,14 @@ pub(crate) fn eval_range(
         "tag filter (ranges + odometry, N = 1000; or ranges + IMU, extended Kalman), RMSE position / heading after {TAG_SETTLE_S} s:"
     );
     let filter = TagParams::default();
-    let imu_filter = cirrus_fusion::imu_tag_filter::ImuFilterParams::default();
+    let plain = cirrus_fusion::imu_tag_filter::ImuTrackSetup::new(
+        cirrus_fusion::imu_tag_filter::ImuFilterParams::default(),
+        tag_height_m,
+    );
+    let with_model = cirrus_fusion::imu_tag_filter::ImuTrackSetup {
+        range_model: Some(&m),
+        ..plain
+    };
     for ((capture, poses), path) in loaded.iter().zip(captures) {
         let with_odometry = cirrus_fusion::aoa::data::odometry_devices(capture);
         let tilts = imu_tilts(capture);
@@ -385,8 +392,8 @@ pub(crate) fn eval_range(
                     continue;
                 }
                 (
-                    imu_tag_rmse(capture, *tag, truth, None, imu_filter, tag_height_m)?,
-                    imu_tag_rmse(capture, *tag, truth, Some(&m), imu_filter, tag_height_m)?,
+                    imu_tag_rmse(capture, *tag, truth, &plain)?,
+                    imu_tag_rmse(capture, *tag, truth, &with_model)?,
                     "ranges + IMU",
                 )
             } else {

@@ -1,7 +1,7 @@
 //! The site's tags in the fusion core: one [`TagTracker`] per configured tag, fed with the
 //! tag's wheel odometry, its ranges to located anchors and — with an angle-of-arrival model —
 //! the AOA distribution of every CIR window it received from a located anchor. A tag that
-//! sends IMU samples also gets an [`ImuTagFilter`] (ranges + IMU, its biases estimated); while
+//! sends IMU samples also gets an [`ImuTagFilter`] (ranges + IMU + AOA, its biases estimated); while
 //! the tag sends no odometry, its pose is that filter's once it has started. Ranges that
 //! involve a tag never reach the network map (a tag moves; the map is of fixed radios).
 //!
@@ -9,7 +9,8 @@
 //! score reaches [`TagsParams::min_accuracy`], and — when learning on the go
 //! ([`crate::aoa::learn`]) — as long as it scores that on the most recent labelled windows.
 //! For learning, each tag also runs a range + odometry filter whose settled estimates label
-//! the windows (thesis P4 §6.3, eq. 4.27); the AOA-fed filter never labels its own input.
+//! the windows (thesis P4 §6.3, eq. 4.27) — for a tag with an IMU and no odometry, a range +
+//! IMU filter; the AOA-fed filters never label their own input.
 
 use std::collections::BTreeMap;
 use std::sync::Arc;
@@ -97,8 +98,10 @@ struct TagState {
     filter: TagTracker,
     /// Range + odometry only, labelling windows for learning.
     label: Option<TagTracker>,
-    /// Ranges + IMU, from the tag's first IMU sample on.
+    /// Ranges + IMU (+ AOA), from the tag's first IMU sample on.
     imu: Option<ImuTagFilter>,
+    /// Ranges + IMU only, labelling the windows of a tag without odometry when learning.
+    imu_label: Option<ImuTagFilter>,
     first_input: f64,
     last_input: f64,
     last_odometry: Option<f64>,
@@ -214,6 +217,7 @@ impl Tags {
             filter: TagTracker::new(filter, area, rng),
             label: learning.then(|| TagTracker::new(label_filter(filter), area, rng)),
             imu: None,
+            imu_label: None,
             first_input: t,
             last_input: t,
             last_odometry: None,
@@ -269,8 +273,10 @@ impl Tags {
                 if let Some(l) = s.label.as_mut() {
                     l.update(input, rng);
                 }
-                if let (Some(f), Some(r)) = (s.imu.as_mut(), ImuInput::range_of(input)) {
-                    f.update(r);
+                if let Some(r) = ImuInput::of(input) {
+                    for f in [s.imu.as_mut(), s.imu_label.as_mut()].into_iter().flatten() {
+                        f.update(r);
+                    }
                 }
                 self.counts.ranges += 1;
             }
@@ -293,9 +299,13 @@ impl Tags {
         if let (Some(learner), Some(s)) = (self.learner.as_mut(), self.tags.get(&w.rx)) {
             let lp = learner.params();
             let settled = w.t - s.first_input >= lp.settle_s;
-            if let Some(label) = s.label.as_ref().filter(|_| settled) {
+            // A tag without odometry is labelled by its range + IMU filter, once started.
+            let label = match s.imu_label.as_ref().filter(|_| s.last_odometry.is_none()) {
+                Some(f) => f.estimate(),
+                None => s.label.as_ref().map(TagTracker::estimate),
+            };
+            if let Some(e) = label.filter(|_| settled) {
                 if learner.wants() {
-                    let e = label.estimate();
                     let lp = learner.params();
                     if e.pos_std_m < lp.max_pos_std_m && e.heading_std_rad < lp.max_heading_std_rad
                     {
@@ -320,14 +330,15 @@ impl Tags {
         let dist = p.pop().unwrap_or_default();
         match self.entry(w.rx, w.t, rng) {
             Some(s) => {
-                s.filter.update(
-                    TagInput::Aoa {
-                        t: w.t,
-                        anchor: pos,
-                        dist: &dist,
-                    },
-                    rng,
-                );
+                let input = TagInput::Aoa {
+                    t: w.t,
+                    anchor: pos,
+                    dist: &dist,
+                };
+                s.filter.update(input, rng);
+                if let (Some(f), Some(a)) = (s.imu.as_mut(), ImuInput::of(input)) {
+                    f.update(a);
+                }
                 self.counts.aoa += 1;
             }
             None => self.counts.dropped += 1,
@@ -377,11 +388,22 @@ impl Tags {
             return;
         }
         let p = self.p.imu_filter;
+        let learning = self.learner.is_some();
         match self.entry(m.device, m.t, rng) {
             Some(s) => {
                 s.imu
                     .get_or_insert_with(|| ImuTagFilter::new(p))
                     .update(ImuInput::Imu(step));
+                if learning {
+                    s.imu_label
+                        .get_or_insert_with(|| {
+                            ImuTagFilter::new(ImuFilterParams {
+                                use_aoa: false,
+                                ..p
+                            })
+                        })
+                        .update(ImuInput::Imu(step));
+                }
                 self.counts.imu += 1;
             }
             None => self.counts.dropped += 1,

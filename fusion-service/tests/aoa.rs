@@ -377,3 +377,104 @@ fn the_service_learns_a_model_on_the_go() {
     );
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// A tag with an IMU and no odometry (the hand-held tag): `train-aoa --fused` labels its
+/// windows with its range + IMU filter's estimates, and learning on the go in `eval` does the
+/// same; the network learnt is then used by the IMU filter, which keeps the tag near its
+/// true pose.
+#[test]
+fn a_tag_with_an_imu_is_labelled_by_its_imu_filter_and_learns_its_antenna() {
+    let dir = std::env::temp_dir().join(format!("cirrus-aoa-imu-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let (c, t) = common::vacuum::write_scene_capture(&dir, "hand-held-tag", 30.0, 71);
+    let fused = dir.join("fused.safetensors");
+    let mut args = os(&["train-aoa"]);
+    args.extend([
+        c.as_os_str(),
+        "--fused".as_ref(),
+        "--out".as_ref(),
+        fused.as_os_str(),
+    ]);
+    args.extend(os(&["--hidden", "64,64", "--max-epochs", "6"]));
+    let (ok, _, err) = fusion(&args);
+    assert!(ok, "{err}");
+    // "…: N CIR windows of tag(s) [9], M labelled": the IMU filter settles within seconds.
+    let counts: Vec<u64> = err
+        .split("CIR windows of tag(s) [9], ")
+        .nth(1)
+        .and_then(|s| s.split(" labelled").next())
+        .into_iter()
+        .filter_map(|s| s.parse().ok())
+        .collect();
+    assert!(counts.first().is_some_and(|n| *n > 5000), "{err}");
+    let mut args = os(&["eval-aoa"]);
+    args.extend([
+        fused.as_os_str(),
+        c.as_os_str(),
+        "--truth".as_ref(),
+        t.as_os_str(),
+    ]);
+    let (ok, out, err) = fusion(&args);
+    assert!(ok, "{err}");
+    let single: f64 = out
+        .split("MAP error < 15°:")
+        .nth(1)
+        .and_then(|s| s.trim_start().split(' ').next())
+        .and_then(|s| s.parse().ok())
+        .unwrap_or_else(|| panic!("{out}"));
+    // Chance is 8.3 %: labels from ranges and the IMU teach the antenna.
+    assert!(single > 15.0, "{out}");
+
+    // On the go: no model at the start, the IMU filter's labels train one, and the IMU filter
+    // takes its AOA updates.
+    let config = dir.join("learn.toml");
+    std::fs::write(
+        &config,
+        "site = \"lab\"\n[map]\nreference = { surveyed = { \"1\" = [0.2, 0.2], \"2\" = [4.0, 0.2], \
+         \"3\" = [4.0, 4.1], \"4\" = [0.2, 4.1], \"5\" = [2.1, 4.1] } }\n[tags]\nids = [9]\n\
+         height_m = 1.0\nanchor_height_m = 0.9\nmin_accuracy = 0.3\n[tags.learn]\nout = \"learnt.safetensors\"\n\
+         keep_every = 1\nmin_samples = 3000\nretrain_after = 3000\nmin_interval_s = 10\n\
+         hidden = [64, 64]\nmax_epochs = 30\nbatch = 256\n",
+    )
+    .unwrap();
+    let tracks = dir.join("tracks.jsonl");
+    let mut args = os(&["eval"]);
+    args.extend([
+        c.as_os_str(),
+        "--config".as_ref(),
+        config.as_os_str(),
+        "--out".as_ref(),
+        tracks.as_os_str(),
+    ]);
+    let (ok, _, err) = fusion(&args);
+    assert!(ok, "{err}");
+    let lines: Vec<serde_json::Value> = std::fs::read_to_string(&tracks)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    let verdicts: Vec<_> = lines.iter().filter(|v| v["type"] == "aoa-model").collect();
+    assert!(
+        verdicts.iter().any(|v| v["accepted"] == true),
+        "a network was accepted: {verdicts:?}\n{err}"
+    );
+    assert!(aoa_updates(&err) > 1000, "{err}");
+    let truth =
+        cirrus_fusion::aoa::data::read_truth(&std::fs::read_to_string(&t).unwrap()).unwrap();
+    let truth = &truth[&DeviceId(9)];
+    let (mut se, mut n) = (0.0, 0);
+    for v in lines.iter().filter(|v| v["type"] == "tag") {
+        let time = v["t"].as_f64().unwrap();
+        if time < 10.0 {
+            continue;
+        }
+        let q = truth.at(time, 0.1).unwrap();
+        se += (v["x"].as_f64().unwrap() - q[0]).powi(2) + (v["y"].as_f64().unwrap() - q[1]).powi(2);
+        n += 1;
+    }
+    assert!(n > 100, "{n} tag poses after 10 s");
+    let rmse = (se / f64::from(n)).sqrt();
+    // The IMU filter alone reaches about 0.04 m here (docs/range-model.md).
+    assert!(rmse < 0.1, "tag RMSE {rmse:.3} m over {n} poses");
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -22,12 +22,11 @@ use std::time::Instant;
 use cirrus_fusion::aoa::data::{label, tag_cirs, PoseTrack, TagCir};
 use cirrus_fusion::aoa::eval::score;
 use cirrus_fusion::aoa::fused::{fused_poses, track_capture, FusedParams, TrackSetup};
-use cirrus_fusion::aoa::model::AoaNet;
-use cirrus_fusion::aoa::train::{train, Provenance, Sample, TrainParams};
+use cirrus_fusion::aoa::train::Sample;
 use cirrus_fusion::tag_tracker::{wrap_pi, Process, TagParams};
 use cirrus_protocol::capture::Capture;
 use cirrus_protocol::DeviceId;
-use cirrus_tests::pipeline::scene;
+use cirrus_tests::pipeline::{scene, train_aoa};
 use rand::SeedableRng;
 use rand_pcg::Pcg64Mcg;
 
@@ -42,42 +41,6 @@ fn simulate(seconds: f64, seed: u64) -> (Capture, BTreeMap<DeviceId, PoseTrack>)
 fn labelled(c: &Capture, poses: &BTreeMap<DeviceId, PoseTrack>) -> Vec<(TagCir, Sample)> {
     let (cirs, _) = tag_cirs(c, &[TAG]).expect("surveyed anchors");
     label(&cirs, poses, 0.1)
-}
-
-fn fit(samples: &[Sample], hidden: &[usize], epochs: usize, labels: &str) -> (AoaNet, f64, f64) {
-    let p = TrainParams {
-        hidden: hidden.to_vec(),
-        max_epochs: epochs,
-        ..TrainParams::default()
-    };
-    let provenance = Provenance {
-        antenna: "sim three-pulse".into(),
-        device: "dw1000".into(),
-        labels: labels.into(),
-        captures: vec!["vacuum-tag seeds 21-23".into()],
-    };
-    let t = Instant::now();
-    let mut epochs = 0;
-    let net = train(
-        samples,
-        &p,
-        &provenance,
-        &mut Pcg64Mcg::seed_from_u64(1),
-        &mut |e| {
-            epochs = e.epoch;
-            eprintln!(
-                "  epoch {:3}: validation loss {:.3}, {:.1} % < 15°",
-                e.epoch,
-                e.validation_loss,
-                100.0 * e.validation_below_15deg
-            );
-            std::ops::ControlFlow::Continue(())
-        },
-    )
-    .expect("training runs");
-    let secs = t.elapsed().as_secs_f64();
-    let rate = samples.len() as f64 * (1.0 - p.validation) * epochs as f64 / secs;
-    (net, secs, rate)
 }
 
 fn main() {
@@ -130,7 +93,8 @@ fn main() {
     let mut nets = Vec::new();
     for (name, data) in [("truth", &truth_train), ("fused", &fused_train)] {
         eprintln!("training on {name} labels");
-        let (net, secs, rate) = fit(data, &hidden, max_epochs, name);
+        let (net, secs, rate) =
+            train_aoa(data, &hidden, max_epochs, name, "vacuum-tag seeds 21-23");
         let s = score(&net, &test).expect("scores");
         println!(
             "| {name} | {:.1} % | {:.1} % | {:.1}° | {:.3} | {:.0} s, {} epochs | {:.0} |",

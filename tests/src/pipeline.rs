@@ -181,7 +181,11 @@ pub fn held_out_imu_tag_rmse(
     tag_height_m: f64,
 ) -> (f64, f64) {
     held_out_rmse(held, tag, |c, truth| {
-        cirrus_fusion::range_model::eval::imu_tag_rmse(c, tag, truth, model, filter, tag_height_m)
+        let setup = cirrus_fusion::imu_tag_filter::ImuTrackSetup {
+            range_model: model,
+            ..cirrus_fusion::imu_tag_filter::ImuTrackSetup::new(filter, tag_height_m)
+        };
+        cirrus_fusion::range_model::eval::imu_tag_rmse(c, tag, truth, &setup)
     })
 }
 
@@ -406,4 +410,52 @@ pub fn track_thesis(scene: Scene, params: &Params, seconds: f64, seed: u64) -> T
         _ => {}
     });
     out
+}
+
+/// The thesis' AOA network (hidden layers `hidden`, at most `epochs` epochs, seed 1) trained
+/// on `samples`, its provenance saying `labels` and `captures`; the epochs' progress on
+/// stderr. The network, the training's seconds and its samples per second.
+pub fn train_aoa(
+    samples: &[cirrus_fusion::aoa::train::Sample],
+    hidden: &[usize],
+    epochs: usize,
+    labels: &str,
+    captures: &str,
+) -> (cirrus_fusion::aoa::model::AoaNet, f64, f64) {
+    use cirrus_fusion::aoa::train::{train, Provenance, TrainParams};
+    use rand::SeedableRng;
+    let p = TrainParams {
+        hidden: hidden.to_vec(),
+        max_epochs: epochs,
+        ..TrainParams::default()
+    };
+    let provenance = Provenance {
+        antenna: "sim three-pulse".into(),
+        device: "dw1000".into(),
+        labels: labels.into(),
+        captures: vec![captures.into()],
+    };
+    let t = std::time::Instant::now();
+    let mut done = 0;
+    let net = train(
+        samples,
+        &p,
+        &provenance,
+        &mut rand_pcg::Pcg64Mcg::seed_from_u64(1),
+        &mut |e| {
+            done = e.epoch;
+            eprintln!(
+                "  epoch {:3}: validation loss {:.3}, {:.1} % < 15°",
+                e.epoch,
+                e.validation_loss,
+                100.0 * e.validation_below_15deg
+            );
+            std::ops::ControlFlow::Continue(())
+        },
+    )
+    .expect("training runs");
+    let secs = t.elapsed().as_secs_f64();
+    #[allow(clippy::cast_precision_loss)] // counts
+    let rate = samples.len() as f64 * (1.0 - p.validation) * done as f64 / secs;
+    (net, secs, rate)
 }

@@ -1,7 +1,8 @@
 //! Labels without motion capture (thesis P4 §6.3): run the tag filter with the odometry model
 //! and range updates only over a capture, and take its estimates as the tag's poses; the
 //! angle of each CIR then follows from eq. 4.27. The heading is observable from odometry and
-//! ranges once the tag has moved, so estimates count only once the filter has settled.
+//! ranges once the tag has moved, so estimates count only once the filter has settled. A tag
+//! with an IMU instead of wheels is labelled the same way by the range + IMU filter.
 
 use cirrus_protocol::capture::{Capture, Record};
 use cirrus_protocol::DeviceId;
@@ -12,6 +13,7 @@ use std::collections::BTreeMap;
 use super::data::{tag_cirs, DataError, PoseTrack};
 use super::features;
 use super::model::AoaNet;
+use crate::imu_tag_filter::{ImuFilterParams, ImuTrackSetup};
 use crate::range_model::{PairModel, RangeModel};
 use crate::tag_tracker::{Process, RangeExpectation, TagEstimate, TagInput, TagParams, TagTracker};
 use crate::thesis_tracker::Area;
@@ -19,8 +21,11 @@ use crate::thesis_tracker::Area;
 /// How the fused labels are made.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct FusedParams {
-    /// The filter (its process is forced to odometry, AOA updates off).
+    /// The filter of a tag with wheel odometry (its process is forced to odometry, AOA
+    /// updates off).
     pub filter: TagParams,
+    /// The filter of a tag with an IMU and no odometry (AOA updates off).
+    pub imu_filter: ImuFilterParams,
     /// Standard deviation assumed for every range, m.
     pub range_std_m: f64,
     /// Seconds from the first record before estimates count.
@@ -39,12 +44,26 @@ impl Default for FusedParams {
     fn default() -> Self {
         Self {
             filter: TagParams::default(),
+            imu_filter: ImuFilterParams::default(),
             range_std_m: 0.1,
             settle_s: 5.0,
             max_pos_std_m: 0.15,
             max_heading_std_rad: 15f64.to_radians(),
             margin_m: 0.5,
             tag_height_m: 0.1,
+        }
+    }
+}
+
+impl FusedParams {
+    /// A track of the estimates that count as labels: from `settle_s` after `t0`, within the
+    /// standard deviations.
+    fn keep(&self, t0: f64, track: &mut PoseTrack, e: &TagEstimate) {
+        if e.t - t0 >= self.settle_s
+            && e.pos_std_m < self.max_pos_std_m
+            && e.heading_std_rad < self.max_heading_std_rad
+        {
+            track.poses.push((e.t, [e.x, e.y, e.heading]));
         }
     }
 }
@@ -71,14 +90,29 @@ pub fn fused_poses(
         tag_height_m: p.tag_height_m,
         ..TrackSetup::new(filter)
     };
-    track_capture(capture, tag, &setup, rng, |e| {
-        if e.t - t0 >= p.settle_s
-            && e.pos_std_m < p.max_pos_std_m
-            && e.heading_std_rad < p.max_heading_std_rad
-        {
-            track.poses.push((e.t, [e.x, e.y, e.heading]));
-        }
-    })?;
+    track_capture(capture, tag, &setup, rng, |e| p.keep(t0, &mut track, e))?;
+    Ok(track)
+}
+
+/// The poses of `tag`, a tag with an IMU and no odometry, as the range + IMU filter
+/// ([`crate::imu_tag_filter`]) estimates them over `capture` without AOA, one per input once
+/// settled: labels as [`fused_poses`]', the IMU in the odometry's place.
+pub fn imu_fused_poses(
+    capture: &Capture,
+    tag: DeviceId,
+    p: &FusedParams,
+) -> Result<PoseTrack, DataError> {
+    let filter = ImuFilterParams {
+        use_aoa: false,
+        ..p.imu_filter
+    };
+    let mut track = PoseTrack::default();
+    let t0 = capture.records.first().map_or(0.0, Record::t);
+    let setup = ImuTrackSetup {
+        range_std_m: p.range_std_m,
+        ..ImuTrackSetup::new(filter, p.tag_height_m)
+    };
+    crate::imu_tag_filter::track_capture(capture, tag, &setup, |e| p.keep(t0, &mut track, e))?;
     Ok(track)
 }
 
@@ -115,6 +149,38 @@ impl<'a> TrackSetup<'a> {
     }
 }
 
+/// A network's distributions of the CIR windows one tag received in a capture, computed in
+/// batches up front and handed out as the capture's records are read.
+#[derive(Debug, Default)]
+pub struct CirDists {
+    dists: std::collections::VecDeque<Vec<f32>>,
+}
+
+impl CirDists {
+    /// The distributions of `tag`'s CIR windows in `capture` by `net`; none without a net.
+    pub fn new(capture: &Capture, tag: DeviceId, net: Option<&AoaNet>) -> Result<Self, DataError> {
+        let mut dists = std::collections::VecDeque::new();
+        if let Some(net) = net {
+            let (cirs, _) = tag_cirs(capture, &[tag])?;
+            let rows: Vec<_> = cirs.iter().map(|c| features::raw(&c.window)).collect();
+            for chunk in rows.chunks(4096) {
+                dists.extend(
+                    net.predict(chunk)
+                        .map_err(|e| DataError::Model(e.to_string()))?,
+                );
+            }
+        }
+        Ok(Self { dists })
+    }
+
+    /// The distribution of `c`, the next of the tag's CIRs in record order; `None` for a CIR
+    /// whose window the CIR does not hold (`tag_cirs` skipped it), or without a net.
+    pub fn next(&mut self, c: &cirrus_protocol::capture::CirRecord) -> Option<Vec<f32>> {
+        cirrus_edge::node::window(c.fp_index, c.first_index, &c.samples)?;
+        self.dists.pop_front()
+    }
+}
+
 /// Run the tag filter over `capture` for `tag` as `setup` says: its odometry, its ranges to
 /// the anchors and, with a network, the AOA distribution of every CIR it received.
 /// `estimate` sees the filter's estimate after every input.
@@ -145,18 +211,7 @@ pub fn track_capture(
         margin_m,
     )
     .ok_or(DataError::NoPosition(tag))?;
-    // The network's distributions of the tag's CIRs, in record order.
-    let mut dists = std::collections::VecDeque::new();
-    if let Some(net) = net {
-        let (cirs, _) = tag_cirs(capture, &[tag])?;
-        let rows: Vec<_> = cirs.iter().map(|c| features::raw(&c.window)).collect();
-        for chunk in rows.chunks(4096) {
-            dists.extend(
-                net.predict(chunk)
-                    .map_err(|e| DataError::Model(e.to_string()))?,
-            );
-        }
-    }
+    let mut dists = CirDists::new(capture, tag, net)?;
     let mut f = TagTracker::new(filter, area, rng);
     let mut last_odometry: Option<f64> = None;
     for r in &capture.records {
@@ -193,12 +248,8 @@ pub fn track_capture(
                     rng,
                 )
             }
-            Record::Cir(c) if c.rx == tag && net.is_some() => {
-                // tag_cirs kept the CIRs whose window was complete, in this order.
-                if cirrus_edge::node::window(c.fp_index, c.first_index, &c.samples).is_none() {
-                    continue;
-                }
-                let Some(d) = dists.pop_front() else { continue };
+            Record::Cir(c) if c.rx == tag => {
+                let Some(d) = dists.next(c) else { continue };
                 f.update(
                     TagInput::Aoa {
                         t: c.t,

@@ -206,27 +206,16 @@ pub fn tag_rmse(
     Ok(scoring.rmse())
 }
 
-/// Run the range + IMU tag filter [`crate::imu_tag_filter`] with `params` over `capture`,
-/// with `model` or with the geometric range and [`TagsParams`](crate::tags::TagsParams)'
-/// default std (0.1 m), and score its estimates from [`TAG_SETTLE_S`] after the first record
-/// against `truth`. For tags with an IMU and no odometry; deterministic.
+/// Run the range + IMU tag filter [`crate::imu_tag_filter`] over `capture` as `setup` says
+/// and score its estimates from [`TAG_SETTLE_S`] after the first record against `truth`. For
+/// tags with an IMU and no odometry; deterministic.
 pub fn imu_tag_rmse(
     capture: &cirrus_protocol::capture::Capture,
     tag: cirrus_protocol::DeviceId,
     truth: &crate::aoa::data::PoseTrack,
-    model: Option<&RangeModel>,
-    params: crate::imu_tag_filter::ImuFilterParams,
-    tag_height_m: f64,
+    setup: &crate::imu_tag_filter::ImuTrackSetup<'_>,
 ) -> Result<TagRmse, crate::aoa::data::DataError> {
-    use crate::imu_tag_filter::{track_capture, ImuTrackSetup};
-
-    let setup = ImuTrackSetup {
-        filter: params,
-        range_model: model,
-        range_std_m: crate::tags::TagsParams::default().range_std_m,
-        tag_height_m,
-    };
     let mut scoring = Scoring::new(capture, truth);
-    track_capture(capture, tag, &setup, |e| scoring.add(e))?;
+    crate::imu_tag_filter::track_capture(capture, tag, setup, |e| scoring.add(e))?;
     Ok(scoring.rmse())
 }
