@@ -64,6 +64,10 @@ pub struct ImuFilterParams {
     /// Acceleration the level IMU does not see (a hand's jolts, a tilt's share of gravity),
     /// white, m/s² per √Hz.
     pub unmodelled_acc: f64,
+    /// Turning the level IMU's gyroscope does not see (a tilted tag's z axis is not the
+    /// vertical), white, rad/s per √Hz: without it the heading's variance shrinks without
+    /// bound under AOA updates, and a confident mistake can no longer be undone.
+    pub unmodelled_turn: f64,
     /// The same without an IMU sample for `max_imu_gap_s`: the velocity is then held.
     pub no_imu_acc: f64,
     /// An IMU sample older than this no longer drives the process, s.
@@ -133,6 +137,7 @@ impl Default for ImuFilterParams {
         Self {
             imu: ImuParams::default(),
             unmodelled_acc: 0.1,
+            unmodelled_turn: 0.02,
             no_imu_acc: 2.0,
             max_imu_gap_s: 0.1,
             no_imu_turn: 0.5,
@@ -787,7 +792,7 @@ fn propagate(
             // The sensor's white noise: its per-sample variance over a sample period.
             let acc2 = p.imu.acc_std.powi(2) * sample_dt + p.unmodelled_acc.powi(2);
             white_acc(&mut q, acc2);
-            q[(TH, TH)] += p.imu.gyr_std.powi(2) * sample_dt * dt;
+            q[(TH, TH)] += (p.imu.gyr_std.powi(2) * sample_dt + p.unmodelled_turn.powi(2)) * dt;
         }
         None => {
             x[PX] += x[VX] * dt;

@@ -12,7 +12,8 @@
 //! 10 s, and over the first 10 s (the start, where ranges alone do not show the heading).
 //! `CIRRUS_AOA_HIDDEN` (e.g. `128,128`) changes the network, `CIRRUS_AOA_EPOCHS` the epochs
 //! at most (default 30), `CIRRUS_AOA_EVIDENCE` the filter's AOA evidence per second (default
-//! 10).
+//! 10). With `CIRRUS_AOA_NETS=DIR` the networks are saved there, and loaded instead of
+//! trained when they are there (their training time then shows as 0 s).
 
 // Printing the figures is this program's purpose.
 #![allow(clippy::print_stdout)]
@@ -134,10 +135,23 @@ fn main() {
     println!("| labels | % < 15° one CIR | % < 15° ten CIRs | median error | calibration error (ECE) | training |");
     println!("|---|---|---|---|---|---|");
     let mut nets: Vec<(&str, AoaNet)> = Vec::new();
+    let keep = std::env::var_os("CIRRUS_AOA_NETS").map(std::path::PathBuf::from);
     for (name, data) in [("truth", &truth_train), ("fused", &fused_train)] {
-        eprintln!("training on {name} labels");
-        let (net, secs, _) =
-            train_aoa(data, &hidden, max_epochs, name, "hand-held-tag seeds 71-73");
+        let path = keep
+            .as_ref()
+            .map(|d| d.join(format!("hand-held-{name}.safetensors")));
+        let (net, secs) = match path.as_ref().filter(|p| p.exists()) {
+            Some(p) => (AoaNet::load(p).expect("a saved network"), 0.0),
+            None => {
+                eprintln!("training on {name} labels");
+                let (net, secs, _) =
+                    train_aoa(data, &hidden, max_epochs, name, "hand-held-tag seeds 71-73");
+                if let Some(p) = &path {
+                    net.save(p).expect("saved");
+                }
+                (net, secs)
+            }
+        };
         let s = score(&net, &test).expect("scores");
         println!(
             "| {name} | {:.1} % | {:.1} % | {:.1}° | {:.3} | {:.0} s, {} epochs |",
