@@ -9,6 +9,7 @@ mod common;
 use common::fusion;
 
 use std::collections::BTreeMap;
+use std::path::Path;
 
 use cirrus_fusion::aoa::data::{label, tag_cirs, PoseTrack};
 use cirrus_fusion::aoa::model::{metadata_path, AoaNet, ModelError};
@@ -168,6 +169,41 @@ fn os<'a>(v: &[&'a str]) -> Vec<&'a std::ffi::OsStr> {
     v.iter().map(|s| std::ffi::OsStr::new(*s)).collect()
 }
 
+/// `fusion-service eval CAPTURE --config CONFIG --out TRACKS`, which must succeed: its stderr.
+fn eval(capture: &Path, config: &Path, tracks: &Path) -> String {
+    let mut args = os(&["eval"]);
+    args.extend([
+        capture.as_os_str(),
+        "--config".as_ref(),
+        config.as_os_str(),
+        "--out".as_ref(),
+        tracks.as_os_str(),
+    ]);
+    let (ok, _, err) = fusion(&args);
+    assert!(ok, "{err}");
+    err
+}
+
+/// The position RMSE of tag 9's `"tag"` lines in `tracks` after 10 s against the truth file
+/// `truth`, and how many lines it is over.
+fn tag_rmse(tracks: &Path, truth: &Path) -> (f64, u32) {
+    let truth =
+        cirrus_fusion::aoa::data::read_truth(&std::fs::read_to_string(truth).unwrap()).unwrap();
+    let truth = &truth[&DeviceId(9)];
+    let (mut se, mut n) = (0.0, 0);
+    for line in std::fs::read_to_string(tracks).unwrap().lines() {
+        let v: serde_json::Value = serde_json::from_str(line).unwrap();
+        if v["type"] != "tag" || v["t"].as_f64().unwrap() < 10.0 {
+            continue;
+        }
+        assert_eq!(v["id"], "9");
+        let q = truth.at(v["t"].as_f64().unwrap(), 0.1).unwrap();
+        se += (v["x"].as_f64().unwrap() - q[0]).powi(2) + (v["y"].as_f64().unwrap() - q[1]).powi(2);
+        n += 1;
+    }
+    ((se / f64::from(n.max(1))).sqrt(), n)
+}
+
 #[test]
 fn the_commands_train_with_truth_or_fused_labels_and_score() {
     let dir = std::env::temp_dir().join(format!("cirrus-aoa-cli-{}", std::process::id()));
@@ -233,43 +269,18 @@ fn the_commands_train_with_truth_or_fused_labels_and_score() {
     };
     let config = dir.join("tags.toml");
     let tracks = dir.join("tracks.jsonl");
-    let eval = |toml: String| {
+    let run = |toml: String| {
         std::fs::write(&config, toml).unwrap();
-        let mut args = os(&["eval"]);
-        args.extend([
-            c1.as_os_str(),
-            "--config".as_ref(),
-            config.as_os_str(),
-            "--out".as_ref(),
-            tracks.as_os_str(),
-        ]);
-        let (ok, _, err) = fusion(&args);
-        assert!(ok, "{err}");
-        err
+        eval(&c1, &config, &tracks)
     };
-    eval(tags_toml(""));
-    let truth =
-        cirrus_fusion::aoa::data::read_truth(&std::fs::read_to_string(&t1).unwrap()).unwrap();
-    let truth = &truth[&DeviceId(9)];
-    let (mut se, mut n) = (0.0, 0);
-    for line in std::fs::read_to_string(&tracks).unwrap().lines() {
-        let v: serde_json::Value = serde_json::from_str(line).unwrap();
-        if v["type"] != "tag" || v["t"].as_f64().unwrap() < 10.0 {
-            continue;
-        }
-        assert_eq!(v["id"], "9");
-        let t = v["t"].as_f64().unwrap();
-        let q = truth.at(t, 0.1).unwrap();
-        se += (v["x"].as_f64().unwrap() - q[0]).powi(2) + (v["y"].as_f64().unwrap() - q[1]).powi(2);
-        n += 1;
-    }
+    run(tags_toml(""));
+    let (rmse, n) = tag_rmse(&tracks, &t1);
     assert!(n > 100, "{n} tag poses after 10 s");
-    let rmse = (se / f64::from(n)).sqrt();
     assert!(rmse < 0.2, "tag RMSE {rmse:.3} m over {n} poses");
-    let err = eval(tags_toml("model = \"m.safetensors\"\nmin_accuracy = 0.0\n"));
+    let err = run(tags_toml("model = \"m.safetensors\"\nmin_accuracy = 0.0\n"));
     assert!(aoa_updates(&err) > 10_000, "{err}");
     // The guard: a model whose validation share is below `min_accuracy` is not used.
-    let err = eval(tags_toml("model = \"m.safetensors\"\nmin_accuracy = 1.0\n"));
+    let err = run(tags_toml("model = \"m.safetensors\"\nmin_accuracy = 1.0\n"));
     assert_eq!(aoa_updates(&err), 0, "{err}");
 
     // Without motion capture: labels from the range + odometry filter.
@@ -339,16 +350,7 @@ fn the_service_learns_a_model_on_the_go() {
     )
     .unwrap();
     let tracks = dir.join("tracks.jsonl");
-    let mut args = os(&["eval"]);
-    args.extend([
-        c.as_os_str(),
-        "--config".as_ref(),
-        config.as_os_str(),
-        "--out".as_ref(),
-        tracks.as_os_str(),
-    ]);
-    let (ok, _, err) = fusion(&args);
-    assert!(ok, "{err}");
+    let err = eval(&c, &config, &tracks);
     let verdicts: Vec<serde_json::Value> = std::fs::read_to_string(&tracks)
         .unwrap()
         .lines()
@@ -438,16 +440,7 @@ fn a_tag_with_an_imu_is_labelled_by_its_imu_filter_and_learns_its_antenna() {
     )
     .unwrap();
     let tracks = dir.join("tracks.jsonl");
-    let mut args = os(&["eval"]);
-    args.extend([
-        c.as_os_str(),
-        "--config".as_ref(),
-        config.as_os_str(),
-        "--out".as_ref(),
-        tracks.as_os_str(),
-    ]);
-    let (ok, _, err) = fusion(&args);
-    assert!(ok, "{err}");
+    let err = eval(&c, &config, &tracks);
     let lines: Vec<serde_json::Value> = std::fs::read_to_string(&tracks)
         .unwrap()
         .lines()
@@ -459,21 +452,8 @@ fn a_tag_with_an_imu_is_labelled_by_its_imu_filter_and_learns_its_antenna() {
         "a network was accepted: {verdicts:?}\n{err}"
     );
     assert!(aoa_updates(&err) > 1000, "{err}");
-    let truth =
-        cirrus_fusion::aoa::data::read_truth(&std::fs::read_to_string(&t).unwrap()).unwrap();
-    let truth = &truth[&DeviceId(9)];
-    let (mut se, mut n) = (0.0, 0);
-    for v in lines.iter().filter(|v| v["type"] == "tag") {
-        let time = v["t"].as_f64().unwrap();
-        if time < 10.0 {
-            continue;
-        }
-        let q = truth.at(time, 0.1).unwrap();
-        se += (v["x"].as_f64().unwrap() - q[0]).powi(2) + (v["y"].as_f64().unwrap() - q[1]).powi(2);
-        n += 1;
-    }
+    let (rmse, n) = tag_rmse(&tracks, &t);
     assert!(n > 100, "{n} tag poses after 10 s");
-    let rmse = (se / f64::from(n)).sqrt();
     // The IMU filter alone reaches about 0.04 m here (docs/range-model.md).
     assert!(rmse < 0.1, "tag RMSE {rmse:.3} m over {n} poses");
     let _ = std::fs::remove_dir_all(&dir);
