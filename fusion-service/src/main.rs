@@ -597,8 +597,8 @@ fn eval(path: &Path, config: &Config, out_path: &Path, strict: bool) -> Result<(
     if !ev.core().params().tags.ids.is_empty() {
         let t = ev.core().tag_counts();
         eprintln!(
-            "fusion-service: tags: {} AOA, {} range and {} odometry updates, {} inputs dropped",
-            t.aoa, t.ranges, t.odometry, t.dropped
+            "fusion-service: tags: {} AOA ({} applied by IMU filters), {} range and {} odometry updates, {} inputs dropped",
+            t.aoa, t.imu_aoa, t.ranges, t.odometry, t.dropped
         );
     }
     Ok(())

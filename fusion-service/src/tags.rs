@@ -1,9 +1,10 @@
 //! The site's tags in the fusion core: one [`TagTracker`] per configured tag, fed with the
 //! tag's wheel odometry, its ranges to located anchors and — with an angle-of-arrival model —
 //! the AOA distribution of every CIR window it received from a located anchor. A tag that
-//! sends IMU samples also gets an [`ImuTagFilter`] (ranges + IMU + AOA, its biases estimated); while
-//! the tag sends no odometry, its pose is that filter's once it has started. Ranges that
-//! involve a tag never reach the network map (a tag moves; the map is of fixed radios).
+//! sends IMU samples also gets an [`ImuTagFilter`] (ranges + IMU + AOA, its biases
+//! estimated); while the tag sends no odometry, its pose is that filter's once it has
+//! started. Ranges that involve a tag never reach the network map (a tag moves; the map is of
+//! fixed radios).
 //!
 //! A model is used only while it is trusted: from the start if its metadata's validation
 //! score reaches [`TagsParams::min_accuracy`], and — when learning on the go
@@ -89,6 +90,8 @@ pub struct TagCounts {
     pub odometry: u64,
     /// IMU samples applied.
     pub imu: u64,
+    /// AOA updates that moved an IMU filter's best hypothesis (of the `aoa` ones).
+    pub imu_aoa: u64,
     /// Inputs dropped: no map yet, the anchor not located, no model in use and no learning,
     /// or bad values.
     pub dropped: u64,
@@ -337,7 +340,9 @@ impl Tags {
                 };
                 s.filter.update(input, rng);
                 if let (Some(f), Some(a)) = (s.imu.as_mut(), ImuInput::of(input)) {
+                    let before = f.counts.aoa;
                     f.update(a);
+                    self.counts.imu_aoa += f.counts.aoa - before;
                 }
                 self.counts.aoa += 1;
             }
@@ -462,7 +467,7 @@ impl Tags {
         json!({"v": 1, "site": site, "model": model,
                "learning": self.learner.as_ref().map(Learner::status_json),
                "tags": tags,
-               "updates": {"aoa": c.aoa, "ranges": c.ranges, "odometry": c.odometry, "imu": c.imu, "dropped": c.dropped}})
+               "updates": {"aoa": c.aoa, "imu_aoa": c.imu_aoa, "ranges": c.ranges, "odometry": c.odometry, "imu": c.imu, "dropped": c.dropped}})
     }
 }
 

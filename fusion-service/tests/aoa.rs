@@ -452,6 +452,15 @@ fn a_tag_with_an_imu_is_labelled_by_its_imu_filter_and_learns_its_antenna() {
         "a network was accepted: {verdicts:?}\n{err}"
     );
     assert!(aoa_updates(&err) > 1000, "{err}");
+    // "… AOA (N applied by IMU filters)": the tag's pose comes from its IMU filter, which
+    // takes them.
+    let by_imu: u64 = err
+        .split("AOA (")
+        .nth(1)
+        .and_then(|s| s.split(' ').next())
+        .and_then(|s| s.parse().ok())
+        .unwrap_or_else(|| panic!("{err}"));
+    assert!(by_imu > 1000, "{err}");
     let (rmse, n) = tag_rmse(&tracks, &t);
     assert!(n > 100, "{n} tag poses after 10 s");
     // The IMU filter alone reaches about 0.04 m here (docs/range-model.md).
