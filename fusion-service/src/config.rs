@@ -992,3 +992,26 @@ fn collinear<'a>(points: impl IntoIterator<Item = &'a [f64; 3]>) -> bool {
         cross.iter().map(|c| c * c).sum::<f64>().sqrt() <= 1e-3
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_tags_aoa_settings_apply_to_both_filters() {
+        let text = "site = \"lab\"\n[tags]\nids = [9]\naoa = false\naoa_floor = 0.1\n\
+                    aoa_tempering = 0.5\naoa_evidence_hz = 0\n";
+        let c = Config::from_toml_str(text, None, &Overrides::default()).unwrap();
+        let (f, imu) = (&c.core.tags.filter, &c.core.tags.imu_filter);
+        assert!(!f.use_aoa && !imu.use_aoa);
+        assert_eq!((f.aoa_floor, imu.aoa_floor), (0.1, 0.1));
+        assert_eq!((f.aoa_tempering, imu.aoa_tempering), (0.5, 0.5));
+        assert_eq!((f.aoa_evidence_hz, imu.aoa_evidence_hz), (None, None));
+        // Defaults: the same in both.
+        let c = Config::from_toml_str("site = \"lab\"\n", None, &Overrides::default()).unwrap();
+        let (f, imu) = (&c.core.tags.filter, &c.core.tags.imu_filter);
+        assert_eq!(f.aoa_floor, imu.aoa_floor);
+        assert_eq!(f.aoa_evidence_hz, imu.aoa_evidence_hz);
+        assert_eq!(f.use_aoa, imu.use_aoa);
+    }
+}
