@@ -302,21 +302,26 @@ impl Tags {
         if let (Some(learner), Some(s)) = (self.learner.as_mut(), self.tags.get(&w.rx)) {
             let lp = learner.params();
             let settled = w.t - s.first_input >= lp.settle_s;
-            // A tag without odometry is labelled by its range + IMU filter, once started.
-            let label = match s.imu_label.as_ref().filter(|_| s.last_odometry.is_none()) {
-                Some(f) => f.estimate(),
-                None => s.label.as_ref().map(TagTracker::estimate),
+            // A tag without odometry is labelled by its range + IMU filter, once started. The
+            // estimate (a thousand particles' for the other) only for the windows kept.
+            let imu = s.imu_label.as_ref().filter(|_| s.last_odometry.is_none());
+            let ready = match imu {
+                Some(f) => f.hypotheses() > 0,
+                None => s.label.is_some(),
             };
-            if let Some(e) = label.filter(|_| settled) {
-                if learner.wants() {
-                    let lp = learner.params();
-                    if e.pos_std_m < lp.max_pos_std_m && e.heading_std_rad < lp.max_heading_std_rad
-                    {
-                        learner.keep(Sample {
-                            features: features::raw(&w.samples),
-                            angle: angle_of([e.x, e.y, e.heading], pos),
-                        });
-                    }
+            if settled && ready && learner.wants() {
+                let e = match imu {
+                    Some(f) => f.estimate(),
+                    None => s.label.as_ref().map(TagTracker::estimate),
+                };
+                let lp = learner.params();
+                if let Some(e) = e.filter(|e| {
+                    e.pos_std_m < lp.max_pos_std_m && e.heading_std_rad < lp.max_heading_std_rad
+                }) {
+                    learner.keep(Sample {
+                        features: features::raw(&w.samples),
+                        angle: angle_of([e.x, e.y, e.heading], pos),
+                    });
                 }
             }
         }

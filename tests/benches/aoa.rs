@@ -26,7 +26,7 @@ use cirrus_fusion::aoa::train::Sample;
 use cirrus_fusion::tag_tracker::{wrap_pi, Process, TagParams};
 use cirrus_protocol::capture::Capture;
 use cirrus_protocol::DeviceId;
-use cirrus_tests::pipeline::{scene, train_aoa};
+use cirrus_tests::pipeline::{hidden_layers, scene, train_aoa};
 use rand::SeedableRng;
 use rand_pcg::Pcg64Mcg;
 
@@ -48,10 +48,7 @@ fn main() {
         .ok()
         .and_then(|s| s.parse().ok())
         .unwrap_or(40.0);
-    let hidden: Vec<usize> = std::env::var("CIRRUS_AOA_HIDDEN")
-        .ok()
-        .map(|s| s.split(',').filter_map(|x| x.trim().parse().ok()).collect())
-        .unwrap_or_else(|| vec![800, 400, 400]);
+    let (hidden, layers) = hidden_layers();
     let max_epochs: usize = std::env::var("CIRRUS_AOA_EPOCHS")
         .ok()
         .and_then(|s| s.parse().ok())
@@ -79,11 +76,7 @@ fn main() {
         truth_train.len(),
         fused_train.len(),
         test.len(),
-        hidden
-            .iter()
-            .map(ToString::to_string)
-            .collect::<Vec<_>>()
-            .join("-")
+        layers
     );
     println!();
     println!("at most {max_epochs} epochs");

@@ -32,7 +32,7 @@ use cirrus_fusion::imu_tag_filter::{track_capture, ImuFilterParams, ImuTrackSetu
 use cirrus_fusion::tag_tracker::wrap_pi;
 use cirrus_protocol::capture::Capture;
 use cirrus_protocol::DeviceId;
-use cirrus_tests::pipeline::{env_or, median, simulate_tags, train_aoa};
+use cirrus_tests::pipeline::{env_or, hidden_layers, median, simulate_tags, train_aoa};
 
 const TAG: DeviceId = DeviceId(9);
 const TAG_HEIGHT_M: f64 = 1.0;
@@ -75,10 +75,7 @@ fn filter_rmse(held: &[Set], setup: &ImuTrackSetup<'_>) -> ((f64, f64), (f64, f6
 
 fn main() {
     let seconds: f64 = env_or("CIRRUS_AOA_SECONDS", 40.0);
-    let hidden: Vec<usize> = std::env::var("CIRRUS_AOA_HIDDEN")
-        .ok()
-        .map(|s| s.split(',').filter_map(|x| x.trim().parse().ok()).collect())
-        .unwrap_or_else(|| vec![800, 400, 400]);
+    let (hidden, layers) = hidden_layers();
     let max_epochs: usize = env_or("CIRRUS_AOA_EPOCHS", 30);
     let evidence: f64 = env_or("CIRRUS_AOA_EVIDENCE", 10.0);
     let train_sets: Vec<Set> = (71..=73)
@@ -120,11 +117,7 @@ fn main() {
         truth_train.len(),
         fused_train.len(),
         test.len(),
-        hidden
-            .iter()
-            .map(ToString::to_string)
-            .collect::<Vec<_>>()
-            .join("-")
+        layers
     );
     println!(
         "fused labels against the truth: median error {:.2}°, {:.1} % within 5°",

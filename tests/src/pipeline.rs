@@ -459,3 +459,18 @@ pub fn train_aoa(
     let rate = samples.len() as f64 * (1.0 - p.validation) * done as f64 / secs;
     (net, secs, rate)
 }
+
+/// The AOA network's hidden layers from `CIRRUS_AOA_HIDDEN` (e.g. `128,128`), the thesis'
+/// 800-400-400 without it; and their name as the benches print it ("800-400-400").
+pub fn hidden_layers() -> (Vec<usize>, String) {
+    let hidden: Vec<usize> = std::env::var("CIRRUS_AOA_HIDDEN")
+        .ok()
+        .map(|s| s.split(',').filter_map(|x| x.trim().parse().ok()).collect())
+        .unwrap_or_else(|| vec![800, 400, 400]);
+    let name = hidden
+        .iter()
+        .map(ToString::to_string)
+        .collect::<Vec<_>>()
+        .join("-");
+    (hidden, name)
+}
