@@ -587,3 +587,78 @@ fn a_hand_held_tags_imu_reads_the_derivatives_of_its_true_pose() {
     assert!(worst_heading < 0.01, "heading off by {worst_heading} rad");
     assert!(worst_acc < 0.02, "acceleration off by {worst_acc} m/s²");
 }
+
+#[test]
+fn a_tilting_hand_held_tags_imu_reads_its_rotation_and_specific_force() {
+    // Noise off, the tag rolling and pitching by up to 0.3 rad: the gyroscope minus its bias,
+    // integrated as a rotation from the true starting attitude, keeps the tag's frame, and
+    // that frame turns the accelerometer (minus its bias) into the room's: gravity plus the
+    // second difference of the true positions. Nothing here uses the simulator's Euler
+    // angles after the first sample.
+    let mut s = load("hand-held-tag.toml");
+    s.tags[0].acc_noise = 0.0;
+    s.tags[0].gyr_noise = 0.0;
+    s.tags[0].tilt_rad = 0.3;
+    let (acc_bias, gyr_bias) = (s.tags[0].acc_bias, s.tags[0].gyr_bias);
+    let robot = cirrus_edge::sim::motion::Robot::new(s.tags[0].clone());
+    let mut sim = Simulator::new(s).unwrap();
+    let ev = events(&mut sim, 20.0);
+    let truth: Vec<(f64, [f64; 2])> = ev
+        .iter()
+        .filter_map(|e| match e {
+            Event::Tag(p) => Some((p.t, [p.x, p.y])),
+            _ => None,
+        })
+        .collect();
+    let imu: Vec<_> = ev
+        .iter()
+        .filter_map(|e| match e {
+            Event::Imu(i) => Some(*i),
+            _ => None,
+        })
+        .collect();
+    let at = |t: f64| truth[truth.partition_point(|p| p.0 < t - 1e-9)].1;
+    let mut r = robot.hand_state(imu[0].t).unwrap().rotation();
+    let (mut worst_tilt, mut worst_acc): (f64, f64) = (0.0, 0.0);
+    let (mut max_tilt, mut max_side): (f64, f64) = (0.0, 0.0);
+    for w in imu.windows(2) {
+        let (a, b) = (&w[0], &w[1]);
+        // R ← R·exp([ω]×·dt), the midpoint rate, by Rodrigues' formula.
+        let wv = [0, 1, 2].map(|i| 0.5 * (a.gyr[i] + b.gyr[i]) - gyr_bias[i]);
+        let dt = b.t - a.t;
+        let th = (wv[0] * wv[0] + wv[1] * wv[1] + wv[2] * wv[2]).sqrt() * dt;
+        let k = wv.map(|x| x * dt / th.max(1e-300));
+        let kx = [[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]];
+        let mut e = [[0.0; 3]; 3];
+        for i in 0..3 {
+            for j in 0..3 {
+                let kk: f64 = (0..3).map(|l| kx[i][l] * kx[l][j]).sum();
+                e[i][j] = f64::from(u8::from(i == j)) + th.sin() * kx[i][j] + (1.0 - th.cos()) * kk;
+            }
+        }
+        r = [0, 1, 2].map(|i| [0, 1, 2].map(|j| (0..3).map(|l| r[i][l] * e[l][j]).sum()));
+        max_tilt = max_tilt.max(r[2][2].clamp(-1.0, 1.0).acos());
+        let tt = (b.t * 100.0).round() / 100.0;
+        if (b.t - tt).abs() < 1e-6 && tt > 1.0 && tt < 19.0 {
+            let truth_r = robot.hand_state(b.t).unwrap().rotation();
+            let dot: f64 = (0..3).map(|i| r[i][2] * truth_r[i][2]).sum();
+            worst_tilt = worst_tilt.max(dot.clamp(-1.0, 1.0).acos());
+            let f = [0, 1, 2].map(|i| b.acc[i] - acc_bias[i]);
+            let world = [0, 1, 2].map(|i| (0..3).map(|j| r[i][j] * f[j]).sum::<f64>());
+            let (p0, p1, p2) = (at(tt - 0.01), at(tt), at(tt + 0.01));
+            let expect = [
+                (p0[0] - 2.0 * p1[0] + p2[0]) / 1e-4,
+                (p0[1] - 2.0 * p1[1] + p2[1]) / 1e-4,
+                cirrus_edge::sim::GRAVITY_M_S2,
+            ];
+            for d in 0..3 {
+                worst_acc = worst_acc.max((world[d] - expect[d]).abs());
+            }
+            max_side = max_side.max(f[0].hypot(f[1]));
+        }
+    }
+    assert!(max_tilt > 0.25, "the tag tilted only {max_tilt} rad");
+    assert!(max_side > 2.0, "gravity shows only {max_side} m/s² on x, y");
+    assert!(worst_tilt < 0.005, "z axis off by {worst_tilt} rad");
+    assert!(worst_acc < 0.05, "specific force off by {worst_acc} m/s²");
+}

@@ -354,6 +354,24 @@ impl Simulator {
         }
     }
 
+    /// The azimuth of `other` in the frame of tag radio `r` at `me`, heading `heading`: in
+    /// its tilted frame when it is a hand-held tag that tilts.
+    fn azimuth(&self, r: usize, t: f64, me: [f64; 3], other: [f64; 3], heading: f64) -> f64 {
+        let tilted = self.radios[r]
+            .robot
+            .filter(|&i| self.robots[i].spec().tilt_rad > 0.0)
+            .and_then(|i| self.robots[i].hand_state(t));
+        match tilted {
+            Some(h) => {
+                let m = h.rotation();
+                let d = [0, 1, 2].map(|i| other[i] - me[i]);
+                let body = [0, 1, 2].map(|j| m[0][j] * d[0] + m[1][j] * d[1] + m[2][j] * d[2]);
+                body[1].atan2(body[0])
+            }
+            None => wrap_angle((other[1] - me[1]).atan2(other[0] - me[0]) - heading),
+        }
+    }
+
     fn process_chunk(&mut self, c0: f64, c1: f64) {
         for p in &mut self.people {
             p.forget_before(c0 - 1.0);
@@ -449,7 +467,7 @@ impl Simulator {
         }
         let direct_delay = paths[0].delay_ns;
         paths[0].gain *= unshadowed;
-        let alpha = heading.map(|h| wrap_angle((ptx[1] - prx[1]).atan2(ptx[0] - prx[0]) - h));
+        let alpha = heading.map(|h| self.azimuth(rx, t, prx, ptx, h));
         if let Some(a) = alpha {
             // The tag's antenna turns the direct pulse into its angle-dependent cluster; its
             // body attenuates what arrives from behind.
@@ -587,11 +605,12 @@ impl Simulator {
             let cover = channel::shadowing(pa, pb, s.pos, BODY_RADIUS, body_height(s.posture));
             extra_m += self.scene.ranging.body_extra_m * cover;
         }
+        let alphas = [(a, ha, pb, pa), (b, hb, pa, pb)]
+            .map(|(r, heading, other, me)| heading.map(|h| self.azimuth(r, t, me, other, h)));
         let rng = &mut self.range_rng;
         // A tag's angle-dependent bias (thesis P1/P2), repeatable except through its body.
-        for (heading, other, me) in [(ha, pb, pa), (hb, pa, pb)] {
-            if let Some(h) = heading {
-                let alpha = wrap_angle((other[1] - me[1]).atan2(other[0] - me[0]) - h);
+        for alpha in alphas {
+            if let Some(alpha) = alpha {
                 let block = channel::tag_body_blockage(alpha);
                 extra_m += channel::tag_range_bias(alpha) + 0.08 * block * standard_normal(rng);
             }
@@ -675,8 +694,9 @@ impl Simulator {
         }
     }
 
-    /// A level IMU on a hand-held tag: specific force and angular rate in the tag's frame
-    /// (x where it points, y to its left, z up), plus the spec's biases and white noise.
+    /// The IMU of a hand-held tag: specific force and angular rate in the tag's frame (x where
+    /// it points, y to its left, z up; rolled and pitched when the spec tilts it), plus the
+    /// spec's biases and white noise.
     fn imu(&mut self, i: usize, c0: f64, c1: f64) {
         let spec = self.robots[i].spec().clone();
         let dt = 1.0 / spec.imu_hz;
@@ -689,13 +709,21 @@ impl Simulator {
             let Some(h) = self.robots[i].hand_state(t) else {
                 return;
             };
-            let (s, c) = h.heading.sin_cos();
-            let truth_acc = [
-                c * h.acc[0] + s * h.acc[1],
-                -s * h.acc[0] + c * h.acc[1],
-                GRAVITY_M_S2,
-            ];
-            let truth_gyr = [0.0, 0.0, h.yaw_rate];
+            let (truth_acc, truth_gyr) = if spec.tilt_rad > 0.0 {
+                // Rᵀ·(p̈ + g), and the body rates of the Z-Y-X angles.
+                let m = h.rotation();
+                let f = [h.acc[0], h.acc[1], GRAVITY_M_S2];
+                let acc = [0, 1, 2].map(|j| m[0][j] * f[0] + m[1][j] * f[1] + m[2][j] * f[2]);
+                (acc, h.body_rate())
+            } else {
+                let (s, c) = h.heading.sin_cos();
+                let acc = [
+                    c * h.acc[0] + s * h.acc[1],
+                    -s * h.acc[0] + c * h.acc[1],
+                    GRAVITY_M_S2,
+                ];
+                (acc, [0.0, 0.0, h.yaw_rate])
+            };
             let rng = &mut self.odo_rng;
             let mut acc = [0.0; 3];
             let mut gyr = [0.0; 3];

@@ -366,7 +366,50 @@ pub struct HandState {
     pub heading: f64,
     /// Its rate of turn, rad/s.
     pub yaw_rate: f64,
+    /// Roll about its x axis, rad (Z-Y-X Euler angles: yaw `heading`, then pitch, then roll).
+    pub roll: f64,
+    /// Pitch about its y axis, rad.
+    pub pitch: f64,
+    /// Roll rate, rad/s.
+    pub roll_rate: f64,
+    /// Pitch rate, rad/s.
+    pub pitch_rate: f64,
 }
+
+impl HandState {
+    /// The tag's frame in the room's: columns its x, y and z axes (R = R_z(heading)·R_y(pitch)·R_x(roll)).
+    pub fn rotation(&self) -> [[f64; 3]; 3] {
+        attitude(self.heading, self.pitch, self.roll)
+    }
+
+    /// Angular rate in the tag's own frame (what a gyroscope reads), rad/s.
+    pub fn body_rate(&self) -> [f64; 3] {
+        let (sr, cr) = self.roll.sin_cos();
+        let (sp, cp) = self.pitch.sin_cos();
+        let (dr, dp, dy) = (self.roll_rate, self.pitch_rate, self.yaw_rate);
+        [
+            dr - dy * sp,
+            dp * cr + dy * sr * cp,
+            -dp * sr + dy * cr * cp,
+        ]
+    }
+}
+
+/// R_z(yaw)·R_y(pitch)·R_x(roll), rows by columns.
+pub fn attitude(yaw: f64, pitch: f64, roll: f64) -> [[f64; 3]; 3] {
+    let (sy, cy) = yaw.sin_cos();
+    let (sp, cp) = pitch.sin_cos();
+    let (sr, cr) = roll.sin_cos();
+    [
+        [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+        [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+        [-sp, cp * sr, cp * cr],
+    ]
+}
+
+/// Periods of a hand-held tag's roll and pitch, s.
+const ROLL_PERIOD_S: f64 = 4.3;
+const PITCH_PERIOD_S: f64 = 6.1;
 
 /// Period of a hand-held tag's sway about the walking direction, s.
 const SWAY_PERIOD_S: f64 = 7.0;
@@ -378,6 +421,7 @@ struct HandPath {
     ctrl: Vec<[f64; 2]>,
     seg_s: f64,
     sway: f64,
+    tilt: f64,
 }
 
 impl HandPath {
@@ -391,6 +435,7 @@ impl HandPath {
             ctrl: spec.waypoints.clone(),
             seg_s: mean_leg / spec.speed,
             sway: spec.sway_rad,
+            tilt: spec.tilt_rad,
         }
     }
 
@@ -441,12 +486,18 @@ impl HandPath {
             (0.0, 0.0)
         };
         let omega = TAU / SWAY_PERIOD_S;
+        let (wr, wp) = (TAU / ROLL_PERIOD_S, TAU / PITCH_PERIOD_S);
+        let (roll_amp, pitch_amp) = (self.tilt, 0.8 * self.tilt);
         HandState {
             pos,
             vel,
             acc,
             heading: travel + self.sway * (omega * t).sin(),
             yaw_rate: turn + self.sway * omega * (omega * t).cos(),
+            roll: roll_amp * (wr * t).sin(),
+            pitch: pitch_amp * (wp * t + 1.0).sin(),
+            roll_rate: roll_amp * wr * (wr * t).cos(),
+            pitch_rate: pitch_amp * wp * (wp * t + 1.0).cos(),
         }
     }
 }

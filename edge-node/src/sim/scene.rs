@@ -202,7 +202,8 @@ pub enum TagMotion {
     Robot,
     /// Carried by hand at a fixed height: a smooth path (the uniform cubic B-spline whose
     /// control points are the waypoints, looped, one segment per `mean leg / speed`), pointed
-    /// `sway_rad` either side of the walking direction (period 7 s), with a level IMU.
+    /// `sway_rad` either side of the walking direction (period 7 s), rolled and pitched by up
+    /// to `tilt_rad` (level by default), with an IMU.
     HandHeld,
 }
 
@@ -248,6 +249,10 @@ pub struct TagSpec {
     /// Hand-held: how far the tag is turned either side of the walking direction, rad.
     #[serde(default = "default_sway")]
     pub sway_rad: f64,
+    /// Hand-held: how far the tag rolls and pitches, rad (0: held level). Roll sways with a
+    /// 4.3 s period, pitch by 0.8 of it with a 6.1 s period.
+    #[serde(default)]
+    pub tilt_rad: f64,
     /// Hand-held: IMU samples per second.
     #[serde(default = "default_imu_hz")]
     pub imu_hz: f64,
@@ -647,12 +652,13 @@ impl Scene {
                     && t.acc_noise >= 0.0
                     && t.gyr_noise >= 0.0
                     && t.sway_rad.abs() <= 1.5
+                    && (0.0..=0.8).contains(&t.tilt_rad)
                     && finite(&t.acc_bias)
                     && finite(&t.gyr_bias))
                 {
                     return Err(invalid(
                         format!("tag[{i}]"),
-                        "imu_hz must lie in (0, 2000], noises must be ≥ 0, |sway_rad| ≤ 1.5, biases finite",
+                        "imu_hz must lie in (0, 2000], noises must be ≥ 0, |sway_rad| ≤ 1.5, tilt_rad in [0, 0.8], biases finite",
                     ));
                 }
             }
