@@ -69,13 +69,13 @@ fn labelled(
             // filter, and those with an IMU and no odometry, by the range + IMU filter.
             let wheels = cirrus_fusion::aoa::data::odometry_devices(&capture);
             let mut imus = cirrus_fusion::range_model::joint::imu_devices(&capture);
-            for (d, tilt) in cirrus_fusion::range_model::imu::imu_tilts(&capture) {
-                if tilt > cirrus_fusion::range_model::imu::MAX_TILT_RAD && !wheels.contains(&d) {
+            for (d, pitch) in cirrus_fusion::range_model::imu::imu_pitches(&capture) {
+                if pitch > cirrus_fusion::range_model::imu::MAX_PITCH_RAD && !wheels.contains(&d) {
                     eprintln!(
-                        "{}: tag {}'s IMU reads gravity {:.0}° off its z axis, and the range + IMU filter takes it as level: not labelled",
+                        "{}: tag {}'s IMU's x axis points {:.0}° up or down, and the range + IMU filter's heading is that of the x axis on the floor: not labelled",
                         capture_path.display(),
                         d.0,
-                        tilt.to_degrees()
+                        pitch.to_degrees()
                     );
                     imus.remove(&d);
                 }

@@ -39,12 +39,13 @@ use nalgebra::{SMatrix, SVector};
 use std::f64::consts::TAU;
 
 use crate::aoa::dist::bin_centre;
+use crate::imu_level::{Leveller, RawImu};
 use crate::range_model::imu::{ImuParams, ImuStep};
 use crate::tag_tracker::{wrap_pi, RangeExpectation, TagEstimate};
 
-type State = SVector<f64, 8>;
-type Cov = SMatrix<f64, 8, 8>;
-type Row = SMatrix<f64, 1, 8>;
+type State = SVector<f64, 10>;
+type Cov = SMatrix<f64, 10, 10>;
+type Row = SMatrix<f64, 1, 10>;
 
 const PX: usize = 0;
 const PY: usize = 1;
@@ -54,6 +55,9 @@ const TH: usize = 4;
 const BAX: usize = 5;
 const BAY: usize = 6;
 const BG: usize = 7;
+/// The levelling's error, as the acceleration it adds in the room's frame (x, y).
+const LX: usize = 8;
+const LY: usize = 9;
 
 /// Parameters of [`ImuTagFilter`].
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -79,6 +83,13 @@ pub struct ImuFilterParams {
     pub max_gap_s: f64,
     /// Prior standard deviation of the accelerometer's biases, m/s².
     pub acc_bias0: f64,
+    /// With levelling (`imu.level`): prior standard deviation of the levelling's error, as the
+    /// horizontal acceleration a wrong vertical adds (g per radian), in the room's frame,
+    /// m/s². A tilt error stays put in the room as the tag turns about the vertical, and the
+    /// levelling's slow pull and the gyroscope's biases move it: a random walk.
+    pub level_err0: f64,
+    /// … its random walk, m/s² per √s.
+    pub level_err_walk: f64,
     /// … of the gyroscope's bias, rad/s.
     pub gyr_bias0: f64,
     /// Floor of the starting position's and velocity's standard deviations, m and m/s.
@@ -143,6 +154,8 @@ impl Default for ImuFilterParams {
             no_imu_turn: 0.5,
             max_gap_s: 2.0,
             acc_bias0: 0.2,
+            level_err0: 0.2,
+            level_err_walk: 0.03,
             gyr_bias0: 0.02,
             start_pos_std: 0.1,
             start_vel_std: 0.3,
@@ -170,8 +183,11 @@ impl Default for ImuFilterParams {
 /// An input of [`ImuTagFilter`].
 #[derive(Debug, Clone, Copy)]
 pub enum ImuInput<'a> {
-    /// One IMU sample (level: the tag's x and y axes horizontal).
+    /// One IMU sample, levelled: the heading frame's acceleration and turn.
     Imu(ImuStep),
+    /// One three-axis IMU sample in the tag's frame, levelled by the filter
+    /// ([`crate::imu_level`], the settings `imu.level`; read as level without them).
+    Raw(RawImu),
     /// A range to an anchor.
     Range {
         /// Measurement time, s.
@@ -273,6 +289,8 @@ pub struct ImuTagFilter {
     started: f64,
     /// Time of the latest AOA input.
     last_aoa: Option<f64>,
+    /// The levelling of raw samples.
+    leveller: Option<Leveller>,
     /// Counters.
     pub counts: ImuFilterCounts,
 }
@@ -289,8 +307,34 @@ impl ImuTagFilter {
             imu_period: 0.005,
             started: f64::NAN,
             last_aoa: None,
+            leveller: None,
             counts: ImuFilterCounts::default(),
         }
+    }
+
+    /// A raw sample levelled (or read as level without `imu.level`); `None` when it is not
+    /// finite. The levelling runs blind (its slow time constant): what it gets wrong, the
+    /// state's levelling error (`LX`, `LY`) takes up from the ranges.
+    fn level(&mut self, raw: RawImu) -> Option<ImuStep> {
+        if !raw.is_finite() {
+            return None;
+        }
+        let Some(lp) = self.p.imu.level else {
+            return Some(ImuStep {
+                t: raw.t,
+                acc: [raw.acc[0], raw.acc[1]],
+                gyr: raw.gyr[2],
+            });
+        };
+        let l = self
+            .leveller
+            .get_or_insert_with(|| Leveller::new(lp))
+            .update(raw, None)?;
+        Some(ImuStep {
+            t: l.t,
+            acc: l.acc,
+            gyr: l.yaw_rate,
+        })
     }
 
     /// The parameters.
@@ -317,6 +361,12 @@ impl ImuTagFilter {
     /// Feed one input; the estimate after it, once started.
     pub fn update(&mut self, input: ImuInput<'_>) -> Option<TagEstimate> {
         match input {
+            ImuInput::Raw(raw) => {
+                return match self.level(raw) {
+                    Some(step) => self.update(ImuInput::Imu(step)),
+                    None => self.estimate(),
+                };
+            }
             ImuInput::Imu(s) => {
                 if !(s.t.is_finite() && s.acc.iter().all(|v| v.is_finite()) && s.gyr.is_finite()) {
                     return self.estimate();
@@ -508,6 +558,10 @@ impl ImuTagFilter {
                 p[(VY, VY)] = vel_var[1];
                 p[(TH, TH)] = (sector / 2.0).powi(2);
                 p[(BAX, BAX)] = self.p.acc_bias0.powi(2);
+                if self.p.imu.level.is_some() {
+                    p[(LX, LX)] = self.p.level_err0.powi(2);
+                    p[(LY, LY)] = self.p.level_err0.powi(2);
+                }
                 p[(BAY, BAY)] = self.p.acc_bias0.powi(2);
                 p[(BG, BG)] = self.p.gyr_bias0.powi(2);
                 Hypothesis {
@@ -770,15 +824,16 @@ fn propagate(
         Some(s) => {
             let (sn, cs) = x[TH].sin_cos();
             let (bx, by) = (s.acc[0] - x[BAX], s.acc[1] - x[BAY]);
-            let aw = [cs * bx - sn * by, sn * bx + cs * by];
+            // The levelling's error adds (x[LX], x[LY]) in the room's frame.
+            let aw = [cs * bx - sn * by - x[LX], sn * bx + cs * by - x[LY]];
             let half = 0.5 * dt * dt;
             x[PX] += x[VX] * dt + half * aw[0];
             x[PY] += x[VY] * dt + half * aw[1];
             x[VX] += aw[0] * dt;
             x[VY] += aw[1] * dt;
             x[TH] = wrap_pi(x[TH] + (s.gyr - x[BG]) * dt);
-            // ∂aw/∂θ = (−aw_y, aw_x); ∂aw/∂b_a = −R(θ).
-            let d_th = [-aw[1], aw[0]];
+            // ∂aw/∂θ = (−R(θ)b)_y, (R(θ)b)_x; ∂aw/∂b_a = −R(θ); ∂aw/∂l = −I.
+            let d_th = [-(sn * bx + cs * by), cs * bx - sn * by];
             let rot = [[cs, -sn], [sn, cs]];
             for (axis, (pi, vi)) in [(PX, VX), (PY, VY)].into_iter().enumerate() {
                 f[(pi, TH)] = half * d_th[axis];
@@ -788,6 +843,10 @@ fn propagate(
                 f[(vi, BAX)] = -dt * rot[axis][0];
                 f[(vi, BAY)] = -dt * rot[axis][1];
             }
+            f[(PX, LX)] = -half;
+            f[(PY, LY)] = -half;
+            f[(VX, LX)] = -dt;
+            f[(VY, LY)] = -dt;
             f[(TH, BG)] = -dt;
             // The sensor's white noise: its per-sample variance over a sample period.
             let acc2 = p.imu.acc_std.powi(2) * sample_dt + p.unmodelled_acc.powi(2);
@@ -804,6 +863,10 @@ fn propagate(
     q[(BAX, BAX)] += p.imu.acc_bias_walk.powi(2) * dt;
     q[(BAY, BAY)] += p.imu.acc_bias_walk.powi(2) * dt;
     q[(BG, BG)] += p.imu.gyr_bias_walk.powi(2) * dt;
+    if p.imu.level.is_some() {
+        q[(LX, LX)] += p.level_err_walk.powi(2) * dt;
+        q[(LY, LY)] += p.level_err_walk.powi(2) * dt;
+    }
     h.p = f * h.p * f.transpose() + q;
 }
 
@@ -921,10 +984,10 @@ pub fn track_capture(
     let mut pairs = std::collections::BTreeMap::new();
     for r in &capture.records {
         let e = match r {
-            Record::Imu(i) if i.device == tag => f.update(ImuInput::Imu(ImuStep {
+            Record::Imu(i) if i.device == tag => f.update(ImuInput::Raw(RawImu {
                 t: i.t,
-                acc: [i.acc[0], i.acc[1]],
-                gyr: i.gyr[2],
+                acc: i.acc,
+                gyr: i.gyr,
             })),
             Record::Range(g) if g.a == tag || g.b == tag => {
                 let other = if g.a == tag { g.b } else { g.a };
@@ -1036,7 +1099,6 @@ mod tests {
     /// `seconds` of `walk`: a 200 Hz IMU with `BIAS` and noise (0.05 m/s², 0.005 rad/s), 100
     /// ranges a second in turn to the five anchors with 3 cm noise and `biased` by `bias`;
     /// the filter told of that bias with `model`. `extra` is fed at its time.
-    #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)] // sample counts
     fn run(
         walk: &Walk,
         seconds: f64,
@@ -1044,6 +1106,22 @@ mod tests {
         model: bool,
         extra: Option<(f64, [f64; 2], f64)>,
         p: ImuFilterParams,
+    ) -> Run {
+        run_tilted(walk, seconds, biased, model, extra, p, None)
+    }
+
+    /// [`run`], the IMU's three axes fed raw with the tag rolling by up to `tilt` rad (period
+    /// 4.3 s) and pitching by 0.8 of it (6.1 s), the gyroscope's x and y biased by 0.002 and
+    /// −0.001 rad/s.
+    #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)] // sample counts
+    fn run_tilted(
+        walk: &Walk,
+        seconds: f64,
+        biased: bool,
+        model: bool,
+        extra: Option<(f64, [f64; 2], f64)>,
+        p: ImuFilterParams,
+        tilt: Option<f64>,
     ) -> Run {
         let mut rng = Pcg64Mcg::seed_from_u64(7);
         let mut n = || -> f64 { StandardNormal.sample(&mut rng) };
@@ -1055,15 +1133,49 @@ mod tests {
             let t = i as f64 / 200.0;
             let (pos, _, acc, th, dth) = walk.at(t);
             let (s, c) = th.sin_cos();
-            let imu = ImuStep {
-                t,
-                acc: [
-                    c * acc[0] + s * acc[1] + BIAS[0] + 0.05 * n(),
-                    -s * acc[0] + c * acc[1] + BIAS[1] + 0.05 * n(),
-                ],
-                gyr: dth + BIAS[2] + 0.005 * n(),
-            };
-            f.update(ImuInput::Imu(imu));
+            match tilt {
+                None => {
+                    let imu = ImuStep {
+                        t,
+                        acc: [
+                            c * acc[0] + s * acc[1] + BIAS[0] + 0.05 * n(),
+                            -s * acc[0] + c * acc[1] + BIAS[1] + 0.05 * n(),
+                        ],
+                        gyr: dth + BIAS[2] + 0.005 * n(),
+                    };
+                    f.update(ImuInput::Imu(imu));
+                }
+                Some(tilt) => {
+                    use std::f64::consts::TAU;
+                    let (wr, wp) = (TAU / 4.3, TAU / 6.1);
+                    let (roll, droll) = (tilt * (wr * t).sin(), tilt * wr * (wr * t).cos());
+                    let (pitch, dpitch) = (
+                        0.8 * tilt * (wp * t + 1.0).sin(),
+                        0.8 * tilt * wp * (wp * t + 1.0).cos(),
+                    );
+                    // R = R_z(θ)·R_y(pitch)·R_x(roll); the IMU reads Rᵀ·(p̈ + g) and the
+                    // Z-Y-X angles' body rates.
+                    let (sp, cp) = pitch.sin_cos();
+                    let (sr, cr) = roll.sin_cos();
+                    let r = [
+                        [c * cp, c * sp * sr - s * cr, c * sp * cr + s * sr],
+                        [s * cp, s * sp * sr + c * cr, s * sp * cr - c * sr],
+                        [-sp, cp * sr, cp * cr],
+                    ];
+                    let fw = [acc[0], acc[1], crate::imu_level::GRAVITY_M_S2];
+                    let bias = [BIAS[0], BIAS[1], 0.0];
+                    let acc = [0, 1, 2].map(|j| {
+                        r[0][j] * fw[0] + r[1][j] * fw[1] + r[2][j] * fw[2] + bias[j] + 0.05 * n()
+                    });
+                    let rates = [
+                        droll - dth * sp + 0.002,
+                        dpitch * cr + dth * sr * cp - 0.001,
+                        -dpitch * sr + dth * cr * cp + BIAS[2],
+                    ];
+                    let gyr = rates.map(|w| w + 0.005 * n());
+                    f.update(ImuInput::Raw(RawImu { t, acc, gyr }));
+                }
+            }
             if i % 2 == 1 {
                 let a = (i / 2) % ANCHORS.len();
                 let anchor = ANCHORS[a];
@@ -1143,6 +1255,38 @@ mod tests {
                 "{v:?} vs {truth:?}"
             );
         }
+    }
+
+    #[test]
+    fn a_tilting_imu_is_levelled_and_tracked_as_well_as_a_level_one() {
+        // Rolled by up to 0.25 rad and pitched by up to 0.2: up to 2.4 m/s² of gravity on the
+        // accelerometer's x and y, which read as level would swamp the walk's accelerations.
+        let walk = Walk::new(0.1);
+        let p = ImuFilterParams::default();
+        let level = run(&walk, 40.0, false, false, None, p).rmse;
+        let tilted = run_tilted(&walk, 40.0, false, false, None, p, Some(0.25)).rmse;
+        let unlevelled = ImuFilterParams {
+            imu: ImuParams {
+                level: None,
+                ..p.imu
+            },
+            ..p
+        };
+        let misread = run_tilted(&walk, 40.0, false, false, None, unlevelled, Some(0.25)).rmse;
+        assert!(
+            tilted.0 < 0.03 && tilted.1 < 3f64.to_radians(),
+            "tilted: {} m / {}° (level {} m / {}°)",
+            tilted.0,
+            tilted.1.to_degrees(),
+            level.0,
+            level.1.to_degrees()
+        );
+        assert!(
+            misread.1 > 10f64.to_radians(),
+            "read as level: {} m / {}°",
+            misread.0,
+            misread.1.to_degrees()
+        );
     }
 
     #[test]

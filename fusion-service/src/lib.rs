@@ -12,6 +12,7 @@ pub mod core;
 pub mod daemon;
 pub mod demo;
 pub mod eval;
+pub mod imu_level;
 pub mod imu_tag_filter;
 pub mod map;
 pub mod mqtt;

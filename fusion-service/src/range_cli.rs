@@ -10,7 +10,7 @@ use cirrus_fusion::aoa::data::{read_truth, PoseTrack};
 use cirrus_fusion::range_model::data::{self, add_ranges, RangeSet};
 use cirrus_fusion::range_model::eval::{imu_tag_rmse, score, tag_rmse, TAG_SETTLE_S};
 use cirrus_fusion::range_model::fit::{fit, FitParams};
-use cirrus_fusion::range_model::imu::{imu_tilts, ImuParams, MAX_TILT_RAD};
+use cirrus_fusion::range_model::imu::{imu_pitches, ImuParams, MAX_PITCH_RAD};
 use cirrus_fusion::range_model::joint::{
     calibrate, samples, segments, CalibrateParams, JointParams, Segments,
 };
@@ -236,13 +236,13 @@ fn calibrate_without_truth(captures: &[PathBuf], out: &Path, o: &CalibrateOption
     let mut rng = Pcg64Mcg::seed_from_u64(o.seed);
     let started = Instant::now();
     for (capture, path) in loaded.iter().zip(captures) {
-        for (tag, tilt) in imu_tilts(capture) {
-            if tilt > MAX_TILT_RAD {
+        for (tag, pitch) in imu_pitches(capture) {
+            if pitch > MAX_PITCH_RAD {
                 eprintln!(
-                    "warning: {} tag {}: its IMU reads gravity {:.0}° off its z axis on average; the calibration takes the IMU as level, so its accelerations will be misread",
+                    "warning: {} tag {}: its IMU's x axis points {:.0}° up or down on average; the calibration's heading is that of the x axis on the floor, so it will be doubtful",
                     path.display(),
                     tag.0,
-                    tilt.to_degrees()
+                    pitch.to_degrees()
                 );
             }
         }
@@ -373,7 +373,7 @@ pub(crate) fn eval_range(
     };
     for ((capture, poses), path) in loaded.iter().zip(captures) {
         let with_odometry = cirrus_fusion::aoa::data::odometry_devices(capture);
-        let tilts = imu_tilts(capture);
+        let pitches = imu_pitches(capture);
         for (tag, truth) in poses {
             let (without, with, kind) = if with_odometry.contains(tag) {
                 (
@@ -381,13 +381,13 @@ pub(crate) fn eval_range(
                     tag_rmse(capture, *tag, truth, Some(&m), filter, tag_height_m, 1)?,
                     "ranges + odometry",
                 )
-            } else if let Some(tilt) = tilts.get(tag) {
-                if *tilt > MAX_TILT_RAD {
+            } else if let Some(pitch) = pitches.get(tag) {
+                if *pitch > MAX_PITCH_RAD {
                     println!(
-                        "  {} tag {}: its IMU reads gravity {:.0}° off its z axis, and the IMU filter takes it as level (not scored)",
+                        "  {} tag {}: its IMU's x axis points {:.0}° up or down, and the IMU filter's heading is that of the x axis on the floor (not scored)",
                         path.display(),
                         tag.0,
-                        tilt.to_degrees()
+                        pitch.to_degrees()
                     );
                     continue;
                 }

@@ -26,8 +26,8 @@ use crate::aoa::features;
 use crate::aoa::learn::{Job, LearnParams, Learner, Outcome, Verdict};
 use crate::aoa::model::AoaNet;
 use crate::aoa::train::Sample;
+use crate::imu_level::RawImu;
 use crate::imu_tag_filter::{ImuFilterParams, ImuInput, ImuTagFilter};
-use crate::range_model::imu::ImuStep;
 use crate::range_model::{PairModel, RangeModel};
 use crate::tag_tracker::{TagInput, TagParams, TagTracker};
 use crate::thesis_tracker::Area;
@@ -385,15 +385,14 @@ impl Tags {
         }
     }
 
-    /// One IMU sample of a tag (level: the accelerometer's x and y, the gyroscope's z are
-    /// used).
+    /// One IMU sample of a tag (three axes; the IMU filters level it).
     pub fn imu(&mut self, m: &Imu, rng: &mut impl Rng) {
-        let step = ImuStep {
+        let step = RawImu {
             t: m.t,
-            acc: [f64::from(m.acc[0]), f64::from(m.acc[1])],
-            gyr: f64::from(m.gyr[2]),
+            acc: m.acc.map(f64::from),
+            gyr: m.gyr.map(f64::from),
         };
-        if !(step.t.is_finite() && step.acc.iter().all(|v| v.is_finite()) && step.gyr.is_finite()) {
+        if !step.is_finite() {
             self.counts.dropped += 1;
             return;
         }
@@ -403,7 +402,7 @@ impl Tags {
             Some(s) => {
                 s.imu
                     .get_or_insert_with(|| ImuTagFilter::new(p))
-                    .update(ImuInput::Imu(step));
+                    .update(ImuInput::Raw(step));
                 if learning {
                     s.imu_label
                         .get_or_insert_with(|| {
@@ -412,7 +411,7 @@ impl Tags {
                                 ..p
                             })
                         })
-                        .update(ImuInput::Imu(step));
+                        .update(ImuInput::Raw(step));
                 }
                 self.counts.imu += 1;
             }

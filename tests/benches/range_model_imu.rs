@@ -13,6 +13,8 @@
 //! `CIRRUS_RANGE_KNOT` the spline's knot spacing (default 0.1 s, as `calibrate-range`),
 //! `CIRRUS_RANGE_ITERS` the joint's L-BFGS iterations (default 200), `CIRRUS_RANGE_ROUNDS`
 //! the rounds of model fit and joint refinement (default 1; `joint::calibrate`).
+//! `CIRRUS_SCENE=hand-held-tilted-tag.toml` runs the tag that rolls and pitches;
+//! `CIRRUS_IMU_LEVEL=off` reads its IMU as level (no levelling, `ImuParams::level`).
 
 // Printing the figures is this program's purpose.
 #![allow(clippy::print_stdout)]
@@ -41,9 +43,10 @@ const TAG: DeviceId = DeviceId(9);
 const TAG_HEIGHT_M: f64 = 1.0;
 const MAX_RANGES: usize = 25_000;
 
-const SCENE: &str = "hand-held-tag.toml";
-
 fn main() {
+    let scene: String = env_or("CIRRUS_SCENE", "hand-held-tag.toml".to_string());
+    let scene = scene.as_str();
+    let level = std::env::var("CIRRUS_IMU_LEVEL").map_or(true, |v| v != "off");
     let seconds: f64 = env_or("CIRRUS_RANGE_SECONDS", 90.0);
     let starts: usize = env_or("CIRRUS_RANGE_STARTS", 3);
     let knot_s: f64 = env_or("CIRRUS_RANGE_KNOT", 0.1);
@@ -57,7 +60,7 @@ fn main() {
         set: truth_set,
         test,
     } = range_data(
-        SCENE,
+        scene,
         seconds,
         (71..=73, [81, 82]),
         TAG_HEIGHT_M,
@@ -79,7 +82,15 @@ fn main() {
         starts,
         ..FitParams::default()
     };
-    let filter = ImuFilterParams::default();
+    let imu = ImuParams {
+        level: ImuParams::default().level.filter(|_| level),
+        ..ImuParams::default()
+    };
+    println!("scene {scene}, IMU levelled: {level}");
+    let filter = ImuFilterParams {
+        imu,
+        ..ImuFilterParams::default()
+    };
     let tag_rmse = |model: Option<&RangeModel>| {
         let (p, h) = held_out_imu_tag_rmse(&held, TAG, model, filter, TAG_HEIGHT_M);
         format!("{p:.3} m / {h:.1}°")
@@ -121,7 +132,6 @@ fn main() {
     let t = Instant::now();
     let mut rng = Pcg64Mcg::seed_from_u64(3);
     let captures: Vec<Capture> = train.iter().map(|(c, _)| c.clone()).collect();
-    let imu = ImuParams::default();
     let seg = segments(&captures, knot_s, TAG_HEIGHT_M, &imu, &mut rng).expect("trajectories");
     let start_secs = t.elapsed().as_secs_f64();
     let mut first_samples = samples(&seg.segments, TAG_HEIGHT_M);

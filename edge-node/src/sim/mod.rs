@@ -609,11 +609,9 @@ impl Simulator {
             .map(|(r, heading, other, me)| heading.map(|h| self.azimuth(r, t, me, other, h)));
         let rng = &mut self.range_rng;
         // A tag's angle-dependent bias (thesis P1/P2), repeatable except through its body.
-        for alpha in alphas {
-            if let Some(alpha) = alpha {
-                let block = channel::tag_body_blockage(alpha);
-                extra_m += channel::tag_range_bias(alpha) + 0.08 * block * standard_normal(rng);
-            }
+        for alpha in alphas.into_iter().flatten() {
+            let block = channel::tag_body_blockage(alpha);
+            extra_m += channel::tag_range_bias(alpha) + 0.08 * block * standard_normal(rng);
         }
         // A directional anchor antenna's bias toward the other end, in its own frame.
         for (me, here, there) in [(a, pa, pb), (b, pb, pa)] {

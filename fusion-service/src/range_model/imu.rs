@@ -18,15 +18,17 @@
 //! fixed) ([`start`]).
 
 use super::joint::{Spline, TimedRange};
+use crate::imu_level::{level, LevelParams, RawImu};
 
-/// How far from level an IMU may be before its planar reading is doubtful, rad (10°: the
-/// accelerometer's x and y then carry 17 % of gravity's 9.8 m/s² — far more than a walk's
-/// accelerations — unless it is removed, which a level model cannot).
-pub const MAX_TILT_RAD: f64 = 0.175;
+/// How far an IMU's x axis may point up or down before its heading is doubtful, rad (70°:
+/// levelling, [`crate::imu_level`], turns any roll and pitch into the heading frame, but the
+/// heading is that of the x axis projected onto the floor, which vanishes as it stands up).
+pub const MAX_PITCH_RAD: f64 = 1.22;
 
-/// Per device with IMU samples in `capture`: the angle between its mean specific force (at
-/// rest or on average, gravity) and its z axis, rad.
-pub fn imu_tilts(
+/// Per device with IMU samples in `capture`: the angle between its x axis and the floor,
+/// from its mean specific force (at rest or on average, gravity: pitch = asin(−f_x/|f|)), rad,
+/// as a magnitude.
+pub fn imu_pitches(
     capture: &cirrus_protocol::capture::Capture,
 ) -> std::collections::BTreeMap<cirrus_protocol::DeviceId, f64> {
     use cirrus_protocol::capture::Record;
@@ -45,12 +47,12 @@ pub fn imu_tilts(
     sums.into_iter()
         .map(|(id, s)| {
             let n = (s[0] * s[0] + s[1] * s[1] + s[2] * s[2]).sqrt();
-            let tilt = if n > 0.0 {
-                (s[2] / n).clamp(-1.0, 1.0).acos()
+            let pitch = if n > 0.0 {
+                (s[0] / n).clamp(-1.0, 1.0).asin().abs()
             } else {
-                std::f64::consts::PI
+                std::f64::consts::FRAC_PI_2
             };
-            (id, tilt)
+            (id, pitch)
         })
         .collect()
 }
@@ -79,6 +81,9 @@ pub struct ImuParams {
     pub gyr_bias_walk: f64,
     /// Spacing of the biases' knots, s.
     pub bias_knot_s: f64,
+    /// How the IMU is levelled ([`crate::imu_level`]): `None` takes it as level (its x and y
+    /// read the acceleration in the heading frame, its z the turn).
+    pub level: Option<LevelParams>,
 }
 
 impl Default for ImuParams {
@@ -91,6 +96,7 @@ impl Default for ImuParams {
             acc_bias_walk: 0.002,
             gyr_bias_walk: 0.0002,
             bias_knot_s: 5.0,
+            level: Some(LevelParams::default()),
         }
     }
 }
@@ -263,6 +269,32 @@ fn fix(ranges: &[TimedRange], t: f64, tag_height_m: f64, guess: [f64; 4]) -> Opt
         }
     }
     x.iter().all(|v| v.is_finite()).then_some(x)
+}
+
+/// The calibration's IMU samples from a tag's three-axis ones (by time): levelled with
+/// `p.level` — with the heading-frame acceleration of `along` where given (a starting
+/// trajectory), blind otherwise — or read as level.
+pub fn steps(raw: &[RawImu], p: &ImuParams, along: Option<&Spline>) -> Vec<ImuStep> {
+    let Some(lp) = p.level else {
+        return raw
+            .iter()
+            .filter(|s| s.is_finite())
+            .map(|s| ImuStep {
+                t: s.t,
+                acc: [s.acc[0], s.acc[1]],
+                gyr: s.gyr[2],
+            })
+            .collect();
+    };
+    let hint = |t: f64| along.and_then(|sp| sp.heading_frame_acc(t));
+    level(raw, lp, &hint)
+        .into_iter()
+        .map(|l| ImuStep {
+            t: l.t,
+            acc: l.acc,
+            gyr: l.yaw_rate,
+        })
+        .collect()
 }
 
 /// The starting trajectory of a segment (a spline with knots `knot_s` apart over [t0, t1]) and
@@ -629,28 +661,38 @@ mod tests {
     }
 
     #[test]
-    fn a_tilted_imu_is_told_from_a_level_one() {
+    fn an_imu_standing_on_its_x_axis_is_told_from_a_tilted_one() {
         // The simulated hand-held tag's IMU is level (its biases and 5 s of walking
-        // accelerations tilt the mean by a degree or two); the same samples turned 20° about
-        // the x axis read gravity 20° off z.
+        // accelerations tilt the mean by a degree or two); the same samples rolled 40° about
+        // the x axis still have their x axis on the floor, pitched 80° about y they do not.
         let path = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR"))
             .join("../edge-node/scenes/hand-held-tag.toml");
         let scene = cirrus_edge::sim::Scene::from_toml_str(&std::fs::read_to_string(path).unwrap())
             .unwrap();
-        let (mut capture, _) = crate::aoa::data::simulate(scene, 5.0).unwrap();
+        let (capture, _) = crate::aoa::data::simulate(scene, 5.0).unwrap();
         let tag = cirrus_protocol::DeviceId(9);
-        let level = imu_tilts(&capture)[&tag];
-        assert!(level < 0.05, "{level} rad");
-        let (s, c) = 20f64.to_radians().sin_cos();
-        for r in &mut capture.records {
-            if let cirrus_protocol::capture::Record::Imu(i) = r {
-                let [x, y, z] = i.acc;
-                i.acc = [x, c * y - s * z, s * y + c * z];
+        let turned = |about_y: bool, deg: f64| {
+            let (s, c) = deg.to_radians().sin_cos();
+            let mut capture = capture.clone();
+            for r in &mut capture.records {
+                if let cirrus_protocol::capture::Record::Imu(i) = r {
+                    let [x, y, z] = i.acc;
+                    i.acc = if about_y {
+                        [c * x + s * z, y, -s * x + c * z]
+                    } else {
+                        [x, c * y - s * z, s * y + c * z]
+                    };
+                }
             }
-        }
-        let tilted = imu_tilts(&capture)[&tag];
-        assert!((tilted - 20f64.to_radians()).abs() < 0.05, "{tilted} rad");
-        assert!(tilted > MAX_TILT_RAD && level < MAX_TILT_RAD);
+            imu_pitches(&capture)[&tag]
+        };
+        let level = imu_pitches(&capture)[&tag];
+        assert!(level < 0.05, "{level} rad");
+        let rolled = turned(false, 40.0);
+        assert!(rolled < 0.05, "{rolled} rad");
+        let pitched = turned(true, 80.0);
+        assert!((pitched - 80f64.to_radians()).abs() < 0.05, "{pitched} rad");
+        assert!(pitched > MAX_PITCH_RAD && rolled < MAX_PITCH_RAD);
     }
 
     #[test]

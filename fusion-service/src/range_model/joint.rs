@@ -34,6 +34,7 @@ use super::norm;
 #[cfg(test)]
 use super::range_vector;
 use super::{range_input, Rotation};
+use crate::imu_level::RawImu;
 
 /// A uniform cubic B-spline over (x, y, θ): segment i covers [t0 + iΔ, t0 + (i + 1)Δ) and
 /// mixes coefficients i … i + 3.
@@ -106,6 +107,25 @@ impl Spline {
                 u * dd,
             ],
         )
+    }
+
+    /// The acceleration at `t` in the heading frame (rotated by −θ), m/s²; `None` outside
+    /// the spline's span.
+    pub fn heading_frame_acc(&self, t: f64) -> Option<[f64; 2]> {
+        let end = self.t0 + self.dt * self.segments() as f64;
+        if !(self.t0..=end).contains(&t) {
+            return None;
+        }
+        let (i, w, _, ddw) = self.basis_derivs(t);
+        let (mut th, mut ax, mut ay) = (0.0, 0.0, 0.0);
+        for k in 0..4 {
+            let c = self.coef[i + k];
+            ax += ddw[k] * c[0];
+            ay += ddw[k] * c[1];
+            th += w[k] * c[2];
+        }
+        let (sn, cs) = th.sin_cos();
+        Some([cs * ax + sn * ay, -sn * ax + cs * ay])
     }
 
     /// The pose at `t` (heading unwrapped).
@@ -805,27 +825,22 @@ pub fn segments(
         let odometry_tags = crate::aoa::data::odometry_devices(capture);
         for tag in imu_devices(capture).difference(&odometry_tags) {
             let tag = *tag;
-            let mut imu: Vec<ImuStep> = capture
+            let mut raw: Vec<RawImu> = capture
                 .records
                 .iter()
                 .filter_map(|r| match r {
-                    Record::Imu(i)
-                        if i.device == tag
-                            && i.t.is_finite()
-                            && i.acc.iter().chain(&i.gyr).all(|v| v.is_finite()) =>
-                    {
-                        Some(ImuStep {
-                            t: i.t,
-                            acc: [i.acc[0], i.acc[1]],
-                            gyr: i.gyr[2],
-                        })
-                    }
+                    Record::Imu(i) if i.device == tag => Some(RawImu {
+                        t: i.t,
+                        acc: i.acc,
+                        gyr: i.gyr,
+                    }),
                     _ => None,
                 })
+                .filter(RawImu::is_finite)
                 .collect();
             // By time: a capture's records need not be.
-            imu.sort_by(|a, b| a.t.total_cmp(&b.t));
-            let (Some(first), Some(last)) = (imu.first(), imu.last()) else {
+            raw.sort_by(|a, b| a.t.total_cmp(&b.t));
+            let (Some(first), Some(last)) = (raw.first(), raw.last()) else {
                 continue;
             };
             let (t0, t1) = (first.t, last.t);
@@ -833,11 +848,23 @@ pub fn segments(
                 continue;
             }
             let ranges = tag_ranges(capture, tag, (t0, t1), &surveyed, &frames, &mut set);
-            let Some((spline, biases)) =
-                super::imu::start(&ranges, &imu, tag_height_m, t0, t1, knot_s, imu_params)
-            else {
+            let start = |imu: &[ImuStep]| {
+                super::imu::start(&ranges, imu, tag_height_m, t0, t1, knot_s, imu_params)
+            };
+            // Levelled blind first; then again with the starting trajectory's accelerations
+            // taken out of the accelerometer's vertical, and started anew.
+            let mut imu = super::imu::steps(&raw, imu_params, None);
+            let Some(mut first) = start(&imu) else {
                 continue;
             };
+            if imu_params.level.is_some() {
+                imu = super::imu::steps(&raw, imu_params, Some(&first.0));
+                match start(&imu) {
+                    Some(again) => first = again,
+                    None => continue,
+                }
+            }
+            let (spline, biases) = first;
             out.push(Segment {
                 ranges,
                 odometry: Vec::new(),

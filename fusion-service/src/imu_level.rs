@@ -1,0 +1,447 @@
+//! Levelling a tilting IMU: from a tag's three-axis accelerometer and gyroscope, the planar
+//! readings the calibration (`range_model::imu`) and the tag filter (`imu_tag_filter`) use —
+//! the acceleration in the *heading frame* (z up, x the tag's x axis projected onto the floor)
+//! and the rate of turn of that frame.
+//!
+//! The tag's attitude below its heading is its *up vector* u, the room's vertical in the tag's
+//! frame (R = R_z(ψ)·R_y(θ)·R_x(φ) gives u = Rᵀ·e_z = (−sin θ, cos θ sin φ, cos θ cos φ)). It
+//! is tracked by a complementary filter, a state machine ([`Leveller`]): between samples u
+//! turns against the gyroscope's rate, u̇ = u × ω; at each sample it is pulled, with time
+//! constant τ, toward the direction of the specific force after the acceleration is taken out
+//! of it, since the accelerometer reads a = Rᵀ·(p̈ + g·e_z) = R_tilt(u)ᵀ·(p̈_h + g·e_z), with
+//! p̈_h the acceleration in the heading frame. Where that acceleration is known (from the
+//! ranges: a starting trajectory, or the tag filter's velocity) the pull can be fast; where it
+//! is not, a walk's accelerations tilt the estimate by about |p̈|/g, so the time constant must
+//! be long, and the gyroscope's bias then drifts it by about τ·b.
+//!
+//! Offline ([`level`]) the filter runs forward and backward in time and the two estimates are
+//! averaged: the gyroscope bias' drift has opposite signs in the two directions, and so has
+//! the lag of the acceleration's leak, so both cancel to first order.
+//!
+//! A constant horizontal accelerometer bias is indistinguishable from a tilt (a level IMU's
+//! gravity reading tilted by b/g), so the levelled readings carry none: the level model's
+//! horizontal bias then only holds what changes faster than τ.
+//!
+//! The heading frame's rate of turn is ψ̇ = (q·sin φ + r·cos φ)/cos θ (Z-Y-X kinematics, ω =
+//! (p, q, r)); the levelled acceleration is R_tilt·a − g·e_z.
+
+/// Standard gravity, m/s².
+pub const GRAVITY_M_S2: f64 = 9.806_65;
+
+/// Settings of the levelling filter.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LevelParams {
+    /// Time constant of the pull toward the accelerometer's vertical, s, when the
+    /// acceleration is known (a hint is given).
+    pub tau_hinted_s: f64,
+    /// The same without a hint: long, so that a walk's accelerations barely tilt the estimate.
+    pub tau_blind_s: f64,
+    /// A sample whose specific force (after the hint) differs from g by more than this does not
+    /// pull (a knock, a jolt), m/s².
+    pub gate_m_s2: f64,
+    /// A gap between samples longer than this restarts the filter from the accelerometer, s.
+    pub max_gap_s: f64,
+}
+
+impl Default for LevelParams {
+    fn default() -> Self {
+        Self {
+            tau_hinted_s: 0.5,
+            tau_blind_s: 20.0,
+            gate_m_s2: 3.0,
+            max_gap_s: 0.5,
+        }
+    }
+}
+
+/// One IMU sample, three axes, in the tag's frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RawImu {
+    /// Time, s.
+    pub t: f64,
+    /// Specific force, m/s².
+    pub acc: [f64; 3],
+    /// Angular rate, rad/s.
+    pub gyr: [f64; 3],
+}
+
+impl RawImu {
+    /// Whether every number is finite.
+    pub fn is_finite(&self) -> bool {
+        self.t.is_finite() && self.acc.iter().chain(&self.gyr).all(|v| v.is_finite())
+    }
+}
+
+/// A levelled sample.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Levelled {
+    /// Time, s.
+    pub t: f64,
+    /// Acceleration along the heading frame's x (forward) and y (left), m/s².
+    pub acc: [f64; 2],
+    /// Rate of turn of the heading frame, rad/s.
+    pub yaw_rate: f64,
+    /// The up vector in the tag's frame (unit).
+    pub up: [f64; 3],
+}
+
+/// The complementary filter on the up vector (module documentation).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Leveller {
+    p: LevelParams,
+    up: Option<[f64; 3]>,
+    last: Option<RawImu>,
+}
+
+impl Leveller {
+    /// A filter that starts from the first sample's specific force.
+    pub fn new(p: LevelParams) -> Self {
+        Self {
+            p,
+            up: None,
+            last: None,
+        }
+    }
+
+    /// A filter that starts from `up`.
+    pub fn starting_at(p: LevelParams, up: [f64; 3]) -> Self {
+        Self {
+            p,
+            up: normalize(up),
+            last: None,
+        }
+    }
+
+    /// The current up vector.
+    pub fn up(&self) -> Option<[f64; 3]> {
+        self.up
+    }
+
+    /// Takes sample `s` (in either direction of time, as long as it is monotone) and the
+    /// acceleration in the heading frame at its time where known; returns it levelled.
+    /// Non-finite samples are ignored (`None`).
+    pub fn update(&mut self, s: RawImu, hint: Option<[f64; 2]>) -> Option<Levelled> {
+        if !s.is_finite() || hint.is_some_and(|h| !h.iter().all(|v| v.is_finite())) {
+            return None;
+        }
+        // A seeded filter's first sample only pulls; a gap restarts the filter.
+        let dt = self.last.map_or(Some(0.0), |l| Some(s.t - l.t));
+        let restart = dt.is_none_or(|d| d.abs() > self.p.max_gap_s);
+        let up = match (self.up, restart) {
+            (Some(u), false) => {
+                // Midpoint rate over the step; u turns by −ω·dt (u̇ = u × ω).
+                let l = self.last.unwrap_or(s);
+                let w = [0, 1, 2].map(|i| 0.5 * (l.gyr[i] + s.gyr[i]));
+                let dt = dt.unwrap_or(0.0);
+                let u = rotate(u, w, -dt);
+                let tau = if hint.is_some() {
+                    self.p.tau_hinted_s
+                } else {
+                    self.p.tau_blind_s
+                };
+                let k = (dt.abs() / tau).min(1.0);
+                match self.vertical(&s, u, hint) {
+                    Some(m) => normalize([0, 1, 2].map(|i| (1.0 - k) * u[i] + k * m[i])),
+                    None => Some(u),
+                }
+            }
+            // A (re)start: the specific force's direction, or the last estimate.
+            _ => normalize(s.acc).or(self.up),
+        };
+        self.last = Some(s);
+        self.up = up;
+        up.map(|u| levelled(&s, u))
+    }
+
+    /// The vertical the accelerometer shows at `s`, given the current estimate `u` and the
+    /// heading-frame acceleration `hint`: a − R_tiltᵀ·(p̈_h, 0), normalised; `None` when its
+    /// length is more than the gate from g.
+    fn vertical(&self, s: &RawImu, u: [f64; 3], hint: Option<[f64; 2]>) -> Option<[f64; 3]> {
+        let f = match hint {
+            Some(h) => {
+                let r = tilt(u);
+                // R_tiltᵀ·(h, 0): rows of R_tilt are the heading frame's axes in the tag's.
+                [0, 1, 2].map(|j| s.acc[j] - (r[0][j] * h[0] + r[1][j] * h[1]))
+            }
+            None => s.acc,
+        };
+        let n = norm(f);
+        ((n - GRAVITY_M_S2).abs() <= self.p.gate_m_s2)
+            .then(|| f.map(|v| v / n))
+            .filter(|_| n > 0.0)
+    }
+}
+
+/// Levels `samples` (sorted by time) offline: the filter forward and backward, the two up
+/// vectors averaged (each pass started from the other's settled end, after a first forward
+/// pass); `hint(t)` is the heading-frame acceleration at `t` where known.
+pub fn level(
+    samples: &[RawImu],
+    p: LevelParams,
+    hint: &dyn Fn(f64) -> Option<[f64; 2]>,
+) -> Vec<Levelled> {
+    let good: Vec<RawImu> = samples.iter().copied().filter(RawImu::is_finite).collect();
+    let pass = |up: Option<[f64; 3]>, order: &mut dyn Iterator<Item = &RawImu>| {
+        let mut f = match up {
+            Some(u) => Leveller::starting_at(p, u),
+            None => Leveller::new(p),
+        };
+        let ups: Vec<Option<[f64; 3]>> = order
+            .map(|s| f.update(*s, hint(s.t)).map(|l| l.up))
+            .collect();
+        (ups, f.up)
+    };
+    // A first pass forward seeds the backward one with a settled estimate at the end, whose
+    // own end then seeds the forward one: neither starts from a vertical a motion tilts.
+    let (_, end) = pass(None, &mut good.iter());
+    let (mut b, start) = pass(end, &mut good.iter().rev());
+    let (f, _) = pass(start, &mut good.iter());
+    b.reverse();
+    good.iter()
+        .zip(f.into_iter().zip(b))
+        .filter_map(|(s, (f, b))| {
+            let u = match (f, b) {
+                (Some(f), Some(b)) => normalize([f[0] + b[0], f[1] + b[1], f[2] + b[2]]),
+                (f, b) => f.or(b),
+            }?;
+            Some(levelled(s, u))
+        })
+        .collect()
+}
+
+/// The rotation from the tag's frame to its heading frame for up vector `u`: rows the heading
+/// frame's x, y and z axes in the tag's frame (R_y(θ)·R_x(φ)).
+pub fn tilt(u: [f64; 3]) -> [[f64; 3]; 3] {
+    let (pitch, roll) = angles(u);
+    let (sp, cp) = pitch.sin_cos();
+    let (sr, cr) = roll.sin_cos();
+    [
+        [cp, sp * sr, sp * cr],
+        [0.0, cr, -sr],
+        [-sp, cp * sr, cp * cr],
+    ]
+}
+
+/// (pitch θ, roll φ) of up vector `u`.
+pub fn angles(u: [f64; 3]) -> (f64, f64) {
+    ((-u[0]).clamp(-1.0, 1.0).asin(), u[1].atan2(u[2]))
+}
+
+fn levelled(s: &RawImu, u: [f64; 3]) -> Levelled {
+    let r = tilt(u);
+    let h = [0, 1, 2].map(|i| r[i][0] * s.acc[0] + r[i][1] * s.acc[1] + r[i][2] * s.acc[2]);
+    let (pitch, roll) = angles(u);
+    let (sr, cr) = roll.sin_cos();
+    // cos θ > 0 as θ = asin(·) ∈ [−π/2, π/2]; near ±π/2 the heading is undefined.
+    let yaw_rate = (s.gyr[1] * sr + s.gyr[2] * cr) / pitch.cos().max(1e-3);
+    Levelled {
+        t: s.t,
+        acc: [h[0], h[1]],
+        yaw_rate,
+        up: u,
+    }
+}
+
+/// `v` turned by angle |w|·dt about `w` (Rodrigues).
+fn rotate(v: [f64; 3], w: [f64; 3], dt: f64) -> [f64; 3] {
+    let n = norm(w);
+    let th = n * dt;
+    if n == 0.0 || th == 0.0 {
+        return v;
+    }
+    let k = w.map(|x| x / n);
+    let kxv = cross(k, v);
+    let kv = k[0] * v[0] + k[1] * v[1] + k[2] * v[2];
+    let (s, c) = th.sin_cos();
+    [0, 1, 2].map(|i| v[i] * c + kxv[i] * s + k[i] * kv * (1.0 - c))
+}
+
+fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
+    [
+        a[1] * b[2] - a[2] * b[1],
+        a[2] * b[0] - a[0] * b[2],
+        a[0] * b[1] - a[1] * b[0],
+    ]
+}
+
+fn norm(v: [f64; 3]) -> f64 {
+    (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt()
+}
+
+fn normalize(v: [f64; 3]) -> Option<[f64; 3]> {
+    let n = norm(v);
+    (n > 0.0 && n.is_finite()).then(|| v.map(|x| x / n))
+}
+
+#[cfg(test)]
+// Sample counts and indices of 200 Hz series.
+#[allow(
+    clippy::cast_possible_truncation,
+    clippy::cast_sign_loss,
+    clippy::cast_precision_loss
+)]
+mod tests {
+    use super::*;
+
+    /// The true heading-frame acceleration of `truth` at `t`.
+    fn true_acc(truth: &[(RawImu, [f64; 2])], t: f64) -> [f64; 2] {
+        truth[((t * 200.0).round() as usize).min(truth.len() - 1)].1
+    }
+
+    /// R_z(ψ)·R_tilt, with R_tilt = R_y(θ)·R_x(φ), rows by columns.
+    fn attitude(yaw: f64, pitch: f64, roll: f64) -> [[f64; 3]; 3] {
+        let t = tilt([
+            -pitch.sin(),
+            pitch.cos() * roll.sin(),
+            pitch.cos() * roll.cos(),
+        ]);
+        let (s, c) = yaw.sin_cos();
+        let z = [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]];
+        [0, 1, 2].map(|i| [0, 1, 2].map(|j| (0..3).map(|l| z[i][l] * t[l][j]).sum()))
+    }
+
+    /// A tag held at a fixed tilt, turning at `rate` about the vertical and carried round a
+    /// circle of radius 1 m at 1 rad/s, sampled at 200 Hz for `secs`: its IMU readings
+    /// (biases added to the gyroscope) and the true heading-frame accelerations.
+    fn carried(
+        pitch: f64,
+        roll: f64,
+        rate: f64,
+        gyr_bias: [f64; 3],
+        secs: f64,
+    ) -> Vec<(RawImu, [f64; 2])> {
+        let n = (secs * 200.0) as usize;
+        let up = [
+            -pitch.sin(),
+            pitch.cos() * roll.sin(),
+            pitch.cos() * roll.cos(),
+        ];
+        let t_rot = tilt(up);
+        (0..n)
+            .map(|k| {
+                let t = k as f64 / 200.0;
+                let yaw = rate * t;
+                let r = attitude(yaw, pitch, roll);
+                // p = (cos t, sin t): p̈ = −p.
+                let acc_w = [-t.cos(), -t.sin(), GRAVITY_M_S2];
+                let acc = [0, 1, 2].map(|j| (0..3).map(|i| r[i][j] * acc_w[i]).sum());
+                // ω = R_tiltᵀ·(0, 0, ψ̇).
+                let gyr = [0, 1, 2].map(|j| t_rot[2][j] * rate + gyr_bias[j]);
+                let (s, c) = yaw.sin_cos();
+                let h = [c * acc_w[0] + s * acc_w[1], -s * acc_w[0] + c * acc_w[1]];
+                (RawImu { t, acc, gyr }, h)
+            })
+            .collect()
+    }
+
+    /// The worst errors of acceleration and turn over [from_s, to_s].
+    fn worst(out: &[Levelled], truth: &[(RawImu, [f64; 2])], from_s: f64, to_s: f64) -> (f64, f64) {
+        let mut w: (f64, f64) = (0.0, 0.0);
+        for (l, (s, h)) in out.iter().zip(truth) {
+            assert_eq!(l.t, s.t);
+            if (from_s..=to_s).contains(&l.t) {
+                w.0 = w.0.max((l.acc[0] - h[0]).hypot(l.acc[1] - h[1]));
+                w.1 = w.1.max((l.yaw_rate - 0.4).abs());
+            }
+        }
+        w
+    }
+
+    #[test]
+    fn a_tilted_imu_is_levelled_to_the_heading_frames_acceleration_and_turn() {
+        // Pitched 0.3 rad and rolled −0.25 rad: 3.8 m/s² of gravity on its x and y axes. With
+        // the acceleration known (the hint), the levelled readings are the true ones.
+        let truth = carried(0.3, -0.25, 0.4, [0.0; 3], 20.0);
+        let raw: Vec<RawImu> = truth.iter().map(|s| s.0).collect();
+        let by_t = |t: f64| true_acc(&truth, t);
+        let out = level(&raw, LevelParams::default(), &|t| Some(by_t(t)));
+        assert_eq!(out.len(), raw.len());
+        let (acc, turn) = worst(&out, &truth, 0.0, 20.0);
+        assert!(acc < 1e-6 && turn < 1e-9, "off by {acc} m/s², {turn} rad/s");
+        let (pitch, roll) = angles(out[2000].up);
+        assert!((pitch - 0.3).abs() < 1e-9 && (roll + 0.25).abs() < 1e-9);
+    }
+
+    #[test]
+    fn without_the_acceleration_a_walk_tilts_the_estimate_by_about_its_share_of_gravity() {
+        // Blind, the 1 m/s² of the circle leaks in, low-passed: the levelled acceleration
+        // keeps most of it (τ = 5 s against the circle's 6.3 s period: |H| ≈ 0.8 of the
+        // forward pass's gain is left; forward and backward together lose less), far better
+        // than reading the tilted axes as level (3.8 m/s² of gravity).
+        let truth = carried(0.3, -0.25, 0.4, [0.0; 3], 40.0);
+        let raw: Vec<RawImu> = truth.iter().map(|s| s.0).collect();
+        let out = level(&raw, LevelParams::default(), &|_| None);
+        let (acc, turn) = worst(&out, &truth, 5.0, 35.0);
+        assert!(acc < 0.35, "levelled acceleration off by {acc} m/s²");
+        assert!(turn < 0.01, "rate of turn off by {turn} rad/s");
+        let unlevelled = truth
+            .iter()
+            .map(|(s, h)| (s.acc[0] - h[0]).hypot(s.acc[1] - h[1]))
+            .fold(0.0, f64::max);
+        assert!(unlevelled > 3.0, "{unlevelled}");
+    }
+
+    #[test]
+    fn forward_and_backward_cancel_the_gyroscopes_drift() {
+        // A gyroscope bias of 0.01 rad/s on x: one pass with τ = 5 s settles ≈ τ·b = 0.05 rad
+        // off (0.5 m/s² of gravity leaks in); the two passes' average, far less.
+        let truth = carried(0.2, 0.1, 0.4, [0.01, 0.0, 0.0], 40.0);
+        let raw: Vec<RawImu> = truth.iter().map(|s| s.0).collect();
+        let by_t = |t: f64| true_acc(&truth, t);
+        let p = LevelParams::default();
+        let mut fwd = Leveller::new(p);
+        let one: Vec<Levelled> = raw
+            .iter()
+            .filter_map(|s| fwd.update(*s, Some(by_t(s.t))))
+            .collect();
+        let both = level(&raw, p, &|t| Some(by_t(t)));
+        // Away from the ends, where the passes have settled (within the last τ, the backward
+        // pass still has the forward one's error it started from).
+        let (acc_one, _) = worst(&one, &truth, 5.0, 35.0);
+        let (acc_both, _) = worst(&both, &truth, 5.0, 35.0);
+        // Hinted, τ = 0.5 s: one pass settles 0.005 rad off.
+        assert!(acc_one > 0.03, "one pass off by only {acc_one} m/s²");
+        assert!(
+            acc_both < 0.3 * acc_one,
+            "{acc_both} against {acc_one} m/s²"
+        );
+    }
+
+    #[test]
+    fn a_level_imu_reads_as_it_is_and_bad_samples_are_skipped() {
+        let mut l = Leveller::new(LevelParams::default());
+        let s = RawImu {
+            t: 0.0,
+            acc: [0.3, -0.2, GRAVITY_M_S2],
+            gyr: [0.0, 0.0, 0.7],
+        };
+        let out = l.update(s, None).unwrap();
+        let u = out.up;
+        assert!(
+            u[0] > 0.0 && u[1] < 0.0,
+            "the first sample's own vertical: {u:?}"
+        );
+        let mut l = Leveller::starting_at(LevelParams::default(), [0.0, 0.0, 1.0]);
+        l.last = Some(s);
+        let out = l
+            .update(
+                RawImu {
+                    t: 0.005,
+                    acc: [0.0, 0.0, GRAVITY_M_S2],
+                    gyr: [0.0, 0.0, 0.7],
+                },
+                None,
+            )
+            .unwrap();
+        assert!(out.acc[0].abs() < 1e-12 && out.acc[1].abs() < 1e-12);
+        assert!((out.yaw_rate - 0.7).abs() < 1e-12);
+        let bad = RawImu {
+            t: 0.01,
+            acc: [f64::NAN, 0.0, 9.8],
+            gyr: [0.0; 3],
+        };
+        assert!(l.update(bad, None).is_none());
+        assert!(l.update(s, Some([f64::INFINITY, 0.0])).is_none());
+        assert_eq!(l.up(), Some([0.0, 0.0, 1.0]));
+    }
+}
