@@ -46,7 +46,7 @@ pub struct LevelParams {
 impl Default for LevelParams {
     fn default() -> Self {
         Self {
-            tau_hinted_s: 0.5,
+            tau_hinted_s: 2.0,
             tau_blind_s: 20.0,
             gate_m_s2: 3.0,
             max_gap_s: 0.5,
@@ -383,8 +383,9 @@ mod tests {
 
     #[test]
     fn forward_and_backward_cancel_the_gyroscopes_drift() {
-        // A gyroscope bias of 0.01 rad/s on x: one pass with τ = 5 s settles ≈ τ·b = 0.05 rad
-        // off (0.5 m/s² of gravity leaks in); the two passes' average, far less.
+        // A gyroscope bias of 0.01 rad/s on x: one pass with the acceleration known (τ = 2 s)
+        // settles about τ·b = 0.02 rad off (0.2 m/s² of gravity leaks in); the two passes'
+        // average, far less.
         let truth = carried(0.2, 0.1, 0.4, [0.01, 0.0, 0.0], 40.0);
         let raw: Vec<RawImu> = truth.iter().map(|s| s.0).collect();
         let by_t = |t: f64| true_acc(&truth, t);
@@ -399,8 +400,7 @@ mod tests {
         // pass still has the forward one's error it started from).
         let (acc_one, _) = worst(&one, &truth, 5.0, 35.0);
         let (acc_both, _) = worst(&both, &truth, 5.0, 35.0);
-        // Hinted, τ = 0.5 s: one pass settles 0.005 rad off.
-        assert!(acc_one > 0.03, "one pass off by only {acc_one} m/s²");
+        assert!(acc_one > 0.1, "one pass off by only {acc_one} m/s²");
         assert!(
             acc_both < 0.3 * acc_one,
             "{acc_both} against {acc_one} m/s²"

@@ -14,7 +14,9 @@
 //! `CIRRUS_RANGE_ITERS` the joint's L-BFGS iterations (default 200), `CIRRUS_RANGE_ROUNDS`
 //! the rounds of model fit and joint refinement (default 1; `joint::calibrate`).
 //! `CIRRUS_SCENE=hand-held-tilted-tag.toml` runs the tag that rolls and pitches;
-//! `CIRRUS_IMU_LEVEL=off` reads its IMU as level (no levelling, `ImuParams::level`).
+//! `CIRRUS_IMU_LEVEL=off` reads its IMU as level (no levelling, `ImuParams::level`),
+//! `CIRRUS_LEVEL_TAU` sets the levelling's time constant with the starting trajectory's
+//! accelerations (default 2 s).
 
 // Printing the figures is this program's purpose.
 #![allow(clippy::print_stdout)]
@@ -22,6 +24,7 @@
 
 use std::time::Instant;
 
+use cirrus_fusion::imu_level::LevelParams;
 use cirrus_fusion::imu_tag_filter::ImuFilterParams;
 use cirrus_fusion::range_model::eval::score;
 use cirrus_fusion::range_model::fit::{fit, FitParams};
@@ -83,7 +86,13 @@ fn main() {
         ..FitParams::default()
     };
     let imu = ImuParams {
-        level: ImuParams::default().level.filter(|_| level),
+        level: ImuParams::default()
+            .level
+            .filter(|_| level)
+            .map(|l| LevelParams {
+                tau_hinted_s: env_or("CIRRUS_LEVEL_TAU", l.tau_hinted_s),
+                ..l
+            }),
         ..ImuParams::default()
     };
     println!("scene {scene}, IMU levelled: {level}");
