@@ -41,6 +41,9 @@ pub struct LevelParams {
     pub gate_m_s2: f64,
     /// A gap between samples longer than this restarts the filter from the accelerometer, s.
     pub max_gap_s: f64,
+    /// For this long after a (re)start the pull is 1/(time since), a running mean of the
+    /// verticals, rather than a first sample's vertical slowly forgotten, s.
+    pub warmup_s: f64,
 }
 
 impl Default for LevelParams {
@@ -50,6 +53,7 @@ impl Default for LevelParams {
             tau_blind_s: 20.0,
             gate_m_s2: 3.0,
             max_gap_s: 0.5,
+            warmup_s: 0.5,
         }
     }
 }
@@ -91,6 +95,8 @@ pub struct Leveller {
     p: LevelParams,
     up: Option<[f64; 3]>,
     last: Option<RawImu>,
+    /// Time since the (re)start, s (`warmup_s`).
+    elapsed: f64,
 }
 
 impl Leveller {
@@ -100,15 +106,17 @@ impl Leveller {
             p,
             up: None,
             last: None,
+            elapsed: 0.0,
         }
     }
 
-    /// A filter that starts from `up`.
+    /// A filter that starts from `up`, taken as settled.
     pub fn starting_at(p: LevelParams, up: [f64; 3]) -> Self {
         Self {
             p,
             up: normalize(up),
             last: None,
+            elapsed: f64::INFINITY,
         }
     }
 
@@ -139,6 +147,12 @@ impl Leveller {
                 } else {
                     self.p.tau_blind_s
                 };
+                self.elapsed += dt.abs();
+                let tau = if self.elapsed < self.p.warmup_s {
+                    self.elapsed
+                } else {
+                    tau
+                };
                 let k = (dt.abs() / tau).min(1.0);
                 match self.vertical(&s, u, hint) {
                     Some(m) => normalize([0, 1, 2].map(|i| (1.0 - k) * u[i] + k * m[i])),
@@ -146,7 +160,10 @@ impl Leveller {
                 }
             }
             // A (re)start: the specific force's direction, or the last estimate.
-            _ => normalize(s.acc).or(self.up),
+            _ => {
+                self.elapsed = 0.0;
+                normalize(s.acc).or(self.up)
+            }
         };
         self.last = Some(s);
         self.up = up;
@@ -383,28 +400,42 @@ mod tests {
 
     #[test]
     fn forward_and_backward_cancel_the_gyroscopes_drift() {
-        // A gyroscope bias of 0.01 rad/s on x: one pass with the acceleration known (τ = 2 s)
-        // settles about τ·b = 0.02 rad off (0.2 m/s² of gravity leaks in); the two passes'
-        // average, far less.
-        let truth = carried(0.2, 0.1, 0.4, [0.01, 0.0, 0.0], 40.0);
-        let raw: Vec<RawImu> = truth.iter().map(|s| s.0).collect();
-        let by_t = |t: f64| true_acc(&truth, t);
+        // A gyroscope bias b = 0.01 rad/s on x, the acceleration known (τ = 2 s). One pass
+        // drifts u by u × b and pulls it back at 1/τ; turning about the vertical at ψ̇ turns
+        // that error at ψ̇ in the tag's frame, so one pass settles |u × b|·τ/√(1 + ψ̇²τ²) off.
+        // Backward in time the drift has the other sign and the turn the same: the average
+        // keeps only |u × b|·ψ̇τ²/(1 + ψ̇²τ²), and nothing when the tag does not turn. The
+        // levelled acceleration is off by g times that angle.
         let p = LevelParams::default();
-        let mut fwd = Leveller::new(p);
-        let one: Vec<Levelled> = raw
-            .iter()
-            .filter_map(|s| fwd.update(*s, Some(by_t(s.t))))
-            .collect();
-        let both = level(&raw, p, &|t| Some(by_t(t)));
-        // Away from the ends, where the passes have settled (within the last τ, the backward
-        // pass still has the forward one's error it started from).
-        let (acc_one, _) = worst(&one, &truth, 5.0, 35.0);
-        let (acc_both, _) = worst(&both, &truth, 5.0, 35.0);
-        assert!(acc_one > 0.1, "one pass off by only {acc_one} m/s²");
-        assert!(
-            acc_both < 0.3 * acc_one,
-            "{acc_both} against {acc_one} m/s²"
-        );
+        let tau = p.tau_hinted_s;
+        for rate in [0.0, 0.4] {
+            let truth = carried(0.2, 0.1, rate, [0.01, 0.0, 0.0], 40.0);
+            let raw: Vec<RawImu> = truth.iter().map(|s| s.0).collect();
+            let by_t = |t: f64| true_acc(&truth, t);
+            let mut fwd = Leveller::new(p);
+            let one: Vec<Levelled> = raw
+                .iter()
+                .filter_map(|s| fwd.update(*s, Some(by_t(s.t))))
+                .collect();
+            let both = level(&raw, p, &|t| Some(by_t(t)));
+            // Away from the ends, where the passes have settled (within the last τ, the
+            // backward pass still has the forward one's error it started from).
+            let (acc_one, _) = worst(&one, &truth, 10.0, 30.0);
+            let (acc_both, _) = worst(&both, &truth, 10.0, 30.0);
+            let u = raw[0].acc.map(|a| a / norm(raw[0].acc));
+            let drift = 0.01 * (1.0 - u[0] * u[0]).sqrt();
+            let wt = rate * tau;
+            let expect_one = GRAVITY_M_S2 * drift * tau / (1.0 + wt * wt).sqrt();
+            let expect_both = GRAVITY_M_S2 * drift * rate * tau * tau / (1.0 + wt * wt);
+            assert!(
+                (acc_one / expect_one - 1.0).abs() < 0.1,
+                "turning at {rate}: one pass off by {acc_one} m/s², expected {expect_one}"
+            );
+            assert!(
+                (acc_both - expect_both).abs() < 0.1 * expect_one,
+                "turning at {rate}: both off by {acc_both} m/s², expected {expect_both}"
+            );
+        }
     }
 
     #[test]

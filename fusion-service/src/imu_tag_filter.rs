@@ -90,6 +90,18 @@ pub struct ImuFilterParams {
     pub level_err0: f64,
     /// … its random walk, m/s² per √s.
     pub level_err_walk: f64,
+    /// With levelling, the IMU is still read as level until it shows a tilt: over a window
+    /// of `level_window_s`, its mean specific force leaning more than `level_lean_rad` from
+    /// its z axis, or its x and y rates' RMS above `level_rate_rad_s`. From then on the filter
+    /// levels it. Levelling an IMU that is level only adds the levelling's own errors: its
+    /// start takes the vertical from the first samples, tilted by the walk's acceleration
+    /// then, and the heading takes longer to find (measured: the first 10 s' heading RMSE
+    /// 14–22° read as level, 47–51° levelled).
+    pub level_lean_rad: f64,
+    /// See `level_lean_rad`.
+    pub level_rate_rad_s: f64,
+    /// See `level_lean_rad`, s.
+    pub level_window_s: f64,
     /// … of the gyroscope's bias, rad/s.
     pub gyr_bias0: f64,
     /// Floor of the starting position's and velocity's standard deviations, m and m/s.
@@ -156,6 +168,11 @@ impl Default for ImuFilterParams {
             acc_bias0: 0.2,
             level_err0: 0.2,
             level_err_walk: 0.03,
+            // A walk's accelerations (up to about 1 m/s² on its curves) lean a level IMU's
+            // mean specific force by up to 6°; its x and y rates are its biases and noise.
+            level_lean_rad: 6f64.to_radians(),
+            level_rate_rad_s: 0.05,
+            level_window_s: 0.2,
             gyr_bias0: 0.02,
             start_pos_std: 0.1,
             start_vel_std: 0.3,
@@ -289,8 +306,11 @@ pub struct ImuTagFilter {
     started: f64,
     /// Time of the latest AOA input.
     last_aoa: Option<f64>,
-    /// The levelling of raw samples.
+    /// The levelling of raw samples, once the IMU has shown a tilt (`level_lean_rad`).
     leveller: Option<Leveller>,
+    /// The window watching for a tilt: start time, sums of the specific force and of the x
+    /// and y rates' squares, samples.
+    tilt_watch: Option<(f64, [f64; 3], f64, f64)>,
     /// Counters.
     pub counts: ImuFilterCounts,
 }
@@ -308,33 +328,74 @@ impl ImuTagFilter {
             started: f64::NAN,
             last_aoa: None,
             leveller: None,
+            tilt_watch: None,
             counts: ImuFilterCounts::default(),
         }
     }
 
-    /// A raw sample levelled (or read as level without `imu.level`); `None` when it is not
-    /// finite. The levelling runs blind (its slow time constant): what it gets wrong, the
-    /// state's levelling error (`LX`, `LY`) takes up from the ranges.
+    /// A raw sample levelled, or read as level (without `imu.level`, or until the IMU shows
+    /// a tilt: `level_lean_rad`); `None` when it is not finite. The levelling runs blind (its
+    /// slow time constant): what it gets wrong, the state's levelling error (`LX`, `LY`)
+    /// takes up from the ranges.
     fn level(&mut self, raw: RawImu) -> Option<ImuStep> {
         if !raw.is_finite() {
             return None;
         }
-        let Some(lp) = self.p.imu.level else {
-            return Some(ImuStep {
-                t: raw.t,
-                acc: [raw.acc[0], raw.acc[1]],
-                gyr: raw.gyr[2],
-            });
+        let as_level = ImuStep {
+            t: raw.t,
+            acc: [raw.acc[0], raw.acc[1]],
+            gyr: raw.gyr[2],
         };
-        let l = self
-            .leveller
-            .get_or_insert_with(|| Leveller::new(lp))
-            .update(raw, None)?;
+        let Some(lp) = self.p.imu.level else {
+            return Some(as_level);
+        };
+        if self.leveller.is_none() {
+            if !self.shows_tilt(&raw) {
+                return Some(as_level);
+            }
+            self.leveller = Some(Leveller::new(lp));
+            for h in &mut self.hyps {
+                h.p[(LX, LX)] = self.p.level_err0.powi(2);
+                h.p[(LY, LY)] = self.p.level_err0.powi(2);
+            }
+        }
+        let l = self.leveller.as_mut()?.update(raw, None)?;
         Some(ImuStep {
             t: l.t,
             acc: l.acc,
             gyr: l.yaw_rate,
         })
+    }
+
+    /// Whether the IMU has shown a tilt over the window that `raw` completes.
+    fn shows_tilt(&mut self, raw: &RawImu) -> bool {
+        let (t0, mut f, mut w2, mut n) = self.tilt_watch.unwrap_or((raw.t, [0.0; 3], 0.0, 0.0));
+        if raw.t < t0 {
+            self.tilt_watch = None;
+            return false;
+        }
+        for (fi, ai) in f.iter_mut().zip(raw.acc) {
+            *fi += ai;
+        }
+        w2 += raw.gyr[0].powi(2) + raw.gyr[1].powi(2);
+        n += 1.0;
+        if raw.t - t0 < self.p.level_window_s {
+            self.tilt_watch = Some((t0, f, w2, n));
+            return false;
+        }
+        self.tilt_watch = None;
+        let norm = (f[0] * f[0] + f[1] * f[1] + f[2] * f[2]).sqrt();
+        let lean = if norm > 0.0 {
+            (f[2] / norm).clamp(-1.0, 1.0).acos()
+        } else {
+            0.0
+        };
+        lean > self.p.level_lean_rad || (w2 / n).sqrt() > self.p.level_rate_rad_s
+    }
+
+    /// Whether the filter levels its raw IMU samples (it has seen a tilt, `level_lean_rad`).
+    pub fn levelling(&self) -> bool {
+        self.leveller.is_some()
     }
 
     /// The parameters.
@@ -558,7 +619,7 @@ impl ImuTagFilter {
                 p[(VY, VY)] = vel_var[1];
                 p[(TH, TH)] = (sector / 2.0).powi(2);
                 p[(BAX, BAX)] = self.p.acc_bias0.powi(2);
-                if self.p.imu.level.is_some() {
+                if self.leveller.is_some() {
                     p[(LX, LX)] = self.p.level_err0.powi(2);
                     p[(LY, LY)] = self.p.level_err0.powi(2);
                 }
@@ -589,8 +650,9 @@ impl ImuTagFilter {
             .filter(|s| t - s.t <= self.p.max_imu_gap_s && s.t <= t);
         let p = &self.p;
         let sample_dt = self.imu_period;
+        let levelling = self.leveller.is_some();
         for h in &mut self.hyps {
-            propagate(h, imu.as_ref(), dt, p, sample_dt);
+            propagate(h, imu.as_ref(), dt, p, sample_dt, levelling);
         }
         self.t = t;
     }
@@ -805,6 +867,7 @@ fn propagate(
     dt: f64,
     p: &ImuFilterParams,
     sample_dt: f64,
+    levelling: bool,
 ) {
     let x = &mut h.x;
     let mut f = Cov::identity();
@@ -863,7 +926,7 @@ fn propagate(
     q[(BAX, BAX)] += p.imu.acc_bias_walk.powi(2) * dt;
     q[(BAY, BAY)] += p.imu.acc_bias_walk.powi(2) * dt;
     q[(BG, BG)] += p.imu.gyr_bias_walk.powi(2) * dt;
-    if p.imu.level.is_some() {
+    if levelling {
         q[(LX, LX)] += p.level_err_walk.powi(2) * dt;
         q[(LY, LY)] += p.level_err_walk.powi(2) * dt;
     }
@@ -1273,6 +1336,14 @@ mod tests {
             ..p
         };
         let misread = run_tilted(&walk, 40.0, false, false, None, unlevelled, Some(0.25)).rmse;
+        // Raw samples of a level IMU are read as level: levelling would only add its errors.
+        let raw_level = run_tilted(&walk, 40.0, false, false, None, p, Some(0.0));
+        assert!(!raw_level.filter.levelling());
+        let (pos, th) = raw_level.rmse;
+        assert!(pos < 0.03 && th < 3f64.to_radians(), "{pos} m / {th} rad");
+        assert!(run_tilted(&walk, 5.0, false, false, None, p, Some(0.25))
+            .filter
+            .levelling());
         assert!(
             tilted.0 < 0.03 && tilted.1 < 3f64.to_radians(),
             "tilted: {} m / {}° (level {} m / {}°)",

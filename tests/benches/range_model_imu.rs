@@ -212,5 +212,10 @@ fn main() {
         joint.objective.0,
         joint.objective.1
     );
-    println!("IMU biases (mean over each capture's knots; simulated [+0.080, −0.050] m/s², +0.0120 rad/s): start {}; joint {}", bias(&seg.segments), bias(&joint.segments));
+    let acc_note = if level {
+        "; levelled readings carry no constant horizontal accelerometer bias: it reads as a tilt"
+    } else {
+        ""
+    };
+    println!("IMU biases (mean over each capture's knots; simulated [+0.080, −0.050] m/s², +0.0120 rad/s{acc_note}): start {}; joint {}", bias(&seg.segments), bias(&joint.segments));
 }
