@@ -528,16 +528,18 @@ fn one_source_per_device_agrees_with_one_for_the_site() {
     assert!(SimRadio::new(s, Some(DeviceId(77))).is_err());
 }
 
-/// `seconds` of scene `s`: its tag's true poses (t, [x, y, heading]), its IMU samples, and
-/// whether any odometry came.
-fn tag_truth_and_imu(
-    s: Scene,
-    seconds: f64,
-) -> (
-    Vec<(f64, [f64; 3])>,
-    Vec<cirrus_protocol::capture::ImuRecord>,
-    bool,
-) {
+/// What a simulated tag did and sensed.
+struct TagRun {
+    /// Its true poses, (t, [x, y, heading]).
+    truth: Vec<(f64, [f64; 3])>,
+    /// Its IMU samples.
+    imu: Vec<cirrus_protocol::capture::ImuRecord>,
+    /// Whether any odometry came.
+    odometry: bool,
+}
+
+/// `seconds` of scene `s`, its tag's truth and IMU samples.
+fn tag_truth_and_imu(s: Scene, seconds: f64) -> TagRun {
     let mut sim = Simulator::new(s).unwrap();
     let ev = events(&mut sim, seconds);
     let truth = ev
@@ -555,7 +557,11 @@ fn tag_truth_and_imu(
         })
         .collect();
     let odometry = ev.iter().any(|e| matches!(e, Event::Odometry(_)));
-    (truth, imu, odometry)
+    TagRun {
+        truth,
+        imu,
+        odometry,
+    }
 }
 
 #[test]
@@ -567,7 +573,11 @@ fn a_hand_held_tags_imu_reads_the_derivatives_of_its_true_pose() {
     s.tags[0].acc_noise = 0.0;
     s.tags[0].gyr_noise = 0.0;
     let (acc_bias, gyr_bias) = (s.tags[0].acc_bias, s.tags[0].gyr_bias);
-    let (truth, imu, odometry) = tag_truth_and_imu(s, 20.0);
+    let TagRun {
+        truth,
+        imu,
+        odometry,
+    } = tag_truth_and_imu(s, 20.0);
     assert!(
         (imu.len() as f64 - 20.0 * 200.0).abs() <= 2.0,
         "{} samples",
@@ -616,7 +626,7 @@ fn a_tilting_hand_held_tags_imu_reads_its_rotation_and_specific_force() {
     s.tags[0].tilt_rad = 0.3;
     let (acc_bias, gyr_bias) = (s.tags[0].acc_bias, s.tags[0].gyr_bias);
     let robot = cirrus_edge::sim::motion::Robot::new(s.tags[0].clone());
-    let (truth, imu, _) = tag_truth_and_imu(s, 20.0);
+    let TagRun { truth, imu, .. } = tag_truth_and_imu(s, 20.0);
     let at = |t: f64| truth[truth.partition_point(|p| p.0 < t - 1e-9)].1;
     let mut r = robot.hand_state(imu[0].t).unwrap().rotation();
     let (mut worst_tilt, mut worst_acc): (f64, f64) = (0.0, 0.0);

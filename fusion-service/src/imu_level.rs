@@ -305,18 +305,6 @@ mod tests {
         truth[((t * 200.0).round() as usize).min(truth.len() - 1)].1
     }
 
-    /// R_z(ψ)·R_tilt, with R_tilt = R_y(θ)·R_x(φ), rows by columns.
-    fn attitude(yaw: f64, pitch: f64, roll: f64) -> [[f64; 3]; 3] {
-        let t = tilt([
-            -pitch.sin(),
-            pitch.cos() * roll.sin(),
-            pitch.cos() * roll.cos(),
-        ]);
-        let (s, c) = yaw.sin_cos();
-        let z = [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]];
-        [0, 1, 2].map(|i| [0, 1, 2].map(|j| (0..3).map(|l| z[i][l] * t[l][j]).sum()))
-    }
-
     /// A tag held at a fixed tilt, turning at `rate` about the vertical and carried round a
     /// circle of radius 1 m at 1 rad/s, sampled at 200 Hz for `secs`: its IMU readings
     /// (biases added to the gyroscope) and the true heading-frame accelerations.
@@ -333,17 +321,16 @@ mod tests {
             pitch.cos() * roll.sin(),
             pitch.cos() * roll.cos(),
         ];
-        let t_rot = tilt(up);
         (0..n)
             .map(|k| {
                 let t = k as f64 / 200.0;
                 let yaw = rate * t;
-                let r = attitude(yaw, pitch, roll);
+                let r = cirrus_protocol::capture::attitude_matrix([roll, pitch, yaw]);
                 // p = (cos t, sin t): p̈ = −p.
                 let acc_w = [-t.cos(), -t.sin(), GRAVITY_M_S2];
                 let acc = [0, 1, 2].map(|j| (0..3).map(|i| r[i][j] * acc_w[i]).sum());
-                // ω = R_tiltᵀ·(0, 0, ψ̇).
-                let gyr = [0, 1, 2].map(|j| t_rot[2][j] * rate + gyr_bias[j]);
+                // ω = Rᵀ·Ṙ = R_tiltᵀ·(0, 0, ψ̇) = u·ψ̇.
+                let gyr = [0, 1, 2].map(|j| up[j] * rate + gyr_bias[j]);
                 let (s, c) = yaw.sin_cos();
                 let h = [c * acc_w[0] + s * acc_w[1], -s * acc_w[0] + c * acc_w[1]];
                 (RawImu { t, acc, gyr }, h)

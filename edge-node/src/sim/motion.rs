@@ -379,7 +379,7 @@ pub struct HandState {
 impl HandState {
     /// The tag's frame in the room's: columns its x, y and z axes (R = R_z(heading)·R_y(pitch)·R_x(roll)).
     pub fn rotation(&self) -> [[f64; 3]; 3] {
-        attitude(self.heading, self.pitch, self.roll)
+        cirrus_protocol::capture::attitude_matrix([self.roll, self.pitch, self.heading])
     }
 
     /// Angular rate in the tag's own frame (what a gyroscope reads), rad/s.
@@ -393,18 +393,6 @@ impl HandState {
             -dp * sr + dy * cr * cp,
         ]
     }
-}
-
-/// R_z(yaw)·R_y(pitch)·R_x(roll), rows by columns.
-pub fn attitude(yaw: f64, pitch: f64, roll: f64) -> [[f64; 3]; 3] {
-    let (sy, cy) = yaw.sin_cos();
-    let (sp, cp) = pitch.sin_cos();
-    let (sr, cr) = roll.sin_cos();
-    [
-        [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-        [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-        [-sp, cp * sr, cp * cr],
-    ]
 }
 
 /// Periods of a hand-held tag's roll and pitch, s.
