@@ -69,6 +69,26 @@ pub struct RawImu {
     pub gyr: [f64; 3],
 }
 
+impl From<&cirrus_protocol::capture::ImuRecord> for RawImu {
+    fn from(r: &cirrus_protocol::capture::ImuRecord) -> Self {
+        Self {
+            t: r.t,
+            acc: r.acc,
+            gyr: r.gyr,
+        }
+    }
+}
+
+impl From<&cirrus_protocol::mesh::Imu> for RawImu {
+    fn from(m: &cirrus_protocol::mesh::Imu) -> Self {
+        Self {
+            t: m.t,
+            acc: m.acc.map(f64::from),
+            gyr: m.gyr.map(f64::from),
+        }
+    }
+}
+
 impl RawImu {
     /// Whether every number is finite.
     pub fn is_finite(&self) -> bool {

@@ -83,6 +83,8 @@ pub struct ImuFilterParams {
     pub max_gap_s: f64,
     /// Prior standard deviation of the accelerometer's biases, m/s².
     pub acc_bias0: f64,
+    /// … of the gyroscope's bias, rad/s.
+    pub gyr_bias0: f64,
     /// With levelling (`imu.level`): prior standard deviation of the levelling's error, as the
     /// horizontal acceleration a wrong vertical adds (g per radian), in the room's frame,
     /// m/s². A tilt error stays put in the room as the tag turns about the vertical, and the
@@ -102,8 +104,6 @@ pub struct ImuFilterParams {
     pub level_rate_rad_s: f64,
     /// See `level_lean_rad`, s.
     pub level_window_s: f64,
-    /// … of the gyroscope's bias, rad/s.
-    pub gyr_bias0: f64,
     /// Floor of the starting position's and velocity's standard deviations, m and m/s.
     pub start_pos_std: f64,
     /// …
@@ -166,6 +166,7 @@ impl Default for ImuFilterParams {
             no_imu_turn: 0.5,
             max_gap_s: 2.0,
             acc_bias0: 0.2,
+            gyr_bias0: 0.02,
             level_err0: 0.2,
             level_err_walk: 0.03,
             // A walk's accelerations (up to about 1 m/s² on its curves) lean a level IMU's
@@ -173,7 +174,6 @@ impl Default for ImuFilterParams {
             level_lean_rad: 6f64.to_radians(),
             level_rate_rad_s: 0.05,
             level_window_s: 0.2,
-            gyr_bias0: 0.02,
             start_pos_std: 0.1,
             start_vel_std: 0.3,
             min_anchors: 3,
@@ -341,11 +341,7 @@ impl ImuTagFilter {
         if !raw.is_finite() {
             return None;
         }
-        let as_level = ImuStep {
-            t: raw.t,
-            acc: [raw.acc[0], raw.acc[1]],
-            gyr: raw.gyr[2],
-        };
+        let as_level = ImuStep::as_level(&raw);
         let Some(lp) = self.p.imu.level else {
             return Some(as_level);
         };
@@ -354,17 +350,12 @@ impl ImuTagFilter {
                 return Some(as_level);
             }
             self.leveller = Some(Leveller::new(lp));
+            let var = self.p.level_err0.powi(2);
             for h in &mut self.hyps {
-                h.p[(LX, LX)] = self.p.level_err0.powi(2);
-                h.p[(LY, LY)] = self.p.level_err0.powi(2);
+                level_err_prior(&mut h.p, var);
             }
         }
-        let l = self.leveller.as_mut()?.update(raw, None)?;
-        Some(ImuStep {
-            t: l.t,
-            acc: l.acc,
-            gyr: l.yaw_rate,
-        })
+        self.leveller.as_mut()?.update(raw, None).map(ImuStep::from)
     }
 
     /// Whether the IMU has shown a tilt over the window that `raw` completes.
@@ -619,12 +610,11 @@ impl ImuTagFilter {
                 p[(VY, VY)] = vel_var[1];
                 p[(TH, TH)] = (sector / 2.0).powi(2);
                 p[(BAX, BAX)] = self.p.acc_bias0.powi(2);
-                if self.leveller.is_some() {
-                    p[(LX, LX)] = self.p.level_err0.powi(2);
-                    p[(LY, LY)] = self.p.level_err0.powi(2);
-                }
                 p[(BAY, BAY)] = self.p.acc_bias0.powi(2);
                 p[(BG, BG)] = self.p.gyr_bias0.powi(2);
+                if self.leveller.is_some() {
+                    level_err_prior(&mut p, self.p.level_err0.powi(2));
+                }
                 Hypothesis {
                     x,
                     p,
@@ -861,6 +851,12 @@ impl ImuTagFilter {
 }
 
 /// One process step of `dt` with the IMU sample `imu` held (or none).
+/// The levelling error's prior variance `var` on both axes of covariance `p`.
+fn level_err_prior(p: &mut Cov, var: f64) {
+    p[(LX, LX)] = var;
+    p[(LY, LY)] = var;
+}
+
 fn propagate(
     h: &mut Hypothesis,
     imu: Option<&ImuStep>,
@@ -1047,11 +1043,7 @@ pub fn track_capture(
     let mut pairs = std::collections::BTreeMap::new();
     for r in &capture.records {
         let e = match r {
-            Record::Imu(i) if i.device == tag => f.update(ImuInput::Raw(RawImu {
-                t: i.t,
-                acc: i.acc,
-                gyr: i.gyr,
-            })),
+            Record::Imu(i) if i.device == tag => f.update(ImuInput::Raw(RawImu::from(i))),
             Record::Range(g) if g.a == tag || g.b == tag => {
                 let other = if g.a == tag { g.b } else { g.a };
                 let q = *surveyed.get(&other).ok_or(DataError::NoPosition(other))?;
@@ -1220,11 +1212,7 @@ mod tests {
                     // Z-Y-X angles' body rates.
                     let (sp, cp) = pitch.sin_cos();
                     let (sr, cr) = roll.sin_cos();
-                    let r = [
-                        [c * cp, c * sp * sr - s * cr, c * sp * cr + s * sr],
-                        [s * cp, s * sp * sr + c * cr, s * sp * cr - c * sr],
-                        [-sp, cp * sr, cp * cr],
-                    ];
+                    let r = cirrus_protocol::capture::attitude_matrix([roll, pitch, th]);
                     let fw = [acc[0], acc[1], crate::imu_level::GRAVITY_M_S2];
                     let bias = [BIAS[0], BIAS[1], 0.0];
                     let acc = [0, 1, 2].map(|j| {

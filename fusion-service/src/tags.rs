@@ -387,11 +387,7 @@ impl Tags {
 
     /// One IMU sample of a tag (three axes; the IMU filters level it).
     pub fn imu(&mut self, m: &Imu, rng: &mut impl Rng) {
-        let step = RawImu {
-            t: m.t,
-            acc: m.acc.map(f64::from),
-            gyr: m.gyr.map(f64::from),
-        };
+        let step = RawImu::from(m);
         if !step.is_finite() {
             self.counts.dropped += 1;
             return;

@@ -18,7 +18,7 @@
 //! fixed) ([`start`]).
 
 use super::joint::{Spline, TimedRange};
-use crate::imu_level::{level, LevelParams, RawImu};
+use crate::imu_level::{level, LevelParams, Levelled, RawImu};
 
 /// How far an IMU's x axis may point up or down before its heading is doubtful, rad (70°:
 /// levelling, [`crate::imu_level`], turns any roll and pitch into the heading frame, but the
@@ -66,6 +66,27 @@ pub struct ImuStep {
     pub acc: [f64; 2],
     /// Angular rate about the tag's z axis (up), rad/s.
     pub gyr: f64,
+}
+
+impl ImuStep {
+    /// A raw sample read as level: its x and y axes horizontal, its z the vertical.
+    pub fn as_level(s: &RawImu) -> Self {
+        Self {
+            t: s.t,
+            acc: [s.acc[0], s.acc[1]],
+            gyr: s.gyr[2],
+        }
+    }
+}
+
+impl From<Levelled> for ImuStep {
+    fn from(l: Levelled) -> Self {
+        Self {
+            t: l.t,
+            acc: l.acc,
+            gyr: l.yaw_rate,
+        }
+    }
 }
 
 /// Noise and bias model of the IMU.
@@ -279,21 +300,13 @@ pub fn steps(raw: &[RawImu], p: &ImuParams, along: Option<&Spline>) -> Vec<ImuSt
         return raw
             .iter()
             .filter(|s| s.is_finite())
-            .map(|s| ImuStep {
-                t: s.t,
-                acc: [s.acc[0], s.acc[1]],
-                gyr: s.gyr[2],
-            })
+            .map(ImuStep::as_level)
             .collect();
     };
     let hint = |t: f64| along.and_then(|sp| sp.heading_frame_acc(t));
     level(raw, lp, &hint)
         .into_iter()
-        .map(|l| ImuStep {
-            t: l.t,
-            acc: l.acc,
-            gyr: l.yaw_rate,
-        })
+        .map(ImuStep::from)
         .collect()
 }
 

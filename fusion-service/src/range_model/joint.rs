@@ -829,11 +829,7 @@ pub fn segments(
                 .records
                 .iter()
                 .filter_map(|r| match r {
-                    Record::Imu(i) if i.device == tag => Some(RawImu {
-                        t: i.t,
-                        acc: i.acc,
-                        gyr: i.gyr,
-                    }),
+                    Record::Imu(i) if i.device == tag => Some(RawImu::from(i)),
                     _ => None,
                 })
                 .filter(RawImu::is_finite)
