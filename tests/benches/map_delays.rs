@@ -9,7 +9,9 @@
 //! anchors' ranges to one another in each of two other captures (seeds 61, 62, 60 s) are
 //! located, three anchors surveyed, without and with those delays taken off
 //! (`MapParams::range_corrections_m`): the worst anchor's position error. Then the same with a model calibrated without ground truth (P2 §4: the
-//! ranges and the wheel odometry alone, one round of `joint::calibrate`).
+//! ranges and the wheel odometry alone, one round of `joint::calibrate`). Last, what
+//! directional anchors' antenna patterns do to their map (`vacuum-anchors.toml`) and how far
+//! the directions between anchors lie from those a tag shows them.
 
 // Printing the figures is this program's purpose.
 #![allow(clippy::print_stdout)]
@@ -25,7 +27,8 @@ use cirrus_fusion::range_model::joint::{
     calibrate, samples, segments, CalibrateParams, JointParams,
 };
 use cirrus_fusion::range_model::RangeModel;
-use cirrus_protocol::capture::Capture;
+use cirrus_edge::sim::channel::anchor_range_bias;
+use cirrus_protocol::capture::{attitude_matrix, Capture};
 use cirrus_protocol::capture::Record;
 use cirrus_protocol::DeviceId;
 use cirrus_tests::pipeline::{scene, ModelSource};
@@ -115,6 +118,127 @@ fn main() {
         started.elapsed().as_secs_f64()
     );
     report(&model, &held, &truth);
+    println!();
+    directional_anchors();
+}
+
+/// What directional anchors do to the map, and why the range model cannot take it off: the
+/// vacuum among anchors with directional antennas (`vacuum-anchors.toml`, each range also
+/// carrying both antennas' patterns in the direction of the other end), its anchors' ranges to
+/// one another located as ranged and with the simulator's own patterns taken off (what an
+/// anchor-pattern term would have to supply); then, per anchor pair, how far the direction
+/// to the other anchor is from every direction a tag's 90 s walk shows any anchor (the
+/// antennas are one model: a pattern learnt from tag ranges is shared).
+fn directional_anchors() {
+    let sc = scene("vacuum-anchors.toml");
+    let truth: BTreeMap<DeviceId, [f64; 3]> = sc
+        .devices
+        .iter()
+        .map(|d| (DeviceId(d.id), d.pos))
+        .collect();
+    let frames: BTreeMap<DeviceId, [[f64; 3]; 3]> = sc
+        .devices
+        .iter()
+        .filter_map(|d| {
+            let a = d.attitude_deg?;
+            Some((DeviceId(d.id), attitude_matrix(a.map(f64::to_radians))))
+        })
+        .collect();
+    // The unit vector from anchor `a` toward `p`, in a's antenna frame.
+    let toward = |a: DeviceId, p: [f64; 3]| -> [f64; 3] {
+        let (o, r) = (truth[&a], frames[&a]);
+        let v = [0, 1, 2].map(|i| p[i] - o[i]);
+        let n = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+        [0, 1, 2].map(|j| (r[0][j] * v[0] + r[1][j] * v[1] + r[2][j] * v[2]) / n)
+    };
+    // Both ends' patterns on a range between anchors a and b.
+    let pattern = |a: DeviceId, b: DeviceId| {
+        anchor_range_bias(toward(a, truth[&b])) + anchor_range_bias(toward(b, truth[&a]))
+    };
+    println!("Directional anchors (vacuum-anchors.toml, three surveyed):");
+    for seed in [61, 62] {
+        let capture = cirrus_fusion::aoa::data::simulate(
+            cirrus_edge::sim::Scene {
+                seed,
+                ..sc.clone()
+            },
+            60.0,
+        )
+        .expect("a scene")
+        .0;
+        for (label, off) in [("as ranged", false), ("the true patterns taken off", true)] {
+            let surveyed: BTreeMap<DeviceId, [f64; 3]> =
+                truth.iter().take(3).map(|(d, p)| (*d, *p)).collect();
+            let mut map = NetworkMap::new(MapParams {
+                reference: Reference::Surveyed(surveyed),
+                ..MapParams::default()
+            });
+            for r in &capture.records {
+                if let Record::Range(g) = r {
+                    if frames.contains_key(&g.a) && frames.contains_key(&g.b) {
+                        let c = if off { pattern(g.a, g.b) } else { 0.0 };
+                        map.add_range(g.a, g.b, g.range_m - c);
+                    }
+                }
+            }
+            let s = map.solve().expect("a map");
+            let worst = worst_error(&s.positions, &truth);
+            println!(
+                "seed {seed}, {label}: worst anchor {:.1} mm, rms residual {:.1} mm",
+                1000.0 * worst,
+                1000.0 * s.rms_residual_m
+            );
+        }
+    }
+    let (_, poses) = cirrus_fusion::aoa::data::simulate(
+        cirrus_edge::sim::Scene {
+            seed: 51,
+            ..sc.clone()
+        },
+        90.0,
+    )
+    .expect("a scene");
+    let h = sc.tags.first().map_or(0.1, |t| t.height);
+    let seen: Vec<[f64; 3]> = poses
+        .values()
+        .flat_map(|track| track.poses.iter().step_by(10))
+        .flat_map(|(_, p)| frames.keys().map(|&a| toward(a, [p[0], p[1], h])))
+        .collect();
+    println!("| anchors | both patterns on their range | nearest direction a tag shows, from each end |");
+    println!("|---|---|---|");
+    for &a in frames.keys() {
+        for &b in frames.keys().filter(|&&b| b > a) {
+            let gap = |from: DeviceId, to: DeviceId| {
+                let u = toward(from, truth[&to]);
+                seen.iter()
+                    .map(|s| (s[0] * u[0] + s[1] * u[1] + s[2] * u[2]).clamp(-1.0, 1.0).acos())
+                    .fold(f64::INFINITY, f64::min)
+                    .to_degrees()
+            };
+            println!(
+                "| {}–{} | {:+.0} mm | {:.0}°, {:.0}° |",
+                a.0,
+                b.0,
+                1000.0 * pattern(a, b),
+                gap(a, b),
+                gap(b, a)
+            );
+        }
+    }
+}
+
+/// The worst device's horizontal distance from its true position, m.
+fn worst_error(
+    positions: &BTreeMap<DeviceId, nalgebra::Vector3<f64>>,
+    truth: &BTreeMap<DeviceId, [f64; 3]>,
+) -> f64 {
+    truth
+        .iter()
+        .map(|(id, t)| {
+            let q = positions[id];
+            ((q.x - t[0]).powi(2) + (q.y - t[1]).powi(2)).sqrt()
+        })
+        .fold(0.0, f64::max)
 }
 
 /// The room of `vacuum-tag.toml` with `DELAYS_NS` on its anchors, walked with `seed`.
@@ -177,13 +301,7 @@ fn report(model: &RangeModel, captures: &[Capture], truth: &BTreeMap<DeviceId, [
                 }
             }
             let s = map.solve().expect("a map");
-            let worst = truth
-                .iter()
-                .map(|(id, t)| {
-                    let q = s.positions[id];
-                    ((q.x - t[0]).powi(2) + (q.y - t[1]).powi(2)).sqrt()
-                })
-                .fold(0.0, f64::max);
+            let worst = worst_error(&s.positions, &truth);
             println!(
                 "capture {}: {n} anchor ranges, {label}: worst anchor {:.1} mm, rms residual {:.1} mm",
                 k + 1,
