@@ -1,5 +1,5 @@
 //! Self-localization with a range model's anchor delays (docs/fusion.md, "Network map"):
-//! `cargo bench -p cirrus-tests --bench map_delays` (≈ 3 min).
+//! `cargo bench -p cirrus-tests --bench map_delays` (≈ 2 min).
 //!
 //! The simulated vacuum's room (`edge-node/scenes/vacuum-tag.toml`) with uncalibrated antenna
 //! delays on its five anchors (`DELAYS_NS`, −4.5 to +4.5 cm on every range). A P2 range model
@@ -19,6 +19,7 @@
 
 use std::collections::BTreeMap;
 
+use cirrus_edge::sim::channel::anchor_range_bias;
 use cirrus_fusion::map::{MapParams, NetworkMap, Reference};
 use cirrus_fusion::range_model::data::{add_ranges, RangeSet};
 use cirrus_fusion::range_model::fit::{fit, FitParams};
@@ -27,9 +28,8 @@ use cirrus_fusion::range_model::joint::{
     calibrate, samples, segments, CalibrateParams, JointParams,
 };
 use cirrus_fusion::range_model::RangeModel;
-use cirrus_edge::sim::channel::anchor_range_bias;
-use cirrus_protocol::capture::{attitude_matrix, Capture};
 use cirrus_protocol::capture::Record;
+use cirrus_protocol::capture::{attitude_matrix, Capture};
 use cirrus_protocol::DeviceId;
 use cirrus_tests::pipeline::{scene, ModelSource};
 use rand::seq::SliceRandom;
@@ -131,11 +131,8 @@ fn main() {
 /// antennas are one model: a pattern learnt from tag ranges is shared).
 fn directional_anchors() {
     let sc = scene("vacuum-anchors.toml");
-    let truth: BTreeMap<DeviceId, [f64; 3]> = sc
-        .devices
-        .iter()
-        .map(|d| (DeviceId(d.id), d.pos))
-        .collect();
+    let truth: BTreeMap<DeviceId, [f64; 3]> =
+        sc.devices.iter().map(|d| (DeviceId(d.id), d.pos)).collect();
     let frames: BTreeMap<DeviceId, [[f64; 3]; 3]> = sc
         .devices
         .iter()
@@ -158,10 +155,7 @@ fn directional_anchors() {
     println!("Directional anchors (vacuum-anchors.toml, three surveyed):");
     for seed in [61, 62] {
         let capture = cirrus_fusion::aoa::data::simulate(
-            cirrus_edge::sim::Scene {
-                seed,
-                ..sc.clone()
-            },
+            cirrus_edge::sim::Scene { seed, ..sc.clone() },
             60.0,
         )
         .expect("a scene")
@@ -204,14 +198,20 @@ fn directional_anchors() {
         .flat_map(|track| track.poses.iter().step_by(10))
         .flat_map(|(_, p)| frames.keys().map(|&a| toward(a, [p[0], p[1], h])))
         .collect();
-    println!("| anchors | both patterns on their range | nearest direction a tag shows, from each end |");
+    println!(
+        "| anchors | both patterns on their range | nearest direction a tag shows, from each end |"
+    );
     println!("|---|---|---|");
     for &a in frames.keys() {
         for &b in frames.keys().filter(|&&b| b > a) {
             let gap = |from: DeviceId, to: DeviceId| {
                 let u = toward(from, truth[&to]);
                 seen.iter()
-                    .map(|s| (s[0] * u[0] + s[1] * u[1] + s[2] * u[2]).clamp(-1.0, 1.0).acos())
+                    .map(|s| {
+                        (s[0] * u[0] + s[1] * u[1] + s[2] * u[2])
+                            .clamp(-1.0, 1.0)
+                            .acos()
+                    })
                     .fold(f64::INFINITY, f64::min)
                     .to_degrees()
             };
@@ -301,7 +301,7 @@ fn report(model: &RangeModel, captures: &[Capture], truth: &BTreeMap<DeviceId, [
                 }
             }
             let s = map.solve().expect("a map");
-            let worst = worst_error(&s.positions, &truth);
+            let worst = worst_error(&s.positions, truth);
             println!(
                 "capture {}: {n} anchor ranges, {label}: worst anchor {:.1} mm, rms residual {:.1} mm",
                 k + 1,
