@@ -28,8 +28,7 @@ use cirrus_fusion::range_model::joint::{
     calibrate, samples, segments, CalibrateParams, JointParams,
 };
 use cirrus_fusion::range_model::RangeModel;
-use cirrus_protocol::capture::Record;
-use cirrus_protocol::capture::{attitude_matrix, Capture};
+use cirrus_protocol::capture::{attitude_matrix, Capture, Record};
 use cirrus_protocol::DeviceId;
 use cirrus_tests::pipeline::{scene, ModelSource};
 use rand::seq::SliceRandom;
