@@ -11,7 +11,9 @@
 //!
 //! `CIRRUS_AOA_SECONDS` changes the capture length (default 40), `CIRRUS_AOA_HIDDEN` (e.g.
 //! `128,128`) the network, `CIRRUS_AOA_EPOCHS` the epochs at most (default 30; training stops
-//! earlier when the validation loss stops falling).
+//! earlier when the validation loss stops falling). `CIRRUS_HELD_PATH=reversed` drives the
+//! held-out capture's vacuum round its path the other way (without it, it retraces the
+//! training captures' path: the tag's motion does not depend on the seed).
 
 // Printing the figures is this program's purpose.
 #![allow(clippy::print_stdout)]
@@ -26,15 +28,22 @@ use cirrus_fusion::aoa::train::Sample;
 use cirrus_fusion::tag_tracker::{wrap_pi, Process, TagParams};
 use cirrus_protocol::capture::Capture;
 use cirrus_protocol::DeviceId;
-use cirrus_tests::pipeline::{hidden_layers, scene, train_aoa};
+use cirrus_tests::pipeline::{held_out, hidden_layers, scene, train_aoa};
 use rand::SeedableRng;
 use rand_pcg::Pcg64Mcg;
 
 const TAG: DeviceId = DeviceId(9);
 
+/// Seeds 21–23 train, seed 24 is held out (`CIRRUS_HELD_PATH=reversed` drives it the other
+/// way round, `cirrus_tests::pipeline::held_out`).
 fn simulate(seconds: f64, seed: u64) -> (Capture, BTreeMap<DeviceId, PoseTrack>) {
-    let mut sc = scene("vacuum-tag.toml");
-    sc.seed = seed;
+    let sc = if seed == 24 {
+        held_out("vacuum-tag.toml", seed)
+    } else {
+        let mut sc = scene("vacuum-tag.toml");
+        sc.seed = seed;
+        sc
+    };
     cirrus_fusion::aoa::data::simulate(sc, seconds).expect("a valid scene")
 }
 

@@ -13,7 +13,11 @@
 //! `CIRRUS_AOA_HIDDEN` (e.g. `128,128`) changes the network, `CIRRUS_AOA_EPOCHS` the epochs
 //! at most (default 30), `CIRRUS_AOA_EVIDENCE` the filter's AOA evidence per second (default
 //! 10). With `CIRRUS_AOA_NETS=DIR` the networks are saved there, and loaded instead of
-//! trained when they are there (their training time then shows as 0 s).
+//! trained when they are there (their training time then shows as 0 s). `CIRRUS_AOA_LABELS=truth`
+//! trains only on ground truth; `CIRRUS_SWAY_RAD` and `CIRRUS_TAG_SPEED` change the tag's
+//! turning about its walking direction (rad) and its speed (m/s) in every capture (what the
+//! network's score depends on, docs/aoa.md); `CIRRUS_HELD_PATH=reversed` walks the held-out
+//! captures' tag round its path the other way.
 
 // Printing the figures is this program's purpose.
 #![allow(clippy::print_stdout)]
@@ -32,13 +36,30 @@ use cirrus_fusion::imu_tag_filter::{track_capture, ImuFilterParams, ImuTrackSetu
 use cirrus_fusion::tag_tracker::wrap_pi;
 use cirrus_protocol::capture::Capture;
 use cirrus_protocol::DeviceId;
-use cirrus_tests::pipeline::{env_or, hidden_layers, median, simulate_tags, train_aoa};
+use cirrus_tests::pipeline::{env_or, held_out, hidden_layers, median, scene, train_aoa};
 
 const TAG: DeviceId = DeviceId(9);
 const TAG_HEIGHT_M: f64 = 1.0;
 const SCENE: &str = "hand-held-tag.toml";
 
 type Set = (Capture, BTreeMap<DeviceId, PoseTrack>);
+
+/// `seconds` of the hand-held scene with `seed` (a held-out capture's as
+/// `cirrus_tests::pipeline::held_out` makes it when `held`), its tag's sway and speed as
+/// `CIRRUS_SWAY_RAD` and `CIRRUS_TAG_SPEED` say.
+fn hand_held(seconds: f64, seed: u64, held: bool) -> Set {
+    let mut sc = if held {
+        held_out(SCENE, seed)
+    } else {
+        scene(SCENE)
+    };
+    sc.seed = seed;
+    for t in &mut sc.tags {
+        t.sway_rad = env_or("CIRRUS_SWAY_RAD", t.sway_rad);
+        t.speed = env_or("CIRRUS_TAG_SPEED", t.speed);
+    }
+    cirrus_fusion::aoa::data::simulate(sc, seconds).expect("a valid scene")
+}
 
 fn labelled(c: &Capture, poses: &BTreeMap<DeviceId, PoseTrack>) -> Vec<(TagCir, Sample)> {
     let (cirs, _) = tag_cirs(c, &[TAG]).expect("surveyed anchors");
@@ -78,12 +99,13 @@ fn main() {
     let (hidden, layers) = hidden_layers();
     let max_epochs: usize = env_or("CIRRUS_AOA_EPOCHS", 30);
     let evidence: f64 = env_or("CIRRUS_AOA_EVIDENCE", 10.0);
+    let labels = std::env::var("CIRRUS_AOA_LABELS").unwrap_or_else(|_| "truth,fused".into());
     let train_sets: Vec<Set> = (71..=73)
-        .map(|seed| simulate_tags(SCENE, seconds, seed))
+        .map(|seed| hand_held(seconds, seed, false))
         .collect();
     let held: Vec<Set> = [81, 82]
         .into_iter()
-        .map(|seed| simulate_tags(SCENE, 60.0, seed))
+        .map(|seed| hand_held(60.0, seed, true))
         .collect();
     let test: Vec<(TagCir, Sample)> = held.iter().flat_map(|(c, t)| labelled(c, t)).collect();
     let truth_train: Vec<Sample> = train_sets
@@ -98,6 +120,7 @@ fn main() {
     let mut label_errors = Vec::new();
     let fused_train: Vec<Sample> = train_sets
         .iter()
+        .filter(|_| labels.contains("fused"))
         .flat_map(|(c, truth)| {
             let track = imu_fused_poses(c, TAG, &fused).expect("surveyed anchors");
             let poses = BTreeMap::from([(TAG, track)]);
@@ -129,7 +152,10 @@ fn main() {
     println!("|---|---|---|---|---|---|");
     let mut nets: Vec<(&str, AoaNet)> = Vec::new();
     let keep = std::env::var_os("CIRRUS_AOA_NETS").map(std::path::PathBuf::from);
-    for (name, data) in [("truth", &truth_train), ("fused", &fused_train)] {
+    for (name, data) in [("truth", &truth_train), ("fused", &fused_train)]
+        .into_iter()
+        .filter(|(name, _)| labels.contains(name))
+    {
         let path = keep
             .as_ref()
             .map(|d| d.join(format!("hand-held-{name}.safetensors")));

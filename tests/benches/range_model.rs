@@ -13,6 +13,8 @@
 //! the range + odometry filter's trajectories, and the trajectories and model refined together,
 //! scored the same way, with the trajectories' error against the truth.
 //! `CIRRUS_RANGE_STARTS` sets the random starts (default 3; the 70-pseudo-input fit uses one).
+//! `CIRRUS_HELD_PATH=reversed` walks the held-out captures' tags along their path the other
+//! way round (`cirrus_tests::pipeline::held_out`; without it they retrace the training path).
 
 // Printing the figures is this program's purpose.
 #![allow(clippy::print_stdout)]

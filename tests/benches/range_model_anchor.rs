@@ -15,6 +15,8 @@
 //! and with the anchor-frame kernel, scored the same way after each round.
 //! `CIRRUS_RANGE_ITERS` sets the joint's L-BFGS iterations per round (default 200);
 //! `CIRRUS_RANGE_TRUTH=false` skips the fits with ground truth.
+//! `CIRRUS_HELD_PATH=reversed` walks the held-out captures' tags along their path the other
+//! way round (`cirrus_tests::pipeline::held_out`; without it they retrace the training path).
 
 // Printing the figures is this program's purpose.
 #![allow(clippy::print_stdout)]

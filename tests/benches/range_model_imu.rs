@@ -17,6 +17,8 @@
 //! `CIRRUS_IMU_LEVEL=off` reads its IMU as level (no levelling, `ImuParams::level`),
 //! `CIRRUS_LEVEL_TAU` sets the levelling's time constant with the starting trajectory's
 //! accelerations (default 2 s).
+//! `CIRRUS_HELD_PATH=reversed` walks the held-out captures' tags along their path the other
+//! way round (`cirrus_tests::pipeline::held_out`; without it they retrace the training path).
 
 // Printing the figures is this program's purpose.
 #![allow(clippy::print_stdout)]

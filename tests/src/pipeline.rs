@@ -39,6 +39,21 @@ pub fn simulate_tags(
     cirrus_fusion::aoa::data::simulate(sc, seconds).expect("a valid scene")
 }
 
+/// A held-out capture's scene: `scene` with `seed`, and with `CIRRUS_HELD_PATH=reversed` its
+/// tags' waypoints in reverse order. The tags' motion does not depend on the seed, so without
+/// it held-out captures retrace the training captures' path (new noise, the same poses); reversed,
+/// the tags pass the same places facing the other way.
+pub fn held_out(scene_name: &str, seed: u64) -> cirrus_edge::sim::Scene {
+    let mut sc = scene(scene_name);
+    sc.seed = seed;
+    if std::env::var("CIRRUS_HELD_PATH").is_ok_and(|v| v == "reversed") {
+        for t in &mut sc.tags {
+            t.waypoints.reverse();
+        }
+    }
+    sc
+}
+
 /// What a bench's range models record of their making: the captures they came from (named),
 /// the tags' antenna height, and for an anchor-frame fit the anchors' attitudes.
 #[derive(Debug, Clone)]
@@ -117,7 +132,9 @@ pub fn range_data(
         .collect();
     let held: TagCaptures = held
         .into_iter()
-        .map(|s| simulate_tags(scene, 60.0, s))
+        .map(|s| {
+            cirrus_fusion::aoa::data::simulate(held_out(scene, s), 60.0).expect("a valid scene")
+        })
         .collect();
     let mut set = RangeSet::default();
     for (c, truth) in &train {
