@@ -31,6 +31,9 @@
 //!   and variance a Gaussian measurement of the angle reproduces — applied as an extended
 //!   Kalman update. The hypothesis weighs by the prior's expectation of the likelihood, so a
 //!   wrong heading loses weight at once: the AOA sees the heading that ranges do not.
+//!   A network used where it was not trained is confidently wrong; the filter averages how
+//!   well each raw distribution agrees with its hypotheses (`aoa_agreement_tau_s`) and applies
+//!   the AOA only while that beats a uniform distribution (`aoa_min_agreement`).
 //!
 //! A plain state machine: inputs and their times come in, nothing else.
 
@@ -46,6 +49,9 @@ use crate::tag_tracker::{wrap_pi, RangeExpectation, TagEstimate};
 type State = SVector<f64, 10>;
 type Cov = SMatrix<f64, 10, 10>;
 type Row = SMatrix<f64, 1, 10>;
+
+/// The range of the log score one AOA distribution adds to the network's agreement.
+const AGREEMENT_CLAMP: [f64; 2] = [-1.0, 3.0];
 
 const PX: usize = 0;
 const PY: usize = 1;
@@ -153,6 +159,16 @@ pub struct ImuFilterParams {
     /// this (rad): beyond it the angle's prior wraps around the circle and is no Gaussian on a
     /// line; the hypothesis still weighs by the distribution.
     pub aoa_max_prior_std_rad: f64,
+    /// The network's agreement with the filter: the log of the hypotheses' (weighted) prior
+    /// expectation of each raw distribution relative to a uniform one (clamped to [−1, 3]),
+    /// averaged with this time constant, s. A network used where it was not trained (a place passed facing
+    /// another way) puts its mass away from the angle ranges and IMU say; its AOA then only
+    /// scores, and moves nothing, until the average is back above `aoa_min_agreement`.
+    pub aoa_agreement_tau_s: f64,
+    /// See `aoa_agreement_tau_s` (0: the network must beat a uniform distribution).
+    pub aoa_min_agreement: f64,
+    /// The agreement (log) a network starts from, before its first distribution.
+    pub aoa_agreement0: f64,
 }
 
 impl Default for ImuFilterParams {
@@ -191,6 +207,9 @@ impl Default for ImuFilterParams {
             use_aoa: true,
             aoa_floor: 0.3,
             aoa_evidence_hz: Some(10.0),
+            aoa_agreement_tau_s: 5.0,
+            aoa_min_agreement: 0.0,
+            aoa_agreement0: 0.0,
             aoa_tempering: 1.0,
             aoa_max_prior_std_rad: 45f64.to_radians(),
         }
@@ -306,6 +325,8 @@ pub struct ImuTagFilter {
     started: f64,
     /// Time of the latest AOA input.
     last_aoa: Option<f64>,
+    /// The network's agreement (`aoa_agreement_tau_s`) and its time; `None` before the first.
+    agreement: Option<(f64, f64)>,
     /// The levelling of raw samples, once the IMU has shown a tilt (`level_lean_rad`).
     leveller: Option<Leveller>,
     /// The window watching for a tilt: start time, sums of the specific force and of the x
@@ -327,6 +348,7 @@ impl ImuTagFilter {
             imu_period: 0.005,
             started: f64::NAN,
             last_aoa: None,
+            agreement: None,
             leveller: None,
             tilt_watch: None,
             counts: ImuFilterCounts::default(),
@@ -494,7 +516,8 @@ impl ImuTagFilter {
                     None => self.p.aoa_tempering,
                 };
                 self.last_aoa = Some(self.last_aoa.map_or(t, |l| l.max(t)));
-                if kappa > 0.0 {
+                let agrees = self.score_aoa(t, anchor, dist);
+                if kappa > 0.0 && agrees {
                     self.aoa(anchor, dist, kappa);
                 }
             }
@@ -728,6 +751,71 @@ impl ImuTagFilter {
             h.p = ikh * h.p * ikh.transpose() + k * k.transpose() * r_var;
         }
         self.settle();
+    }
+
+    /// Fold `dist`'s agreement with the hypotheses into the running average
+    /// (`aoa_agreement_tau_s`); whether the network agrees well enough to be used.
+    fn score_aoa(&mut self, t: f64, anchor: [f64; 2], dist: &[f32]) -> bool {
+        let nb = dist.len();
+        #[allow(clippy::cast_precision_loss)] // 256 bins
+        let nbf = nb as f64;
+        let (mut num, mut den) = (0.0, 0.0);
+        for h in &self.hyps {
+            let (dx, dy) = (anchor[0] - h.x[PX], anchor[1] - h.x[PY]);
+            let r2 = dx * dx + dy * dy;
+            if !(r2 > 1e-4 && r2.is_finite()) {
+                continue;
+            }
+            let predicted = dy.atan2(dx) - h.x[TH];
+            let (jx, jy) = (dy / r2, -dx / r2);
+            // The angle's prior variance, J P Jᵀ with J = (jx, jy, −1) over (x, y, θ).
+            let p = &h.p;
+            let prior = jx * jx * p[(PX, PX)]
+                + jy * jy * p[(PY, PY)]
+                + p[(TH, TH)]
+                + 2.0 * (jx * jy * p[(PX, PY)] - jx * p[(PX, TH)] - jy * p[(PY, TH)]);
+            if !(prior.is_finite() && prior > 0.0) {
+                continue;
+            }
+            let (mut g0, mut gq) = (0.0, 0.0);
+            for (b, &q) in dist.iter().enumerate() {
+                let d = wrap_pi(bin_centre(b, nb) - predicted);
+                let g = (-0.5 * d * d / prior).exp();
+                g0 += g;
+                gq += g * f64::from(q) * nbf;
+            }
+            if g0 > 0.0 {
+                let w = h.log_w.exp();
+                num += w * gq / g0;
+                den += w;
+            }
+        }
+        if !(den > 0.0 && num > 0.0) {
+            return self
+                .agreement
+                .is_none_or(|(a, _)| a >= self.p.aoa_min_agreement);
+        }
+        // The logs are averaged (a network confidently wrong most of the time scores below
+        // zero however often it is right), each clamped to [−1, 3]: a miss costs no more than
+        // a third of what a hit gains, so a network right about a quarter of the time, worth
+        // its floored updates, still scores above zero.
+        let score = (num / den)
+            .ln()
+            .clamp(AGREEMENT_CLAMP[0], AGREEMENT_CLAMP[1]);
+        let a = match self.agreement {
+            None => self.p.aoa_agreement0,
+            Some((a, at)) => {
+                let gain = ((t - at).max(0.0) / self.p.aoa_agreement_tau_s.max(1e-9)).min(1.0);
+                a + gain * (score - a)
+            }
+        };
+        self.agreement = Some((a, t));
+        a >= self.p.aoa_min_agreement
+    }
+
+    /// The network's agreement with the filter (`aoa_agreement_tau_s`); `None` before any AOA.
+    pub fn aoa_agreement(&self) -> Option<f64> {
+        self.agreement.map(|(a, _)| a)
     }
 
     /// An AOA update of every hypothesis with `dist` raised to `kappa` (module docs).
@@ -1162,13 +1250,15 @@ mod tests {
         extra: Option<(f64, [f64; 2], f64)>,
         p: ImuFilterParams,
     ) -> Run {
-        run_tilted(walk, seconds, biased, model, extra, p, None)
+        run_tilted(walk, seconds, biased, model, extra, p, None, None)
     }
 
     /// [`run`], the IMU's three axes fed raw with the tag rolling by up to `tilt` rad (period
     /// 4.3 s) and pitching by 0.8 of it (6.1 s), the gyroscope's x and y biased by 0.002 and
-    /// −0.001 rad/s.
+    /// −0.001 rad/s; with `aoa_off`, each range followed by an AOA distribution of 5° std
+    /// centred that far (per anchor) from the angle the tag sees the anchor at.
     #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)] // sample counts
+    #[allow(clippy::too_many_arguments)] // a test helper's knobs
     fn run_tilted(
         walk: &Walk,
         seconds: f64,
@@ -1177,6 +1267,7 @@ mod tests {
         extra: Option<(f64, [f64; 2], f64)>,
         p: ImuFilterParams,
         tilt: Option<f64>,
+        aoa_off: Option<[f64; 5]>,
     ) -> Run {
         let mut rng = Pcg64Mcg::seed_from_u64(7);
         let mut n = || -> f64 { StandardNormal.sample(&mut rng) };
@@ -1243,6 +1334,15 @@ mod tests {
                     height_m: HEIGHT,
                     model: model.then_some(&exact[a] as &dyn RangeExpectation),
                 });
+                if let Some(off) = aoa_off {
+                    let angle = (anchor[1] - pos[1]).atan2(anchor[0] - pos[0]) - th;
+                    let dist = gaussian_dist(angle + off[a], 5f64.to_radians());
+                    f.update(ImuInput::Aoa {
+                        t,
+                        anchor,
+                        dist: &dist,
+                    });
+                }
                 if let (Some(e), true) = (e, t >= 10.0) {
                     se_p += (e.x - pos[0]).powi(2) + (e.y - pos[1]).powi(2);
                     se_h += wrap_pi(e.heading - th).powi(2);
@@ -1315,7 +1415,7 @@ mod tests {
         let walk = Walk::new(0.1);
         let p = ImuFilterParams::default();
         let level = run(&walk, 40.0, false, false, None, p).rmse;
-        let tilted = run_tilted(&walk, 40.0, false, false, None, p, Some(0.25)).rmse;
+        let tilted = run_tilted(&walk, 40.0, false, false, None, p, Some(0.25), None).rmse;
         let unlevelled = ImuFilterParams {
             imu: ImuParams {
                 level: None,
@@ -1323,15 +1423,27 @@ mod tests {
             },
             ..p
         };
-        let misread = run_tilted(&walk, 40.0, false, false, None, unlevelled, Some(0.25)).rmse;
+        let misread = run_tilted(
+            &walk,
+            40.0,
+            false,
+            false,
+            None,
+            unlevelled,
+            Some(0.25),
+            None,
+        )
+        .rmse;
         // Raw samples of a level IMU are read as level: levelling would only add its errors.
-        let raw_level = run_tilted(&walk, 40.0, false, false, None, p, Some(0.0));
+        let raw_level = run_tilted(&walk, 40.0, false, false, None, p, Some(0.0), None);
         assert!(!raw_level.filter.levelling());
         let (pos, th) = raw_level.rmse;
         assert!(pos < 0.03 && th < 3f64.to_radians(), "{pos} m / {th} rad");
-        assert!(run_tilted(&walk, 5.0, false, false, None, p, Some(0.25))
-            .filter
-            .levelling());
+        assert!(
+            run_tilted(&walk, 5.0, false, false, None, p, Some(0.25), None)
+                .filter
+                .levelling()
+        );
         assert!(
             tilted.0 < 0.03 && tilted.1 < 3f64.to_radians(),
             "tilted: {} m / {}° (level {} m / {}°)",
@@ -1719,6 +1831,41 @@ mod tests {
             }
         }
         f
+    }
+
+    #[test]
+    fn a_network_that_disagrees_with_the_ranges_and_the_imu_is_not_used() {
+        // A network used where it was not trained puts its distributions away from the angle,
+        // confidently and differently for each anchor (it mistakes the places). Walking, the
+        // ranges and the IMU show the heading: the network's agreement with them falls below a
+        // uniform distribution's, and its AOA stops moving the state. A network that is right
+        // keeps helping.
+        let walk = Walk::new(0.3);
+        let p = ImuFilterParams::default();
+        let aoa = |off: Option<[f64; 5]>, p: ImuFilterParams| {
+            run_tilted(&walk, 40.0, false, false, None, p, None, off)
+        };
+        let mistaken = [2.1, -1.7, 0.9, 2.6, -2.4];
+        let plain = aoa(None, p).rmse.1.to_degrees();
+        let wrong = aoa(Some(mistaken), p);
+        let right = aoa(Some([0.0; 5]), p);
+        let ungated = aoa(
+            Some(mistaken),
+            ImuFilterParams {
+                aoa_min_agreement: f64::NEG_INFINITY,
+                ..p
+            },
+        )
+        .rmse
+        .1
+        .to_degrees();
+        let agreement = |r: &Run| r.filter.aoa_agreement().expect("AOA seen");
+        assert!(agreement(&wrong) < -0.5, "{}", agreement(&wrong));
+        assert!(agreement(&right) > 1.0, "{}", agreement(&right));
+        let (wrong, right) = (wrong.rmse.1.to_degrees(), right.rmse.1.to_degrees());
+        assert!(wrong < plain + 0.5, "{wrong}° against {plain}° without AOA");
+        assert!(ungated > plain + 5.0, "ungated {ungated}° against {plain}°");
+        assert!(right <= plain, "{right}° against {plain}°");
     }
 
     #[test]
