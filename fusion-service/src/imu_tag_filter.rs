@@ -761,22 +761,9 @@ impl ImuTagFilter {
         let nbf = nb as f64;
         let (mut num, mut den) = (0.0, 0.0);
         for h in &self.hyps {
-            let (dx, dy) = (anchor[0] - h.x[PX], anchor[1] - h.x[PY]);
-            let r2 = dx * dx + dy * dy;
-            if !(r2 > 1e-4 && r2.is_finite()) {
+            let Some((predicted, _, _, prior)) = angle_prior(h, anchor) else {
                 continue;
-            }
-            let predicted = dy.atan2(dx) - h.x[TH];
-            let (jx, jy) = (dy / r2, -dx / r2);
-            // The angle's prior variance, J P Jᵀ with J = (jx, jy, −1) over (x, y, θ).
-            let p = &h.p;
-            let prior = jx * jx * p[(PX, PX)]
-                + jy * jy * p[(PY, PY)]
-                + p[(TH, TH)]
-                + 2.0 * (jx * jy * p[(PX, PY)] - jx * p[(PX, TH)] - jy * p[(PY, TH)]);
-            if !(prior.is_finite() && prior > 0.0) {
-                continue;
-            }
+            };
             let (mut g0, mut gq) = (0.0, 0.0);
             for (b, &q) in dist.iter().enumerate() {
                 let d = wrap_pi(bin_centre(b, nb) - predicted);
@@ -795,10 +782,10 @@ impl ImuTagFilter {
                 .agreement
                 .is_none_or(|(a, _)| a >= self.p.aoa_min_agreement);
         }
-        // The logs are averaged (a network confidently wrong most of the time scores below
-        // zero however often it is right), each clamped to [−1, 3]: a miss costs no more than
-        // a third of what a hit gains, so a network right about a quarter of the time, worth
-        // its floored updates, still scores above zero.
+        // The logs are averaged, each clamped to [−1, 3]: a confident miss costs a third of
+        // what a confident hit gains, so a network must be right about a quarter of the time
+        // to score above zero. A weak network learnt on the go does; one used off its training
+        // path does not.
         let score = (num / den)
             .ln()
             .clamp(AGREEMENT_CLAMP[0], AGREEMENT_CLAMP[1]);
@@ -837,22 +824,9 @@ impl ImuTagFilter {
         let max_prior = self.p.aoa_max_prior_std_rad.powi(2);
         let best = self.best_index();
         for (i, h) in self.hyps.iter_mut().enumerate() {
-            let (dx, dy) = (anchor[0] - h.x[PX], anchor[1] - h.x[PY]);
-            let r2 = dx * dx + dy * dy;
-            // At the anchor (or from a non-finite state) the angle is not defined.
-            if !(r2 > 1e-4 && r2.is_finite()) {
+            let Some((predicted, jac, ph, prior)) = angle_prior(h, anchor) else {
                 continue;
-            }
-            let predicted = dy.atan2(dx) - h.x[TH];
-            let mut jac = Row::zeros();
-            jac[PX] = dy / r2;
-            jac[PY] = -dx / r2;
-            jac[TH] = -1.0;
-            let ph = h.p * jac.transpose();
-            let prior = (jac * ph)[(0, 0)];
-            if !(prior.is_finite() && prior > 0.0) {
-                continue;
-            }
+            };
             let grid = prior + quantum;
             // The angle's prior and posterior on the bins, as offsets from the predicted
             // angle: their weights' sums and first and second moments.
@@ -1163,6 +1137,24 @@ pub fn track_capture(
         }
     }
     Ok(f)
+}
+
+/// The angle at which hypothesis `h` sees `anchor` in its frame, the angle's Jacobian in the
+/// state, P·Jᵀ and its prior variance J·P·Jᵀ; `None` at the anchor (or from a non-finite
+/// state), where the angle is not defined.
+fn angle_prior(h: &Hypothesis, anchor: [f64; 2]) -> Option<(f64, Row, State, f64)> {
+    let (dx, dy) = (anchor[0] - h.x[PX], anchor[1] - h.x[PY]);
+    let r2 = dx * dx + dy * dy;
+    if !(r2 > 1e-4 && r2.is_finite()) {
+        return None;
+    }
+    let mut jac = Row::zeros();
+    jac[PX] = dy / r2;
+    jac[PY] = -dx / r2;
+    jac[TH] = -1.0;
+    let ph = h.p * jac.transpose();
+    let prior = (jac * ph)[(0, 0)];
+    (prior.is_finite() && prior > 0.0).then(|| (dy.atan2(dx) - h.x[TH], jac, ph, prior))
 }
 
 #[cfg(test)]
