@@ -28,7 +28,7 @@ use cirrus_fusion::aoa::train::Sample;
 use cirrus_fusion::tag_tracker::{wrap_pi, Process, TagParams};
 use cirrus_protocol::capture::Capture;
 use cirrus_protocol::DeviceId;
-use cirrus_tests::pipeline::{held_out, hidden_layers, scene, train_aoa};
+use cirrus_tests::pipeline::{held_out, hidden_layers, simulate_tags, train_aoa};
 use rand::SeedableRng;
 use rand_pcg::Pcg64Mcg;
 
@@ -37,14 +37,12 @@ const TAG: DeviceId = DeviceId(9);
 /// Seeds 21–23 train, seed 24 is held out (`CIRRUS_HELD_PATH=reversed` drives it the other
 /// way round, `cirrus_tests::pipeline::held_out`).
 fn simulate(seconds: f64, seed: u64) -> (Capture, BTreeMap<DeviceId, PoseTrack>) {
-    let sc = if seed == 24 {
-        held_out("vacuum-tag.toml", seed)
+    if seed == 24 {
+        cirrus_fusion::aoa::data::simulate(held_out("vacuum-tag.toml", seed), seconds)
+            .expect("a valid scene")
     } else {
-        let mut sc = scene("vacuum-tag.toml");
-        sc.seed = seed;
-        sc
-    };
-    cirrus_fusion::aoa::data::simulate(sc, seconds).expect("a valid scene")
+        simulate_tags("vacuum-tag.toml", seconds, seed)
+    }
 }
 
 fn labelled(c: &Capture, poses: &BTreeMap<DeviceId, PoseTrack>) -> Vec<(TagCir, Sample)> {

@@ -26,6 +26,7 @@
 use std::collections::BTreeMap;
 use std::time::Instant;
 
+use cirrus_edge::sim::Scene;
 use cirrus_fusion::aoa::data::{angle_of, label, tag_cirs, PoseTrack, TagCir};
 use cirrus_fusion::aoa::dist::angle_error;
 use cirrus_fusion::aoa::eval::score;
@@ -51,9 +52,11 @@ fn hand_held(seconds: f64, seed: u64, held: bool) -> Set {
     let mut sc = if held {
         held_out(SCENE, seed)
     } else {
-        scene(SCENE)
+        Scene {
+            seed,
+            ..scene(SCENE)
+        }
     };
-    sc.seed = seed;
     for t in &mut sc.tags {
         t.sway_rad = env_or("CIRRUS_SWAY_RAD", t.sway_rad);
         t.speed = env_or("CIRRUS_TAG_SPEED", t.speed);
