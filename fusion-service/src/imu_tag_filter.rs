@@ -32,8 +32,9 @@
 //!   Kalman update. The hypothesis weighs by the prior's expectation of the likelihood, so a
 //!   wrong heading loses weight at once: the AOA sees the heading that ranges do not.
 //!   A network used where it was not trained is confidently wrong; the filter averages how
-//!   well each raw distribution agrees with its hypotheses (`aoa_agreement_tau_s`) and applies
-//!   the AOA only while that beats a uniform distribution (`aoa_min_agreement`).
+//!   well each raw distribution agrees with its hypotheses (`aoa_agreement`,
+//!   [`crate::aoa::agreement`]) and applies the AOA only while that beats a uniform
+//!   distribution.
 //!
 //! A plain state machine: inputs and their times come in, nothing else.
 
@@ -41,6 +42,7 @@ use nalgebra::{SMatrix, SVector};
 
 use std::f64::consts::TAU;
 
+use crate::aoa::agreement::{Agreement, AgreementParams};
 use crate::aoa::dist::bin_centre;
 use crate::imu_level::{Leveller, RawImu};
 use crate::range_model::imu::{ImuParams, ImuStep};
@@ -49,9 +51,6 @@ use crate::tag_tracker::{wrap_pi, RangeExpectation, TagEstimate};
 type State = SVector<f64, 10>;
 type Cov = SMatrix<f64, 10, 10>;
 type Row = SMatrix<f64, 1, 10>;
-
-/// The range of the log score one AOA distribution adds to the network's agreement.
-const AGREEMENT_CLAMP: [f64; 2] = [-1.0, 3.0];
 
 const PX: usize = 0;
 const PY: usize = 1;
@@ -159,16 +158,12 @@ pub struct ImuFilterParams {
     /// this (rad): beyond it the angle's prior wraps around the circle and is no Gaussian on a
     /// line; the hypothesis still weighs by the distribution.
     pub aoa_max_prior_std_rad: f64,
-    /// The network's agreement with the filter: the log of the hypotheses' (weighted) prior
-    /// expectation of each raw distribution relative to a uniform one (clamped to [−1, 3]),
-    /// averaged with this time constant, s. A network used where it was not trained (a place passed facing
+    /// The network's agreement with the filter ([`crate::aoa::agreement`]): the log of the
+    /// hypotheses' (weighted) prior expectation of each raw distribution relative to a
+    /// uniform one, averaged. A network used where it was not trained (a place passed facing
     /// another way) puts its mass away from the angle ranges and IMU say; its AOA then only
-    /// scores, and moves nothing, until the average is back above `aoa_min_agreement`.
-    pub aoa_agreement_tau_s: f64,
-    /// See `aoa_agreement_tau_s` (0: the network must beat a uniform distribution).
-    pub aoa_min_agreement: f64,
-    /// The agreement (log) a network starts from, before its first distribution.
-    pub aoa_agreement0: f64,
+    /// scores, and moves nothing, until the average is back above the threshold.
+    pub aoa_agreement: AgreementParams,
 }
 
 impl Default for ImuFilterParams {
@@ -207,9 +202,7 @@ impl Default for ImuFilterParams {
             use_aoa: true,
             aoa_floor: 0.3,
             aoa_evidence_hz: Some(10.0),
-            aoa_agreement_tau_s: 5.0,
-            aoa_min_agreement: 0.0,
-            aoa_agreement0: 0.0,
+            aoa_agreement: AgreementParams::default(),
             aoa_tempering: 1.0,
             aoa_max_prior_std_rad: 45f64.to_radians(),
         }
@@ -325,8 +318,8 @@ pub struct ImuTagFilter {
     started: f64,
     /// Time of the latest AOA input.
     last_aoa: Option<f64>,
-    /// The network's agreement (`aoa_agreement_tau_s`) and its time; `None` before the first.
-    agreement: Option<(f64, f64)>,
+    /// The network's agreement (`aoa_agreement`).
+    agreement: Agreement,
     /// The levelling of raw samples, once the IMU has shown a tilt (`level_lean_rad`).
     leveller: Option<Leveller>,
     /// The window watching for a tilt: start time, sums of the specific force and of the x
@@ -348,7 +341,7 @@ impl ImuTagFilter {
             imu_period: 0.005,
             started: f64::NAN,
             last_aoa: None,
-            agreement: None,
+            agreement: Agreement::new(p.aoa_agreement),
             leveller: None,
             tilt_watch: None,
             counts: ImuFilterCounts::default(),
@@ -754,7 +747,7 @@ impl ImuTagFilter {
     }
 
     /// Fold `dist`'s agreement with the hypotheses into the running average
-    /// (`aoa_agreement_tau_s`); whether the network agrees well enough to be used.
+    /// (`aoa_agreement`); whether the network agrees well enough to be used.
     fn score_aoa(&mut self, t: f64, anchor: [f64; 2], dist: &[f32]) -> bool {
         let nb = dist.len();
         #[allow(clippy::cast_precision_loss)] // 256 bins
@@ -777,32 +770,13 @@ impl ImuTagFilter {
                 den += w;
             }
         }
-        if !(den > 0.0 && num > 0.0) {
-            return self
-                .agreement
-                .is_none_or(|(a, _)| a >= self.p.aoa_min_agreement);
-        }
-        // The logs are averaged, each clamped to [−1, 3]: a confident miss costs a third of
-        // what a confident hit gains, so a network must be right about a quarter of the time
-        // to score above zero. A weak network learnt on the go does; one used off its training
-        // path does not.
-        let score = (num / den)
-            .ln()
-            .clamp(AGREEMENT_CLAMP[0], AGREEMENT_CLAMP[1]);
-        let a = match self.agreement {
-            None => self.p.aoa_agreement0,
-            Some((a, at)) => {
-                let gain = ((t - at).max(0.0) / self.p.aoa_agreement_tau_s.max(1e-9)).min(1.0);
-                a + gain * (score - a)
-            }
-        };
-        self.agreement = Some((a, t));
-        a >= self.p.aoa_min_agreement
+        let ratio = (den > 0.0).then(|| num / den);
+        self.agreement.update(t, ratio)
     }
 
-    /// The network's agreement with the filter (`aoa_agreement_tau_s`); `None` before any AOA.
+    /// The network's agreement with the filter (`aoa_agreement`); `None` before any AOA.
     pub fn aoa_agreement(&self) -> Option<f64> {
-        self.agreement.map(|(a, _)| a)
+        self.agreement.value()
     }
 
     /// An AOA update of every hypothesis with `dist` raised to `kappa` (module docs).
@@ -1844,7 +1818,10 @@ mod tests {
         let ungated = aoa(
             Some(mistaken),
             ImuFilterParams {
-                aoa_min_agreement: f64::NEG_INFINITY,
+                aoa_agreement: AgreementParams {
+                    min: f64::NEG_INFINITY,
+                    ..AgreementParams::default()
+                },
                 ..p
             },
         )

@@ -1,6 +1,7 @@
 //! Angle of arrival from a single antenna (thesis P3/P4): the network's input features, its
 //! output distribution over 256 bins, and the estimates and calibration measures made from it.
 
+pub mod agreement;
 pub mod data;
 pub mod dist;
 pub mod eval;
