@@ -17,6 +17,9 @@
 //! `CIRRUS_IMU_LEVEL=off` reads its IMU as level (no levelling, `ImuParams::level`),
 //! `CIRRUS_LEVEL_TAU` sets the levelling's time constant with the starting trajectory's
 //! accelerations (default 2 s).
+//! `CIRRUS_RANGE_FROM_TRUTH=1` also runs the joint estimate from the true trajectories (with
+//! the same starting model and biases): where it ends, against the run from the start, tells
+//! whether what is left of the trajectory's error is the optimiser's or the posterior's.
 //! `CIRRUS_HELD_PATH=reversed` walks the held-out captures' tags along their path the other
 //! way round (`cirrus_tests::pipeline::held_out`; without it they retrace the training path).
 
@@ -38,7 +41,8 @@ use cirrus_fusion::range_model::RangeModel;
 use cirrus_protocol::capture::Capture;
 use cirrus_protocol::DeviceId;
 use cirrus_tests::pipeline::{
-    env_or, held_out_imu_tag_rmse, range_data, trajectory_rmse, ModelSource, RangeData,
+    env_or, held_out_imu_tag_rmse, range_data, trajectory_rmse, true_trajectories, ModelSource,
+    RangeData,
 };
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
@@ -57,6 +61,7 @@ fn main() {
     let knot_s: f64 = env_or("CIRRUS_RANGE_KNOT", 0.1);
     let iters: u64 = env_or("CIRRUS_RANGE_ITERS", 200);
     let rounds: usize = env_or("CIRRUS_RANGE_ROUNDS", 1);
+    let from_truth = std::env::var("CIRRUS_RANGE_FROM_TRUTH").is_ok_and(|v| v == "1");
     let t = Instant::now();
     let mut rng = Pcg64Mcg::seed_from_u64(1);
     let RangeData {
@@ -172,6 +177,30 @@ fn main() {
         &model2,
         &traj_rmse(&joint.segments),
     );
+    let objectives = |j: &cirrus_fusion::range_model::joint::Joint| {
+        format!(
+            "{} iterations, objective {:.0} → {:.0}",
+            j.iterations, j.objective.0, j.objective.1
+        )
+    };
+    let mut notes = vec![format!("joint from the start: {}", objectives(&joint))];
+    if from_truth {
+        let t = Instant::now();
+        let truth_start = true_trajectories(&seg.segments, &truths, TAG);
+        let from = refine(&stage1, truth_start.clone(), &jp).expect("a joint fit");
+        let all = samples(&from.segments, TAG_HEIGHT_M);
+        report(
+            "the same, started from the true trajectories",
+            t.elapsed().as_secs_f64(),
+            &source.model(&from.fitted, &all, &seg.pairs, "joint"),
+            &traj_rmse(&from.segments),
+        );
+        notes.push(format!(
+            "joint from the true trajectories ({} at the start): {}",
+            traj_rmse(&truth_start),
+            objectives(&from)
+        ));
+    }
     // Further rounds: a model fitted afresh to the refined trajectories, refined again.
     let joint = if rounds > 1 {
         let more = CalibrateParams {
@@ -205,6 +234,9 @@ fn main() {
             .join("; ")
     };
     println!();
+    for n in &notes {
+        println!("{n}");
+    }
     println!(
         "{} ranges, {} IMU samples, {} spline knots; starting trajectories in {start_secs:.1} s; joint: {} iterations, objective {:.0} → {:.0}",
         all.len(),

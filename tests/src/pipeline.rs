@@ -95,11 +95,11 @@ impl ModelSource<'_> {
     }
 }
 
+/// The true poses of a capture's tags.
+pub type TagTruth = BTreeMap<DeviceId, cirrus_fusion::aoa::data::PoseTrack>;
+
 /// Simulated tag captures with their truth, as `simulate_tags` gives them.
-pub type TagCaptures = Vec<(
-    cirrus_protocol::capture::Capture,
-    std::collections::BTreeMap<cirrus_protocol::DeviceId, cirrus_fusion::aoa::data::PoseTrack>,
-)>;
+pub type TagCaptures = Vec<(cirrus_protocol::capture::Capture, TagTruth)>;
 
 /// A range bench's data: training and held-out captures of one scene, and their ranges with
 /// the true poses.
@@ -233,11 +233,8 @@ fn held_out_rmse(
 /// and heading (°). Segment i belongs to `truths[i]`, tag `tag`.
 pub fn trajectory_rmse(
     segments: &[cirrus_fusion::range_model::joint::Segment],
-    truths: &[&std::collections::BTreeMap<
-        cirrus_protocol::DeviceId,
-        cirrus_fusion::aoa::data::PoseTrack,
-    >],
-    tag: cirrus_protocol::DeviceId,
+    truths: &[&TagTruth],
+    tag: DeviceId,
 ) -> (f64, f64) {
     let (mut se, mut sh, mut n) = (0.0, 0.0, 0usize);
     for (s, truth) in segments.iter().zip(truths) {
@@ -253,6 +250,44 @@ pub fn trajectory_rmse(
     #[allow(clippy::cast_precision_loss)] // a count of ranges
     let n = n.max(1) as f64;
     ((se / n).sqrt(), (sh / n).sqrt().to_degrees())
+}
+
+/// `segments` with each trajectory replaced by the truth: the spline's coefficients are the
+/// true poses at its knots (heading unwrapped; held at the ends beyond the truth). Used to
+/// start a joint estimate from the true trajectory, to tell the optimiser's limits from the
+/// posterior's.
+pub fn true_trajectories(
+    segments: &[cirrus_fusion::range_model::joint::Segment],
+    truths: &[&TagTruth],
+    tag: DeviceId,
+) -> Vec<cirrus_fusion::range_model::joint::Segment> {
+    segments
+        .iter()
+        .zip(truths)
+        .map(|(s, truth)| {
+            let mut s = s.clone();
+            let Some(track) = truth.get(&tag) else {
+                return s;
+            };
+            let (first, last) = match (track.poses.first(), track.poses.last()) {
+                (Some(a), Some(b)) => (a.0, b.0),
+                _ => return s,
+            };
+            let (t0, dt) = (s.spline.t0, s.spline.dt);
+            let mut prev: Option<f64> = None;
+            for (k, c) in s.spline.coef.iter_mut().enumerate() {
+                #[allow(clippy::cast_precision_loss)] // a knot's index
+                let t = (t0 + (k as f64 - 1.0) * dt).clamp(first, last);
+                let Some(q) = track.at(t, 0.1) else {
+                    continue;
+                };
+                let th = prev.map_or(q[2], |p| p + cirrus_fusion::tag_tracker::wrap_pi(q[2] - p));
+                prev = Some(th);
+                *c = [q[0], q[1], th];
+            }
+            s
+        })
+        .collect()
 }
 
 /// What the filters found over a simulated run.
