@@ -159,6 +159,12 @@ enum Command {
         /// … and its gyroscope's, rad/s.
         #[arg(long, default_value_t = 0.005)]
         gyr_std: f64,
+        /// A tag with an IMU whose tilt does not change (fixed to a level cart or robot):
+        /// read its IMU as level, a small constant tilt then reading as an accelerometer bias that
+        /// the calibration estimates. Without it the IMU is levelled along the starting
+        /// trajectory, whose errors pass into the readings (docs/range-model.md).
+        #[arg(long)]
+        no_level: bool,
         /// Without ground truth: rounds of model fit and joint refinement (default 3 for
         /// p1-anchor, 1 for the others).
         #[arg(long)]
@@ -293,6 +299,7 @@ fn main() -> ExitCode {
             knot,
             acc_std,
             gyr_std,
+            no_level,
             rounds,
         } => {
             let kernel = match kernel.as_str() {
@@ -320,6 +327,9 @@ fn main() -> ExitCode {
                     imu: cirrus_fusion::range_model::imu::ImuParams {
                         acc_std,
                         gyr_std,
+                        level: cirrus_fusion::range_model::imu::ImuParams::default()
+                            .level
+                            .filter(|_| !no_level),
                         ..Default::default()
                     },
                     rounds,
