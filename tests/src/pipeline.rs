@@ -253,7 +253,8 @@ pub fn trajectory_rmse(
 }
 
 /// `segments` with each trajectory replaced by the truth: the spline's coefficients are the
-/// true poses at its knots (heading unwrapped; held at the ends beyond the truth). Used to
+/// true poses at its knots (`joint::unwrapped_path`: heading unwrapped, held at the ends
+/// beyond the truth). Used to
 /// start a joint estimate from the true trajectory, to tell the optimiser's limits from the
 /// posterior's.
 pub fn true_trajectories(
@@ -266,24 +267,11 @@ pub fn true_trajectories(
         .zip(truths)
         .map(|(s, truth)| {
             let mut s = s.clone();
-            let Some(track) = truth.get(&tag) else {
-                return s;
-            };
-            let (first, last) = match (track.poses.first(), track.poses.last()) {
-                (Some(a), Some(b)) => (a.0, b.0),
-                _ => return s,
-            };
-            let (t0, dt) = (s.spline.t0, s.spline.dt);
-            let mut prev: Option<f64> = None;
-            for (k, c) in s.spline.coef.iter_mut().enumerate() {
-                #[allow(clippy::cast_precision_loss)] // a knot's index
-                let t = (t0 + (k as f64 - 1.0) * dt).clamp(first, last);
-                let Some(q) = track.at(t, 0.1) else {
-                    continue;
-                };
-                let th = prev.map_or(q[2], |p| p + cirrus_fusion::tag_tracker::wrap_pi(q[2] - p));
-                prev = Some(th);
-                *c = [q[0], q[1], th];
+            let path = truth
+                .get(&tag)
+                .and_then(|track| cirrus_fusion::range_model::joint::unwrapped_path(&track.poses));
+            if let Some(path) = path {
+                s.spline = s.spline.resampled(path);
             }
             s
         })

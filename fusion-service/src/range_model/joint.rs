@@ -55,10 +55,25 @@ impl Spline {
         // Callers check the span and spacing; a non-finite ratio gives one segment.
         #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
         let segments = (((t1 - t0) / dt).ceil() as usize).max(1);
-        let coef = (0..segments + 3)
-            .map(|k| f(t0 + (k as f64 - 1.0) * dt))
+        Self {
+            t0,
+            dt,
+            coef: vec![[0.0; 3]; segments + 3],
+        }
+        .resampled(f)
+    }
+
+    /// A spline with these knots whose coefficients are `f` at the knots, as
+    /// [`Spline::sample`].
+    pub fn resampled(&self, f: impl Fn(f64) -> [f64; 3]) -> Self {
+        let coef = (0..self.coef.len())
+            .map(|k| f(self.t0 + (k as f64 - 1.0) * self.dt))
             .collect();
-        Self { t0, dt, coef }
+        Self {
+            t0: self.t0,
+            dt: self.dt,
+            coef,
+        }
     }
 
     fn segments(&self) -> usize {
@@ -139,6 +154,34 @@ impl Spline {
         }
         p
     }
+}
+
+/// The path through `poses` (by time): the heading unwrapped, then linear between the poses,
+/// held at the first and last beyond them; `None` without poses.
+pub fn unwrapped_path(poses: &[(f64, [f64; 3])]) -> Option<impl Fn(f64) -> [f64; 3]> {
+    let mut unwrapped: Vec<(f64, [f64; 3])> = Vec::with_capacity(poses.len());
+    for &(t, q) in poses {
+        let th = match unwrapped.last() {
+            Some((_, p)) => p[2] + crate::tag_tracker::wrap_pi(q[2] - p[2]),
+            None => q[2],
+        };
+        unwrapped.push((t, [q[0], q[1], th]));
+    }
+    if unwrapped.is_empty() {
+        return None;
+    }
+    Some(move |t: f64| {
+        let i = unwrapped.partition_point(|(s, _)| *s <= t);
+        if i == 0 {
+            return unwrapped[0].1;
+        }
+        if i == unwrapped.len() {
+            return unwrapped[i - 1].1;
+        }
+        let ((ta, a), (tb, b)) = (unwrapped[i - 1], unwrapped[i]);
+        let u = if tb > ta { (t - ta) / (tb - ta) } else { 0.0 };
+        [0, 1, 2].map(|d| a[d] + u * (b[d] - a[d]))
+    })
 }
 
 /// One range of a capture's tag: when, to which anchor (placed), the measured range, its pair.
@@ -767,26 +810,8 @@ pub fn segments(
             if !worth_a_spline(t0, t1, knot_s)? {
                 continue;
             }
-            // The heading unwrapped, then linear between the estimates.
-            let mut unwrapped: Vec<(f64, [f64; 3])> = Vec::with_capacity(track.poses.len());
-            for &(t, q) in &track.poses {
-                let th = match unwrapped.last() {
-                    Some((_, p)) => p[2] + crate::tag_tracker::wrap_pi(q[2] - p[2]),
-                    None => q[2],
-                };
-                unwrapped.push((t, [q[0], q[1], th]));
-            }
-            let at = |t: f64| {
-                let i = unwrapped.partition_point(|(s, _)| *s <= t);
-                if i == 0 {
-                    return unwrapped[0].1;
-                }
-                if i == unwrapped.len() {
-                    return unwrapped[i - 1].1;
-                }
-                let ((ta, a), (tb, b)) = (unwrapped[i - 1], unwrapped[i]);
-                let u = if tb > ta { (t - ta) / (tb - ta) } else { 0.0 };
-                [0, 1, 2].map(|d| a[d] + u * (b[d] - a[d]))
+            let Some(at) = unwrapped_path(&track.poses) else {
+                continue;
             };
             let spline = Spline::sample(t0, t1, knot_s, at);
             let ranges = tag_ranges(capture, tag, (t0, t1), &surveyed, &frames, &mut set);
