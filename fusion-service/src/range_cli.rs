@@ -268,6 +268,7 @@ fn calibrate_without_truth(captures: &[PathBuf], out: &Path, o: &CalibrateOption
     let jp = JointParams {
         tag_height_m: o.tag_height_m,
         max_iters: o.max_iters,
+        imu: o.imu,
         ..JointParams::default()
     };
     let rounds = o.rounds.unwrap_or(default_rounds(o.kernel));

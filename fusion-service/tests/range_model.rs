@@ -68,9 +68,10 @@ fn calibrate_without_truth(
     capture: &std::path::Path,
     out: &std::path::Path,
     tag_height: f64,
+    extra: &[&str],
 ) -> String {
     let height = tag_height.to_string();
-    let (ok, _, err) = fusion(&[
+    let mut args: Vec<&std::ffi::OsStr> = vec![
         "calibrate-range".as_ref(),
         capture.as_os_str(),
         "--out".as_ref(),
@@ -85,7 +86,9 @@ fn calibrate_without_truth(
         "60".as_ref(),
         "--max-ranges".as_ref(),
         "3000".as_ref(),
-    ]);
+    ];
+    args.extend(extra.iter().map(|a| std::ffi::OsStr::new(*a)));
+    let (ok, _, err) = fusion(&args);
     assert!(ok, "{err}");
     let file: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out).unwrap()).unwrap();
@@ -158,7 +161,7 @@ fn a_calibrated_model_removes_most_of_the_pose_dependent_error() {
     // Without ground truth (P2 §4): the trajectory from ranges and odometry, refined with the
     // model; scored against the truth of the other capture.
     let blind = dir.join("blind.json");
-    let err = calibrate_without_truth(&c1, &blind, 0.1);
+    let err = calibrate_without_truth(&c1, &blind, 0.1, &[]);
     assert!(err.contains("refined together"), "{err}");
     let (ok, out, err) = eval_range(&blind, &c2, &t2, &[]);
     assert!(ok, "{err}");
@@ -183,7 +186,7 @@ fn a_model_calibrated_from_ranges_and_an_imu_alone_corrects_the_ranges() {
     let (c1, _) = common::vacuum::write_scene_capture(&dir, "hand-held-tag", 40.0, 71);
     let (c2, t2) = common::vacuum::write_scene_capture(&dir, "hand-held-tag", 30.0, 81);
     let blind = dir.join("imu.json");
-    let err = calibrate_without_truth(&c1, &blind, 1.0);
+    let err = calibrate_without_truth(&c1, &blind, 1.0, &[]);
     // 40 s at 200 Hz.
     let imu: usize = err
         .split(" IMU samples")
@@ -204,6 +207,17 @@ fn a_model_calibrated_from_ranges_and_an_imu_alone_corrects_the_ranges() {
     // The tag filter with the IMU (no odometry) follows the tag closer with the model.
     assert!(out.contains("(ranges + IMU)"), "{out}");
     assert!(s.tag_with < 0.8 * s.tag_without, "{out}");
+
+    // This tag is level: read as level, the trajectory also takes Gauss–Newton steps
+    // (`JointParams::newton_iters`), and the tag filter follows it closer with that model
+    // (0.016 against 0.022 m when written).
+    let level = dir.join("imu-level.json");
+    calibrate_without_truth(&c1, &level, 1.0, &["--no-level"]);
+    let (ok, out, err) = eval_range(&level, &c2, &t2, &["--tag-height", "1.0"]);
+    assert!(ok, "{err}");
+    let l = scores(&out);
+    assert!(l.after < 0.8 * l.before, "{out}");
+    assert!(l.tag_with < 0.85 * s.tag_with, "{out}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 

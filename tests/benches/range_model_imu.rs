@@ -11,7 +11,9 @@
 //! error against the truth, and the range + IMU tag filter's RMSE on the held-out captures
 //! without a model and with each. `CIRRUS_RANGE_STARTS` sets the random starts (default 3),
 //! `CIRRUS_RANGE_KNOT` the spline's knot spacing (default 0.1 s, as `calibrate-range`),
-//! `CIRRUS_RANGE_ITERS` the joint's L-BFGS iterations (default 200), `CIRRUS_RANGE_ROUNDS`
+//! `CIRRUS_RANGE_ITERS` the joint's L-BFGS iterations (default 200), `CIRRUS_RANGE_NEWTON`
+//! the Gauss–Newton steps on the trajectories before them (default `JointParams`'),
+//! `CIRRUS_RANGE_ROUNDS`
 //! the rounds of model fit and joint refinement (default 1; `joint::calibrate`).
 //! `CIRRUS_SCENE=hand-held-tilted-tag.toml` runs the tag that rolls and pitches;
 //! `CIRRUS_IMU_LEVEL=off` reads its IMU as level (no levelling, `ImuParams::level`),
@@ -60,6 +62,7 @@ fn main() {
     let starts: usize = env_or("CIRRUS_RANGE_STARTS", 3);
     let knot_s: f64 = env_or("CIRRUS_RANGE_KNOT", 0.1);
     let iters: u64 = env_or("CIRRUS_RANGE_ITERS", 200);
+    let newton: usize = env_or("CIRRUS_RANGE_NEWTON", JointParams::default().newton_iters);
     let rounds: usize = env_or("CIRRUS_RANGE_ROUNDS", 1);
     let from_truth = std::env::var("CIRRUS_RANGE_FROM_TRUTH").is_ok_and(|v| v == "1");
     let t = Instant::now();
@@ -165,6 +168,7 @@ fn main() {
         tag_height_m: TAG_HEIGHT_M,
         imu,
         max_iters: iters,
+        newton_iters: newton,
         ..JointParams::default()
     };
     let joint = refine(&stage1, seg.segments.clone(), &jp).expect("a joint fit");

@@ -266,6 +266,25 @@ impl Fitc {
         })
     }
 
+    /// The residuals' precision at inputs `xs` in the parts a Gauss–Newton step needs: with
+    /// C = Q + D (D diagonal) and A = I + V D⁻¹ Vᵀ = L_A L_Aᵀ, C⁻¹ = D⁻¹ − EᵀE for
+    /// E = L_A⁻¹ V D⁻¹ (M × N, never N × N). Returns D's diagonal and E.
+    pub(crate) fn precision_parts(
+        &self,
+        xs: &[Input],
+    ) -> Result<(Vec<f64>, DMatrix<f64>), FitcError> {
+        self.check(xs, &vec![0.0; xs.len()])?;
+        let f = self.factor(xs)?;
+        let mut vd = f.v;
+        for (j, mut col) in vd.column_iter_mut().enumerate() {
+            col /= f.lam[j];
+        }
+        let e =
+            f.la.solve_lower_triangular(&vd)
+                .ok_or(FitcError::NotPositiveDefinite("I + V D⁻¹ Vᵀ"))?;
+        Ok((f.lam, e))
+    }
+
     /// The posterior for predictions given training inputs `xs` and residuals `r`.
     pub fn posterior(&self, xs: &[Input], r: &[f64]) -> Result<Posterior, FitcError> {
         self.check(xs, r)?;
@@ -558,6 +577,33 @@ mod tests {
                 assert!((pv - var).abs() < 1e-6, "{pv} vs {var}");
             }
         }
+    }
+
+    #[test]
+    fn the_precision_parts_give_the_inverse_covariance() {
+        let (xs, _) = data(40, 5);
+        let f = model(KernelKind::P2, xs.iter().step_by(8).copied().collect());
+        let (lam, e) = f.precision_parts(&xs).expect("parts");
+        // C from its definition, densely.
+        let n = xs.len();
+        let (kmm, _) = f.kmm().expect("K");
+        let kinv = kmm.try_inverse().expect("invertible");
+        let kmn = DMatrix::from_fn(f.pseudo.len(), n, |i, j| f.kernel.k(&f.pseudo[i], &xs[j]));
+        let q = kmn.transpose() * &kinv * &kmn;
+        let c = DMatrix::from_fn(n, n, |i, j| {
+            let d = if i == j {
+                f.kernel.diag() - q[(i, i)] + f.noise
+            } else {
+                0.0
+            };
+            q[(i, j)] + d
+        });
+        let from_parts =
+            DMatrix::from_diagonal(&DVector::from_iterator(n, lam.iter().map(|l| 1.0 / l)))
+                - e.transpose() * &e;
+        let eye = &from_parts * &c;
+        let err = (eye - DMatrix::<f64>::identity(n, n)).abs().max();
+        assert!(err < 1e-6, "C⁻¹·C − I: {err}");
     }
 
     #[test]

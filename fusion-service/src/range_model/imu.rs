@@ -17,6 +17,7 @@
 //! to agree with the accelerometer (a linear least-squares problem once the headings are
 //! fixed) ([`start`]).
 
+use super::band::Band;
 use super::joint::{Spline, TimedRange};
 use crate::imu_level::{level, LevelParams, Levelled, RawImu};
 
@@ -147,7 +148,7 @@ impl Biases {
     }
 
     /// The knot at or below `t` and the weight of the next one.
-    fn locate(&self, t: f64) -> (usize, f64) {
+    pub(crate) fn locate(&self, t: f64) -> (usize, f64) {
         let s = ((t - self.t0) / self.dt).clamp(0.0, (self.knots.len() - 1) as f64);
         // Clamped into the knots' range.
         #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
@@ -542,85 +543,6 @@ fn smooth_positions(
     Some(bias)
 }
 
-/// A symmetric positive-definite band matrix (upper band of half-width `w`), factorised in
-/// place as LLᵀ.
-struct Band {
-    n: usize,
-    w: usize,
-    /// Row i, column i + j at `a[i * (w + 1) + j]`.
-    a: Vec<f64>,
-}
-
-impl Band {
-    fn new(n: usize, w: usize) -> Self {
-        Self {
-            n,
-            w,
-            a: vec![0.0; n * (w + 1)],
-        }
-    }
-
-    /// Add `v` at (i, j), i ≤ j ≤ i + w.
-    fn add(&mut self, i: usize, j: usize, v: f64) {
-        debug_assert!(i <= j && j <= i + self.w && j < self.n);
-        self.a[i * (self.w + 1) + (j - i)] += v;
-    }
-
-    fn at(&self, i: usize, j: usize) -> f64 {
-        self.a[i * (self.w + 1) + (j - i)]
-    }
-
-    /// Cholesky: the upper band becomes Lᵀ. `None` if not positive definite.
-    fn factor(&mut self) -> Option<()> {
-        let (n, w) = (self.n, self.w);
-        for i in 0..n {
-            let mut d = self.at(i, i);
-            for k in i.saturating_sub(w)..i {
-                let u = self.at(k, i);
-                d -= u * u;
-            }
-            if !(d > 0.0 && d.is_finite()) {
-                return None;
-            }
-            let d = d.sqrt();
-            self.a[i * (w + 1)] = d;
-            for j in i + 1..(i + w + 1).min(n) {
-                let mut v = self.at(i, j);
-                for k in j.saturating_sub(w)..i {
-                    v -= self.at(k, i) * self.at(k, j);
-                }
-                self.a[i * (w + 1) + (j - i)] = v / d;
-            }
-        }
-        Some(())
-    }
-
-    /// Solve (LLᵀ) x = b after [`Band::factor`].
-    fn solve(&self, mut b: Vec<f64>) -> Vec<f64> {
-        let (n, w) = (self.n, self.w);
-        // Lᵀ's transpose forward: L y = b, L(i, k) = U(k, i).
-        for i in 0..n {
-            let lo = i.saturating_sub(w);
-            let v = b[i]
-                - (lo..i)
-                    .zip(&b[lo..i])
-                    .map(|(k, bk)| self.at(k, i) * bk)
-                    .sum::<f64>();
-            b[i] = v / self.at(i, i);
-        }
-        for i in (0..n).rev() {
-            let hi = (i + w + 1).min(n);
-            let v = b[i]
-                - (i + 1..hi)
-                    .zip(&b[i + 1..hi])
-                    .map(|(j, bj)| self.at(i, j) * bj)
-                    .sum::<f64>();
-            b[i] = v / self.at(i, i);
-        }
-        b
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -706,40 +628,5 @@ mod tests {
         let pitched = turned(true, 80.0);
         assert!((pitched - 80f64.to_radians()).abs() < 0.05, "{pitched} rad");
         assert!(pitched > MAX_PITCH_RAD && rolled < MAX_PITCH_RAD);
-    }
-
-    #[test]
-    fn the_band_solver_agrees_with_a_dense_one() {
-        // A random symmetric positive-definite band matrix of half-width 3.
-        let (n, w) = (12, 3);
-        let mut band = Band::new(n, w);
-        let mut dense = nalgebra::DMatrix::<f64>::zeros(n, n);
-        for i in 0..n {
-            for j in i..(i + w + 1).min(n) {
-                let v = if i == j {
-                    4.0 + i as f64 * 0.1
-                } else {
-                    ((i * 7 + j * 3) % 5) as f64 * 0.2 - 0.4
-                };
-                band.add(i, j, v);
-                dense[(i, j)] = v;
-                dense[(j, i)] = v;
-            }
-        }
-        let b: Vec<f64> = (0..n).map(|i| (i as f64).sin()).collect();
-        band.factor().expect("positive definite");
-        let x = band.solve(b.clone());
-        let want = dense
-            .cholesky()
-            .unwrap()
-            .solve(&nalgebra::DVector::from_vec(b));
-        for i in 0..n {
-            assert!(
-                (x[i] - want[i]).abs() < 1e-12,
-                "{i}: {} vs {}",
-                x[i],
-                want[i]
-            );
-        }
     }
 }

@@ -249,6 +249,14 @@ pub struct JointParams {
     pub tag_height_m: f64,
     /// The IMU's noise and biases, for tags with one.
     pub imu: ImuParams,
+    /// Gauss–Newton steps on the IMU segments' trajectories, the model held, before L-BFGS
+    /// moves everything ([`super::newton`]) — taken only when the IMU is read as level
+    /// (`imu.level` is `None`). Levelled readings carry the starting trajectory's slow
+    /// accelerations (the levelling takes them out of the vertical, [`crate::imu_level`]), and
+    /// converging on them moves the trajectory away from the truth: on the simulated level
+    /// hand-held tag 0.024 → 0.034 m and −20 % where L-BFGS alone stays at 0.023 m and −29 %,
+    /// against 0.023 → 0.007 m and −32 % read as level (docs/range-model.md).
+    pub newton_iters: usize,
 }
 
 impl Default for JointParams {
@@ -265,6 +273,7 @@ impl Default for JointParams {
             dtheta_floor_rad: 5e-4,
             tag_height_m: 0.1,
             imu: ImuParams::default(),
+            newton_iters: 10,
         }
     }
 }
@@ -436,6 +445,115 @@ impl Problem<'_> {
         f
     }
 
+    /// Up to `iters` Gauss–Newton steps on the IMU segments' coefficients and biases, the
+    /// model, offsets, heading turns and odometry segments held ([`super::newton`]); a step
+    /// is kept only when the objective falls. Returns the steps kept.
+    fn newton(&self, x: &mut [f64], iters: usize) -> Result<usize, FitcError> {
+        let imu: Vec<usize> = (0..self.segments.len())
+            .filter(|&s| self.segments[s].biases.is_some())
+            .collect();
+        if imu.is_empty() || iters == 0 {
+            return Ok(0);
+        }
+        let mut f = self.objective(x)?;
+        let mut damping = 1e-4;
+        let mut kept = 0;
+        for _ in 0..iters {
+            let grad = self.gradient(x)?;
+            let (xs, _) = self.inputs(x);
+            let (lam, e) = self.fitc(x).precision_parts(&xs)?;
+            let m = e.nrows();
+            let mut hs = Vec::with_capacity(imu.len());
+            let mut ys = Vec::with_capacity(imu.len());
+            let mut g = Vec::new();
+            // Each range's column of E: ranges are numbered through the segments in order.
+            let mut first = vec![0; self.segments.len() + 1];
+            for (s, seg) in self.segments.iter().enumerate() {
+                first[s + 1] = first[s] + seg.ranges.len();
+            }
+            for &s in &imu {
+                let seg = &self.segments[s];
+                let Some(biases) = &seg.biases else {
+                    continue;
+                };
+                let (c0, nc, nb) = (
+                    self.starts[s],
+                    3 * seg.spline.coef.len(),
+                    3 * biases.knots.len(),
+                );
+                let mut h = super::newton::Curvature::new(nc, nb);
+                let turn = [x[c0 + nc + nb], x[c0 + nc + nb + 1]];
+                super::newton::add_imu(
+                    &mut h,
+                    &seg.spline,
+                    biases,
+                    &seg.imu,
+                    &x[c0..c0 + nc],
+                    turn,
+                    &self.p.imu,
+                );
+                let mut y = nalgebra::DMatrix::<f64>::zeros(m, nc + nb);
+                for (k, rg) in seg.ranges.iter().enumerate() {
+                    let n = first[s] + k;
+                    let (q, base, w) = self.pose(x, s, rg.t);
+                    let d = norm(&xs[n]);
+                    let (dx, dy) = ((rg.anchor[0] - q[0]) / d, (rg.anchor[1] - q[1]) / d);
+                    // r = z − ‖a − p‖ + o: ∂r/∂p = (a − p)/‖a − p‖.
+                    let row: Vec<(usize, f64)> = (0..4)
+                        .flat_map(|j| {
+                            let c = base - c0 + 3 * j;
+                            [(c, w[j] * dx), (c + 1, w[j] * dy)]
+                        })
+                        .collect();
+                    h.add_outer(&row, 1.0 / lam[n]);
+                    let col = e.column(n);
+                    for &(c, v) in &row {
+                        let mut yc = y.column_mut(c);
+                        yc.axpy(v, &col, 1.0);
+                    }
+                }
+                hs.push(h);
+                ys.push(y);
+                g.extend_from_slice(&grad[c0..c0 + nc + nb]);
+            }
+            let mut accepted = false;
+            for _ in 0..8 {
+                let Ok(d) = super::newton::step(&hs, &ys, &g, damping) else {
+                    damping *= 10.0;
+                    continue;
+                };
+                let mut trial = x.to_vec();
+                let mut at = 0;
+                for (&s, h) in imu.iter().zip(&hs) {
+                    let len = h.len();
+                    for (t, v) in trial[self.starts[s]..self.starts[s] + len]
+                        .iter_mut()
+                        .zip(&d[at..at + len])
+                    {
+                        *t += v;
+                    }
+                    at += len;
+                }
+                match self.objective(&trial) {
+                    Ok(ft) if ft < f => {
+                        x.copy_from_slice(&trial);
+                        let gain = f - ft;
+                        f = ft;
+                        damping = (damping / 3.0).max(1e-9);
+                        accepted = gain > 1e-9 * f.abs();
+                        kept += 1;
+                        break;
+                    }
+                    _ => damping *= 10.0,
+                }
+            }
+            if !accepted {
+                break;
+            }
+        }
+        Ok(kept)
+    }
+
     fn objective(&self, p: &[f64]) -> Result<f64, FitcError> {
         let (xs, r) = self.inputs(p);
         Ok(self.fitc(p).nll(&xs, &r)? + self.odometry(p, None) + self.imu(p, None))
@@ -604,6 +722,14 @@ pub fn refine(
     };
     let before = problem
         .objective(&x0)
+        .map_err(|e| FitError::NoStart(e.to_string()))?;
+    let newton = if p.imu.level.is_none() {
+        p.newton_iters
+    } else {
+        0
+    };
+    problem
+        .newton(&mut x0, newton)
         .map_err(|e| FitError::NoStart(e.to_string()))?;
     let res = Executor::new(
         Problem {
@@ -1145,6 +1271,121 @@ mod tests {
                 "{t} s: {e:?} vs {q:?}"
             );
         }
+    }
+
+    /// A start that is off along the walk by a smooth 3 cm (as the ranges' pose-dependent
+    /// error leaves it) against exact ranges and an exact level IMU: the Gauss–Newton steps
+    /// take it to the truth, where L-BFGS alone barely moves it (`newton`'s documentation).
+    #[test]
+    fn gauss_newton_steps_remove_a_smooth_error_along_the_walk() {
+        let seconds = 30.0;
+        let anchors = [
+            [0.2, 0.2, 0.9],
+            [4.0, 0.2, 0.9],
+            [4.0, 4.1, 0.9],
+            [0.2, 4.1, 0.9],
+        ];
+        let w: f64 = 0.25;
+        let mut ranges = Vec::new();
+        for k in 0..600 {
+            let t = 0.05 * f64::from(k);
+            let a = anchors[k as usize % 4];
+            ranges.push(TimedRange {
+                t,
+                anchor: a,
+                frame: None,
+                z: norm(&range_vector(circle(t), 0.1, a)),
+                pair: k as usize % 4,
+            });
+        }
+        let bias = [0.05, -0.03, 0.01];
+        let imu: Vec<ImuStep> = (0..6000)
+            .map(|k| {
+                let t = 0.005 * f64::from(k);
+                let q = circle(t);
+                let a = [-w * w * (w * t).cos(), -w * w * (w * t).sin()];
+                let (sn, cs) = q[2].sin_cos();
+                ImuStep {
+                    t,
+                    acc: [
+                        cs * a[0] + sn * a[1] + bias[0],
+                        -sn * a[0] + cs * a[1] + bias[1],
+                    ],
+                    gyr: w + bias[2],
+                }
+            })
+            .collect();
+        // Off along the tangent (the heading's direction) by 3 cm·sin(2πt / 7.5 s).
+        let along = |t: f64| 0.03 * (2.0 * std::f64::consts::PI * t / 7.5).sin();
+        let spline = Spline::sample(0.0, seconds, 0.1, |t| {
+            let c = circle(t);
+            [
+                c[0] + along(t) * c[2].cos(),
+                c[1] + along(t) * c[2].sin(),
+                c[2],
+            ]
+        });
+        let segments = vec![Segment {
+            ranges,
+            odometry: Vec::new(),
+            imu,
+            biases: Some(Biases::constant(0.0, seconds, 5.0, bias)),
+            spline,
+        }];
+        // A model that is nearly the geometric range: a small GP variance, 2 cm noise.
+        let pseudo: Vec<Input> = (0..4)
+            .map(|i| range_input(circle(f64::from(i) * 6.0), 0.1, anchors[i as usize], None))
+            .collect();
+        let start = Fitted {
+            fitc: Fitc {
+                kernel: super::super::kernel::Kernel {
+                    kind: KernelKind::P2,
+                    theta: [1e-4, 0.5, 3.0, 1.0],
+                },
+                noise: 0.02 * 0.02,
+                pseudo,
+            },
+            offsets: vec![0.0; 4],
+            nll: 0.0,
+            starts: Vec::new(),
+        };
+        let rmse = |segs: &[Segment]| {
+            let n = 280;
+            let s: f64 = (0..n)
+                .map(|k| {
+                    let t = 1.0 + 0.1 * f64::from(k);
+                    let (e, q) = (segs[0].spline.at(t), circle(t));
+                    (e[0] - q[0]).powi(2) + (e[1] - q[1]).powi(2)
+                })
+                .sum();
+            (s / f64::from(n)).sqrt()
+        };
+        let before = rmse(&segments);
+        let level = ImuParams {
+            level: None,
+            ..ImuParams::default()
+        };
+        let run = |newton_iters: usize, max_iters: u64, imu: ImuParams| {
+            let p = JointParams {
+                tag_height_m: 0.1,
+                imu,
+                newton_iters,
+                max_iters,
+                ..JointParams::default()
+            };
+            rmse(
+                &refine(&start, segments.clone(), &p)
+                    .expect("a refinement")
+                    .segments,
+            )
+        };
+        let newton = run(10, 1, level);
+        let lbfgs = run(0, 30, level);
+        assert!(before > 0.02, "{before}");
+        assert!(newton < 0.1 * before, "{before} m → {newton} m");
+        assert!(lbfgs > 0.6 * before, "L-BFGS alone: {before} m → {lbfgs} m");
+        // With levelled readings the steps are not taken.
+        assert_eq!(run(10, 30, ImuParams::default()), lbfgs);
     }
 
     #[test]

@@ -13,6 +13,7 @@
 //! - [`eval`]: the error's standard deviation before and after correction, by confidence;
 //! - [`RangeModel`]: a fitted model ready to correct ranges, saved as JSON.
 
+mod band;
 pub mod data;
 pub mod eval;
 pub mod fit;
@@ -20,6 +21,7 @@ pub mod fitc;
 pub mod imu;
 pub mod joint;
 pub mod kernel;
+pub mod newton;
 
 use std::collections::BTreeMap;
 
