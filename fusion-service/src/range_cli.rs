@@ -254,6 +254,18 @@ fn calibrate_without_truth(captures: &[PathBuf], out: &Path, o: &CalibrateOption
         ..
     } = segments(&loaded, o.knot_s, o.tag_height_m, &o.imu, &mut rng)
         .context("the starting trajectories")?;
+    if o.imu.level.is_some() {
+        for (seg, tag) in segments.iter().zip(&tags) {
+            if seg.imu_read_as_level {
+                eprintln!(
+                    "tag {}: its IMU stays level (tilt within {} rad, steady to {} rad): read as level",
+                    tag.0,
+                    cirrus_fusion::range_model::imu::LEVEL_MEAN_TILT_RAD,
+                    cirrus_fusion::range_model::imu::LEVEL_TILT_SPREAD_RAD
+                );
+            }
+        }
+    }
     let attitudes = anchor_attitudes(o.kernel, &pairs, &loaded, captures)?;
     let n: usize = segments.iter().map(|s| s.ranges.len()).sum();
     eprintln!(

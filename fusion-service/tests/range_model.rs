@@ -179,10 +179,12 @@ fn a_calibrated_model_removes_most_of_the_pose_dependent_error() {
 
 #[test]
 fn a_model_calibrated_from_ranges_and_an_imu_alone_corrects_the_ranges() {
-    // The hand-held tag: no odometry, no ground truth, a level IMU with biases (P2 §4 with
-    // the IMU as the only motion sensor). Scored on another capture against its truth.
+    // The hand-held tag: no odometry, no ground truth, an IMU with biases (P2 §4 with the IMU
+    // as the only motion sensor). Scored on another capture against its truth.
     let dir = std::env::temp_dir().join(format!("cirrus-range-imu-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
+    // Held level: read as level, its trajectory takes Gauss–Newton steps
+    // (`JointParams::newton_iters`).
     let (c1, _) = common::vacuum::write_scene_capture(&dir, "hand-held-tag", 40.0, 71);
     let (c2, t2) = common::vacuum::write_scene_capture(&dir, "hand-held-tag", 30.0, 81);
     let blind = dir.join("imu.json");
@@ -198,26 +200,28 @@ fn a_model_calibrated_from_ranges_and_an_imu_alone_corrects_the_ranges() {
         err.contains(" 0 odometry records") && (7990..=8000).contains(&imu),
         "{err}"
     );
+    assert!(err.contains("tag 9: its IMU stays level"), "{err}");
     let (ok, out, err) = eval_range(&blind, &c2, &t2, &["--tag-height", "1.0"]);
     assert!(ok, "{err}");
     let s = scores(&out);
-    assert!(s.after < 0.85 * s.before, "{out}");
+    assert!(s.after < 0.8 * s.before, "{out}");
     assert_eq!(s.bins.len(), 5, "{out}");
     assert!(s.bins[4] > 1.5 * s.bins[0], "{out}");
     // The tag filter with the IMU (no odometry) follows the tag closer with the model.
     assert!(out.contains("(ranges + IMU)"), "{out}");
-    assert!(s.tag_with < 0.8 * s.tag_without, "{out}");
+    assert!(s.tag_with < 0.6 * s.tag_without, "{out}");
 
-    // This tag is level: read as level, the trajectory also takes Gauss–Newton steps
-    // (`JointParams::newton_iters`), and the tag filter follows it closer with that model
-    // (0.016 against 0.022 m when written).
-    let level = dir.join("imu-level.json");
-    calibrate_without_truth(&c1, &level, 1.0, &["--no-level"]);
-    let (ok, out, err) = eval_range(&level, &c2, &t2, &["--tag-height", "1.0"]);
+    // Rolling and pitching by up to 0.25 rad as it is carried: levelled, not read as level.
+    let (c1, _) = common::vacuum::write_scene_capture(&dir, "hand-held-tilted-tag", 40.0, 71);
+    let (c2, t2) = common::vacuum::write_scene_capture(&dir, "hand-held-tilted-tag", 30.0, 81);
+    let tilted = dir.join("imu-tilted.json");
+    let err = calibrate_without_truth(&c1, &tilted, 1.0, &[]);
+    assert!(!err.contains("stays level"), "{err}");
+    let (ok, out, err) = eval_range(&tilted, &c2, &t2, &["--tag-height", "1.0"]);
     assert!(ok, "{err}");
-    let l = scores(&out);
-    assert!(l.after < 0.8 * l.before, "{out}");
-    assert!(l.tag_with < 0.85 * s.tag_with, "{out}");
+    let s = scores(&out);
+    assert!(s.after < 0.85 * s.before, "{out}");
+    assert!(s.tag_with < 0.8 * s.tag_without, "{out}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 

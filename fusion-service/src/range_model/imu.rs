@@ -58,6 +58,49 @@ pub fn imu_pitches(
         .collect()
 }
 
+/// A tag is read as level ([`steady_and_level`]) when its levelled up vector stays within
+/// this of the tag's z axis on average, rad: the gyroscope's z then reads the rate of turn to
+/// 0.1 % (cos 0.05), and the tilt reads as an accelerometer bias of up to g·0.05 = 0.5 m/s²,
+/// which the calibration estimates.
+pub const LEVEL_MEAN_TILT_RAD: f64 = 0.05;
+/// … and when it moves by no more than this (RMS about its mean), rad: g·0.01 = 0.1 m/s² of
+/// slow acceleration error at most, where the simulated tilting tag moves by 0.1–0.2 rad.
+pub const LEVEL_TILT_SPREAD_RAD: f64 = 0.01;
+
+/// Whether a tag whose levelled samples are `levelled` is level enough to be read as level:
+/// its mean up vector within [`LEVEL_MEAN_TILT_RAD`] of its z axis and the up vector's RMS
+/// angle from that mean within [`LEVEL_TILT_SPREAD_RAD`]. `false` without samples.
+pub fn steady_and_level(levelled: &[Levelled]) -> bool {
+    let mut mean = [0.0; 3];
+    for l in levelled {
+        for (m, u) in mean.iter_mut().zip(l.up) {
+            *m += u;
+        }
+    }
+    let n = (mean[0] * mean[0] + mean[1] * mean[1] + mean[2] * mean[2]).sqrt();
+    if levelled.is_empty() || !(n > 0.0 && n.is_finite()) {
+        return false;
+    }
+    let mean = mean.map(|m| m / n);
+    let tilt = mean[2].clamp(-1.0, 1.0).acos();
+    // |u × ū|² = sin² of the angle between them.
+    let spread = (levelled
+        .iter()
+        .map(|l| {
+            let u = l.up;
+            let c = [
+                u[1] * mean[2] - u[2] * mean[1],
+                u[2] * mean[0] - u[0] * mean[2],
+                u[0] * mean[1] - u[1] * mean[0],
+            ];
+            c[0] * c[0] + c[1] * c[1] + c[2] * c[2]
+        })
+        .sum::<f64>()
+        / levelled.len() as f64)
+        .sqrt();
+    tilt <= LEVEL_MEAN_TILT_RAD && spread <= LEVEL_TILT_SPREAD_RAD
+}
+
 /// One IMU sample as the calibration uses it.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ImuStep {
@@ -593,6 +636,33 @@ mod tests {
                 prop_assert!(biases.knots.iter().flatten().all(|v| v.is_finite()));
             }
         }
+    }
+
+    #[test]
+    fn only_a_steady_and_nearly_level_tag_is_read_as_level() {
+        // Up vectors tilted by `tilt` toward x, swaying by `sway`·sin about y.
+        let run = |tilt: f64, sway: f64| {
+            let levelled: Vec<Levelled> = (0..2000)
+                .map(|k| {
+                    let t = 0.005 * f64::from(k);
+                    let (a, b) = (tilt + sway * (1.3 * t).sin(), 0.5 * sway * (0.7 * t).cos());
+                    Levelled {
+                        t,
+                        acc: [0.0; 2],
+                        yaw_rate: 0.0,
+                        up: [a.sin() * b.cos(), b.sin(), a.cos() * b.cos()],
+                    }
+                })
+                .collect();
+            steady_and_level(&levelled)
+        };
+        assert!(run(0.0, 0.0));
+        assert!(run(0.04, 0.005));
+        // Tilted beyond the mean bound, or swaying beyond the spread's.
+        assert!(!run(0.07, 0.0));
+        assert!(!run(0.0, 0.03));
+        assert!(!run(0.0, 0.2));
+        assert!(!steady_and_level(&[]));
     }
 
     #[test]

@@ -222,6 +222,10 @@ pub struct Segment {
     pub odometry: Vec<OdometryStep>,
     /// The IMU samples.
     pub imu: Vec<ImuStep>,
+    /// Whether they are the IMU's own x, y and z-rate, read as level ([`ImuStep::as_level`]),
+    /// rather than levelled: only then does [`refine`] take Gauss–Newton steps on the
+    /// trajectory (`JointParams::newton_iters`).
+    pub imu_read_as_level: bool,
     /// With IMU samples, its biases (starting values on input, the estimate on output).
     pub biases: Option<Biases>,
     /// The trajectory (its starting value on input, the estimate on output).
@@ -250,8 +254,8 @@ pub struct JointParams {
     /// The IMU's noise and biases, for tags with one.
     pub imu: ImuParams,
     /// Gauss–Newton steps on the IMU segments' trajectories, the model held, before L-BFGS
-    /// moves everything ([`super::newton`]) — taken only when the IMU is read as level
-    /// (`imu.level` is `None`). Levelled readings carry the starting trajectory's slow
+    /// moves everything ([`super::newton`]) — taken only for segments whose IMU is read as
+    /// level (`Segment::imu_read_as_level`). Levelled readings carry the starting trajectory's slow
     /// accelerations (the levelling takes them out of the vertical, [`crate::imu_level`]), and
     /// converging on them moves the trajectory away from the truth: on the simulated level
     /// hand-held tag 0.024 → 0.034 m and −20 % where L-BFGS alone stays at 0.023 m and −29 %,
@@ -445,12 +449,13 @@ impl Problem<'_> {
         f
     }
 
-    /// Up to `iters` Gauss–Newton steps on the IMU segments' coefficients and biases, the
+    /// Up to `iters` Gauss–Newton steps on the coefficients and biases of the IMU segments
+    /// read as level, the
     /// model, offsets, heading turns and odometry segments held ([`super::newton`]); a step
     /// is kept only when the objective falls. Returns the steps kept.
     fn newton(&self, x: &mut [f64], iters: usize) -> Result<usize, FitcError> {
         let imu: Vec<usize> = (0..self.segments.len())
-            .filter(|&s| self.segments[s].biases.is_some())
+            .filter(|&s| self.segments[s].biases.is_some() && self.segments[s].imu_read_as_level)
             .collect();
         if imu.is_empty() || iters == 0 {
             return Ok(0);
@@ -723,13 +728,8 @@ pub fn refine(
     let before = problem
         .objective(&x0)
         .map_err(|e| FitError::NoStart(e.to_string()))?;
-    let newton = if p.imu.level.is_none() {
-        p.newton_iters
-    } else {
-        0
-    };
     problem
-        .newton(&mut x0, newton)
+        .newton(&mut x0, p.newton_iters)
         .map_err(|e| FitError::NoStart(e.to_string()))?;
     let res = Executor::new(
         Problem {
@@ -968,6 +968,7 @@ pub fn segments(
                 ranges,
                 odometry,
                 imu: Vec::new(),
+                imu_read_as_level: false,
                 biases: None,
                 spline,
             });
@@ -1004,8 +1005,19 @@ pub fn segments(
             let Some(mut first) = start(&imu) else {
                 continue;
             };
-            if imu_params.level.is_some() {
-                imu = super::imu::steps(&raw, imu_params, Some(&first.0));
+            let mut as_level = imu_params.level.is_none();
+            if let Some(lp) = imu_params.level {
+                let hint = |t: f64| first.0.heading_frame_acc(t);
+                let levelled = crate::imu_level::level(&raw, lp, &hint);
+                // A tag whose tilt neither changes nor is more than small (on a cart, a
+                // robot) is read as level: its readings then keep their slow part, and the
+                // trajectory can take Gauss–Newton steps (`JointParams::newton_iters`).
+                as_level = super::imu::steady_and_level(&levelled);
+                imu = if as_level {
+                    raw.iter().map(ImuStep::as_level).collect()
+                } else {
+                    levelled.into_iter().map(ImuStep::from).collect()
+                };
                 match start(&imu) {
                     Some(again) => first = again,
                     None => continue,
@@ -1016,6 +1028,7 @@ pub fn segments(
                 ranges,
                 odometry: Vec::new(),
                 imu,
+                imu_read_as_level: as_level,
                 biases: Some(biases),
                 spline,
             });
@@ -1106,6 +1119,7 @@ mod tests {
             ranges,
             odometry,
             imu: Vec::new(),
+            imu_read_as_level: false,
             biases: None,
             spline,
         }]
@@ -1325,10 +1339,11 @@ mod tests {
                 c[2],
             ]
         });
-        let segments = vec![Segment {
+        let mut segments = vec![Segment {
             ranges,
             odometry: Vec::new(),
             imu,
+            imu_read_as_level: true,
             biases: Some(Biases::constant(0.0, seconds, 5.0, bias)),
             spline,
         }];
@@ -1361,31 +1376,27 @@ mod tests {
             (s / f64::from(n)).sqrt()
         };
         let before = rmse(&segments);
-        let level = ImuParams {
-            level: None,
-            ..ImuParams::default()
-        };
-        let run = |newton_iters: usize, max_iters: u64, imu: ImuParams| {
+        let run = |segments: &[Segment], newton_iters: usize, max_iters: u64| {
             let p = JointParams {
                 tag_height_m: 0.1,
-                imu,
                 newton_iters,
                 max_iters,
                 ..JointParams::default()
             };
             rmse(
-                &refine(&start, segments.clone(), &p)
+                &refine(&start, segments.to_vec(), &p)
                     .expect("a refinement")
                     .segments,
             )
         };
-        let newton = run(10, 1, level);
-        let lbfgs = run(0, 30, level);
+        let newton = run(&segments, 10, 1);
+        let lbfgs = run(&segments, 0, 30);
         assert!(before > 0.02, "{before}");
         assert!(newton < 0.1 * before, "{before} m → {newton} m");
         assert!(lbfgs > 0.6 * before, "L-BFGS alone: {before} m → {lbfgs} m");
         // With levelled readings the steps are not taken.
-        assert_eq!(run(10, 30, ImuParams::default()), lbfgs);
+        segments[0].imu_read_as_level = false;
+        assert_eq!(run(&segments, 10, 30), lbfgs);
     }
 
     #[test]
