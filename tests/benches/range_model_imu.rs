@@ -16,7 +16,8 @@
 //! `CIRRUS_RANGE_ROUNDS`
 //! the rounds of model fit and joint refinement (default 1; `joint::calibrate`).
 //! `CIRRUS_SCENE=hand-held-tilted-tag.toml` runs the tag that rolls and pitches;
-//! `CIRRUS_IMU_LEVEL=off` reads its IMU as level (no levelling, `ImuParams::level`),
+//! `CIRRUS_IMU_LEVEL=off` reads its IMU as level (no levelling, `ImuParams::level`; with it,
+//! a steady and nearly level tag is read as level too, `imu::steady_and_level`),
 //! `CIRRUS_LEVEL_TAU` sets the levelling's time constant with the starting trajectory's
 //! accelerations (default 2 s).
 //! `CIRRUS_RANGE_FROM_TRUTH=1` also runs the joint estimate from the true trajectories (with
@@ -152,6 +153,12 @@ fn main() {
     let mut rng = Pcg64Mcg::seed_from_u64(3);
     let captures: Vec<Capture> = train.iter().map(|(c, _)| c.clone()).collect();
     let seg = segments(&captures, knot_s, TAG_HEIGHT_M, &imu, &mut rng).expect("trajectories");
+    // Levelling on, a steady and nearly level tag is read as level (`imu::steady_and_level`).
+    let as_level = seg.segments.iter().filter(|s| s.imu_read_as_level).count();
+    println!(
+        "IMU read as level (raw x, y, z-rate) in {as_level} of {} captures",
+        seg.segments.len()
+    );
     let start_secs = t.elapsed().as_secs_f64();
     let mut first_samples = samples(&seg.segments, TAG_HEIGHT_M);
     first_samples.shuffle(&mut rng);
@@ -250,7 +257,7 @@ fn main() {
         joint.objective.0,
         joint.objective.1
     );
-    let acc_note = if level {
+    let acc_note = if as_level == 0 {
         "; levelled readings carry no constant horizontal accelerometer bias: it reads as a tilt"
     } else {
         ""

@@ -416,18 +416,26 @@ impl Problem<'_> {
         f
     }
 
+    /// An IMU segment's biases and where its parameters sit: the first coefficient's index,
+    /// then how many coefficients and biases (the two turn parameters follow them).
+    fn imu_layout(&self, s: usize) -> Option<(&Biases, usize, usize, usize)> {
+        let seg = &self.segments[s];
+        let biases = seg.biases.as_ref()?;
+        Some((
+            biases,
+            self.starts[s],
+            3 * seg.spline.coef.len(),
+            3 * biases.knots.len(),
+        ))
+    }
+
     /// −log p(IMU | trajectory) − log p(biases), optionally adding its gradient into `grad`.
     fn imu(&self, p: &[f64], mut grad: Option<&mut [f64]>) -> f64 {
         let mut f = 0.0;
         for (s, seg) in self.segments.iter().enumerate() {
-            let Some(biases) = &seg.biases else {
+            let Some((biases, c0, nc, nb)) = self.imu_layout(s) else {
                 continue;
             };
-            let (c0, nc, nb) = (
-                self.starts[s],
-                3 * seg.spline.coef.len(),
-                3 * biases.knots.len(),
-            );
             let (coef, rest) = p[c0..c0 + nc + nb + 2].split_at(nc);
             let (bias, turn) = rest.split_at(nb);
             let g = grad.as_deref_mut().map(|g| {
@@ -478,14 +486,9 @@ impl Problem<'_> {
             }
             for &s in &imu {
                 let seg = &self.segments[s];
-                let Some(biases) = &seg.biases else {
+                let Some((biases, c0, nc, nb)) = self.imu_layout(s) else {
                     continue;
                 };
-                let (c0, nc, nb) = (
-                    self.starts[s],
-                    3 * seg.spline.coef.len(),
-                    3 * biases.knots.len(),
-                );
                 let mut h = super::newton::Curvature::new(nc, nb);
                 let turn = [x[c0 + nc + nb], x[c0 + nc + nb + 1]];
                 super::newton::add_imu(

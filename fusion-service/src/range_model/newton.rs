@@ -35,7 +35,7 @@ pub enum NewtonError {
     /// The curvature (with its damping) is not positive definite.
     #[error("the Gauss–Newton curvature is not positive definite")]
     NotPositiveDefinite,
-    /// The right-hand side does not match the segments' sizes.
+    /// The gradient or a low-rank part does not match the segments' sizes.
     #[error("a right-hand side of {got} entries for {want} parameters")]
     Shape {
         /// Entries given.
@@ -261,10 +261,14 @@ pub fn step(
     damping: f64,
 ) -> Result<Vec<f64>, NewtonError> {
     let want: usize = h.iter().map(Curvature::len).sum();
-    if g.len() != want || h.len() != y.len() {
+    let m = y.first().map_or(0, DMatrix::nrows);
+    let fits = h.len() == y.len()
+        && h.iter()
+            .zip(y)
+            .all(|(h, y)| y.ncols() == h.len() && y.nrows() == m);
+    if g.len() != want || !fits {
         return Err(NewtonError::Shape { got: g.len(), want });
     }
-    let m = y.first().map_or(0, DMatrix::nrows);
     // S⁻¹(−g) and Z = S⁻¹Yᵀ per segment; K = I − Σ Y_s Z_s.
     let mut u = Vec::with_capacity(want);
     let mut zs = Vec::with_capacity(h.len());
