@@ -1097,20 +1097,40 @@ mod tests {
         }
     }
 
+    /// The four anchors of the tests' rooms.
+    const ANCHORS: [[f64; 3]; 4] = [
+        [0.2, 0.2, 0.9],
+        [4.0, 0.2, 0.9],
+        [4.0, 4.1, 0.9],
+        [0.2, 4.1, 0.9],
+    ];
+
+    /// `count` exact ranges `dt` apart from a tag (antenna 0.1 m up) on `path` to the
+    /// [`ANCHORS`] in turn.
+    fn exact_ranges(path: impl Fn(f64) -> [f64; 3], count: u32, dt: f64) -> Vec<TimedRange> {
+        (0..count)
+            .map(|k| {
+                let t = dt * f64::from(k);
+                let pair = k as usize % 4;
+                TimedRange {
+                    t,
+                    anchor: ANCHORS[pair],
+                    frame: None,
+                    z: norm(&range_vector(path(t), 0.1, ANCHORS[pair])),
+                    pair,
+                }
+            })
+            .collect()
+    }
+
     /// A small problem: a tag on the circle ranging four anchors, with odometry.
     fn problem_data(seconds: f64) -> Vec<Segment> {
-        let anchors = [
-            [0.2, 0.2, 0.9],
-            [4.0, 0.2, 0.9],
-            [4.0, 4.1, 0.9],
-            [0.2, 4.1, 0.9],
-        ];
         let mut ranges = Vec::new();
         let mut odometry = Vec::new();
         let mut k = 0;
         let mut t = 0.0;
         while t < seconds {
-            let a = anchors[k % 4];
+            let a = ANCHORS[k % 4];
             let x = range_vector(circle(t), 0.1, a);
             // An error that depends on the direction in the tag's frame.
             let bias = 0.1 * (x[1].atan2(x[0])).cos();
@@ -1243,26 +1263,9 @@ mod tests {
                 t + std::f64::consts::FRAC_PI_2,
             ]
         };
-        let anchors = [
-            [0.2, 0.2, 0.9],
-            [4.0, 0.2, 0.9],
-            [4.0, 4.1, 0.9],
-            [0.2, 4.1, 0.9],
-        ];
         let seconds = 20.0;
-        let mut ranges = Vec::new();
+        let ranges = exact_ranges(walk, 2000, 0.01);
         let mut imu = Vec::new();
-        for k in 0..2000 {
-            let t = f64::from(k) * 0.01;
-            let a = anchors[k as usize % 4];
-            ranges.push(TimedRange {
-                t,
-                anchor: a,
-                frame: None,
-                z: norm(&range_vector(walk(t), 0.1, a)),
-                pair: k as usize % 4,
-            });
-        }
         for k in 0..4000 {
             let t = f64::from(k) * 0.005;
             let q = walk(t);
@@ -1314,25 +1317,8 @@ mod tests {
     #[test]
     fn gauss_newton_steps_remove_a_smooth_error_along_the_walk() {
         let seconds = 30.0;
-        let anchors = [
-            [0.2, 0.2, 0.9],
-            [4.0, 0.2, 0.9],
-            [4.0, 4.1, 0.9],
-            [0.2, 4.1, 0.9],
-        ];
         let w: f64 = 0.25;
-        let mut ranges = Vec::new();
-        for k in 0..600 {
-            let t = 0.05 * f64::from(k);
-            let a = anchors[k as usize % 4];
-            ranges.push(TimedRange {
-                t,
-                anchor: a,
-                frame: None,
-                z: norm(&range_vector(circle(t), 0.1, a)),
-                pair: k as usize % 4,
-            });
-        }
+        let ranges = exact_ranges(circle, 600, 0.05);
         let bias = [0.05, -0.03, 0.01];
         let imu: Vec<ImuStep> = (0..6000)
             .map(|k| {
@@ -1370,7 +1356,7 @@ mod tests {
         }];
         // A model that is nearly the geometric range: a small GP variance, 2 cm noise.
         let pseudo: Vec<Input> = (0..4)
-            .map(|i| range_input(circle(f64::from(i) * 6.0), 0.1, anchors[i as usize], None))
+            .map(|i| range_input(circle(f64::from(i) * 6.0), 0.1, ANCHORS[i as usize], None))
             .collect();
         let start = Fitted {
             fitc: Fitc {
