@@ -5,7 +5,6 @@
 
 /// A symmetric positive-definite band matrix (upper band of half-width `w`), factorised in
 /// place as LLᵀ.
-#[derive(Debug, Clone, PartialEq)]
 pub(crate) struct Band {
     n: usize,
     w: usize,
@@ -20,11 +19,6 @@ impl Band {
             w,
             a: vec![0.0; n * (w + 1)],
         }
-    }
-
-    /// The half-width w.
-    pub(crate) fn width(&self) -> usize {
-        self.w
     }
 
     /// Add `v` at (i, j), i ≤ j ≤ i + w.

@@ -15,10 +15,10 @@
 //!
 //! It starts from a trajectory that needs no model — the range + odometry tag filter's
 //! estimates (thesis P4 §6.3, [`segments`]) — and from a model fitted to that trajectory with
-//! the random starts of P2 §6.4 ([`super::fit::fit`]); then the trajectories take
-//! Gauss–Newton steps with the model held ([`super::newton`]: L-BFGS alone barely moves a
-//! trajectory's smooth errors), and everything moves together under L-BFGS ([`refine`]). The
-//! anchors are fixed (surveyed, or the network map), which fixes the frame.
+//! the random starts of P2 §6.4 ([`super::fit::fit`]); then everything moves together under
+//! L-BFGS ([`refine`]), after Gauss–Newton steps with the model held on the trajectories of
+//! IMU tags read as level ([`super::newton`]). The anchors are fixed (surveyed, or the
+//! network map), which fixes the frame.
 
 use argmin::core::{CostFunction, Executor, Gradient, State};
 use argmin::solver::linesearch::MoreThuenteLineSearch;
@@ -254,9 +254,9 @@ pub struct JointParams {
     pub tag_height_m: f64,
     /// The IMU's noise and biases, for tags with one.
     pub imu: ImuParams,
-    /// Gauss–Newton steps on the trajectories, the model held, before L-BFGS moves everything
-    /// ([`super::newton`]) — for segments with wheel odometry, and for IMU segments only when
-    /// their IMU is read as level (`Segment::imu_read_as_level`). Levelled readings carry the starting trajectory's slow
+    /// Gauss–Newton steps on the IMU segments' trajectories, the model held, before L-BFGS
+    /// moves everything ([`super::newton`]) — taken only for segments whose IMU is read as
+    /// level (`Segment::imu_read_as_level`). Levelled readings carry the starting trajectory's slow
     /// accelerations (the levelling takes them out of the vertical, [`crate::imu_level`]), and
     /// converging on them moves the trajectory away from the truth: on the simulated level
     /// hand-held tag 0.024 → 0.034 m and −20 % where L-BFGS alone stays at 0.023 m and −29 %,
@@ -458,28 +458,16 @@ impl Problem<'_> {
         f
     }
 
-    /// Up to `iters` Gauss–Newton steps on the coefficients (and an IMU's biases) of the
-    /// segments with wheel odometry or an IMU read as level, the model, offsets, heading turns
-    /// and levelled IMU segments held ([`super::newton`]); a step is kept only when the
-    /// objective falls. Returns the steps kept.
+    /// Up to `iters` Gauss–Newton steps on the coefficients and biases of the IMU segments
+    /// read as level, the
+    /// model, offsets, heading turns and odometry segments held ([`super::newton`]); a step
+    /// is kept only when the objective falls. Returns the steps kept.
     fn newton(&self, x: &mut [f64], iters: usize) -> Result<usize, FitcError> {
-        use super::newton::{add_imu, add_odometry, odometry_width, Curvature, ONE_POSE_WIDTH};
-        let moving: Vec<usize> = (0..self.segments.len())
-            .filter(|&s| {
-                let seg = &self.segments[s];
-                match seg.biases {
-                    Some(_) => seg.imu_read_as_level,
-                    None => !seg.odometry.is_empty(),
-                }
-            })
+        let imu: Vec<usize> = (0..self.segments.len())
+            .filter(|&s| self.segments[s].biases.is_some() && self.segments[s].imu_read_as_level)
             .collect();
-        if moving.is_empty() || iters == 0 {
+        if imu.is_empty() || iters == 0 {
             return Ok(0);
-        }
-        // Each range's column of E: ranges are numbered through the segments in order.
-        let mut first = vec![0; self.segments.len() + 1];
-        for (s, seg) in self.segments.iter().enumerate() {
-            first[s + 1] = first[s] + seg.ranges.len();
         }
         let mut f = self.objective(x)?;
         let mut damping = 1e-4;
@@ -489,36 +477,31 @@ impl Problem<'_> {
             let (xs, _) = self.inputs(x);
             let (lam, e) = self.fitc(x).precision_parts(&xs)?;
             let m = e.nrows();
-            let mut hs = Vec::with_capacity(moving.len());
-            let mut ys = Vec::with_capacity(moving.len());
+            let mut hs = Vec::with_capacity(imu.len());
+            let mut ys = Vec::with_capacity(imu.len());
             let mut g = Vec::new();
-            for &s in &moving {
+            // Each range's column of E: ranges are numbered through the segments in order.
+            let mut first = vec![0; self.segments.len() + 1];
+            for (s, seg) in self.segments.iter().enumerate() {
+                first[s + 1] = first[s] + seg.ranges.len();
+            }
+            for &s in &imu {
                 let seg = &self.segments[s];
-                let (c0, nc) = (self.starts[s], 3 * seg.spline.coef.len());
-                let mut h = match self.imu_layout(s) {
-                    Some((biases, _, _, nb)) => {
-                        let mut h = Curvature::new(nc, nb, ONE_POSE_WIDTH);
-                        let turn = [x[c0 + nc + nb], x[c0 + nc + nb + 1]];
-                        let coef = &x[c0..c0 + nc];
-                        add_imu(
-                            &mut h,
-                            &seg.spline,
-                            biases,
-                            &seg.imu,
-                            coef,
-                            turn,
-                            &self.p.imu,
-                        );
-                        h
-                    }
-                    None => {
-                        let width = odometry_width(&seg.spline, &seg.odometry);
-                        let mut h = Curvature::new(nc, 0, width);
-                        add_odometry(&mut h, &seg.spline, &seg.odometry, &x[c0..c0 + nc], &self.p);
-                        h
-                    }
+                let Some((biases, c0, nc, nb)) = self.imu_layout(s) else {
+                    continue;
                 };
-                let mut y = nalgebra::DMatrix::<f64>::zeros(m, h.len());
+                let mut h = super::newton::Curvature::new(nc, nb);
+                let turn = [x[c0 + nc + nb], x[c0 + nc + nb + 1]];
+                super::newton::add_imu(
+                    &mut h,
+                    &seg.spline,
+                    biases,
+                    &seg.imu,
+                    &x[c0..c0 + nc],
+                    turn,
+                    &self.p.imu,
+                );
+                let mut y = nalgebra::DMatrix::<f64>::zeros(m, nc + nb);
                 for (k, rg) in seg.ranges.iter().enumerate() {
                     let n = first[s] + k;
                     let (q, base, w) = self.pose(x, s, rg.t);
@@ -538,9 +521,9 @@ impl Problem<'_> {
                         yc.axpy(v, &col, 1.0);
                     }
                 }
-                g.extend_from_slice(&grad[c0..c0 + h.len()]);
                 hs.push(h);
                 ys.push(y);
+                g.extend_from_slice(&grad[c0..c0 + nc + nb]);
             }
             let mut accepted = false;
             for _ in 0..8 {
@@ -550,7 +533,7 @@ impl Problem<'_> {
                 };
                 let mut trial = x.to_vec();
                 let mut at = 0;
-                for (&s, h) in moving.iter().zip(&hs) {
+                for (&s, h) in imu.iter().zip(&hs) {
                     let len = h.len();
                     for (t, v) in trial[self.starts[s]..self.starts[s] + len]
                         .iter_mut()

@@ -22,11 +22,11 @@ use nalgebra::{DMatrix, DVector};
 
 use super::band::Band;
 use super::imu::{Biases, ImuParams, ImuStep};
-use super::joint::{JointParams, OdometryStep, Spline};
+use super::joint::Spline;
 
-/// The half-bandwidth of a spline's coefficient block when each residual sees one pose: four
-/// knots of three coefficients each.
-pub const ONE_POSE_WIDTH: usize = 11;
+/// Half-bandwidth + 1 of a spline's coefficient block: a residual mixes four knots of three
+/// coefficients each.
+const BAND: usize = 12;
 
 /// Why a step could not be solved.
 #[derive(Debug, thiserror::Error, PartialEq)]
@@ -51,8 +51,8 @@ pub enum NewtonError {
 pub struct Curvature {
     nc: usize,
     nb: usize,
-    /// H among the coefficients: a band.
-    band: Band,
+    /// `band[i][k]` = H(i, i − k) for coefficients.
+    band: Vec<[f64; BAND]>,
     /// H(nc + b, c): biases against coefficients.
     cross: DMatrix<f64>,
     /// H(nc + a, nc + b).
@@ -60,13 +60,12 @@ pub struct Curvature {
 }
 
 impl Curvature {
-    /// Zero curvature for `nc` coefficients, coupled only within `width` of each other, and
-    /// `nb` biases.
-    pub fn new(nc: usize, nb: usize, width: usize) -> Self {
+    /// Zero curvature for `nc` coefficients and `nb` biases.
+    pub fn new(nc: usize, nb: usize) -> Self {
         Self {
             nc,
             nb,
-            band: Band::new(nc, width),
+            band: vec![[0.0; BAND]; nc],
             cross: DMatrix::zeros(nb, nc),
             bias: DMatrix::zeros(nb, nb),
         }
@@ -82,18 +81,15 @@ impl Curvature {
         self.len() == 0
     }
 
-    /// Adds `v` to H(i, j) and H(j, i) (once on the diagonal). Coefficients more than the
-    /// width apart are outside the band: callers size it for their residuals.
+    /// Adds `v` to H(i, j) and H(j, i) (once on the diagonal). Coefficients more than
+    /// `BAND − 1` apart are outside the band: callers only pair entries of one residual.
     fn add(&mut self, i: usize, j: usize, v: f64) {
         let (i, j) = if i >= j { (i, j) } else { (j, i) };
         let nc = self.nc;
         if i < nc {
-            debug_assert!(
-                i - j <= self.band.width(),
-                "coefficients {i} and {j} outside the band"
-            );
-            if i - j <= self.band.width() {
-                self.band.add(j, i, v);
+            debug_assert!(i - j < BAND, "coefficients {i} and {j} outside the band");
+            if let Some(b) = self.band[i].get_mut(i - j) {
+                *b += v;
             }
         } else if j < nc {
             self.cross[(i - nc, j)] += v;
@@ -120,7 +116,7 @@ impl Curvature {
     /// H(i, i).
     fn diag(&self, i: usize) -> f64 {
         if i < self.nc {
-            self.band.at(i, i)
+            self.band[i][0]
         } else {
             self.bias[(i - self.nc, i - self.nc)]
         }
@@ -129,9 +125,16 @@ impl Curvature {
     /// The factors of H + damping·diag(H) + floor·I.
     fn factor(&self, damping: f64, floor: f64) -> Result<Factor<'_>, NewtonError> {
         let (nc, nb) = (self.nc, self.nb);
-        let mut band = self.band.clone();
-        for i in 0..nc {
-            band.add(i, i, damping * self.band.at(i, i) + floor);
+        let mut band = Band::new(nc, BAND - 1);
+        for (i, row) in self.band.iter().enumerate() {
+            for (k, &v) in row.iter().enumerate().take(i + 1) {
+                let v = if k == 0 {
+                    v * (1.0 + damping) + floor
+                } else {
+                    v
+                };
+                band.add(i - k, i, v);
+            }
         }
         band.factor().ok_or(NewtonError::NotPositiveDefinite)?;
         // A⁻¹B for the border B (coefficients × biases) and the Schur complement C − BᵀA⁻¹B.
@@ -247,72 +250,6 @@ pub fn add_imu(
     }
 }
 
-/// The half-bandwidth of a segment's coefficient block under its odometry: each record mixes
-/// the knots of its two poses.
-pub fn odometry_width(spline: &Spline, steps: &[OdometryStep]) -> usize {
-    let span = steps
-        .iter()
-        .map(|o| spline.basis(o.t1).0.saturating_sub(spline.basis(o.t0).0))
-        .max()
-        .unwrap_or(0);
-    3 * (span + 4) - 1
-}
-
-/// The odometry's part of a segment's curvature: the Gauss–Newton curvature of the joint
-/// objective's odometry residuals (forward distance, sideways slip and heading change of each
-/// record, their standard deviations from `p`) in the spline's coefficients `coef`.
-pub fn add_odometry(
-    h: &mut Curvature,
-    spline: &Spline,
-    steps: &[OdometryStep],
-    coef: &[f64],
-    p: &JointParams,
-) {
-    let pose = |t: f64| {
-        let (i, w) = spline.basis(t);
-        let mut q = [0.0; 3];
-        for (k, wk) in w.iter().enumerate() {
-            for (d, v) in q.iter_mut().enumerate() {
-                *v += wk * coef[3 * (i + k) + d];
-            }
-        }
-        (q, i, w)
-    };
-    let mut row: Vec<(usize, f64)> = Vec::with_capacity(24);
-    for o in steps {
-        let (a, ia, wa) = pose(o.t0);
-        let (b, ib, wb) = pose(o.t1);
-        let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
-        let (sn, cs) = (0.5 * (a[2] + b[2])).sin_cos();
-        let fwd = cs * dx + sn * dy;
-        let lat = -sn * dx + cs * dy;
-        let s1 = p.dp_rel * o.dp.abs() + p.dp_floor_m;
-        let s2 = p.slip_rel * o.dp.abs() + p.slip_floor_m;
-        let s3 = p.dtheta_rel * o.dtheta.abs() + p.dtheta_floor_rad;
-        // Each residual's slope in (Δx, Δy, θ_mid) — θ_mid takes half of each pose's heading —
-        // and in the turn b_θ − a_θ.
-        for (slope, turn, sd) in [
-            ([cs, sn, lat], 0.0, s1),
-            ([-sn, cs, -fwd], 0.0, s2),
-            ([0.0, 0.0, 0.0], 1.0, s3),
-        ] {
-            row.clear();
-            for k in 0..4 {
-                let (ca, cb) = (3 * (ia + k), 3 * (ib + k));
-                row.extend([
-                    (ca, -wa[k] * slope[0]),
-                    (ca + 1, -wa[k] * slope[1]),
-                    (ca + 2, wa[k] * (0.5 * slope[2] - turn)),
-                    (cb, wb[k] * slope[0]),
-                    (cb + 1, wb[k] * slope[1]),
-                    (cb + 2, wb[k] * (0.5 * slope[2] + turn)),
-                ]);
-            }
-            h.add_outer(&row, 1.0 / (sd * sd));
-        }
-    }
-}
-
 /// A step −H⁻¹g for segments sharing a model: `h` each segment's sparse curvature S_s,
 /// `y` its low-rank part Y_s (M × its parameters; H = S − YᵀY) and `g` the gradient, all
 /// segments' parameters one after the other. S gets `damping`·diag(S) added (Levenberg–
@@ -377,10 +314,10 @@ mod tests {
     fn dense(h: &Curvature) -> DMatrix<f64> {
         let n = h.len();
         let mut d = DMatrix::zeros(n, n);
-        for i in 0..h.nc {
-            for j in i.saturating_sub(h.band.width())..=i {
-                d[(i, j)] = h.band.at(j, i);
-                d[(j, i)] = h.band.at(j, i);
+        for (i, row) in h.band.iter().enumerate() {
+            for (k, &v) in row.iter().enumerate().take(i + 1) {
+                d[(i, i - k)] = v;
+                d[(i - k, i)] = v;
             }
         }
         for b in 0..h.nb {
@@ -397,7 +334,7 @@ mod tests {
 
     #[test]
     fn outer_products_accumulate_as_dense_ones() {
-        let mut h = Curvature::new(30, 6, 17);
+        let mut h = Curvature::new(30, 6);
         let rows: [&[(usize, f64)]; 3] = [
             &[(3, 1.0), (5, -2.0), (14, 0.5), (31, 1.5)],
             &[(20, 2.0), (20, 1.0), (33, -1.0)],
@@ -466,7 +403,7 @@ mod tests {
             })
             .collect();
         let (nc, nb) = (coef.len(), bias.len());
-        let mut h = Curvature::new(nc, nb, ONE_POSE_WIDTH);
+        let mut h = Curvature::new(nc, nb);
         add_imu(&mut h, &spline, &biases, &steps, &coef, turn, &p);
         let grad = |x: &[f64]| {
             let (mut gc, mut gb, mut gt) = (vec![0.0; nc], vec![0.0; nb], vec![0.0; 2]);
@@ -500,76 +437,6 @@ mod tests {
         }
     }
 
-    /// The odometry's curvature is JᵀWJ for the Jacobian of its residuals, taken here by
-    /// finite differences of the residuals written out again (forward, sideways, turn).
-    #[test]
-    fn the_odometry_curvature_is_its_residuals_gauss_newton_matrix() {
-        let spline = Spline::sample(0.0, 2.0, 0.1, |t| {
-            [0.5 * (1.3 * t).sin(), 0.3 * t * t, 0.4 * (0.9 * t).cos()]
-        });
-        let steps: Vec<OdometryStep> = (0..38)
-            .map(|k| {
-                let t0 = 0.05 * f64::from(k);
-                OdometryStep {
-                    t0,
-                    t1: t0 + 0.05,
-                    dp: 0.02 + 0.001 * f64::from(k % 5),
-                    dtheta: 0.01 * f64::from(k % 3) - 0.01,
-                }
-            })
-            .collect();
-        let p = JointParams::default();
-        let coef: Vec<f64> = spline.coef.iter().flatten().copied().collect();
-        let nc = coef.len();
-        let width = odometry_width(&spline, &steps);
-        assert!(width >= 3 * 5 - 1, "{width}");
-        let mut h = Curvature::new(nc, 0, width);
-        add_odometry(&mut h, &spline, &steps, &coef, &p);
-        let residuals = |x: &[f64]| -> Vec<f64> {
-            let at = |t: f64| {
-                let (i, w) = spline.basis(t);
-                let mut q = [0.0; 3];
-                for k in 0..4 {
-                    for d in 0..3 {
-                        q[d] += w[k] * x[3 * (i + k) + d];
-                    }
-                }
-                q
-            };
-            steps
-                .iter()
-                .flat_map(|o| {
-                    let (a, b) = (at(o.t0), at(o.t1));
-                    let th = 0.5 * (a[2] + b[2]);
-                    let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
-                    let s1 = p.dp_rel * o.dp.abs() + p.dp_floor_m;
-                    let s2 = p.slip_rel * o.dp.abs() + p.slip_floor_m;
-                    let s3 = p.dtheta_rel * o.dtheta.abs() + p.dtheta_floor_rad;
-                    [
-                        (th.cos() * dx + th.sin() * dy - o.dp) / s1,
-                        (-th.sin() * dx + th.cos() * dy) / s2,
-                        (b[2] - a[2] - o.dtheta) / s3,
-                    ]
-                })
-                .collect()
-        };
-        let eps = 1e-6;
-        let r0 = residuals(&coef);
-        let mut jac = DMatrix::<f64>::zeros(r0.len(), nc);
-        for c in 0..nc {
-            let (mut up, mut down) = (coef.clone(), coef.clone());
-            up[c] += eps;
-            down[c] -= eps;
-            let (ru, rd) = (residuals(&up), residuals(&down));
-            for r in 0..r0.len() {
-                jac[(r, c)] = (ru[r] - rd[r]) / (2.0 * eps);
-            }
-        }
-        let want = jac.transpose() * &jac;
-        let err = (dense(&h) - &want).abs().max() / want.abs().max();
-        assert!(err < 1e-6, "relative error {err}");
-    }
-
     /// The Woodbury solve against a dense solve of S − YᵀY, two segments sharing Y's rows.
     #[test]
     fn the_step_solves_the_low_rank_corrected_system() {
@@ -578,7 +445,7 @@ mod tests {
         let mut ys = Vec::new();
         let m = 3;
         for (nc, nb) in [(24, 6), (18, 3)] {
-            let mut h = Curvature::new(nc, nb, ONE_POSE_WIDTH);
+            let mut h = Curvature::new(nc, nb);
             // Residuals over four consecutive knots and a bias, as the IMU's are.
             for _ in 0..200 {
                 let i = rng.random_range(0..nc / 3 - 3);
