@@ -256,9 +256,9 @@ pub struct JointParams {
     pub imu: ImuParams,
     /// Gauss–Newton steps on the IMU segments' trajectories, the model held, before L-BFGS
     /// moves everything ([`super::newton`]) — taken only for segments whose IMU is read as
-    /// level (`Segment::imu_read_as_level`). Levelled readings carry the starting trajectory's slow
-    /// accelerations (the levelling takes them out of the vertical, [`crate::imu_level`]), and
-    /// converging on them moves the trajectory away from the truth: on the simulated level
+    /// level (`Segment::imu_read_as_level`). Levelled readings carry the starting
+    /// trajectory's slow accelerations (the levelling takes them out of the vertical,
+    /// [`crate::imu_level`]), and converging on them moves the trajectory away from the truth: on the simulated level
     /// hand-held tag 0.024 → 0.034 m and −20 % where L-BFGS alone stays at 0.023 m and −29 %,
     /// against 0.023 → 0.007 m and −32 % read as level (docs/range-model.md).
     pub newton_iters: usize,
@@ -459,15 +459,20 @@ impl Problem<'_> {
     }
 
     /// Up to `iters` Gauss–Newton steps on the coefficients and biases of the IMU segments
-    /// read as level, the
-    /// model, offsets, heading turns and odometry segments held ([`super::newton`]); a step
-    /// is kept only when the objective falls. Returns the steps kept.
+    /// read as level, the model, offsets, heading turns and other segments held
+    /// ([`super::newton`]); a step is kept only when the objective falls. Returns the steps
+    /// kept.
     fn newton(&self, x: &mut [f64], iters: usize) -> Result<usize, FitcError> {
         let imu: Vec<usize> = (0..self.segments.len())
             .filter(|&s| self.segments[s].biases.is_some() && self.segments[s].imu_read_as_level)
             .collect();
         if imu.is_empty() || iters == 0 {
             return Ok(0);
+        }
+        // Each range's column of E: ranges are numbered through the segments in order.
+        let mut first = vec![0; self.segments.len() + 1];
+        for (s, seg) in self.segments.iter().enumerate() {
+            first[s + 1] = first[s] + seg.ranges.len();
         }
         let mut f = self.objective(x)?;
         let mut damping = 1e-4;
@@ -480,11 +485,6 @@ impl Problem<'_> {
             let mut hs = Vec::with_capacity(imu.len());
             let mut ys = Vec::with_capacity(imu.len());
             let mut g = Vec::new();
-            // Each range's column of E: ranges are numbered through the segments in order.
-            let mut first = vec![0; self.segments.len() + 1];
-            for (s, seg) in self.segments.iter().enumerate() {
-                first[s + 1] = first[s] + seg.ranges.len();
-            }
             for &s in &imu {
                 let seg = &self.segments[s];
                 let Some((biases, c0, nc, nb)) = self.imu_layout(s) else {
