@@ -5,6 +5,7 @@
 
 /// A symmetric positive-definite band matrix (upper band of half-width `w`), factorised in
 /// place as LLᵀ.
+#[derive(Debug, Clone, PartialEq)]
 pub(crate) struct Band {
     n: usize,
     w: usize,

@@ -24,9 +24,9 @@ use super::band::Band;
 use super::imu::{Biases, ImuParams, ImuStep};
 use super::joint::Spline;
 
-/// Half-bandwidth + 1 of a spline's coefficient block: a residual mixes four knots of three
+/// Half-bandwidth of a spline's coefficient block: a residual mixes four knots of three
 /// coefficients each.
-const BAND: usize = 12;
+const WIDTH: usize = 11;
 
 /// Why a step could not be solved.
 #[derive(Debug, thiserror::Error, PartialEq)]
@@ -51,8 +51,8 @@ pub enum NewtonError {
 pub struct Curvature {
     nc: usize,
     nb: usize,
-    /// `band[i][k]` = H(i, i − k) for coefficients.
-    band: Vec<[f64; BAND]>,
+    /// H among the coefficients, unfactored.
+    band: Band,
     /// H(nc + b, c): biases against coefficients.
     cross: DMatrix<f64>,
     /// H(nc + a, nc + b).
@@ -65,7 +65,7 @@ impl Curvature {
         Self {
             nc,
             nb,
-            band: vec![[0.0; BAND]; nc],
+            band: Band::new(nc, WIDTH),
             cross: DMatrix::zeros(nb, nc),
             bias: DMatrix::zeros(nb, nb),
         }
@@ -82,14 +82,14 @@ impl Curvature {
     }
 
     /// Adds `v` to H(i, j) and H(j, i) (once on the diagonal). Coefficients more than
-    /// `BAND − 1` apart are outside the band: callers only pair entries of one residual.
+    /// `WIDTH` apart are outside the band: callers only pair entries of one residual.
     fn add(&mut self, i: usize, j: usize, v: f64) {
         let (i, j) = if i >= j { (i, j) } else { (j, i) };
         let nc = self.nc;
         if i < nc {
-            debug_assert!(i - j < BAND, "coefficients {i} and {j} outside the band");
-            if let Some(b) = self.band[i].get_mut(i - j) {
-                *b += v;
+            debug_assert!(i - j <= WIDTH, "coefficients {i} and {j} outside the band");
+            if i - j <= WIDTH {
+                self.band.add(j, i, v);
             }
         } else if j < nc {
             self.cross[(i - nc, j)] += v;
@@ -116,7 +116,7 @@ impl Curvature {
     /// H(i, i).
     fn diag(&self, i: usize) -> f64 {
         if i < self.nc {
-            self.band[i][0]
+            self.band.at(i, i)
         } else {
             self.bias[(i - self.nc, i - self.nc)]
         }
@@ -125,16 +125,9 @@ impl Curvature {
     /// The factors of H + damping·diag(H) + floor·I.
     fn factor(&self, damping: f64, floor: f64) -> Result<Factor<'_>, NewtonError> {
         let (nc, nb) = (self.nc, self.nb);
-        let mut band = Band::new(nc, BAND - 1);
-        for (i, row) in self.band.iter().enumerate() {
-            for (k, &v) in row.iter().enumerate().take(i + 1) {
-                let v = if k == 0 {
-                    v * (1.0 + damping) + floor
-                } else {
-                    v
-                };
-                band.add(i - k, i, v);
-            }
+        let mut band = self.band.clone();
+        for i in 0..nc {
+            band.add(i, i, damping * self.band.at(i, i) + floor);
         }
         band.factor().ok_or(NewtonError::NotPositiveDefinite)?;
         // A⁻¹B for the border B (coefficients × biases) and the Schur complement C − BᵀA⁻¹B.
@@ -314,10 +307,10 @@ mod tests {
     fn dense(h: &Curvature) -> DMatrix<f64> {
         let n = h.len();
         let mut d = DMatrix::zeros(n, n);
-        for (i, row) in h.band.iter().enumerate() {
-            for (k, &v) in row.iter().enumerate().take(i + 1) {
-                d[(i, i - k)] = v;
-                d[(i - k, i)] = v;
+        for i in 0..h.nc {
+            for j in i.saturating_sub(WIDTH)..=i {
+                d[(i, j)] = h.band.at(j, i);
+                d[(j, i)] = h.band.at(j, i);
             }
         }
         for b in 0..h.nb {
