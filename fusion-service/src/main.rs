@@ -161,8 +161,9 @@ enum Command {
         gyr_std: f64,
         /// A tag with an IMU whose tilt does not change (fixed to a level cart or robot):
         /// read its IMU as level, a small constant tilt then reading as an accelerometer bias that
-        /// the calibration estimates. Without it the IMU is levelled along the starting
-        /// trajectory, whose errors pass into the readings (docs/range-model.md).
+        /// the calibration estimates. Without it a tag found steady and nearly level is read so
+        /// too, and any other IMU is levelled along the starting trajectory, whose errors pass
+        /// into the readings (docs/range-model.md).
         #[arg(long)]
         no_level: bool,
         /// Without ground truth: rounds of model fit and joint refinement (default 3 for
