@@ -246,6 +246,161 @@ pub fn level(
         .collect()
 }
 
+/// A tilt that follows the gyroscope alone ([`fit_gyro_tilt`]): the up vector at the first
+/// sample and the biases that the levelled readings ([`integrate`]) have taken out.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GyroTilt {
+    /// The up vector at the first sample (unit).
+    pub up0: [f64; 3],
+    /// The gyroscope's bias, rad/s.
+    pub gyr_bias: [f64; 3],
+    /// The accelerometer's constant horizontal bias, in the heading frame, m/s².
+    pub acc_bias: [f64; 2],
+}
+
+/// `samples` (finite, sorted by time) levelled along the up vector the gyroscope gives, with
+/// no pull toward the accelerometer: u̇ = u × (ω − b) from `tilt.up0` at the first sample.
+/// The readings have `tilt`'s biases taken out (the gyroscope's from the rate of turn too).
+pub fn integrate(samples: &[RawImu], tilt: &GyroTilt) -> Vec<Levelled> {
+    let b = tilt.gyr_bias;
+    let mut u = tilt.up0;
+    let mut last: Option<RawImu> = None;
+    samples
+        .iter()
+        .map(|s| {
+            let s = RawImu {
+                gyr: [0, 1, 2].map(|i| s.gyr[i] - b[i]),
+                ..*s
+            };
+            if let Some(l) = last {
+                let w = [0, 1, 2].map(|i| 0.5 * (l.gyr[i] + s.gyr[i]));
+                u = normalize(rotate(u, w, -(s.t - l.t))).unwrap_or(u);
+            }
+            last = Some(s);
+            let mut out = levelled(&s, u);
+            out.acc = [0, 1].map(|i| out.acc[i] - tilt.acc_bias[i]);
+            out
+        })
+        .collect()
+}
+
+/// The up vector of pitch θ and roll φ: (−sin θ, cos θ sin φ, cos θ cos φ).
+fn up_of(pitch: f64, roll: f64) -> [f64; 3] {
+    [
+        -pitch.sin(),
+        pitch.cos() * roll.sin(),
+        pitch.cos() * roll.cos(),
+    ]
+}
+
+/// Unknowns of [`fit_gyro_tilt`]: starting pitch and roll, the gyroscope's x and y bias, the
+/// accelerometer's horizontal bias.
+const TILT_UNKNOWNS: usize = 6;
+
+/// The tilt from the gyroscope alone whose levelled accelerations come closest (least
+/// squares) to `hint(t)`, the heading-frame acceleration where known (a starting trajectory's).
+///
+/// Six unknowns for the whole of `samples` (finite, sorted by time, no gap longer than
+/// `max_gap_s`): the starting pitch and roll (from `up0`), the gyroscope's x and y bias (from
+/// 0), and a constant horizontal accelerometer bias (from 0). The gyroscope's z bias is given
+/// (`gyr_bias_z`, the starting trajectory's): turning about z moves a tilted up vector, so it
+/// must be out of the integral too. With its bias out a gyroscope drifts only by its noise
+/// (the simulated 200 Hz MEMS, 0.005 rad/s per sample: 0.003 rad in a minute), so the tilt
+/// needs no pull toward the accelerometer's vertical — the pull through which a hinted
+/// levelling ([`level`]) takes a starting trajectory's slow errors in as tilt. Six numbers
+/// for a whole capture cannot follow those errors.
+///
+/// A wrong starting up vector is a fixed error of the vertical in the room, which turns with
+/// the heading in the heading frame; a constant accelerometer bias stays put there; a
+/// gyroscope bias makes the error grow: a tag that turns tells them apart.
+///
+/// Gauss–Newton with Levenberg–Marquardt damping and forward-difference derivatives. `None`
+/// without hinted samples, across a gap, or without a finite result.
+pub fn fit_gyro_tilt(
+    samples: &[RawImu],
+    up0: [f64; 3],
+    gyr_bias_z: f64,
+    max_gap_s: f64,
+    hint: &dyn Fn(f64) -> Option<[f64; 2]>,
+) -> Option<GyroTilt> {
+    const N: usize = TILT_UNKNOWNS;
+    // A NaN time counts as a gap.
+    let gap = |w: &[RawImu]| (w[1].t - w[0].t).is_nan() || w[1].t - w[0].t > max_gap_s;
+    if samples.windows(2).any(gap) {
+        return None;
+    }
+    let hints: Vec<Option<[f64; 2]>> = samples.iter().map(|s| hint(s.t)).collect();
+    if hints.iter().all(Option::is_none) {
+        return None;
+    }
+    let tilt_of = |x: &[f64; N]| GyroTilt {
+        up0: up_of(x[0], x[1]),
+        gyr_bias: [x[2], x[3], gyr_bias_z],
+        acc_bias: [x[4], x[5]],
+    };
+    let residuals = |x: &[f64; N]| -> Vec<f64> {
+        integrate(samples, &tilt_of(x))
+            .iter()
+            .zip(&hints)
+            .filter_map(|(l, h)| h.map(|h| [l.acc[0] - h[0], l.acc[1] - h[1]]))
+            .flatten()
+            .collect()
+    };
+    let cost = |r: &[f64]| r.iter().map(|v| v * v).sum::<f64>();
+    let (pitch, roll) = angles(up0);
+    let mut x = [pitch, roll, 0.0, 0.0, 0.0, 0.0];
+    let mut r = residuals(&x);
+    let mut c = cost(&r);
+    let mut lambda = 1e-3;
+    // Difference steps: rad, rad/s, m/s²; a step below a tenth of them ends the search.
+    let h = [1e-5, 1e-5, 1e-6, 1e-6, 1e-4, 1e-4];
+    for _ in 0..30 {
+        let cols: Vec<Vec<f64>> = (0..N)
+            .map(|k| {
+                let mut xk = x;
+                xk[k] += h[k];
+                let rk = residuals(&xk);
+                rk.iter().zip(&r).map(|(a, b)| (a - b) / h[k]).collect()
+            })
+            .collect();
+        let mut jtj = nalgebra::SMatrix::<f64, N, N>::zeros();
+        let mut jtr = nalgebra::SVector::<f64, N>::zeros();
+        for i in 0..N {
+            jtr[i] = cols[i].iter().zip(&r).map(|(a, b)| a * b).sum();
+            for j in 0..=i {
+                let v: f64 = cols[i].iter().zip(&cols[j]).map(|(a, b)| a * b).sum();
+                jtj[(i, j)] = v;
+                jtj[(j, i)] = v;
+            }
+        }
+        let mut moved = false;
+        while lambda < 1e8 {
+            let mut a = jtj;
+            for i in 0..N {
+                a[(i, i)] *= 1.0 + lambda;
+            }
+            let Some(step) = a.cholesky().map(|ch| ch.solve(&(-jtr))) else {
+                lambda *= 10.0;
+                continue;
+            };
+            let xn: [f64; N] = std::array::from_fn(|i| x[i] + step[i]);
+            let rn = residuals(&xn);
+            let cn = cost(&rn);
+            if cn < c {
+                moved = (0..N).any(|i| step[i].abs() >= 0.1 * h[i]);
+                (x, r, c) = (xn, rn, cn);
+                lambda = (lambda * 0.1).max(1e-9);
+                break;
+            }
+            lambda *= 10.0;
+        }
+        if !moved {
+            break;
+        }
+    }
+    x.iter().all(|v| v.is_finite()).then(|| tilt_of(&x))
+}
+
 /// The rotation from the tag's frame to its heading frame for up vector `u`: rows the heading
 /// frame's x, y and z axes in the tag's frame (R_y(θ)·R_x(φ)).
 pub fn tilt(u: [f64; 3]) -> [[f64; 3]; 3] {
@@ -443,6 +598,71 @@ mod tests {
                 "turning at {rate}: both off by {acc_both} m/s², expected {expect_both}"
             );
         }
+    }
+
+    #[test]
+    fn the_gyroscopes_tilt_is_fitted_with_its_biases() {
+        // Pitched 0.3 rad and rolled −0.25 rad, turning at 0.4 rad/s while carried round the
+        // circle; gyroscope bias (0.003, −0.002, 0.01) rad/s, accelerometer bias
+        // (0.1, −0.05) m/s² on x and y. The z bias is given (a starting trajectory's); the
+        // fit starts from a level up vector and must find the rest.
+        let bias = [0.003, -0.002, 0.01];
+        let truth = carried(0.3, -0.25, 0.4, bias, 60.0);
+        let acc_bias = [0.1, -0.05, 0.0];
+        let raw: Vec<RawImu> = truth
+            .iter()
+            .map(|(s, _)| RawImu {
+                acc: [0, 1, 2].map(|i| s.acc[i] + acc_bias[i]),
+                ..*s
+            })
+            .collect();
+        let by_t = |t: f64| Some(true_acc(&truth, t));
+        let tilt = fit_gyro_tilt(&raw, [0.0, 0.0, 1.0], bias[2], 0.5, &by_t).unwrap();
+        // Turning at a constant rate, a steady tilt error that the x and y bias hold in the
+        // tag's frame reads like the accelerometer's bias, so these three trade a little.
+        let (pitch, roll) = angles(tilt.up0);
+        assert!(
+            (pitch - 0.3).abs() < 1e-3 && (roll + 0.25).abs() < 1e-3,
+            "{tilt:?}"
+        );
+        assert!(
+            (tilt.gyr_bias[0] - bias[0]).abs() < 2e-4 && (tilt.gyr_bias[1] - bias[1]).abs() < 2e-4,
+            "{tilt:?}"
+        );
+        // The accelerometer's bias in the heading frame: R_tilt·b, horizontal part.
+        let r = super::tilt(up_of(0.3, -0.25));
+        let expect = [0, 1].map(|i| (0..3).map(|j| r[i][j] * acc_bias[j]).sum::<f64>());
+        assert!(
+            (tilt.acc_bias[0] - expect[0]).abs() < 0.01
+                && (tilt.acc_bias[1] - expect[1]).abs() < 0.01,
+            "{tilt:?} against {expect:?}"
+        );
+        // Its readings are the heading frame's: acceleration and rate of turn.
+        let out = integrate(&raw, &tilt);
+        let (acc, turn) = worst(&out, &truth, 0.0, 60.0);
+        assert!(acc < 1e-4 && turn < 1e-4, "off by {acc} m/s², {turn} rad/s");
+        // The hinted levelling of the same samples is further off: the z bias turns the tilted
+        // up vector, the x and y bias tilt it, and the pull leaves a tilt error of up to
+        // |b|·τ (its two passes cancel part of it), g times that in acceleration.
+        let hinted = level(&raw, LevelParams::default(), &by_t);
+        let (acc_hinted, _) = worst(&hinted, &truth, 10.0, 50.0);
+        assert!(
+            acc_hinted > 0.01,
+            "hinted levelling off by only {acc_hinted} m/s²"
+        );
+    }
+
+    #[test]
+    fn the_gyroscopes_tilt_needs_hints_and_no_gap() {
+        let truth = carried(0.1, 0.1, 0.4, [0.0; 3], 5.0);
+        let mut raw: Vec<RawImu> = truth.iter().map(|s| s.0).collect();
+        assert!(fit_gyro_tilt(&raw, [0.0, 0.0, 1.0], 0.0, 0.5, &|_| None).is_none());
+        let hint = |t: f64| Some(true_acc(&truth, t));
+        assert!(fit_gyro_tilt(&raw, [0.0, 0.0, 1.0], 0.0, 0.5, &hint).is_some());
+        for s in &mut raw[500..] {
+            s.t += 1.0;
+        }
+        assert!(fit_gyro_tilt(&raw, [0.0, 0.0, 1.0], 0.0, 0.5, &hint).is_none());
     }
 
     #[test]

@@ -12,7 +12,7 @@ use cirrus_fusion::range_model::eval::{imu_tag_rmse, score, tag_rmse, TAG_SETTLE
 use cirrus_fusion::range_model::fit::{fit, FitParams};
 use cirrus_fusion::range_model::imu::{imu_pitches, ImuParams, MAX_PITCH_RAD};
 use cirrus_fusion::range_model::joint::{
-    calibrate, samples, segments, CalibrateParams, JointParams, Segments,
+    calibrate, samples, segments, CalibrateParams, ImuReading, JointParams, Segments,
 };
 use cirrus_fusion::range_model::kernel::KernelKind;
 use cirrus_fusion::range_model::{RangeModel, RangeTraining};
@@ -256,13 +256,24 @@ fn calibrate_without_truth(captures: &[PathBuf], out: &Path, o: &CalibrateOption
         .context("the starting trajectories")?;
     if o.imu.level.is_some() {
         for (seg, tag) in segments.iter().zip(&tags) {
-            if seg.imu_read_as_level {
-                eprintln!(
+            match seg.imu_reading {
+                ImuReading::AsLevel => eprintln!(
                     "tag {}: its IMU stays level (tilt within {} rad, steady to {} rad): read as level",
                     tag.0,
                     cirrus_fusion::range_model::imu::LEVEL_MEAN_TILT_RAD,
                     cirrus_fusion::range_model::imu::LEVEL_TILT_SPREAD_RAD
-                );
+                ),
+                ImuReading::Gyro(g) => eprintln!(
+                    "tag {}: its IMU tilts: levelled along its gyroscope, whose x and y bias \
+                     came out at [{:+.4}, {:+.4}] rad/s",
+                    tag.0, g.gyr_bias[0], g.gyr_bias[1]
+                ),
+                ImuReading::Levelled => eprintln!(
+                    "tag {}: its IMU tilts and its samples have gaps: levelled by the \
+                     complementary filter",
+                    tag.0
+                ),
+                ImuReading::None => {}
             }
         }
     }

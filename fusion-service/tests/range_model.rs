@@ -211,17 +211,33 @@ fn a_model_calibrated_from_ranges_and_an_imu_alone_corrects_the_ranges() {
     assert!(out.contains("(ranges + IMU)"), "{out}");
     assert!(s.tag_with < 0.6 * s.tag_without, "{out}");
 
-    // Rolling and pitching by up to 0.25 rad as it is carried: levelled, not read as level.
+    // Rolling and pitching by up to 0.25 rad as it is carried: levelled along its gyroscope,
+    // whose simulated x and y bias is (+0.002, −0.001) rad/s.
     let (c1, _) = common::vacuum::write_scene_capture(&dir, "hand-held-tilted-tag", 40.0, 71);
     let (c2, t2) = common::vacuum::write_scene_capture(&dir, "hand-held-tilted-tag", 30.0, 81);
     let tilted = dir.join("imu-tilted.json");
     let err = calibrate_without_truth(&c1, &tilted, 1.0, &[]);
     assert!(!err.contains("stays level"), "{err}");
+    let gyro = err
+        .lines()
+        .find_map(|l| l.split_once("bias came out at [")?.1.split_once(']'))
+        .map(|(b, _)| {
+            b.split(',')
+                .map(|v| v.trim().parse::<f64>())
+                .collect::<Result<Vec<_>, _>>()
+        });
+    let Some(Ok(b)) = gyro else {
+        panic!("no gyroscope bias printed: {err}");
+    };
+    assert!(
+        (b[0] - 0.002).abs() < 0.0005 && (b[1] + 0.001).abs() < 0.0005,
+        "{err}"
+    );
     let (ok, out, err) = eval_range(&tilted, &c2, &t2, &["--tag-height", "1.0"]);
     assert!(ok, "{err}");
     let s = scores(&out);
-    assert!(s.after < 0.85 * s.before, "{out}");
-    assert!(s.tag_with < 0.8 * s.tag_without, "{out}");
+    assert!(s.after < 0.8 * s.before, "{out}");
+    assert!(s.tag_with < 0.6 * s.tag_without, "{out}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 

@@ -38,7 +38,7 @@ use cirrus_fusion::range_model::eval::score;
 use cirrus_fusion::range_model::fit::{fit, FitParams};
 use cirrus_fusion::range_model::imu::ImuParams;
 use cirrus_fusion::range_model::joint::{
-    calibrate, refine, samples, segments, CalibrateParams, JointParams, Segment,
+    calibrate, refine, samples, segments, CalibrateParams, ImuReading, JointParams, Segment,
 };
 use cirrus_fusion::range_model::RangeModel;
 use cirrus_protocol::capture::Capture;
@@ -153,12 +153,19 @@ fn main() {
     let mut rng = Pcg64Mcg::seed_from_u64(3);
     let captures: Vec<Capture> = train.iter().map(|(c, _)| c.clone()).collect();
     let seg = segments(&captures, knot_s, TAG_HEIGHT_M, &imu, &mut rng).expect("trajectories");
-    // Levelling on, a steady and nearly level tag is read as level (`imu::steady_and_level`).
-    let as_level = seg.segments.iter().filter(|s| s.imu_read_as_level).count();
-    println!(
-        "IMU read as level (raw x, y, z-rate) in {as_level} of {} captures",
-        seg.segments.len()
-    );
+    // Levelling on, a steady and nearly level tag is read as level (`imu::steady_and_level`),
+    // any other along its gyroscope's tilt (`imu_level::fit_gyro_tilt`).
+    for s in &seg.segments {
+        match s.imu_reading {
+            ImuReading::Gyro(g) => println!(
+                "IMU levelled along its gyroscope (simulated biases: gyroscope \
+                 [+0.0020, −0.0010] rad/s on x, y for the tilting tag): \
+                 x, y bias [{:+.4}, {:+.4}] rad/s, accelerometer [{:+.3}, {:+.3}] m/s²",
+                g.gyr_bias[0], g.gyr_bias[1], g.acc_bias[0], g.acc_bias[1]
+            ),
+            r => println!("IMU reading: {r:?}"),
+        }
+    }
     let start_secs = t.elapsed().as_secs_f64();
     let mut first_samples = samples(&seg.segments, TAG_HEIGHT_M);
     first_samples.shuffle(&mut rng);
@@ -257,10 +264,14 @@ fn main() {
         joint.objective.0,
         joint.objective.1
     );
-    let acc_note = if as_level == 0 {
-        "; levelled readings carry no constant horizontal accelerometer bias: it reads as a tilt"
-    } else {
-        ""
+    let acc_note = match seg.segments.first().map(|s| s.imu_reading) {
+        Some(ImuReading::Levelled) => {
+            "; levelled readings carry no constant horizontal accelerometer bias: it reads as a tilt"
+        }
+        Some(ImuReading::Gyro(_)) => {
+            "; readings levelled along the gyroscope have the bias its fit found taken out: these are what is left"
+        }
+        _ => "",
     };
     println!("IMU biases (mean over each capture's knots; simulated [+0.080, −0.050] m/s², +0.0120 rad/s{acc_note}): start {}; joint {}", bias(&seg.segments), bias(&joint.segments));
 }

@@ -17,7 +17,7 @@
 //! estimates (thesis P4 §6.3, [`segments`]) — and from a model fitted to that trajectory with
 //! the random starts of P2 §6.4 ([`super::fit::fit`]); then everything moves together under
 //! L-BFGS ([`refine`]), after Gauss–Newton steps with the model held on the trajectories of
-//! IMU tags read as level ([`super::newton`]). The anchors are fixed (surveyed, or the
+//! IMU tags read as level or along their gyroscope's tilt ([`super::newton`]). The anchors are fixed (surveyed, or the
 //! network map), which fixes the frame.
 
 use argmin::core::{CostFunction, Executor, Gradient, State};
@@ -223,14 +223,38 @@ pub struct Segment {
     pub odometry: Vec<OdometryStep>,
     /// The IMU samples.
     pub imu: Vec<ImuStep>,
-    /// Whether they are the IMU's own x, y and z-rate, read as level ([`ImuStep::as_level`]),
-    /// rather than levelled: only then does [`refine`] take Gauss–Newton steps on the
-    /// trajectory (`JointParams::newton_iters`).
-    pub imu_read_as_level: bool,
+    /// How they were read from the IMU's three axes.
+    pub imu_reading: ImuReading,
     /// With IMU samples, its biases (starting values on input, the estimate on output).
     pub biases: Option<Biases>,
     /// The trajectory (its starting value on input, the estimate on output).
     pub spline: Spline,
+}
+
+/// How a segment's IMU samples were read from the IMU's three axes.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum ImuReading {
+    /// No IMU (wheel odometry).
+    None,
+    /// The IMU's own x, y and z-rate ([`ImuStep::as_level`]): a steady, nearly level tag
+    /// ([`super::imu::steady_and_level`]), or levelling turned off.
+    AsLevel,
+    /// Levelled along the tilt the gyroscope gives, fitted to the starting trajectory
+    /// ([`crate::imu_level::fit_gyro_tilt`]), with the biases it found taken out.
+    Gyro(crate::imu_level::GyroTilt),
+    /// Levelled by the complementary filter along the starting trajectory
+    /// ([`crate::imu_level::level`]): where the gyroscope's tilt could not be fitted.
+    Levelled,
+}
+
+impl ImuReading {
+    /// Whether [`refine`] takes Gauss–Newton steps on the segment's trajectory
+    /// (`JointParams::newton_iters`): not for levelled readings, which carry the starting
+    /// trajectory's slow accelerations (the levelling pulls the tilt along them) — converging
+    /// on those moves the trajectory away from the truth.
+    pub fn takes_steps(&self) -> bool {
+        matches!(self, ImuReading::AsLevel | ImuReading::Gyro(_))
+    }
 }
 
 /// Parameters of the joint estimate.
@@ -255,12 +279,13 @@ pub struct JointParams {
     /// The IMU's noise and biases, for tags with one.
     pub imu: ImuParams,
     /// Gauss–Newton steps on the IMU segments' trajectories, the model held, before L-BFGS
-    /// moves everything ([`super::newton`]) — taken only for segments whose IMU is read as
-    /// level (`Segment::imu_read_as_level`). Levelled readings carry the starting
+    /// moves everything ([`super::newton`]) — taken only for segments whose readings keep no
+    /// start's errors ([`ImuReading::takes_steps`]). Levelled readings carry the starting
     /// trajectory's slow accelerations (the levelling takes them out of the vertical,
-    /// [`crate::imu_level`]), and converging on them moves the trajectory away from the truth: on the simulated level
-    /// hand-held tag 0.024 → 0.034 m and −20 % where L-BFGS alone stays at 0.023 m and −29 %,
-    /// against 0.023 → 0.007 m and −32 % read as level (docs/range-model.md).
+    /// [`crate::imu_level`]), and converging on them moves the trajectory away from the
+    /// truth: on the simulated level hand-held tag 0.024 → 0.034 m and −20 % where L-BFGS
+    /// alone stays at 0.023 m and −29 %, against 0.023 → 0.007 m and −32 % read as level
+    /// (docs/range-model.md).
     pub newton_iters: usize,
 }
 
@@ -459,12 +484,14 @@ impl Problem<'_> {
     }
 
     /// Up to `iters` Gauss–Newton steps on the coefficients and biases of the IMU segments
-    /// read as level, the model, offsets, heading turns and other segments held
+    /// whose readings keep no start's errors ([`ImuReading::takes_steps`]), the model, offsets, heading turns and other segments held
     /// ([`super::newton`]); a step is kept only when the objective falls. Returns the steps
     /// kept.
     fn newton(&self, x: &mut [f64], iters: usize) -> Result<usize, FitcError> {
         let imu: Vec<usize> = (0..self.segments.len())
-            .filter(|&s| self.segments[s].biases.is_some() && self.segments[s].imu_read_as_level)
+            .filter(|&s| {
+                self.segments[s].biases.is_some() && self.segments[s].imu_reading.takes_steps()
+            })
             .collect();
         if imu.is_empty() || iters == 0 {
             return Ok(0);
@@ -972,7 +999,7 @@ pub fn segments(
                 ranges,
                 odometry,
                 imu: Vec::new(),
-                imu_read_as_level: false,
+                imu_reading: ImuReading::None,
                 biases: None,
                 spline,
             });
@@ -1009,19 +1036,37 @@ pub fn segments(
             let Some(mut first) = start(&imu) else {
                 continue;
             };
-            let mut as_level = imu_params.level.is_none();
+            let mut reading = if imu_params.level.is_none() {
+                ImuReading::AsLevel
+            } else {
+                ImuReading::Levelled
+            };
             if let Some(lp) = imu_params.level {
                 let hint = |t: f64| first.0.heading_frame_acc(t);
                 let levelled = crate::imu_level::level(&raw, lp, &hint);
                 // A tag whose tilt neither changes nor is more than small (on a cart, a
-                // robot) is read as level: its readings then keep their slow part, and the
-                // trajectory can take Gauss–Newton steps (`JointParams::newton_iters`).
-                as_level = super::imu::steady_and_level(&levelled);
-                imu = if as_level {
-                    raw.iter().map(ImuStep::as_level).collect()
-                } else {
-                    levelled.into_iter().map(ImuStep::from).collect()
+                // robot) is read as level. Any other follows the tilt its gyroscope gives,
+                // fitted to the starting trajectory; the levelling stays where that fails (a
+                // gap in the samples).
+                let gyro = || {
+                    let k = &first.1.knots;
+                    #[allow(clippy::cast_precision_loss)]
+                    let bz = k.iter().map(|b| b[2]).sum::<f64>() / k.len().max(1) as f64;
+                    let up0 = levelled.first()?.up;
+                    crate::imu_level::fit_gyro_tilt(&raw, up0, bz, lp.max_gap_s, &hint)
                 };
+                if super::imu::steady_and_level(&levelled) {
+                    reading = ImuReading::AsLevel;
+                    imu = raw.iter().map(ImuStep::as_level).collect();
+                } else if let Some(tilt) = gyro() {
+                    reading = ImuReading::Gyro(tilt);
+                    imu = crate::imu_level::integrate(&raw, &tilt)
+                        .into_iter()
+                        .map(ImuStep::from)
+                        .collect();
+                } else {
+                    imu = levelled.into_iter().map(ImuStep::from).collect();
+                }
                 match start(&imu) {
                     Some(again) => first = again,
                     None => continue,
@@ -1032,7 +1077,7 @@ pub fn segments(
                 ranges,
                 odometry: Vec::new(),
                 imu,
-                imu_read_as_level: as_level,
+                imu_reading: reading,
                 biases: Some(biases),
                 spline,
             });
@@ -1143,7 +1188,7 @@ mod tests {
             ranges,
             odometry,
             imu: Vec::new(),
-            imu_read_as_level: false,
+            imu_reading: ImuReading::None,
             biases: None,
             spline,
         }]
@@ -1333,7 +1378,7 @@ mod tests {
             ranges,
             odometry: Vec::new(),
             imu,
-            imu_read_as_level: true,
+            imu_reading: ImuReading::AsLevel,
             biases: Some(Biases::constant(0.0, seconds, 5.0, bias)),
             spline,
         }];
@@ -1385,7 +1430,7 @@ mod tests {
         assert!(newton < 0.1 * before, "{before} m → {newton} m");
         assert!(lbfgs > 0.6 * before, "L-BFGS alone: {before} m → {lbfgs} m");
         // With levelled readings the steps are not taken.
-        segments[0].imu_read_as_level = false;
+        segments[0].imu_reading = ImuReading::Levelled;
         assert_eq!(run(&segments, 10, 30), lbfgs);
     }
 
