@@ -113,6 +113,8 @@ pub struct Levelled {
 #[derive(Debug, Clone, PartialEq)]
 pub struct Leveller {
     p: LevelParams,
+    /// The gyroscope's bias where known, taken out of the rate the up vector turns by.
+    gyr_bias: [f64; 3],
     up: Option<[f64; 3]>,
     last: Option<RawImu>,
     /// Time since the (re)start, s (`warmup_s`).
@@ -124,6 +126,7 @@ impl Leveller {
     pub fn new(p: LevelParams) -> Self {
         Self {
             p,
+            gyr_bias: [0.0; 3],
             up: None,
             last: None,
             elapsed: 0.0,
@@ -134,6 +137,7 @@ impl Leveller {
     pub fn starting_at(p: LevelParams, up: [f64; 3]) -> Self {
         Self {
             p,
+            gyr_bias: [0.0; 3],
             up: normalize(up),
             last: None,
             elapsed: f64::INFINITY,
@@ -143,6 +147,17 @@ impl Leveller {
     /// The current up vector.
     pub fn up(&self) -> Option<[f64; 3]> {
         self.up
+    }
+
+    /// Takes `b`, the gyroscope's bias as far as it is known, out of the rate the up vector
+    /// turns by from now on (the levelled rate of turn stays the raw one's, so that whoever
+    /// estimates the bias from it keeps seeing it). A tilted up vector turns about the tag's
+    /// z axis too: a z bias b_z drifts a tilt θ by b_z·sin θ per second, which the pull holds
+    /// at about that times τ.
+    pub fn set_gyr_bias(&mut self, b: [f64; 3]) {
+        if b.iter().all(|v| v.is_finite()) {
+            self.gyr_bias = b;
+        }
     }
 
     /// Takes sample `s` (in either direction of time, as long as it is monotone) and the
@@ -159,7 +174,7 @@ impl Leveller {
             (Some(u), false) => {
                 // Midpoint rate over the step; u turns by −ω·dt (u̇ = u × ω).
                 let l = self.last.unwrap_or(s);
-                let w = [0, 1, 2].map(|i| 0.5 * (l.gyr[i] + s.gyr[i]));
+                let w = [0, 1, 2].map(|i| 0.5 * (l.gyr[i] + s.gyr[i]) - self.gyr_bias[i]);
                 let dt = dt.unwrap_or(0.0);
                 let u = rotate(u, w, -dt);
                 let tau = if hint.is_some() {
@@ -598,6 +613,46 @@ mod tests {
                 "turning at {rate}: both off by {acc_both} m/s², expected {expect_both}"
             );
         }
+    }
+
+    #[test]
+    fn a_known_z_bias_is_taken_out_of_the_up_vectors_turn_but_not_of_the_rate_of_turn() {
+        // Pitched 0.2 rad, turning at 0.4 rad/s, gyroscope z bias 0.01 rad/s, the acceleration
+        // known (τ = 2 s). The bias turns the up vector about the tag's z axis by
+        // 0.01·sin 0.2 rad/s; one pass holds that at τ/√(1 + ψ̇²τ²) of it, g times that in
+        // acceleration (0.034 m/s²). With the bias set, nothing is left.
+        let p = LevelParams::default();
+        let truth = carried(0.2, 0.0, 0.4, [0.0, 0.0, 0.01], 40.0);
+        let by_t = |t: f64| Some(true_acc(&truth, t));
+        let run = |bias: Option<[f64; 3]>| {
+            let mut l = Leveller::new(p);
+            if let Some(b) = bias {
+                l.set_gyr_bias(b);
+            }
+            let out: Vec<Levelled> = truth
+                .iter()
+                .filter_map(|(s, _)| l.update(*s, by_t(s.t)))
+                .collect();
+            let acc = out
+                .iter()
+                .zip(&truth)
+                .filter(|(l, _)| l.t >= 10.0)
+                .map(|(l, (_, h))| (l.acc[0] - h[0]).hypot(l.acc[1] - h[1]))
+                .fold(0.0, f64::max);
+            (acc, out)
+        };
+        let wt = 0.4 * p.tau_hinted_s;
+        let expect = GRAVITY_M_S2 * 0.01 * 0.2_f64.sin() * p.tau_hinted_s / (1.0 + wt * wt).sqrt();
+        let (without, _) = run(None);
+        assert!(
+            (without / expect - 1.0).abs() < 0.15,
+            "{without} m/s², expected {expect}"
+        );
+        let (with, out) = run(Some([0.0, 0.0, 0.01]));
+        assert!(with < 0.05 * expect, "{with} m/s²");
+        // The rate of turn keeps the bias (ψ̇ + b_z/cos θ, not rolled) for the filter to find.
+        let rate = out[4000].yaw_rate;
+        assert!((rate - (0.4 + 0.01 / 0.2_f64.cos())).abs() < 1e-6, "{rate}");
     }
 
     #[test]

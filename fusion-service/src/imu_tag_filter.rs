@@ -370,7 +370,11 @@ impl ImuTagFilter {
                 level_err_prior(&mut h.p, var);
             }
         }
-        self.leveller.as_mut()?.update(raw, None).map(ImuStep::from)
+        // The up vector turns by the gyroscope less the z bias the state has found.
+        let bz = self.best().map_or(0.0, |h| h.x[BG]);
+        let leveller = self.leveller.as_mut()?;
+        leveller.set_gyr_bias([0.0, 0.0, bz]);
+        leveller.update(raw, None).map(ImuStep::from)
     }
 
     /// Whether the IMU has shown a tilt over the window that `raw` completes.

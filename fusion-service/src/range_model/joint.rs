@@ -17,8 +17,8 @@
 //! estimates (thesis P4 §6.3, [`segments`]) — and from a model fitted to that trajectory with
 //! the random starts of P2 §6.4 ([`super::fit::fit`]); then everything moves together under
 //! L-BFGS ([`refine`]), after Gauss–Newton steps with the model held on the trajectories of
-//! IMU tags read as level or along their gyroscope's tilt ([`super::newton`]). The anchors are fixed (surveyed, or the
-//! network map), which fixes the frame.
+//! IMU tags read as level or levelled along their gyroscope ([`super::newton`]). The anchors
+//! are fixed (surveyed, or the network map), which fixes the frame.
 
 use argmin::core::{CostFunction, Executor, Gradient, State};
 use argmin::solver::linesearch::MoreThuenteLineSearch;
@@ -484,9 +484,9 @@ impl Problem<'_> {
     }
 
     /// Up to `iters` Gauss–Newton steps on the coefficients and biases of the IMU segments
-    /// whose readings keep no start's errors ([`ImuReading::takes_steps`]), the model, offsets, heading turns and other segments held
-    /// ([`super::newton`]); a step is kept only when the objective falls. Returns the steps
-    /// kept.
+    /// whose readings keep no start's errors ([`ImuReading::takes_steps`]), the model,
+    /// offsets, heading turns and other segments held ([`super::newton`]); a step is kept
+    /// only when the objective falls. Returns the steps kept.
     fn newton(&self, x: &mut [f64], iters: usize) -> Result<usize, FitcError> {
         let imu: Vec<usize> = (0..self.segments.len())
             .filter(|&s| {
