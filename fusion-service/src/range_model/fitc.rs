@@ -76,12 +76,29 @@ pub struct Posterior {
 }
 
 impl Fitc {
+    /// As [`Self::check_inputs`], and `r` is one finite residual per input.
     fn check(&self, xs: &[Input], r: &[f64]) -> Result<(), FitcError> {
-        if xs.is_empty() || self.pseudo.is_empty() || xs.len() != r.len() {
+        if xs.len() != r.len() {
             return Err(FitcError::Shape(format!(
-                "{} inputs, {} residuals, {} pseudo-inputs",
+                "{} inputs, {} residuals",
                 xs.len(),
-                r.len(),
+                r.len()
+            )));
+        }
+        self.check_inputs(xs)?;
+        if !r.iter().all(|v| v.is_finite()) {
+            return Err(FitcError::Value("a non-finite residual".into()));
+        }
+        Ok(())
+    }
+
+    /// The model and the inputs `xs` (at least one) are usable: positive hyper-parameters,
+    /// finite inputs and pseudo-inputs.
+    fn check_inputs(&self, xs: &[Input]) -> Result<(), FitcError> {
+        if xs.is_empty() || self.pseudo.is_empty() {
+            return Err(FitcError::Shape(format!(
+                "{} inputs, {} pseudo-inputs",
+                xs.len(),
                 self.pseudo.len()
             )));
         }
@@ -93,11 +110,8 @@ impl Fitc {
             )));
         }
         let finite = |p: &Input| p.iter().all(|v| v.is_finite());
-        if !xs.iter().all(finite)
-            || !self.pseudo.iter().all(finite)
-            || !r.iter().all(|v| v.is_finite())
-        {
-            return Err(FitcError::Value("a non-finite input or residual".into()));
+        if !xs.iter().all(finite) || !self.pseudo.iter().all(finite) {
+            return Err(FitcError::Value("a non-finite input".into()));
         }
         Ok(())
     }
@@ -273,7 +287,7 @@ impl Fitc {
         &self,
         xs: &[Input],
     ) -> Result<(Vec<f64>, DMatrix<f64>), FitcError> {
-        self.check(xs, &vec![0.0; xs.len()])?;
+        self.check_inputs(xs)?;
         let f = self.factor(xs)?;
         let mut vd = f.v;
         for (j, mut col) in vd.column_iter_mut().enumerate() {
