@@ -312,14 +312,22 @@ fn up_of(pitch: f64, roll: f64) -> [f64; 3] {
 /// accelerometer's horizontal bias.
 const TILT_UNKNOWNS: usize = 6;
 
+/// [`fit_gyro_tilt`] needs hinted samples over at least this, s: a gyroscope bias shows as a
+/// tilt that grows, 0.01 rad in 5 s at 0.002 rad/s.
+pub const MIN_TILT_FIT_S: f64 = 5.0;
+
 /// The tilt from the gyroscope alone whose levelled accelerations come closest (least
 /// squares) to `hint(t)`, the heading-frame acceleration where known (a starting trajectory's).
 ///
 /// Six unknowns for the whole of `samples` (finite, sorted by time, no gap longer than
 /// `max_gap_s`): the starting pitch and roll (from `up0`), the gyroscope's x and y bias (from
-/// 0), and a constant horizontal accelerometer bias (from 0). The gyroscope's z bias is given
-/// (`gyr_bias_z`, the starting trajectory's): turning about z moves a tilted up vector, so it
-/// must be out of the integral too. With its bias out a gyroscope drifts only by its noise
+/// 0), and a horizontal accelerometer bias constant in the heading frame (from 0; a bias
+/// constant in the tag's frame is that while the tilt stays small: within 3 % at 0.25 rad).
+/// The gyroscope's z bias is given (`gyr_bias_z`: the starting trajectory's, which is the
+/// bias of the levelled rate of turn, (b_y·sin φ + b_z·cos φ)/cos θ — close to b_z for a
+/// small tilt; what it misses shifts the fitted x and y bias by about that times tan θ while
+/// the readings stay right): turning about z moves a tilted up vector, so it must be out of
+/// the integral too. With its bias out a gyroscope drifts only by its noise
 /// (the simulated 200 Hz MEMS, 0.005 rad/s per sample: 0.003 rad in a minute), so the tilt
 /// needs no pull toward the accelerometer's vertical — the pull through which a hinted
 /// levelling ([`level`]) takes a starting trajectory's slow errors in as tilt. Six numbers
@@ -327,10 +335,15 @@ const TILT_UNKNOWNS: usize = 6;
 ///
 /// A wrong starting up vector is a fixed error of the vertical in the room, which turns with
 /// the heading in the heading frame; a constant accelerometer bias stays put there; a
-/// gyroscope bias makes the error grow: a tag that turns tells them apart.
+/// gyroscope bias's error grows while the heading holds and circles while the tag turns. At
+/// a steady rate of turn ψ̇ that circle's centre, a tilt of about |b|/ψ̇ fixed in the heading
+/// frame, reads exactly like an accelerometer bias: only a changing rate of turn or tilt (a
+/// walk's) tells the gyroscope's x and y bias from the accelerometer's. Where it cannot, the
+/// fitted biases trade along that valley, but the readings come out the same.
 ///
 /// Gauss–Newton with Levenberg–Marquardt damping and forward-difference derivatives. `None`
-/// without hinted samples, across a gap, or without a finite result.
+/// with hinted samples spanning less than [`MIN_TILT_FIT_S`], across a gap or a step back in
+/// time, with a non-finite cost at the start, or without a finite result.
 pub fn fit_gyro_tilt(
     samples: &[RawImu],
     up0: [f64; 3],
@@ -340,12 +353,18 @@ pub fn fit_gyro_tilt(
 ) -> Option<GyroTilt> {
     const N: usize = TILT_UNKNOWNS;
     // A NaN time counts as a gap.
-    let gap = |w: &[RawImu]| (w[1].t - w[0].t).is_nan() || w[1].t - w[0].t > max_gap_s;
+    let gap = |w: &[RawImu]| {
+        let dt = w[1].t - w[0].t;
+        !(0.0..=max_gap_s).contains(&dt)
+    };
     if samples.windows(2).any(gap) {
         return None;
     }
     let hints: Vec<Option<[f64; 2]>> = samples.iter().map(|s| hint(s.t)).collect();
-    if hints.iter().all(Option::is_none) {
+    let mut hinted = samples.iter().zip(&hints).filter(|(_, h)| h.is_some());
+    let first = hinted.next().map(|(s, _)| s.t);
+    let last = hinted.next_back().map(|(s, _)| s.t);
+    if !matches!((first, last), (Some(a), Some(b)) if b - a >= MIN_TILT_FIT_S) {
         return None;
     }
     let tilt_of = |x: &[f64; N]| GyroTilt {
@@ -366,6 +385,9 @@ pub fn fit_gyro_tilt(
     let mut x = [pitch, roll, 0.0, 0.0, 0.0, 0.0];
     let mut r = residuals(&x);
     let mut c = cost(&r);
+    if !c.is_finite() {
+        return None;
+    }
     let mut lambda = 1e-3;
     // Difference steps: rad, rad/s, m/s²; a step below a tenth of them ends the search.
     let h = [1e-5, 1e-5, 1e-6, 1e-6, 1e-4, 1e-4];
@@ -388,11 +410,14 @@ pub fn fit_gyro_tilt(
                 jtj[(j, i)] = v;
             }
         }
+        // Damping added in proportion to each diagonal, with a floor, so that an unknown the
+        // samples do not show stays put instead of making the system singular.
+        let floor = 1e-12 * jtj.trace().max(f64::MIN_POSITIVE);
         let mut moved = false;
         while lambda < 1e8 {
             let mut a = jtj;
             for i in 0..N {
-                a[(i, i)] *= 1.0 + lambda;
+                a[(i, i)] += lambda * jtj[(i, i)].max(floor);
             }
             let Some(step) = a.cholesky().map(|ch| ch.solve(&(-jtr))) else {
                 lambda *= 10.0;
@@ -708,16 +733,29 @@ mod tests {
     }
 
     #[test]
-    fn the_gyroscopes_tilt_needs_hints_and_no_gap() {
-        let truth = carried(0.1, 0.1, 0.4, [0.0; 3], 5.0);
-        let mut raw: Vec<RawImu> = truth.iter().map(|s| s.0).collect();
-        assert!(fit_gyro_tilt(&raw, [0.0, 0.0, 1.0], 0.0, 0.5, &|_| None).is_none());
+    fn the_gyroscopes_tilt_needs_finite_hints_over_a_span_and_no_gap() {
+        let truth = carried(0.1, 0.1, 0.4, [0.0; 3], 10.0);
+        let raw: Vec<RawImu> = truth.iter().map(|s| s.0).collect();
+        let up = [0.0, 0.0, 1.0];
+        let fit = |raw: &[RawImu], hint: &dyn Fn(f64) -> Option<[f64; 2]>| {
+            fit_gyro_tilt(raw, up, 0.0, 0.5, hint)
+        };
         let hint = |t: f64| Some(true_acc(&truth, t));
-        assert!(fit_gyro_tilt(&raw, [0.0, 0.0, 1.0], 0.0, 0.5, &hint).is_some());
-        for s in &mut raw[500..] {
+        assert!(fit(&raw, &hint).is_some());
+        assert!(fit(&raw, &|_| None).is_none());
+        // Hints over less than MIN_TILT_FIT_S, one sample, a non-finite hint.
+        assert!(fit(&raw, &|t| (t < 1.0).then(|| true_acc(&truth, t))).is_none());
+        assert!(fit(&raw[..1], &hint).is_none());
+        assert!(fit(&raw, &|t| Some([f64::NAN, true_acc(&truth, t)[1]])).is_none());
+        // A gap, and a step back in time.
+        let mut gapped = raw.clone();
+        for s in &mut gapped[500..] {
             s.t += 1.0;
         }
-        assert!(fit_gyro_tilt(&raw, [0.0, 0.0, 1.0], 0.0, 0.5, &hint).is_none());
+        assert!(fit(&gapped, &hint).is_none());
+        let mut back = raw.clone();
+        back.swap(100, 101);
+        assert!(fit(&back, &hint).is_none());
     }
 
     #[test]

@@ -269,8 +269,8 @@ fn calibrate_without_truth(captures: &[PathBuf], out: &Path, o: &CalibrateOption
                     tag.0, g.gyr_bias[0], g.gyr_bias[1]
                 ),
                 ImuReading::Levelled => eprintln!(
-                    "tag {}: its IMU tilts and its samples have gaps: levelled by the \
-                     complementary filter",
+                    "tag {}: its IMU tilts and its gyroscope's tilt could not be fitted (a gap \
+                     in its samples): levelled by the complementary filter",
                     tag.0
                 ),
                 ImuReading::None => {}

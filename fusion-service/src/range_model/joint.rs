@@ -251,7 +251,8 @@ impl ImuReading {
     /// Whether [`refine`] takes Gauss–Newton steps on the segment's trajectory
     /// (`JointParams::newton_iters`): not for levelled readings, which carry the starting
     /// trajectory's slow accelerations (the levelling pulls the tilt along them) — converging
-    /// on those moves the trajectory away from the truth.
+    /// on those moves the trajectory away from the truth. Readings along the gyroscope rest
+    /// on six numbers fitted to the start, which cannot follow its errors.
     pub fn takes_steps(&self) -> bool {
         matches!(self, ImuReading::AsLevel | ImuReading::Gyro(_))
     }
@@ -279,8 +280,8 @@ pub struct JointParams {
     /// The IMU's noise and biases, for tags with one.
     pub imu: ImuParams,
     /// Gauss–Newton steps on the IMU segments' trajectories, the model held, before L-BFGS
-    /// moves everything ([`super::newton`]) — taken only for segments whose readings keep no
-    /// start's errors ([`ImuReading::takes_steps`]). Levelled readings carry the starting
+    /// moves everything ([`super::newton`]) — taken only for segments whose readings do not
+    /// follow the start's errors ([`ImuReading::takes_steps`]). Levelled readings carry the starting
     /// trajectory's slow accelerations (the levelling takes them out of the vertical,
     /// [`crate::imu_level`]), and converging on them moves the trajectory away from the
     /// truth: on the simulated level hand-held tag 0.024 → 0.034 m and −20 % where L-BFGS
@@ -484,7 +485,7 @@ impl Problem<'_> {
     }
 
     /// Up to `iters` Gauss–Newton steps on the coefficients and biases of the IMU segments
-    /// whose readings keep no start's errors ([`ImuReading::takes_steps`]), the model,
+    /// whose readings do not follow the start's errors ([`ImuReading::takes_steps`]), the model,
     /// offsets, heading turns and other segments held ([`super::newton`]); a step is kept
     /// only when the objective falls. Returns the steps kept.
     fn newton(&self, x: &mut [f64], iters: usize) -> Result<usize, FitcError> {
@@ -1047,7 +1048,8 @@ pub fn segments(
                 // A tag whose tilt neither changes nor is more than small (on a cart, a
                 // robot) is read as level. Any other follows the tilt its gyroscope gives,
                 // fitted to the starting trajectory; the levelling stays where that fails (a
-                // gap in the samples).
+                // gap in the samples). The z bias given is the start's, that of the levelled
+                // rate of turn: close to the gyroscope's own for a small tilt.
                 let gyro = || {
                     let k = &first.1.knots;
                     #[allow(clippy::cast_precision_loss)]
