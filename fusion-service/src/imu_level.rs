@@ -172,11 +172,10 @@ impl Leveller {
         let restart = dt.is_none_or(|d| d.abs() > self.p.max_gap_s);
         let up = match (self.up, restart) {
             (Some(u), false) => {
-                // Midpoint rate over the step; u turns by −ω·dt (u̇ = u × ω).
+                // Midpoint rate over the step, the known bias out (u̇ = u × (ω − b)).
                 let l = self.last.unwrap_or(s);
-                let w = [0, 1, 2].map(|i| 0.5 * (l.gyr[i] + s.gyr[i]) - self.gyr_bias[i]);
                 let dt = dt.unwrap_or(0.0);
-                let u = rotate(u, w, -dt);
+                let u = turn(u, &l, &s, self.gyr_bias);
                 let tau = if hint.is_some() {
                     self.p.tau_hinted_s
                 } else {
@@ -288,8 +287,7 @@ pub fn integrate(samples: &[RawImu], tilt: &GyroTilt) -> Vec<Levelled> {
                 ..*s
             };
             if let Some(l) = last {
-                let w = [0, 1, 2].map(|i| 0.5 * (l.gyr[i] + s.gyr[i]));
-                u = normalize(rotate(u, w, -(s.t - l.t))).unwrap_or(u);
+                u = normalize(turn(u, &l, &s, [0.0; 3])).unwrap_or(u);
             }
             last = Some(s);
             let mut out = levelled(&s, u);
@@ -474,6 +472,13 @@ fn levelled(s: &RawImu, u: [f64; 3]) -> Levelled {
     }
 }
 
+/// The up vector `u` at sample `l` carried to sample `s` (either direction of time): it turns
+/// against the gyroscope's midpoint rate less `bias`, u̇ = u × (ω − b).
+fn turn(u: [f64; 3], l: &RawImu, s: &RawImu, bias: [f64; 3]) -> [f64; 3] {
+    let w = [0, 1, 2].map(|i| 0.5 * (l.gyr[i] + s.gyr[i]) - bias[i]);
+    rotate(u, w, -(s.t - l.t))
+}
+
 /// `v` turned by angle |w|·dt about `w` (Rodrigues).
 fn rotate(v: [f64; 3], w: [f64; 3], dt: f64) -> [f64; 3] {
     let n = norm(w);
@@ -531,11 +536,7 @@ mod tests {
         secs: f64,
     ) -> Vec<(RawImu, [f64; 2])> {
         let n = (secs * 200.0) as usize;
-        let up = [
-            -pitch.sin(),
-            pitch.cos() * roll.sin(),
-            pitch.cos() * roll.cos(),
-        ];
+        let up = up_of(pitch, roll);
         (0..n)
             .map(|k| {
                 let t = k as f64 / 200.0;
