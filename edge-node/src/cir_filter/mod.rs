@@ -534,19 +534,27 @@ impl ChannelFilter {
     }
 
     /// The detection statistic of segment l: positive where the segment counts (eq. 5.13).
-    fn statistic(&self, l: usize, median_ratio: f64) -> f64 {
+    /// With `still`, the still-person extension's test of the background mean counts too.
+    fn statistic(&self, l: usize, median_ratio: f64, still: bool) -> f64 {
         let x = &self.p.extensions;
         let s = if x.cfar.enabled {
             self.ratio[l] - x.cfar.factor * median_ratio
         } else {
             self.var[l] - self.p.beta * self.var_bg[l]
         };
-        if x.still_person.enabled {
+        if still {
             let change =
                 (self.h[l] - self.mean_bg[l]).abs() - x.still_person.factor * self.var_bg[l];
             s.max(change)
         } else {
             s
+        }
+    }
+
+    /// Flag each segment whose statistic is positive (eq. 5.13).
+    fn fill_flags(&mut self, median_ratio: f64, still: bool) {
+        for l in 0..self.n_knots - 1 {
+            self.flags[l] = u8::from(self.statistic(l, median_ratio, still) > 0.0);
         }
     }
 
@@ -572,10 +580,9 @@ impl ChannelFilter {
                 .select_nth_unstable_by(segments / 2, f64::total_cmp);
             median_ratio = *median;
         }
-        if x.cfar.enabled || x.still_person.enabled {
-            for l in 0..segments {
-                self.flags[l] = u8::from(self.statistic(l, median_ratio) > 0.0);
-            }
+        let still = x.still_person.enabled;
+        if x.cfar.enabled || still {
+            self.fill_flags(median_ratio, still);
         } else {
             // The published method, as one tight loop: s̃_l = h̃_l − β·h̃B_l > 0.
             let beta = self.p.beta;
@@ -592,7 +599,23 @@ impl ChannelFilter {
         if self.flags.iter().map(|&f| usize::from(f)).sum::<usize>() < self.p.n_seg {
             return None;
         }
-        let first = self.leading_edge(0, median_ratio)?;
+        let mut first = self.leading_edge(0, median_ratio, still)?;
+        // The test the flags now hold.
+        let mut flags_still = still;
+        let gap_ns = self.p.extensions.still_person.change_gap_ns;
+        if still && gap_ns.is_finite() {
+            // The background mean also holds whoever stood somewhere until recently: where they
+            // left, |h − h_B| stays high for as long as h_B takes to forget them. An edge of the
+            // background mean's test well before the change's is taken for that imprint.
+            self.fill_flags(median_ratio, false);
+            match self.leading_edge(0, median_ratio, false) {
+                Some(change) if first.0.delay_ns < change.0.delay_ns - gap_ns => {
+                    first = change;
+                    flags_still = false;
+                }
+                _ => self.fill_flags(median_ratio, true),
+            }
+        }
         let x = &self.p.extensions.multi_target;
         if x.enabled {
             // Later changes: past the first window, after `gap_ns` of quiet.
@@ -608,7 +631,7 @@ impl ChannelFilter {
                     quiet = if self.flags[from] == 0 { quiet + 1 } else { 0 };
                     from += 1;
                 }
-                let Some(next) = self.leading_edge(from, median_ratio) else {
+                let Some(next) = self.leading_edge(from, median_ratio, flags_still) else {
                     break;
                 };
                 self.later[k] = Some(next.0);
@@ -621,7 +644,13 @@ impl ChannelFilter {
 
     /// The first segment l ≥ `from` with a positive flag and ≥ N_seg positive segments in
     /// l ..= l + N_win (eq. 5.14 from `from` on): its detection and l.
-    fn leading_edge(&self, from: usize, median_ratio: f64) -> Option<(Detection, usize)> {
+    /// `still`: the statistic the flags were filled with ([`Self::fill_flags`]).
+    fn leading_edge(
+        &self,
+        from: usize,
+        median_ratio: f64,
+        still: bool,
+    ) -> Option<(Detection, usize)> {
         let segments = self.n_knots - 1;
         let (n_win, n_seg) = (self.p.n_win, self.p.n_seg);
         let flags = &self.flags;
@@ -637,7 +666,7 @@ impl ChannelFilter {
             if flags[l] == 1 && count >= n_seg {
                 let end = (l + n_win).min(segments - 1);
                 let peak = (l..=end)
-                    .map(|n| self.statistic(n, median_ratio))
+                    .map(|n| self.statistic(n, median_ratio, still))
                     .fold(f64::NEG_INFINITY, f64::max);
                 return Some((
                     Detection {

@@ -104,6 +104,11 @@ pub struct StillPerson {
     /// A segment counts as changed when |h − h_B| at its first knot exceeds this multiple of the
     /// background variance metric h̃B there.
     pub factor: f64,
+    /// A leading edge found with the background mean's test more than this many ns before
+    /// the change test's own is taken for the imprint of someone who stood there until
+    /// recently (h_B still holds them), and the change test's edge is reported instead.
+    /// `inf`: never (the edge nearest the first path, whichever test found it).
+    pub change_gap_ns: f64,
 }
 
 impl Default for StillPerson {
@@ -112,6 +117,7 @@ impl Default for StillPerson {
             enabled: false,
             alpha_mean_bg: 0.0005,
             factor: 3.0,
+            change_gap_ns: 3.0,
         }
     }
 }
@@ -328,6 +334,12 @@ impl Params {
         if !positive(x.still_person.factor) {
             return bad("extensions.still_person.factor", "must be positive");
         }
+        if x.still_person.change_gap_ns.is_nan() || x.still_person.change_gap_ns < 0.0 {
+            return bad(
+                "extensions.still_person.change_gap_ns",
+                "must be a number of ns, 0 or more (inf: never)",
+            );
+        }
         if !positive(x.cfar.factor) {
             return bad("extensions.cfar.factor", "must be positive");
         }
@@ -389,6 +401,21 @@ mod tests {
                 reason: "must lie in 1..=n_win + 1"
             }
         );
+        // The imprint gap: inf switches it off, a negative or NaN gap is refused.
+        let p = Params::from_toml_str("[extensions.still_person]\nchange_gap_ns = inf").unwrap();
+        assert_eq!(p.extensions.still_person.change_gap_ns, f64::INFINITY);
+        for bad in ["-1.0", "nan"] {
+            let e =
+                Params::from_toml_str(&format!("[extensions.still_person]\nchange_gap_ns = {bad}"))
+                    .unwrap_err();
+            assert!(matches!(
+                e,
+                ParamsError::Invalid {
+                    key: "extensions.still_person.change_gap_ns",
+                    ..
+                }
+            ));
+        }
         let e = Params::from_toml_str("[extensions.cfar]\nfactor = -1.0").unwrap_err();
         assert!(matches!(
             e,

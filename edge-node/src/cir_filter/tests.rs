@@ -312,6 +312,35 @@ fn multi_target_reports_later_leading_edges_after_a_quiet_gap() {
 }
 
 #[test]
+fn a_background_mean_edge_well_before_the_change_is_taken_for_an_imprint() {
+    // Knots 0.25 ns apart, h̃B = 1, still-person mode on, CFAR off: the change test counts a
+    // segment where h̃ > 1.3, the background mean's where |h − h_B| > 3·h̃B = 3.
+    let detect = |mean: std::ops::Range<usize>, change: std::ops::Range<usize>, gap_ns: f64| {
+        let mut p = Params::default();
+        p.extensions.still_person.enabled = true;
+        p.extensions.still_person.change_gap_ns = gap_ns;
+        let mut f = ChannelFilter::new(p, radio()).unwrap();
+        f.accepted = 2000;
+        for l in 0..160 {
+            f.var[l] = if change.contains(&l) { 2.0 } else { 1.0 };
+            f.var_bg[l] = 1.0;
+            f.h[l] = 10.0;
+            f.mean_bg[l] = if mean.contains(&l) { 14.0 } else { 10.0 };
+        }
+        f.detect().map(|d| d.delay_ns)
+    };
+    // The background mean's edge at 20 (−4 + 20·0.25 = 1 ns), the change's at 60 (11 ns):
+    // 10 ns apart, beyond the 3 ns gap, so the change's edge.
+    assert_eq!(detect(20..28, 60..68, 3.0), Some(11.0));
+    // With the gap infinite, the first edge whichever test found it (the mode before the gap).
+    assert_eq!(detect(20..28, 60..68, f64::INFINITY), Some(1.0));
+    // 2 ns before the change's edge (52: 9 ns), within the gap: the earlier edge stands.
+    assert_eq!(detect(52..60, 60..68, 3.0), Some(9.0));
+    // No change anywhere (a person standing still): the background mean's edge.
+    assert_eq!(detect(20..28, 0..0, 3.0), Some(1.0));
+}
+
+#[test]
 fn leading_edge_window_is_truncated_at_the_last_segment() {
     // Segments 155..=159 positive: 155's window would reach 163 but stops at 159; five count.
     let tail = |l: usize| if l >= 155 { 2.0 } else { 1.0 };

@@ -182,3 +182,51 @@ fn cfar_still_tracks_a_walking_person() {
     let med = median(errors.iter().map(|e| e.abs()).collect());
     assert!(med < 1.0, "median |error| {med:.2} ns");
 }
+
+#[test]
+fn a_walker_leaving_where_they_stood_is_not_held_at_their_imprint() {
+    // Empty room, then 3000 CIRs (≈ 16 s) standing at 12 ns, long enough for the still-person
+    // mode's slow background mean to learn much of them, then walking away to 28 ns.
+    let mut people = script(1200, 0, 0);
+    people.extend(std::iter::repeat_n(Person::Still(12.0), 3000));
+    let walk = 1500;
+    people.extend((0..walk).map(|k| Person::Walking(12.0 + 16.0 * k as f64 / walk as f64)));
+    // Where they stood the background mean still holds them: its test finds a leading edge
+    // there, nearer the first path than the walker. Per walking CIR 4 ns or more past that
+    // spot: the share of detections within 2 ns of it, and the median error against the walker.
+    let score = |gap_ns: f64| {
+        let p = with(|p| {
+            p.extensions.still_person.enabled = true;
+            p.extensions.still_person.change_gap_ns = gap_ns;
+        });
+        let out = run(p, &mut Channel::room(11), &people);
+        let (mut scored, mut held, mut errors) = (0, 0, Vec::new());
+        for (o, p) in out.iter().zip(&people) {
+            if let (Outcome::Target(d), Person::Walking(truth)) = (o, p) {
+                if *truth > 16.0 {
+                    scored += 1;
+                    held += usize::from((d.delay_ns - 12.0).abs() < 2.0);
+                    errors.push(d.delay_ns - truth);
+                }
+            }
+        }
+        (held as f64 / scored as f64, median(errors))
+    };
+    let (without, with_gap) = (score(f64::INFINITY), score(3.0));
+    assert!(
+        without.0 > 0.5,
+        "held at the imprint without the gap: {:.0}%",
+        without.0 * 100.0
+    );
+    assert!(
+        with_gap.0 < 0.1,
+        "held at the imprint with the gap: {:.0}%",
+        with_gap.0 * 100.0
+    );
+    // The walker's own leading edge, early by a fraction of the pulse as always.
+    assert!(
+        (-2.0..0.0).contains(&with_gap.1),
+        "median error {:.2} ns",
+        with_gap.1
+    );
+}
