@@ -185,7 +185,7 @@ pub struct ChannelFilter {
     mean_bg: Box<[f64]>,
     /// Scratch: magnitudes, then innovations, of the used samples.
     z: Box<[f64]>,
-    /// Scratch: whether each segment counts in eq. 5.14 (1) or not (0).
+    /// Scratch: which tests count each segment in eq. 5.14 (bits `CHANGE`, `MEAN`).
     flags: Box<[u8]>,
     /// Scratch: the CFAR ratios and a copy to take their median (CFAR extension; else empty).
     ratio: Box<[f64]>,
@@ -222,6 +222,11 @@ fn max(values: &[f64]) -> f64 {
 /// Fractions this close to 1 are treated as the next knot, so that a sample lying exactly on a
 /// knot is placed on it whatever the rounding of Ts/m.
 const KNOT_SNAP: f64 = 1e-9;
+
+/// A segment's flag bit: the published change test (or CFAR's) counts it (eq. 5.13).
+const CHANGE: u8 = 1;
+/// A segment's flag bit: the still-person extension's background-mean test counts it.
+const MEAN: u8 = 2;
 
 impl ChannelFilter {
     /// A filter for one channel of `radio`. `params` must have passed [`Params::validate`]
@@ -534,28 +539,27 @@ impl ChannelFilter {
     }
 
     /// The detection statistic of segment l: positive where the segment counts (eq. 5.13).
-    /// With `still`, the still-person extension's test of the background mean counts too.
-    fn statistic(&self, l: usize, median_ratio: f64, still: bool) -> f64 {
+    /// With `with_mean_test`, the still-person extension's test of the background mean counts
+    /// too.
+    fn statistic(&self, l: usize, median_ratio: f64, with_mean_test: bool) -> f64 {
         let x = &self.p.extensions;
         let s = if x.cfar.enabled {
             self.ratio[l] - x.cfar.factor * median_ratio
         } else {
             self.var[l] - self.p.beta * self.var_bg[l]
         };
-        if still {
-            let change =
-                (self.h[l] - self.mean_bg[l]).abs() - x.still_person.factor * self.var_bg[l];
-            s.max(change)
+        if with_mean_test {
+            s.max(self.displaced(l))
         } else {
             s
         }
     }
 
-    /// Flag each segment whose statistic is positive (eq. 5.13).
-    fn fill_flags(&mut self, median_ratio: f64, still: bool) {
-        for l in 0..self.n_knots - 1 {
-            self.flags[l] = u8::from(self.statistic(l, median_ratio, still) > 0.0);
-        }
+    /// The still-person extension's test at segment l: positive where the mean has moved
+    /// from the background mean h_B by more than `factor`·h̃B.
+    fn displaced(&self, l: usize) -> f64 {
+        debug_assert!(!self.mean_bg.is_empty(), "the still-person mode keeps h_B");
+        (self.h[l] - self.mean_bg[l]).abs() - self.p.extensions.still_person.factor * self.var_bg[l]
     }
 
     /// Eq. 5.14: the first segment l with s̃_l > 0 and ≥ N_seg positive segments in l ..= l + N_win.
@@ -580,9 +584,16 @@ impl ChannelFilter {
                 .select_nth_unstable_by(segments / 2, f64::total_cmp);
             median_ratio = *median;
         }
+        // Each flag holds a bit per test: CHANGE for the published one (or CFAR's), MEAN for
+        // the still-person extension's; `mask` says which of them count.
         let still = x.still_person.enabled;
+        let mask = if still { CHANGE | MEAN } else { CHANGE };
         if x.cfar.enabled || still {
-            self.fill_flags(median_ratio, still);
+            for l in 0..segments {
+                let change = self.statistic(l, median_ratio, false) > 0.0;
+                let mean = still && self.displaced(l) > 0.0;
+                self.flags[l] = (u8::from(change) * CHANGE) | (u8::from(mean) * MEAN);
+            }
         } else {
             // The published method, as one tight loop: s̃_l = h̃_l − β·h̃B_l > 0.
             let beta = self.p.beta;
@@ -592,28 +603,31 @@ impl ChannelFilter {
                 .zip(self.var.iter())
                 .zip(self.var_bg.iter())
             {
-                *f = u8::from(v - beta * b > 0.0);
+                *f = u8::from(v - beta * b > 0.0) * CHANGE;
             }
         }
         // Fewer positive segments in all than one window needs: no target (the common case).
-        if self.flags.iter().map(|&f| usize::from(f)).sum::<usize>() < self.p.n_seg {
+        if self
+            .flags
+            .iter()
+            .map(|&f| usize::from(f != 0))
+            .sum::<usize>()
+            < self.p.n_seg
+        {
             return None;
         }
-        let mut first = self.leading_edge(0, median_ratio, still)?;
-        // The test the flags now hold.
-        let mut flags_still = still;
+        let mut first = self.leading_edge(0, median_ratio, mask)?;
         let gap_ns = self.p.extensions.still_person.change_gap_ns;
         if still && gap_ns.is_finite() {
             // The background mean also holds whoever stood somewhere until recently: where they
-            // left, |h − h_B| stays high for as long as h_B takes to forget them. An edge of the
-            // background mean's test well before the change's is taken for that imprint.
-            self.fill_flags(median_ratio, false);
-            match self.leading_edge(0, median_ratio, false) {
-                Some(change) if first.0.delay_ns < change.0.delay_ns - gap_ns => {
+            // left, |h − h_B| stays high for as long as h_B takes to forget them. An edge well
+            // before the change test's own is taken for that imprint.
+            // Later edges, past the change's, may be either test's (a person standing
+            // farther away).
+            if let Some(change) = self.leading_edge(0, median_ratio, CHANGE) {
+                if first.0.delay_ns < change.0.delay_ns - gap_ns {
                     first = change;
-                    flags_still = false;
                 }
-                _ => self.fill_flags(median_ratio, true),
             }
         }
         let x = &self.p.extensions.multi_target;
@@ -628,10 +642,14 @@ impl ChannelFilter {
             while k + 1 < max && from < segments {
                 let mut quiet = 0;
                 while from < segments && quiet < gap {
-                    quiet = if self.flags[from] == 0 { quiet + 1 } else { 0 };
+                    quiet = if self.flags[from] & mask == 0 {
+                        quiet + 1
+                    } else {
+                        0
+                    };
                     from += 1;
                 }
-                let Some(next) = self.leading_edge(from, median_ratio, flags_still) else {
+                let Some(next) = self.leading_edge(from, median_ratio, mask) else {
                     break;
                 };
                 self.later[k] = Some(next.0);
@@ -643,30 +661,22 @@ impl ChannelFilter {
     }
 
     /// The first segment l ≥ `from` with a positive flag and ≥ N_seg positive segments in
-    /// l ..= l + N_win (eq. 5.14 from `from` on): its detection and l.
-    /// `still`: the statistic the flags were filled with ([`Self::fill_flags`]).
-    fn leading_edge(
-        &self,
-        from: usize,
-        median_ratio: f64,
-        still: bool,
-    ) -> Option<(Detection, usize)> {
+    /// l ..= l + N_win (eq. 5.14 from `from` on): its detection and l. A flag is positive when
+    /// it holds a test of `mask` (`CHANGE`, `MEAN`).
+    fn leading_edge(&self, from: usize, median_ratio: f64, mask: u8) -> Option<(Detection, usize)> {
         let segments = self.n_knots - 1;
         let (n_win, n_seg) = (self.p.n_win, self.p.n_seg);
-        let flags = &self.flags;
+        let on = |l: usize| usize::from(self.flags[l] & mask != 0);
         if from >= segments {
             return None;
         }
         // Sliding count of positive segments over l ..= min(l + n_win, last).
-        let mut count: usize = flags[from..=(from + n_win).min(segments - 1)]
-            .iter()
-            .map(|&f| usize::from(f))
-            .sum();
+        let mut count: usize = (from..=(from + n_win).min(segments - 1)).map(on).sum();
         for l in from..segments {
-            if flags[l] == 1 && count >= n_seg {
+            if on(l) == 1 && count >= n_seg {
                 let end = (l + n_win).min(segments - 1);
                 let peak = (l..=end)
-                    .map(|n| self.statistic(n, median_ratio, still))
+                    .map(|n| self.statistic(n, median_ratio, mask & MEAN != 0))
                     .fold(f64::NEG_INFINITY, f64::max);
                 return Some((
                     Detection {
@@ -679,9 +689,9 @@ impl ChannelFilter {
                 ));
             }
             // Slide the window: drop l, take in l + n_win + 1.
-            count -= usize::from(flags[l]);
-            if let Some(&f) = flags.get(l + n_win + 1) {
-                count += usize::from(f);
+            count -= on(l);
+            if l + n_win + 1 < segments {
+                count += on(l + n_win + 1);
             }
         }
         None

@@ -168,7 +168,7 @@ impl Default for RxpaccRelative {
 /// (docs/fusion.md): Table 1 with recursive-mean and variance gains doubled (the target path
 /// then lags the person by about half as much: 0.1 s instead of 0.2 s), the CFAR threshold (no
 /// false tracks in an empty room) and the still-person mode (a standing person stays
-/// visible).
+/// visible; with its imprint gap, a walker is not held where they stood).
 pub const TRACKING_PROFILE: &str = "alpha = 0.1
 alpha_var = 0.2
 
@@ -431,7 +431,22 @@ mod tests {
         let t = Params::tracking();
         let table1 = Params::default();
         assert_eq!((t.alpha, t.alpha_var), (0.1, 0.2));
-        assert!(t.extensions.cfar.enabled && t.extensions.still_person.enabled);
+        // The extensions it switches on, each with its own defaults (the imprint gap 3 ns).
+        assert_eq!(
+            t.extensions,
+            Extensions {
+                still_person: StillPerson {
+                    enabled: true,
+                    ..StillPerson::default()
+                },
+                cfar: Cfar {
+                    enabled: true,
+                    ..Cfar::default()
+                },
+                ..Extensions::default()
+            }
+        );
+        assert_eq!(t.extensions.still_person.change_gap_ns, 3.0);
         let undo = Params {
             alpha: table1.alpha,
             alpha_var: table1.alpha_var,

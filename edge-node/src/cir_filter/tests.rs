@@ -311,33 +311,76 @@ fn multi_target_reports_later_leading_edges_after_a_quiet_gap() {
     );
 }
 
+/// A still-person filter past warm-up: h̃B = 1 everywhere, h̃ = 2 on the `change` segments
+/// (half-open ranges of segments `(from, to)`)
+/// (the change test counts where h̃ > 1.3), |h − h_B| = 4 on the `mean` ones (the background
+/// mean's test counts where it exceeds 3·h̃B = 3), CFAR off.
+fn still_detector(
+    mean: &[(usize, usize)],
+    change: &[(usize, usize)],
+    gap_ns: f64,
+) -> ChannelFilter {
+    let mut p = Params::default();
+    p.extensions.still_person.enabled = true;
+    p.extensions.still_person.change_gap_ns = gap_ns;
+    let mut f = ChannelFilter::new(p, radio()).unwrap();
+    f.accepted = 2000;
+    let within = |r: &[(usize, usize)], l: usize| r.iter().any(|&(lo, hi)| (lo..hi).contains(&l));
+    for l in 0..160 {
+        f.var[l] = if within(change, l) { 2.0 } else { 1.0 };
+        f.var_bg[l] = 1.0;
+        f.h[l] = 10.0;
+        f.mean_bg[l] = if within(mean, l) { 14.0 } else { 10.0 };
+    }
+    f
+}
+
 #[test]
 fn a_background_mean_edge_well_before_the_change_is_taken_for_an_imprint() {
-    // Knots 0.25 ns apart, h̃B = 1, still-person mode on, CFAR off: the change test counts a
-    // segment where h̃ > 1.3, the background mean's where |h − h_B| > 3·h̃B = 3.
-    let detect = |mean: std::ops::Range<usize>, change: std::ops::Range<usize>, gap_ns: f64| {
-        let mut p = Params::default();
-        p.extensions.still_person.enabled = true;
-        p.extensions.still_person.change_gap_ns = gap_ns;
-        let mut f = ChannelFilter::new(p, radio()).unwrap();
-        f.accepted = 2000;
-        for l in 0..160 {
-            f.var[l] = if change.contains(&l) { 2.0 } else { 1.0 };
-            f.var_bg[l] = 1.0;
-            f.h[l] = 10.0;
-            f.mean_bg[l] = if mean.contains(&l) { 14.0 } else { 10.0 };
-        }
-        f.detect().map(|d| d.delay_ns)
+    // Knots 0.25 ns apart: segment l's edge lies at −4 + 0.25·l ns.
+    let first = |mean: &[(usize, usize)], change: &[(usize, usize)], gap| {
+        let d = still_detector(mean, change, gap).detect().unwrap();
+        (d.delay_ns, d.peak)
     };
-    // The background mean's edge at 20 (−4 + 20·0.25 = 1 ns), the change's at 60 (11 ns):
-    // 10 ns apart, beyond the 3 ns gap, so the change's edge.
-    assert_eq!(detect(20..28, 60..68, 3.0), Some(11.0));
-    // With the gap infinite, the first edge whichever test found it (the mode before the gap).
-    assert_eq!(detect(20..28, 60..68, f64::INFINITY), Some(1.0));
+    // The background mean's edge at 20 (1 ns), the change's at 60 (11 ns): 10 ns apart,
+    // beyond the 3 ns gap, so the change's edge, with the change test's peak 2 − 1.3.
+    let (delay, peak) = first(&[(20, 28)], &[(60, 68)], 3.0);
+    assert_eq!(delay, 11.0);
+    assert!((peak - 0.7).abs() < 1e-12, "peak {peak}");
+    // With the gap infinite, the first edge whichever test found it, with the background
+    // mean's peak |10 − 14| − 3 = 1.
+    assert_eq!(first(&[(20, 28)], &[(60, 68)], f64::INFINITY), (1.0, 1.0));
     // 2 ns before the change's edge (52: 9 ns), within the gap: the earlier edge stands.
-    assert_eq!(detect(52..60, 60..68, 3.0), Some(9.0));
+    assert_eq!(first(&[(52, 60)], &[(60, 68)], 3.0).0, 9.0);
+    // Exactly 3 ns before (48: 8 ns) is not more than the gap; 3.25 ns before (47) is.
+    assert_eq!(first(&[(48, 56)], &[(60, 68)], 3.0).0, 8.0);
+    assert_eq!(first(&[(47, 55)], &[(60, 68)], 3.0).0, 11.0);
     // No change anywhere (a person standing still): the background mean's edge.
-    assert_eq!(detect(20..28, 0..0, 3.0), Some(1.0));
+    assert_eq!(first(&[(20, 28)], &[], 3.0), (1.0, 1.0));
+}
+
+#[test]
+fn later_edges_past_an_imprint_count_either_test() {
+    let later = |mean: &[(usize, usize)], change: &[(usize, usize)]| {
+        let mut f = still_detector(mean, change, 3.0);
+        f.p.extensions.multi_target.enabled = true;
+        let first = f.detect().unwrap().delay_ns;
+        (
+            first,
+            f.later_targets().map(|d| d.delay_ns).collect::<Vec<_>>(),
+        )
+    };
+    // An imprint at 20 set aside for the change at 60 (11 ns); past it, a person standing at
+    // 100 (21 ns), whom only the background mean's test sees, is a later edge.
+    assert_eq!(
+        later(&[(20, 28), (100, 108)], &[(60, 68)]),
+        (11.0, vec![21.0])
+    );
+    // Without a switch (the mean's edge at 52 within the gap) the same later edge.
+    assert_eq!(
+        later(&[(52, 60), (100, 108)], &[(60, 68)]),
+        (9.0, vec![21.0])
+    );
 }
 
 #[test]
