@@ -607,13 +607,14 @@ impl ChannelFilter {
             }
         }
         // Fewer positive segments in all than one window needs: no target (the common case).
-        if self
-            .flags
-            .iter()
-            .map(|&f| usize::from(f != 0))
-            .sum::<usize>()
-            < self.p.n_seg
-        {
+        // (The published test's flags are 0 or 1, and summed as they are this stays one fast
+        // loop.)
+        let positive: usize = if still {
+            self.flags.iter().map(|&f| usize::from(f != 0)).sum()
+        } else {
+            self.flags.iter().map(|&f| usize::from(f)).sum()
+        };
+        if positive < self.p.n_seg {
             return None;
         }
         let mut first = self.leading_edge(0, median_ratio, mask)?;
