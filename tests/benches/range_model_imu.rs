@@ -23,6 +23,10 @@
 //! `CIRRUS_RANGE_FROM_TRUTH=1` also runs the joint estimate from the true trajectories (with
 //! the same starting model and biases): where it ends, against the run from the start, tells
 //! whether what is left of the trajectory's error is the optimiser's or the posterior's.
+//! `CIRRUS_RANGE_KERNEL=p1-anchor` fits the anchor-frame kernel (P1 eq. 1.7) instead of P2's,
+//! with the anchors' attitudes from the capture headers: with
+//! `CIRRUS_SCENE=hand-held-anchors.toml` (anchors whose antennas bias the ranges too) and
+//! `CIRRUS_RANGE_ROUNDS=3`, as `calibrate-range` runs that kernel.
 //! `CIRRUS_HELD_PATH=reversed` walks the held-out captures' tags along their path the other
 //! way round (`cirrus_tests::pipeline::held_out`; without it they retrace the training path).
 
@@ -34,12 +38,14 @@ use std::time::Instant;
 
 use cirrus_fusion::imu_level::LevelParams;
 use cirrus_fusion::imu_tag_filter::ImuFilterParams;
+use cirrus_fusion::range_model::data::anchor_attitudes;
 use cirrus_fusion::range_model::eval::score;
 use cirrus_fusion::range_model::fit::{fit, FitParams};
 use cirrus_fusion::range_model::imu::ImuParams;
 use cirrus_fusion::range_model::joint::{
     calibrate, refine, samples, segments, CalibrateParams, ImuReading, JointParams, Segment,
 };
+use cirrus_fusion::range_model::kernel::KernelKind;
 use cirrus_fusion::range_model::RangeModel;
 use cirrus_protocol::capture::Capture;
 use cirrus_protocol::DeviceId;
@@ -66,6 +72,12 @@ fn main() {
     let newton: usize = env_or("CIRRUS_RANGE_NEWTON", JointParams::default().newton_iters);
     let rounds: usize = env_or("CIRRUS_RANGE_ROUNDS", 1);
     let from_truth = std::env::var("CIRRUS_RANGE_FROM_TRUTH").is_ok_and(|v| v == "1");
+    let kernel: String = env_or("CIRRUS_RANGE_KERNEL", "p2".to_string());
+    let kind = match kernel.as_str() {
+        "p2" => KernelKind::P2,
+        "p1-anchor" => KernelKind::P1Anchor,
+        other => panic!("CIRRUS_RANGE_KERNEL={other:?}: p2 or p1-anchor"),
+    };
     let t = Instant::now();
     let mut rng = Pcg64Mcg::seed_from_u64(1);
     let RangeData {
@@ -90,9 +102,18 @@ fn main() {
     let source = ModelSource {
         captures: "hand-held-tag seeds 71-73",
         tag_height_m: TAG_HEIGHT_M,
-        attitudes: std::collections::BTreeMap::new(),
+        attitudes: if kind == KernelKind::P1Anchor {
+            anchor_attitudes(
+                truth_set.pairs.iter().map(|&(_, a)| a),
+                train.iter().map(|(c, _)| c),
+            )
+            .expect("surveyed attitudes (CIRRUS_SCENE=hand-held-anchors.toml)")
+        } else {
+            std::collections::BTreeMap::new()
+        },
     };
     let p = FitParams {
+        kind,
         starts,
         ..FitParams::default()
     };
@@ -120,7 +141,7 @@ fn main() {
         tag_rmse(None)
     );
     println!();
-    println!("| model (P2 kernel, M = 30) | time | held-out range error std before → after | mean before → after | trajectory RMSE | tag filter RMSE with the model |");
+    println!("| model ({kind:?} kernel, M = 30) | time | held-out range error std before → after | mean before → after | trajectory RMSE | tag filter RMSE with the model |");
     println!("|---|---|---|---|---|---|");
     let report = |label: &str, secs: f64, model: &RangeModel, traj: &str| {
         let s = score(model, &test, 5);
