@@ -277,6 +277,7 @@ struct TruthTag {
     x: f64,
     y: f64,
     heading: f64,
+    z: f64,
 }
 
 fn load_scene(path: &Path) -> Result<Scene> {
@@ -342,6 +343,7 @@ fn sim(scene: Scene, duration: f64, capture: &Path, truth: &Path) -> Result<()> 
                         x: p.x,
                         y: p.y,
                         heading: p.heading,
+                        z: p.z,
                     };
                     serde_json::to_writer(&mut tru, &line)?;
                     tru.write_all(b"\n")?;

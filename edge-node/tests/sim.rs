@@ -532,6 +532,8 @@ fn one_source_per_device_agrees_with_one_for_the_site() {
 struct TagRun {
     /// Its true poses, (t, [x, y, heading]).
     truth: Vec<(f64, [f64; 3])>,
+    /// Its antenna's true height, (t, z).
+    heights: Vec<(f64, f64)>,
     /// Its IMU samples.
     imu: Vec<cirrus_protocol::capture::ImuRecord>,
     /// Whether any odometry came.
@@ -549,6 +551,13 @@ fn tag_truth_and_imu(s: Scene, seconds: f64) -> TagRun {
             _ => None,
         })
         .collect();
+    let heights = ev
+        .iter()
+        .filter_map(|e| match e {
+            Event::Tag(p) => Some((p.t, p.z)),
+            _ => None,
+        })
+        .collect();
     let imu = ev
         .iter()
         .filter_map(|e| match e {
@@ -559,6 +568,7 @@ fn tag_truth_and_imu(s: Scene, seconds: f64) -> TagRun {
     let odometry = ev.iter().any(|e| matches!(e, Event::Odometry(_)));
     TagRun {
         truth,
+        heights,
         imu,
         odometry,
     }
@@ -575,9 +585,11 @@ fn a_hand_held_tags_imu_reads_the_derivatives_of_its_true_pose() {
     let (acc_bias, gyr_bias) = (s.tags[0].acc_bias, s.tags[0].gyr_bias);
     let TagRun {
         truth,
+        heights,
         imu,
         odometry,
     } = tag_truth_and_imu(s, 20.0);
+    assert!(heights.iter().all(|&(_, z)| z == 1.0), "held at its height");
     assert!(
         (imu.len() as f64 - 20.0 * 200.0).abs() <= 2.0,
         "{} samples",
@@ -615,19 +627,32 @@ fn a_hand_held_tags_imu_reads_the_derivatives_of_its_true_pose() {
 
 #[test]
 fn a_tilting_hand_held_tags_imu_reads_its_rotation_and_specific_force() {
-    // Noise off, the tag rolling and pitching by up to 0.3 rad: the gyroscope minus its bias,
-    // integrated as a rotation from the true starting attitude, keeps the tag's frame, and
-    // that frame turns the accelerometer (minus its bias) into the room's: gravity plus the
-    // second difference of the true positions. Nothing here uses the simulator's Euler
-    // angles after the first sample.
+    // Noise off, the tag rolling and pitching by up to 0.3 rad and raised and lowered by
+    // 0.3 m: the gyroscope minus its bias, integrated as a rotation from the true starting
+    // attitude, keeps the tag's frame, and that frame turns the accelerometer (minus its
+    // bias) into the room's: gravity plus the second difference of the true positions and
+    // heights. Nothing here uses the simulator's Euler angles after the first sample.
     let mut s = load("hand-held-tag.toml");
     s.tags[0].acc_noise = 0.0;
     s.tags[0].gyr_noise = 0.0;
     s.tags[0].tilt_rad = 0.3;
+    s.tags[0].height_swing_m = 0.3;
     let (acc_bias, gyr_bias) = (s.tags[0].acc_bias, s.tags[0].gyr_bias);
     let robot = cirrus_edge::sim::motion::Robot::new(s.tags[0].clone());
-    let TagRun { truth, imu, .. } = tag_truth_and_imu(s, 20.0);
+    let TagRun {
+        truth,
+        heights,
+        imu,
+        ..
+    } = tag_truth_and_imu(s, 20.0);
     let at = |t: f64| truth[truth.partition_point(|p| p.0 < t - 1e-9)].1;
+    let z_at = |t: f64| heights[heights.partition_point(|p| p.0 < t - 1e-9)].1;
+    let (lo, hi) = heights
+        .iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), &(_, z)| {
+            (l.min(z), h.max(z))
+        });
+    assert!(lo < 0.71 && hi > 1.29, "heights {lo}..{hi}");
     let mut r = robot.hand_state(imu[0].t).unwrap().rotation();
     let (mut worst_tilt, mut worst_acc): (f64, f64) = (0.0, 0.0);
     let (mut max_tilt, mut max_side): (f64, f64) = (0.0, 0.0);
@@ -659,7 +684,8 @@ fn a_tilting_hand_held_tags_imu_reads_its_rotation_and_specific_force() {
             let expect = [
                 (p0[0] - 2.0 * p1[0] + p2[0]) / 1e-4,
                 (p0[1] - 2.0 * p1[1] + p2[1]) / 1e-4,
-                cirrus_edge::sim::GRAVITY_M_S2,
+                cirrus_edge::sim::GRAVITY_M_S2
+                    + (z_at(tt - 0.01) - 2.0 * z_at(tt) + z_at(tt + 0.01)) / 1e-4,
             ];
             for d in 0..3 {
                 worst_acc = worst_acc.max((world[d] - expect[d]).abs());
@@ -671,4 +697,56 @@ fn a_tilting_hand_held_tags_imu_reads_its_rotation_and_specific_force() {
     assert!(max_side > 2.0, "gravity shows only {max_side} m/s² on x, y");
     assert!(worst_tilt < 0.005, "z axis off by {worst_tilt} rad");
     assert!(worst_acc < 0.05, "specific force off by {worst_acc} m/s²");
+}
+
+#[test]
+fn a_raised_and_lowered_tags_ranges_follow_its_height() {
+    // Anchors 0.9 m up, the tag between 0.8 and 1.8 m: what the height adds to a range,
+    // δ = d(z) − d(1.3) with d the 3-D distance at height z, shows in the ranges one for one
+    // (the least-squares slope of range − d(1.3) on δ is 1: the simulator's noise and
+    // angle-dependent bias do not depend on the height).
+    let mut s = load("hand-held-tag.toml");
+    s.tags[0].height = 1.3;
+    s.tags[0].height_swing_m = 0.5;
+    let anchors: std::collections::BTreeMap<u16, [f64; 3]> =
+        s.devices.iter().map(|d| (d.id, d.pos)).collect();
+    let tag = s.tags[0].id;
+    let ev = events(&mut Simulator::new(s).unwrap(), 30.0);
+    let truth: Vec<(f64, [f64; 3])> = ev
+        .iter()
+        .filter_map(|e| match e {
+            Event::Tag(p) => Some((p.t, [p.x, p.y, p.z])),
+            _ => None,
+        })
+        .collect();
+    let at = |t: f64| truth[truth.partition_point(|p| p.0 < t).min(truth.len() - 1)].1;
+    let mut pairs = Vec::new();
+    for e in &ev {
+        let Event::Range(r) = e else { continue };
+        if r.a.0 != tag && r.b.0 != tag {
+            continue;
+        }
+        let other = if r.a.0 == tag { r.b.0 } else { r.a.0 };
+        let Some(a) = anchors.get(&other) else {
+            continue;
+        };
+        let p = at(r.t);
+        let d =
+            |z: f64| ((a[0] - p[0]).powi(2) + (a[1] - p[1]).powi(2) + (a[2] - z).powi(2)).sqrt();
+        let delta = d(p[2]) - d(1.3);
+        pairs.push((delta, r.range_m - d(1.3)));
+    }
+    let n = pairs.len() as f64;
+    assert!(n > 1000.0, "{n} ranges");
+    let swing = pairs.iter().map(|p| p.0.abs()).fold(0.0, f64::max);
+    assert!(swing > 0.15, "the height moves ranges by {swing} m at most");
+    // With an intercept: the ranges' mean bias is not the height's.
+    let (mx, my) = (
+        pairs.iter().map(|p| p.0).sum::<f64>() / n,
+        pairs.iter().map(|p| p.1).sum::<f64>() / n,
+    );
+    let sxy: f64 = pairs.iter().map(|p| (p.0 - mx) * (p.1 - my)).sum();
+    let sxx: f64 = pairs.iter().map(|p| (p.0 - mx).powi(2)).sum();
+    let slope = sxy / sxx;
+    assert!((slope - 1.0).abs() < 0.15, "slope {slope}");
 }

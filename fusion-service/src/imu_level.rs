@@ -105,6 +105,8 @@ pub struct Levelled {
     pub acc: [f64; 2],
     /// Rate of turn of the heading frame, rad/s.
     pub yaw_rate: f64,
+    /// Specific force along the vertical, m/s² (gravity plus the vertical acceleration).
+    pub acc_up: f64,
     /// The up vector in the tag's frame (unit).
     pub up: [f64; 3],
 }
@@ -468,6 +470,7 @@ fn levelled(s: &RawImu, u: [f64; 3]) -> Levelled {
         t: s.t,
         acc: [h[0], h[1]],
         yaw_rate,
+        acc_up: h[2],
         up: u,
     }
 }

@@ -1258,6 +1258,7 @@ mod tests {
                             -s * acc[0] + c * acc[1] + BIAS[1] + 0.05 * n(),
                         ],
                         gyr: dth + BIAS[2] + 0.005 * n(),
+                        up: None,
                     };
                     f.update(ImuInput::Imu(imu));
                 }
@@ -1542,6 +1543,7 @@ mod tests {
                 t: 1.6,
                 acc: [f64::NAN, 0.0],
                 gyr: 0.0,
+                up: None,
             }),
             ImuInput::Range {
                 t: 1.6,
@@ -1776,6 +1778,7 @@ mod tests {
                 t,
                 acc: [BIAS[0] + 0.05 * n(), BIAS[1] + 0.05 * n()],
                 gyr: BIAS[2] + 0.005 * n(),
+                up: None,
             }));
             if i % 2 == 1 {
                 let anchor = ANCHORS[(i / 2) % 5];

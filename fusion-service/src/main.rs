@@ -166,6 +166,12 @@ enum Command {
         /// into the readings (docs/range-model.md).
         #[arg(long)]
         no_level: bool,
+        /// Without ground truth, tags with an IMU and no odometry: estimate their antenna's
+        /// height with the trajectory (from --tag-height), for a tag raised and lowered as it
+        /// is carried. The ranges tell the height only where the anchors are at different
+        /// heights.
+        #[arg(long)]
+        estimate_height: bool,
         /// Without ground truth: rounds of model fit and joint refinement (default 3 for
         /// p1-anchor, 1 for the others).
         #[arg(long)]
@@ -301,6 +307,7 @@ fn main() -> ExitCode {
             acc_std,
             gyr_std,
             no_level,
+            estimate_height,
             rounds,
         } => {
             let kernel = match kernel.as_str() {
@@ -324,6 +331,7 @@ fn main() -> ExitCode {
                     max_ranges,
                     seed,
                     tag_height_m: tag_height,
+                    estimate_height,
                     knot_s: knot,
                     imu: cirrus_fusion::range_model::imu::ImuParams {
                         acc_std,

@@ -12,7 +12,7 @@ use cirrus_fusion::range_model::eval::{imu_tag_rmse, score, tag_rmse, TAG_SETTLE
 use cirrus_fusion::range_model::fit::{fit, FitParams};
 use cirrus_fusion::range_model::imu::{imu_pitches, ImuParams, MAX_PITCH_RAD};
 use cirrus_fusion::range_model::joint::{
-    calibrate, samples, segments, CalibrateParams, ImuReading, JointParams, Segments,
+    calibrate, samples, segments, CalibrateParams, ImuReading, JointParams, Segments, TagHeight,
 };
 use cirrus_fusion::range_model::kernel::KernelKind;
 use cirrus_fusion::range_model::{RangeModel, RangeTraining};
@@ -41,6 +41,8 @@ pub(crate) struct CalibrateOptions {
     pub(crate) seed: u64,
     /// The tags' antenna height, m.
     pub(crate) tag_height_m: f64,
+    /// Without ground truth: IMU tags' heights estimated (from `tag_height_m`).
+    pub(crate) estimate_height: bool,
     /// Without ground truth: the trajectory's knot spacing, s.
     pub(crate) knot_s: f64,
     /// Without ground truth: a tag's IMU.
@@ -252,8 +254,18 @@ fn calibrate_without_truth(captures: &[PathBuf], out: &Path, o: &CalibrateOption
         pairs,
         tags,
         ..
-    } = segments(&loaded, o.knot_s, o.tag_height_m, &o.imu, &mut rng)
-        .context("the starting trajectories")?;
+    } = segments(
+        &loaded,
+        o.knot_s,
+        if o.estimate_height {
+            TagHeight::Estimated(o.tag_height_m)
+        } else {
+            TagHeight::Fixed(o.tag_height_m)
+        },
+        &o.imu,
+        &mut rng,
+    )
+    .context("the starting trajectories")?;
     if o.imu.level.is_some() {
         for (seg, tag) in segments.iter().zip(&tags) {
             match seg.imu_reading {

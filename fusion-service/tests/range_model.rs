@@ -294,3 +294,54 @@ fn the_anchor_frame_kernel_calibrates_with_surveyed_attitudes_and_refuses_withou
     assert!(!ok && err.contains("has no surveyed attitude"), "{err}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn a_tag_raised_and_lowered_gets_its_height_from_the_ranges_and_its_accelerometer() {
+    // The hand-held tag raised and lowered by 0.3 m about 1.0 m (hand-held-rising.toml,
+    // anchors at 0.3 and 2.2 m), no ground truth: with its height estimated the starting
+    // trajectory follows the swing (0.21 m RMS about the mean; 0.04 m off), and its
+    // horizontal positions are closer than those of a start that takes the tag to stay at
+    // 1.0 m (0.027 against 0.047 m).
+    use cirrus_fusion::range_model::imu::ImuParams;
+    use cirrus_fusion::range_model::joint::{segments, Segment, TagHeight};
+    use rand::SeedableRng;
+    let (capture, truth) = common::vacuum::simulate_scene("hand-held-rising", 30.0, None);
+    let track = &truth[&cirrus_protocol::DeviceId(9)];
+    let start = |h: TagHeight| {
+        let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(3);
+        segments(
+            std::slice::from_ref(&capture),
+            0.1,
+            h,
+            &ImuParams::default(),
+            &mut rng,
+        )
+        .expect("a start")
+        .segments
+    };
+    // RMS height and horizontal error over the ranges' times, after the first 2 s.
+    let errors = |segs: &[Segment]| {
+        let (mut sz, mut sp, mut n) = (0.0, 0.0, 0.0);
+        for r in segs[0].ranges.iter().filter(|r| r.t > 2.0) {
+            let (Some(q), Some(z)) = (track.at(r.t, 0.1), track.height_at(r.t)) else {
+                continue;
+            };
+            let e = segs[0].spline.at(r.t);
+            sz += (segs[0].height_at(r.t, 1.0) - z).powi(2);
+            sp += (e[0] - q[0]).powi(2) + (e[1] - q[1]).powi(2);
+            n += 1.0;
+        }
+        ((sz / n).sqrt(), (sp / n).sqrt())
+    };
+    let (z_est, p_est) = errors(&start(TagHeight::Estimated(1.0)));
+    let (z_fixed, p_fixed) = errors(&start(TagHeight::Fixed(1.0)));
+    assert!(z_fixed > 0.19, "the swing is {z_fixed} m RMS");
+    assert!(
+        z_est < 0.25 * z_fixed,
+        "height {z_est} m RMS off (held at 1.0 m: {z_fixed} m)"
+    );
+    assert!(
+        p_est < 0.8 * p_fixed,
+        "horizontal {p_est} m estimated, {p_fixed} m at a fixed height"
+    );
+}

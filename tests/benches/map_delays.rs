@@ -25,7 +25,7 @@ use cirrus_fusion::range_model::data::{add_ranges, RangeSet};
 use cirrus_fusion::range_model::fit::{fit, FitParams};
 use cirrus_fusion::range_model::imu::ImuParams;
 use cirrus_fusion::range_model::joint::{
-    calibrate, samples, segments, CalibrateParams, JointParams,
+    calibrate, samples, segments, CalibrateParams, JointParams, TagHeight,
 };
 use cirrus_fusion::range_model::RangeModel;
 use cirrus_protocol::capture::{attitude_matrix, Capture, Record};
@@ -87,7 +87,7 @@ fn main() {
     let seg = segments(
         &captures,
         0.1,
-        TAG_HEIGHT_M,
+        TagHeight::Fixed(TAG_HEIGHT_M),
         &ImuParams::default(),
         &mut rand_pcg::Pcg64Mcg::seed_from_u64(3),
     )

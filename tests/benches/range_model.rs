@@ -25,7 +25,7 @@ use std::time::Instant;
 use cirrus_fusion::range_model::eval::score;
 use cirrus_fusion::range_model::fit::{fit, FitParams};
 use cirrus_fusion::range_model::imu::ImuParams;
-use cirrus_fusion::range_model::joint::{refine, samples, segments, JointParams};
+use cirrus_fusion::range_model::joint::{refine, samples, segments, JointParams, TagHeight};
 use cirrus_fusion::range_model::kernel::KernelKind;
 use cirrus_fusion::range_model::RangeModel;
 use cirrus_fusion::tag_tracker::TagParams;
@@ -148,7 +148,7 @@ fn main() {
     let seg = segments(
         &captures,
         0.1,
-        TAG_HEIGHT_M,
+        TagHeight::Fixed(TAG_HEIGHT_M),
         &ImuParams::default(),
         &mut rng,
     )

@@ -28,7 +28,7 @@ use cirrus_fusion::range_model::eval::score;
 use cirrus_fusion::range_model::fit::FitParams;
 use cirrus_fusion::range_model::imu::ImuParams;
 use cirrus_fusion::range_model::joint::{
-    calibrate, samples, segments, CalibrateParams, JointParams,
+    calibrate, samples, segments, CalibrateParams, JointParams, TagHeight,
 };
 use cirrus_fusion::range_model::kernel::KernelKind;
 use cirrus_fusion::range_model::RangeModel;
@@ -130,7 +130,7 @@ fn main() {
     let seg = segments(
         &captures,
         0.1,
-        TAG_HEIGHT_M,
+        TagHeight::Fixed(TAG_HEIGHT_M),
         &ImuParams::default(),
         &mut Pcg64Mcg::seed_from_u64(3),
     )

@@ -27,6 +27,9 @@
 //! with the anchors' attitudes from the capture headers: with
 //! `CIRRUS_SCENE=hand-held-anchors.toml` (anchors whose antennas bias the ranges too) and
 //! `CIRRUS_RANGE_ROUNDS=3`, as `calibrate-range` runs that kernel.
+//! `CIRRUS_RANGE_HEIGHT=estimate` estimates the tag's height with its trajectory
+//! (`joint::TagHeight::Estimated`, from 1.0 m): with `CIRRUS_SCENE=hand-held-rising.toml`, a
+//! tag raised and lowered among anchors at two heights.
 //! `CIRRUS_HELD_PATH=reversed` walks the held-out captures' tags along their path the other
 //! way round (`cirrus_tests::pipeline::held_out`; without it they retrace the training path).
 
@@ -44,14 +47,15 @@ use cirrus_fusion::range_model::fit::{fit, FitParams};
 use cirrus_fusion::range_model::imu::ImuParams;
 use cirrus_fusion::range_model::joint::{
     calibrate, refine, samples, segments, CalibrateParams, ImuReading, JointParams, Segment,
+    TagHeight,
 };
 use cirrus_fusion::range_model::kernel::KernelKind;
 use cirrus_fusion::range_model::RangeModel;
 use cirrus_protocol::capture::Capture;
 use cirrus_protocol::DeviceId;
 use cirrus_tests::pipeline::{
-    env_or, held_out_imu_tag_rmse, range_data, trajectory_rmse, true_trajectories, ModelSource,
-    RangeData,
+    env_or, height_error, held_out_imu_tag_rmse, range_data, trajectory_rmse, true_trajectories,
+    ModelSource, RangeData,
 };
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
@@ -72,6 +76,11 @@ fn main() {
     let newton: usize = env_or("CIRRUS_RANGE_NEWTON", JointParams::default().newton_iters);
     let rounds: usize = env_or("CIRRUS_RANGE_ROUNDS", 1);
     let from_truth = std::env::var("CIRRUS_RANGE_FROM_TRUTH").is_ok_and(|v| v == "1");
+    let height = match env_or("CIRRUS_RANGE_HEIGHT", "fixed".to_string()).as_str() {
+        "fixed" => TagHeight::Fixed(TAG_HEIGHT_M),
+        "estimate" => TagHeight::Estimated(TAG_HEIGHT_M),
+        other => panic!("CIRRUS_RANGE_HEIGHT={other:?}: fixed or estimate"),
+    };
     let kernel: String = env_or("CIRRUS_RANGE_KERNEL", "p2".to_string());
     let kind = match kernel.as_str() {
         "p2" => KernelKind::P2,
@@ -168,12 +177,13 @@ fn main() {
     let truths: Vec<_> = train.iter().map(|(_, t)| t).collect();
     let traj_rmse = |segs: &[Segment]| {
         let (p, h) = trajectory_rmse(segs, &truths, TAG);
-        format!("{p:.3} m / {h:.1}°")
+        let (z, mean) = height_error(segs, &truths, TAG, TAG_HEIGHT_M);
+        format!("{p:.3} m / {h:.1}° (height {z:.3} m, mean {mean:+.3} m)")
     };
     let t = Instant::now();
     let mut rng = Pcg64Mcg::seed_from_u64(3);
     let captures: Vec<Capture> = train.iter().map(|(c, _)| c.clone()).collect();
-    let seg = segments(&captures, knot_s, TAG_HEIGHT_M, &imu, &mut rng).expect("trajectories");
+    let seg = segments(&captures, knot_s, height, &imu, &mut rng).expect("trajectories");
     // Levelling on, a steady and nearly level tag is read as level (`imu::steady_and_level`),
     // any other along its gyroscope's tilt (`imu_level::fit_gyro_tilt`).
     for s in &seg.segments {

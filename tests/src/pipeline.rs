@@ -252,6 +252,30 @@ pub fn trajectory_rmse(
     ((se / n).sqrt(), (sh / n).sqrt().to_degrees())
 }
 
+/// RMS and mean error of the segments' tag heights against `truths`' at the ranges' times, m
+/// (`fixed_m` for a segment whose height is not estimated; truths without heights skipped).
+pub fn height_error(
+    segments: &[cirrus_fusion::range_model::joint::Segment],
+    truths: &[&TagTruth],
+    tag: DeviceId,
+    fixed_m: f64,
+) -> (f64, f64) {
+    let (mut se, mut sum, mut n) = (0.0, 0.0, 0usize);
+    for (s, truth) in segments.iter().zip(truths) {
+        for r in &s.ranges {
+            if let Some(z) = truth.get(&tag).and_then(|p| p.height_at(r.t)) {
+                let e = s.height_at(r.t, fixed_m) - z;
+                se += e * e;
+                sum += e;
+                n += 1;
+            }
+        }
+    }
+    #[allow(clippy::cast_precision_loss)] // a count of ranges
+    let n = n.max(1) as f64;
+    ((se / n).sqrt(), sum / n)
+}
+
 /// `segments` with each trajectory replaced by the truth: the spline's coefficients are the
 /// true poses at its knots (`joint::unwrapped_path`: heading unwrapped, held at the ends
 /// beyond the truth). Used to

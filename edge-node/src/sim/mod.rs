@@ -78,6 +78,8 @@ pub struct TagTruth {
     pub y: f64,
     /// Radians.
     pub heading: f64,
+    /// Height of its antenna, metres.
+    pub z: f64,
 }
 
 /// Something that happened in the simulation.
@@ -347,7 +349,7 @@ impl Simulator {
             (Some(p), _) => (p, None),
             (None, Some(i)) => {
                 let pose = self.robots[i].at(t);
-                let h = self.robots[i].spec().height;
+                let h = self.robots[i].height(t);
                 ([pose.pos[0], pose.pos[1], h], Some(pose.heading))
             }
             (None, None) => ([0.0; 3], None),
@@ -710,7 +712,7 @@ impl Simulator {
             let (truth_acc, truth_gyr) = if spec.tilt_rad > 0.0 {
                 // Rᵀ·(p̈ + g), and the body rates of the Z-Y-X angles.
                 let m = h.rotation();
-                let f = [h.acc[0], h.acc[1], GRAVITY_M_S2];
+                let f = [h.acc[0], h.acc[1], h.az + GRAVITY_M_S2];
                 let acc = [0, 1, 2].map(|j| m[0][j] * f[0] + m[1][j] * f[1] + m[2][j] * f[2]);
                 (acc, h.body_rate())
             } else {
@@ -718,7 +720,7 @@ impl Simulator {
                 let acc = [
                     c * h.acc[0] + s * h.acc[1],
                     -s * h.acc[0] + c * h.acc[1],
-                    GRAVITY_M_S2,
+                    h.az + GRAVITY_M_S2,
                 ];
                 (acc, [0.0, 0.0, h.yaw_rate])
             };
@@ -767,6 +769,7 @@ impl Simulator {
                     x: pose.pos[0],
                     y: pose.pos[1],
                     heading: pose.heading,
+                    z: r.height(t),
                 }));
             }
         }

@@ -362,6 +362,12 @@ pub struct HandState {
     pub vel: [f64; 2],
     /// Acceleration, m/s².
     pub acc: [f64; 2],
+    /// Height of its antenna, m.
+    pub z: f64,
+    /// Vertical velocity, m/s.
+    pub vz: f64,
+    /// Vertical acceleration, m/s².
+    pub az: f64,
     /// Where the tag points (its x axis), radians, unwrapped.
     pub heading: f64,
     /// Its rate of turn, rad/s.
@@ -402,6 +408,9 @@ const PITCH_PERIOD_S: f64 = 6.1;
 /// Period of a hand-held tag's sway about the walking direction, s.
 const SWAY_PERIOD_S: f64 = 7.0;
 
+/// Period of a hand-held tag's rise and fall (`height_swing_m`), s.
+pub const HEIGHT_PERIOD_S: f64 = 5.7;
+
 /// The smooth path of a hand-held tag: a looped uniform cubic B-spline over the waypoints
 /// (continuous acceleration, so an IMU sees no impulses).
 #[derive(Debug, Clone)]
@@ -410,6 +419,8 @@ struct HandPath {
     seg_s: f64,
     sway: f64,
     tilt: f64,
+    height: f64,
+    swing: f64,
 }
 
 impl HandPath {
@@ -424,6 +435,8 @@ impl HandPath {
             seg_s: mean_leg / spec.speed,
             sway: spec.sway_rad,
             tilt: spec.tilt_rad,
+            height: spec.height,
+            swing: spec.height_swing_m,
         }
     }
 
@@ -476,10 +489,15 @@ impl HandPath {
         let omega = TAU / SWAY_PERIOD_S;
         let (wr, wp) = (TAU / ROLL_PERIOD_S, TAU / PITCH_PERIOD_S);
         let (roll_amp, pitch_amp) = (self.tilt, 0.8 * self.tilt);
+        let wz = TAU / HEIGHT_PERIOD_S;
+        let (sz, cz) = (wz * t).sin_cos();
         HandState {
             pos,
             vel,
             acc,
+            z: self.height + self.swing * sz,
+            vz: self.swing * wz * cz,
+            az: -self.swing * wz * wz * sz,
             heading: travel + self.sway * (omega * t).sin(),
             yaw_rate: turn + self.sway * omega * (omega * t).cos(),
             roll: roll_amp * (wr * t).sin(),
@@ -534,6 +552,12 @@ impl Robot {
     /// The tag's id.
     pub fn id(&self) -> u16 {
         self.spec.id
+    }
+
+    /// Height of the tag's antenna at `t`, m: the spec's, or a hand-held tag's as it is
+    /// raised and lowered.
+    pub fn height(&self, t: f64) -> f64 {
+        self.hand.as_ref().map_or(self.spec.height, |h| h.at(t).z)
     }
 
     /// The spec.

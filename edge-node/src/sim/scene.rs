@@ -253,6 +253,10 @@ pub struct TagSpec {
     /// 4.3 s period, pitch by 0.8 of it with a 6.1 s period.
     #[serde(default)]
     pub tilt_rad: f64,
+    /// Hand-held: how far the tag is raised and lowered about `height`, m (0: held at
+    /// `height`). It follows a sine of period 5.7 s, as a hand lifts and lowers a phone.
+    #[serde(default)]
+    pub height_swing_m: f64,
     /// Hand-held: IMU samples per second.
     #[serde(default = "default_imu_hz")]
     pub imu_hz: f64,
@@ -659,6 +663,16 @@ impl Scene {
                     return Err(invalid(
                         format!("tag[{i}]"),
                         "imu_hz must lie in (0, 2000], noises must be ≥ 0, |sway_rad| ≤ 1.5, tilt_rad in [0, 0.8], biases finite",
+                    ));
+                }
+                let (lo, hi) = (t.height - t.height_swing_m, t.height + t.height_swing_m);
+                if !((0.0..=1.0).contains(&t.height_swing_m)
+                    && lo >= 0.05
+                    && hi <= self.room.height)
+                {
+                    return Err(invalid(
+                        format!("tag[{i}].height_swing_m"),
+                        "must lie in [0, 1] m and keep the tag between 0.05 m and the ceiling",
                     ));
                 }
             }

@@ -62,9 +62,24 @@ pub fn odometry_devices(capture: &Capture) -> std::collections::BTreeSet<DeviceI
 pub struct PoseTrack {
     /// (t, x, y, heading), by time.
     pub poses: Vec<(f64, [f64; 3])>,
+    /// (t, height of the antenna), by time, where the truth gives it (empty where it does
+    /// not: the tag was at the height it is told to be at).
+    pub heights: Vec<(f64, f64)>,
 }
 
 impl PoseTrack {
+    /// The antenna's height at `t`, linear between the two around it and held beyond the
+    /// first and last; `None` where the truth gave no heights.
+    pub fn height_at(&self, t: f64) -> Option<f64> {
+        let h = &self.heights;
+        let i = h.partition_point(|(s, _)| *s <= t);
+        match (i.checked_sub(1).map(|k| h[k]), h.get(i)) {
+            (Some((ta, a)), Some(&(tb, b))) if tb > ta => Some(a + (t - ta) / (tb - ta) * (b - a)),
+            (Some((_, a)), _) => Some(a),
+            (None, b) => b.map(|(_, z)| *z),
+        }
+    }
+
     /// The pose at `t`, linear between the two poses around it (heading along the shorter
     /// arc); `None` outside the track or across a gap longer than `max_gap_s`.
     pub fn at(&self, t: f64, max_gap_s: f64) -> Option<[f64; 3]> {
@@ -96,6 +111,7 @@ struct TruthLine {
     x: Option<f64>,
     y: Option<f64>,
     heading: Option<f64>,
+    z: Option<f64>,
 }
 
 /// The tags' tracks of a truth file (`edge-node sim --truth`): `{"type":"tag",…}` lines;
@@ -124,13 +140,18 @@ pub fn read_truth(text: &str) -> Result<BTreeMap<DeviceId, PoseTrack>, DataError
         let id: u16 = id
             .parse()
             .map_err(|_| bad(format!("id {id:?} is not a device id")))?;
-        out.entry(DeviceId(id))
-            .or_default()
-            .poses
-            .push((t, [x, y, h]));
+        let track = out.entry(DeviceId(id)).or_default();
+        track.poses.push((t, [x, y, h]));
+        if let Some(z) = l.z {
+            if !z.is_finite() {
+                return Err(bad("non-finite value".into()));
+            }
+            track.heights.push((t, z));
+        }
     }
     for track in out.values_mut() {
         track.poses.sort_by(|a, b| a.0.total_cmp(&b.0));
+        track.heights.sort_by(|a, b| a.0.total_cmp(&b.0));
     }
     Ok(out)
 }
@@ -147,11 +168,11 @@ pub fn simulate(
     let mut records = Vec::new();
     let mut truth: BTreeMap<DeviceId, PoseTrack> = BTreeMap::new();
     sim.run_until(seconds, &mut |e| match e {
-        Event::Tag(p) => truth
-            .entry(p.id)
-            .or_default()
-            .poses
-            .push((p.t, [p.x, p.y, p.heading])),
+        Event::Tag(p) => {
+            let track = truth.entry(p.id).or_default();
+            track.poses.push((p.t, [p.x, p.y, p.heading]));
+            track.heights.push((p.t, p.z));
+        }
         other => records.extend(other.into_record()),
     });
     let capture = Capture {

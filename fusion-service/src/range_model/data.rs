@@ -124,8 +124,9 @@ impl RangeSet {
 }
 
 /// Add the ranges of `capture` between one of `poses`' tags and a surveyed anchor to `set`,
-/// the tag's antenna `tag_height_m` above the floor; poses count within `max_gap_s` of a
-/// pose of the track.
+/// the tag's antenna at the height its track gives ([`PoseTrack::height_at`]) or, where it
+/// gives none, `tag_height_m` above the floor; poses count within `max_gap_s` of a pose of
+/// the track.
 pub fn add_ranges(
     set: &mut RangeSet,
     capture: &Capture,
@@ -154,7 +155,12 @@ pub fn add_ranges(
         }
         let pair = set.pair(tag, anchor);
         set.samples.push(RangeSample {
-            x: range_input(pose, tag_height_m, *a, frames.get(&anchor)),
+            x: range_input(
+                pose,
+                poses[&tag].height_at(g.t).unwrap_or(tag_height_m),
+                *a,
+                frames.get(&anchor),
+            ),
             z: g.range_m,
             pair,
         });

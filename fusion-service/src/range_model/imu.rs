@@ -110,6 +110,9 @@ pub struct ImuStep {
     pub acc: [f64; 2],
     /// Angular rate about the tag's z axis (up), rad/s.
     pub gyr: f64,
+    /// Specific force along the vertical (up), m/s², where the reading gives it: gravity
+    /// plus the vertical acceleration ([`super::height`]).
+    pub up: Option<f64>,
 }
 
 impl ImuStep {
@@ -119,6 +122,7 @@ impl ImuStep {
             t: s.t,
             acc: [s.acc[0], s.acc[1]],
             gyr: s.gyr[2],
+            up: Some(s.acc[2]),
         }
     }
 }
@@ -129,6 +133,7 @@ impl From<Levelled> for ImuStep {
             t: l.t,
             acc: l.acc,
             gyr: l.yaw_rate,
+            up: Some(l.acc_up),
         }
     }
 }
@@ -290,7 +295,7 @@ const GYR_BIAS_SEARCH: f64 = 0.05;
 /// A position and velocity from the ranges within a window around `t` (15 Gauss–Newton steps
 /// at most from `guess`), or `None` with fewer than three anchors in it, a singular system or
 /// a non-finite result.
-fn fix(ranges: &[TimedRange], t: f64, tag_height_m: f64, guess: [f64; 4]) -> Option<[f64; 4]> {
+fn fix(ranges: &[TimedRange], t: f64, height: f64, guess: [f64; 4]) -> Option<[f64; 4]> {
     let lo = ranges.partition_point(|r| r.t < t - FIX_HALF_WINDOW_S);
     let hi = ranges.partition_point(|r| r.t <= t + FIX_HALF_WINDOW_S);
     let window = &ranges[lo..hi];
@@ -311,11 +316,7 @@ fn fix(ranges: &[TimedRange], t: f64, tag_height_m: f64, guess: [f64; 4]) -> Opt
             let dt = r.t - t;
             let px = x[0] + x[2] * dt;
             let py = x[1] + x[3] * dt;
-            let d = [
-                r.anchor[0] - px,
-                r.anchor[1] - py,
-                r.anchor[2] - tag_height_m,
-            ];
+            let d = [r.anchor[0] - px, r.anchor[1] - py, r.anchor[2] - height];
             let n = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt().max(1e-6);
             let res = n - r.z;
             let j = nalgebra::Vector4::new(-d[0] / n, -d[1] / n, -d[0] / n * dt, -d[1] / n * dt);
@@ -355,12 +356,12 @@ pub fn steps(raw: &[RawImu], p: &ImuParams, along: Option<&Spline>) -> Vec<ImuSt
 }
 
 /// The starting trajectory of a segment (a spline with knots `knot_s` apart over [t0, t1]) and
-/// its biases, from `ranges` (by time) and `steps` (by time): see the module's documentation.
-/// `None` when the ranges fix too few positions.
+/// its biases, from `ranges` (by time) and `steps` (by time), the tag's antenna at `height(t)`:
+/// see the module's documentation. `None` when the ranges fix too few positions.
 pub fn start(
     ranges: &[TimedRange],
     steps: &[ImuStep],
-    tag_height_m: f64,
+    height: &dyn Fn(f64) -> f64,
     t0: f64,
     t1: f64,
     knot_s: f64,
@@ -377,7 +378,7 @@ pub fn start(
     let mut t = t0;
     while t <= t1 {
         let guess = fixes.last().map_or(centre, |f| f.1);
-        if let Some(x) = fix(ranges, t, tag_height_m, guess) {
+        if let Some(x) = fix(ranges, t, height(t), guess) {
             fixes.push((t, x));
         }
         t += FIX_STEP_S;
@@ -627,10 +628,15 @@ mod tests {
             ranges.sort_by(|a, b| a.t.total_cmp(&b.t));
             let steps: Vec<ImuStep> = steps
                 .into_iter()
-                .map(|(t, ax, ay, g)| ImuStep { t, acc: [ax, ay], gyr: g })
+                .map(|(t, ax, ay, g)| ImuStep {
+                    t,
+                    acc: [ax, ay],
+                    gyr: g,
+                    up: None,
+                })
                 .collect();
             if let Some((spline, biases)) =
-                start(&ranges, &steps, 0.1, 0.0, 10.0, 0.1, &ImuParams::default())
+                start(&ranges, &steps, &|_| 0.1, 0.0, 10.0, 0.1, &ImuParams::default())
             {
                 prop_assert!(spline.coef.iter().flatten().all(|v| v.is_finite()));
                 prop_assert!(biases.knots.iter().flatten().all(|v| v.is_finite()));
@@ -650,6 +656,7 @@ mod tests {
                         t,
                         acc: [0.0; 2],
                         yaw_rate: 0.0,
+                        acc_up: 9.8,
                         up: [a.sin() * b.cos(), b.sin(), a.cos() * b.cos()],
                     }
                 })

@@ -29,6 +29,7 @@ use cirrus_protocol::DeviceId;
 
 use super::fit::{gp_gradient, gp_len, pack_gp, unpack_gp, FitError, Fitted, RangeSample};
 use super::fitc::{Fitc, FitcError};
+use super::height::{fit_height, vertical_term, Height, HeightRange};
 use super::imu::{imu_term, Biases, ImuParams, ImuStep};
 use super::kernel::{Input, KernelKind};
 use super::norm;
@@ -229,6 +230,37 @@ pub struct Segment {
     pub biases: Option<Biases>,
     /// The trajectory (its starting value on input, the estimate on output).
     pub spline: Spline,
+    /// The tag's height where it is estimated ([`super::height`]; starting value on input,
+    /// the estimate on output); `None`: at [`JointParams::tag_height_m`].
+    pub height: Option<Height>,
+}
+
+impl Segment {
+    /// The tag's antenna height at `t`: estimated, or `fixed_m`.
+    pub fn height_at(&self, t: f64, fixed_m: f64) -> f64 {
+        self.height
+            .as_ref()
+            .map_or(fixed_m, |h| h.at(&self.spline, t))
+    }
+}
+
+/// Where a tag's antenna is: at a height it is told, or estimated with its trajectory.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum TagHeight {
+    /// At this height, m (a robot's antenna, a tag held level at a known height).
+    Fixed(f64),
+    /// Estimated for IMU tags (raised and lowered as they are carried), from this starting
+    /// height, m; tags with wheel odometry stay at it.
+    Estimated(f64),
+}
+
+impl TagHeight {
+    /// The height told, or the start of the estimate, m.
+    pub fn metres(self) -> f64 {
+        match self {
+            TagHeight::Fixed(h) | TagHeight::Estimated(h) => h,
+        }
+    }
 }
 
 /// How a segment's IMU samples were read from the IMU's three axes.
@@ -329,7 +361,12 @@ pub fn samples(segments: &[Segment], tag_height_m: f64) -> Vec<RangeSample> {
         .iter()
         .flat_map(|s| {
             s.ranges.iter().map(|r| RangeSample {
-                x: range_input(s.spline.at(r.t), tag_height_m, r.anchor, r.frame.as_ref()),
+                x: range_input(
+                    s.spline.at(r.t),
+                    s.height_at(r.t, tag_height_m),
+                    r.anchor,
+                    r.frame.as_ref(),
+                ),
                 z: r.z,
                 pair: r.pair,
             })
@@ -367,6 +404,27 @@ impl Problem<'_> {
             .map(|b| self.starts[s] + 3 * seg.spline.coef.len() + 3 * b.knots.len())
     }
 
+    /// Where an estimated height's coefficients sit in the parameter vector (its bias after
+    /// them): after everything else of the segment.
+    fn height_at(&self, s: usize) -> Option<usize> {
+        let seg = &self.segments[s];
+        seg.height.as_ref()?;
+        let nc = seg.spline.coef.len();
+        let imu = seg.biases.as_ref().map_or(0, |b| 3 * b.knots.len() + 2);
+        Some(self.starts[s] + 3 * nc + imu)
+    }
+
+    /// The tag's height in segment `s` at `t` from the parameter vector, with the index of
+    /// its first coefficient and the basis weights (`None`: the fixed height).
+    fn height(&self, p: &[f64], s: usize, t: f64) -> (f64, Option<(usize, [f64; 4])>) {
+        let Some(h0) = self.height_at(s) else {
+            return (self.p.tag_height_m, None);
+        };
+        let (i, w) = self.segments[s].spline.basis(t);
+        let z = (0..4).map(|k| w[k] * p[h0 + i + k]).sum();
+        (z, Some((h0 + i, w)))
+    }
+
     /// The pose of segment `s` at `t` from the parameter vector, with its basis. An IMU
     /// segment's heading adds Δθ₀ + Δb·(t − t₀): a turn of the whole trajectory, and a drift
     /// that the gyroscope's bias takes back (so its residuals do not change), moved as one
@@ -395,7 +453,8 @@ impl Problem<'_> {
         for (s, seg) in self.segments.iter().enumerate() {
             for g in &seg.ranges {
                 let (q, _, _) = self.pose(p, s, g.t);
-                let x = range_input(q, self.p.tag_height_m, g.anchor, g.frame.as_ref());
+                let (z, _) = self.height(p, s, g.t);
+                let x = range_input(q, z, g.anchor, g.frame.as_ref());
                 r.push(super::residual(g.z, &x, offsets[g.pair]));
                 xs.push(x);
             }
@@ -480,6 +539,18 @@ impl Problem<'_> {
                 &self.p.imu,
                 g,
             );
+        }
+        for (s, seg) in self.segments.iter().enumerate() {
+            let Some(h0) = self.height_at(s) else {
+                continue;
+            };
+            let nc = seg.spline.coef.len();
+            let (coef, bias) = (&p[h0..h0 + nc], p[h0 + nc]);
+            let g = grad
+                .as_deref_mut()
+                .map(|g| g[h0..=h0 + nc].split_at_mut(nc));
+            let g = g.map(|(gc, gb)| (gc, &mut gb[0]));
+            f += vertical_term(&seg.spline, coef, bias, &seg.imu, self.p.imu.acc_std, g);
         }
         f
     }
@@ -591,6 +662,60 @@ impl Problem<'_> {
         Ok(kept)
     }
 
+    /// The estimated heights refitted to the model's offsets and its noise ([`fit_height`]:
+    /// Gauss–Newton with everything else held), each kept only if the objective falls. The
+    /// heights start from the ranges alone, which read long or short by their pairs' offsets.
+    fn heights(&self, x: &mut [f64]) -> Result<(), FitcError> {
+        if (0..self.segments.len()).all(|s| self.height_at(s).is_none()) {
+            return Ok(());
+        }
+        let (xs, _) = self.inputs(x);
+        let (lam, _) = self.fitc(x).precision_parts(&xs)?;
+        let offsets = self.offsets(x).to_vec();
+        let mut n = 0;
+        for (s, seg) in self.segments.iter().enumerate() {
+            let first = n;
+            n += seg.ranges.len();
+            let Some(h0) = self.height_at(s) else {
+                continue;
+            };
+            // The spline with the heading corrections as they stand (they do not move the
+            // positions the height's fit uses).
+            let (i0, nc) = (self.starts[s], seg.spline.coef.len());
+            let spline = Spline {
+                t0: seg.spline.t0,
+                dt: seg.spline.dt,
+                coef: (0..nc)
+                    .map(|k| [x[i0 + 3 * k], x[i0 + 3 * k + 1], x[i0 + 3 * k + 2]])
+                    .collect(),
+            };
+            let ranges: Vec<HeightRange> = seg
+                .ranges
+                .iter()
+                .zip(&lam[first..n])
+                .map(|(r, l)| HeightRange {
+                    t: r.t,
+                    anchor: r.anchor,
+                    target: r.z + offsets[r.pair],
+                    weight: 1.0 / l,
+                })
+                .collect();
+            let start = Height {
+                coef: x[h0..h0 + nc].to_vec(),
+                acc_bias: x[h0 + nc],
+            };
+            let (h, _) = fit_height(&spline, &ranges, &seg.imu, self.p.imu.acc_std, start, 20);
+            let f = self.objective(x)?;
+            let mut trial = x.to_vec();
+            trial[h0..h0 + nc].copy_from_slice(&h.coef);
+            trial[h0 + nc] = h.acc_bias;
+            if self.objective(&trial).is_ok_and(|ft| ft < f) {
+                x.copy_from_slice(&trial);
+            }
+        }
+        Ok(())
+    }
+
     fn objective(&self, p: &[f64]) -> Result<f64, FitcError> {
         let (xs, r) = self.inputs(p);
         Ok(self.fitc(p).nll(&xs, &r)? + self.odometry(p, None) + self.imu(p, None))
@@ -631,6 +756,19 @@ impl Problem<'_> {
                 for k in 0..4 {
                     for d in 0..3 {
                         grad[base + 3 * k + d] += w[k] * gp[d];
+                    }
+                }
+                // The height: ∂x/∂p_z = (0, 0, −1) in the tag's frame (the heading turns x
+                // and y only), ∂ᴬx_j/∂p_z = −F_zj, ∂r/∂p_z = (a_z − p_z)/‖x‖.
+                if let (z, Some((h, hw))) = self.height(p, s, rg.t) {
+                    let mut gz = -gx[2] + gr * (rg.anchor[2] - z) / nx;
+                    if let Some(f) = rg.frame.as_ref().filter(|_| self.kind.uses_anchor_frame()) {
+                        for j in 0..3 {
+                            gz -= gx[3 + j] * f[2][j];
+                        }
+                    }
+                    for k in 0..4 {
+                        grad[h + k] += hw[k] * gz;
                     }
                 }
                 if let Some(r) = self.turn_at(s) {
@@ -740,6 +878,13 @@ pub fn refine(
             x0.extend(b.knots.iter().flatten());
             x0.extend([0.0, 0.0]);
         }
+        if let Some(h) = &s.height {
+            if h.coef.len() != s.spline.coef.len() {
+                return Err(FitError::Sample(0));
+            }
+            x0.extend(&h.coef);
+            x0.push(h.acc_bias);
+        }
     }
     let n: usize = segments.iter().map(|s| s.ranges.len()).sum();
     if n < 2 * m {
@@ -757,6 +902,9 @@ pub fn refine(
         starts,
         n,
     };
+    problem
+        .heights(&mut x0)
+        .map_err(|e| FitError::NoStart(e.to_string()))?;
     let before = problem
         .objective(&x0)
         .map_err(|e| FitError::NoStart(e.to_string()))?;
@@ -782,6 +930,7 @@ pub fn refine(
     let fitc = problem.fitc(&best);
     let offsets = problem.offsets(&best).to_vec();
     let starts = problem.starts.clone();
+    let heights: Vec<Option<usize>> = (0..segments.len()).map(|s| problem.height_at(s)).collect();
     for (s, seg) in segments.iter_mut().enumerate() {
         let k = seg.spline.coef.len();
         for (j, c) in seg.spline.coef.iter_mut().enumerate() {
@@ -806,6 +955,13 @@ pub fn refine(
             for v in &mut biases.knots {
                 v[2] -= drift;
             }
+        }
+        if let Some(h0) = heights[s] {
+            let nc = seg.spline.coef.len();
+            seg.height = Some(Height {
+                coef: best[h0..h0 + nc].to_vec(),
+                acc_bias: best[h0 + nc],
+            });
         }
     }
     let ranges = samples(&segments, p.tag_height_m);
@@ -853,6 +1009,39 @@ pub enum JointError {
         /// The knot spacing, s.
         knot_s: f64,
     },
+}
+
+/// A range's error for [`start_height`], m: noise and the tag's pattern, before any model.
+const START_RANGE_STD_M: f64 = 0.05;
+
+/// A starting height along `spline` from `ranges` and the vertical readings of `imu`
+/// ([`fit_height`] from a level `h0`; ranges weighed at [`START_RANGE_STD_M`]).
+fn start_height(
+    spline: &Spline,
+    ranges: &[TimedRange],
+    imu: &[ImuStep],
+    p: &ImuParams,
+    h0: f64,
+) -> Height {
+    let w = 1.0 / (START_RANGE_STD_M * START_RANGE_STD_M);
+    let ranges: Vec<HeightRange> = ranges
+        .iter()
+        .map(|r| HeightRange {
+            t: r.t,
+            anchor: r.anchor,
+            target: r.z,
+            weight: w,
+        })
+        .collect();
+    fit_height(
+        spline,
+        &ranges,
+        imu,
+        p.acc_std,
+        Height::level(spline, h0),
+        30,
+    )
+    .0
 }
 
 /// Knots of one trajectory at most (a day at 0.1 s is 864 000).
@@ -938,14 +1127,16 @@ fn tag_ranges(
 /// The starting trajectory of each tag with a motion sensor in `captures`, as a spline with
 /// knots every `knot_s`, with its ranges to surveyed anchors and its sensor's records over the
 /// same span. With wheel odometry the start is the range + odometry filter's settled estimates
-/// (P4 §6.3); with an IMU (and no odometry) it is [`super::imu::start`].
+/// (P4 §6.3); with an IMU (and no odometry) it is [`super::imu::start`], and with
+/// [`TagHeight::Estimated`] the IMU tags' heights start from [`start_height`].
 pub fn segments(
     captures: &[Capture],
     knot_s: f64,
-    tag_height_m: f64,
+    height: TagHeight,
     imu_params: &ImuParams,
     rng: &mut impl rand::Rng,
 ) -> Result<Segments, JointError> {
+    let tag_height_m = height.metres();
     use crate::aoa::fused::{fused_poses, FusedParams};
     use cirrus_protocol::capture::Record;
 
@@ -1003,6 +1194,7 @@ pub fn segments(
                 imu_reading: ImuReading::None,
                 biases: None,
                 spline,
+                height: None,
             });
             tags_out.push(tag);
         }
@@ -1029,7 +1221,7 @@ pub fn segments(
             }
             let ranges = tag_ranges(capture, tag, (t0, t1), &surveyed, &frames, &mut set);
             let start = |imu: &[ImuStep]| {
-                super::imu::start(&ranges, imu, tag_height_m, t0, t1, knot_s, imu_params)
+                super::imu::start(&ranges, imu, &|_| tag_height_m, t0, t1, knot_s, imu_params)
             };
             // Levelled blind first; then again with the starting trajectory's accelerations
             // taken out of the accelerometer's vertical, and started anew.
@@ -1074,7 +1266,20 @@ pub fn segments(
                     None => continue,
                 }
             }
-            let (spline, biases) = first;
+            let (mut spline, mut biases) = first;
+            let mut estimated = None;
+            if let TagHeight::Estimated(h0) = height {
+                // The height from the ranges and the vertical readings along the start, then
+                // the start again at that height, and its height once more.
+                let h = start_height(&spline, &ranges, &imu, imu_params, h0);
+                let at = |t: f64| h.at(&spline, t);
+                let Some(again) = super::imu::start(&ranges, &imu, &at, t0, t1, knot_s, imu_params)
+                else {
+                    continue;
+                };
+                (spline, biases) = again;
+                estimated = Some(start_height(&spline, &ranges, &imu, imu_params, h0));
+            }
             out.push(Segment {
                 ranges,
                 odometry: Vec::new(),
@@ -1082,6 +1287,7 @@ pub fn segments(
                 imu_reading: reading,
                 biases: Some(biases),
                 spline,
+                height: estimated,
             });
             tags_out.push(tag);
         }
@@ -1193,6 +1399,7 @@ mod tests {
             imu_reading: ImuReading::None,
             biases: None,
             spline,
+            height: None,
         }]
     }
 
@@ -1213,6 +1420,7 @@ mod tests {
                 t,
                 acc: [cs * a[0] + sn * a[1] + 0.05, -sn * a[0] + cs * a[1] - 0.03],
                 gyr: w + 0.01,
+                up: None,
             });
             t += 0.005;
         }
@@ -1280,6 +1488,95 @@ mod tests {
         check_gradient(&pr, &x, (starts[0]..n - 14).step_by(5).chain(n - 14..n));
     }
 
+    /// The IMU problem with the tag's height estimated (rising and falling by 0.2 m, its
+    /// vertical readings biased), for the tag-frame kernel and with the anchors' frames.
+    #[test]
+    fn the_estimated_heights_gradient_matches_finite_differences() {
+        let mut segments = imu_problem_data(3.0);
+        let seg = &mut segments[0];
+        for s in &mut seg.imu {
+            s.up = Some(crate::imu_level::GRAVITY_M_S2 + 0.3 * (2.0 * s.t).sin() + 0.04);
+        }
+        let nc = seg.spline.coef.len();
+        seg.height = Some(Height {
+            coef: (0..nc)
+                .map(|k| 0.1 + 0.2 * (0.3 * k as f64).sin())
+                .collect(),
+            acc_bias: 0.02,
+        });
+        let frames: Vec<Rotation> = [
+            [0.0, 0.0, 0.8],
+            [0.0, 0.2, 2.4],
+            [1.5, 0.0, -2.4],
+            [0.0, -0.3, -0.8],
+        ]
+        .into_iter()
+        .map(cirrus_protocol::capture::attitude_matrix)
+        .collect();
+        // Without vertical readings too: theirs is the larger part of the height's gradient
+        // (super::height's test checks it alone), which would hide the ranges' part.
+        for (kind, vertical) in [
+            (KernelKind::P2, false),
+            (KernelKind::P2, true),
+            (KernelKind::P1Anchor, false),
+        ] {
+            if kind.uses_anchor_frame() {
+                for r in &mut segments[0].ranges {
+                    r.frame = Some(frames[r.pair]);
+                }
+            }
+            if !vertical {
+                for s in &mut segments[0].imu {
+                    s.up = None;
+                }
+            }
+            let m = 3;
+            // A GP variance large enough that its slope in the inputs shows.
+            let mut x = vec![2.0f64.ln(), 0.5f64.ln(), 3.0f64.ln()];
+            if kind.uses_anchor_frame() {
+                x.push(0.7f64.ln());
+            }
+            x.push(0.0004f64.ln());
+            for i in 0..m {
+                let a = 1.7 * i as f64 + 0.2;
+                x.extend([2.0 * a.cos(), 2.0 * a.sin(), 0.8]);
+                if kind.uses_anchor_frame() {
+                    x.extend([1.5 * a.sin(), -2.0 * a.cos(), -0.6]);
+                }
+            }
+            x.extend([0.01, -0.02, 0.03, 0.0]);
+            assert_eq!(x.len(), gp_len(kind, m) + 4);
+            let starts = vec![x.len()];
+            let seg = &segments[0];
+            x.extend(seg.spline.coef.iter().flatten());
+            for b in &seg.biases.as_ref().unwrap().knots {
+                x.extend(b);
+            }
+            x.extend([0.03, -0.004]);
+            let h0 = x.len();
+            let h = seg.height.as_ref().unwrap();
+            x.extend(&h.coef);
+            x.push(h.acc_bias);
+            let pr = Problem {
+                kind,
+                m,
+                pairs: 4,
+                segments: &segments,
+                p: JointParams::default(),
+                starts: starts.clone(),
+                n: segments[0].ranges.len(),
+            };
+            assert_eq!(pr.height_at(0), Some(h0));
+            // A spread of the height's coefficients, its bias, and some of the rest.
+            let n = x.len();
+            let picks = (h0..n - 1)
+                .step_by(3)
+                .chain([n - 1])
+                .chain((starts[0]..h0).step_by(37));
+            check_gradient(&pr, &x, picks);
+        }
+    }
+
     #[test]
     fn the_imu_start_finds_the_heading_and_the_gyroscopes_bias() {
         // Walking speed (1 m/s on a circle of 1 m, 1 m/s² inwards), exact ranges to four
@@ -1308,12 +1605,13 @@ mod tests {
                     -sn * acc[0] + cs * acc[1] - 0.03,
                 ],
                 gyr: 1.0 + 0.01,
+                up: None,
             });
         }
         let (spline, biases) = super::super::imu::start(
             &ranges,
             &imu,
-            0.1,
+            &|_| 0.1,
             0.0,
             seconds - 0.01,
             0.1,
@@ -1363,6 +1661,7 @@ mod tests {
                         -sn * a[0] + cs * a[1] + bias[1],
                     ],
                     gyr: w + bias[2],
+                    up: None,
                 }
             })
             .collect();
@@ -1383,6 +1682,7 @@ mod tests {
             imu_reading: ImuReading::AsLevel,
             biases: Some(Biases::constant(0.0, seconds, 5.0, bias)),
             spline,
+            height: None,
         }];
         // A model that is nearly the geometric range: a small GP variance, 2 cm noise.
         let pseudo: Vec<Input> = (0..4)

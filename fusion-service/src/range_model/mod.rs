@@ -18,6 +18,7 @@ pub mod data;
 pub mod eval;
 pub mod fit;
 pub mod fitc;
+pub mod height;
 pub mod imu;
 pub mod joint;
 pub mod kernel;

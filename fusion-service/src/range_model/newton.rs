@@ -392,6 +392,7 @@ mod tests {
                     t,
                     acc: [cs * ax + sn * ay + b(0), -sn * ax + cs * ay + b(1)],
                     gyr: dth + b(2),
+                    up: None,
                 }
             })
             .collect();
