@@ -52,6 +52,10 @@ pub(crate) struct CalibrateOptions {
     pub(crate) rounds: Option<usize>,
 }
 
+/// With `--estimate-height`, anchors whose antennas span less than this in height draw a
+/// warning, m: the ranges then barely show a tag's height.
+const MIN_ANCHOR_HEIGHT_SPREAD_M: f64 = 0.5;
+
 /// Rounds without ground truth unless asked: three for the anchor-frame kernel, whose first
 /// fit, on the starting trajectory, switches its anchor term off (docs/range-model.md: on the
 /// vacuum among directional anchors −24 %, −32 %, −36 % after one, two, three rounds); one for
@@ -289,6 +293,22 @@ fn calibrate_without_truth(captures: &[PathBuf], out: &Path, o: &CalibrateOption
             }
         }
     }
+    if o.estimate_height {
+        let heights = segments
+            .iter()
+            .flat_map(|s| s.ranges.iter().map(|r| r.anchor[2]))
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), z| {
+                (lo.min(z), hi.max(z))
+            });
+        if heights.1 - heights.0 < MIN_ANCHOR_HEIGHT_SPREAD_M {
+            eprintln!(
+                "warning: --estimate-height: the anchors' antennas lie within {:.2} m of one height ({:.2}–{:.2} m); the ranges barely tell a tag's height near them, nor above from below",
+                heights.1 - heights.0,
+                heights.0,
+                heights.1
+            );
+        }
+    }
     let attitudes = anchor_attitudes(o.kernel, &pairs, &loaded, captures)?;
     let n: usize = segments.iter().map(|s| s.ranges.len()).sum();
     eprintln!(
@@ -323,6 +343,27 @@ fn calibrate_without_truth(captures: &[PathBuf], out: &Path, o: &CalibrateOption
                 theta_text(&joint.fitted.fitc)
             );
     })?;
+    for (seg, tag) in joint.segments.iter().zip(&tags) {
+        if seg.height.is_none() {
+            continue;
+        }
+        let z: Vec<f64> = seg
+            .ranges
+            .iter()
+            .map(|r| seg.height_at(r.t, o.tag_height_m))
+            .collect();
+        #[allow(clippy::cast_precision_loss)] // a count of ranges
+        let mean = z.iter().sum::<f64>() / z.len().max(1) as f64;
+        let (lo, hi) = z
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), &v| {
+                (l.min(v), h.max(v))
+            });
+        eprintln!(
+            "tag {}: its antenna's height estimated at {lo:.2}–{hi:.2} m (mean {mean:.2} m)",
+            tag.0
+        );
+    }
     let all = samples(&joint.segments, o.tag_height_m);
     let model = RangeModel::from_fit(
         &joint.fitted,

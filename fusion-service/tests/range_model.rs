@@ -344,4 +344,33 @@ fn a_tag_raised_and_lowered_gets_its_height_from_the_ranges_and_its_acceleromete
         p_est < 0.8 * p_fixed,
         "horizontal {p_est} m estimated, {p_fixed} m at a fixed height"
     );
+
+    // `calibrate-range --estimate-height` says what height it found (0.7–1.3 m here), and
+    // warns where the anchors are all at one height (hand-held-tag.toml: 0.9 m).
+    let dir = std::env::temp_dir().join(format!("cirrus-range-height-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let (c, _) = common::vacuum::write_scene_capture(&dir, "hand-held-rising", 20.0, 71);
+    let err = calibrate_without_truth(&c, &dir.join("m.json"), 1.0, &["--estimate-height"]);
+    let span = err
+        .lines()
+        .find_map(|l| {
+            l.split_once("height estimated at ")?
+                .1
+                .split_once(" m")?
+                .0
+                .split_once('–')
+        })
+        .map(|(lo, hi)| (lo.parse::<f64>(), hi.parse::<f64>()));
+    let Some((Ok(lo), Ok(hi))) = span else {
+        panic!("no height printed: {err}");
+    };
+    assert!(lo > 0.55 && lo < 0.85 && hi > 1.15 && hi < 1.45, "{err}");
+    assert!(!err.contains("warning: --estimate-height"), "{err}");
+    let (c, _) = common::vacuum::write_scene_capture(&dir, "hand-held-tag", 20.0, 71);
+    let err = calibrate_without_truth(&c, &dir.join("m2.json"), 1.0, &["--estimate-height"]);
+    assert!(
+        err.contains("warning: --estimate-height: the anchors' antennas lie within 0.00 m"),
+        "{err}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
 }
