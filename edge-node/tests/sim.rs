@@ -123,6 +123,30 @@ fn bad_scenes_name_the_key() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("handheld"), "{e}");
+    // Raised and lowered: within the room, and only by hand.
+    assert!(
+        Scene::from_toml_str(&format!("{base}{tag}height = 1.0\nheight_swing_m = 0.5\n")).is_ok()
+    );
+    for swing in [
+        "height = 1.0\nheight_swing_m = 1.6\n",
+        "height = 0.3\nheight_swing_m = 0.3\n",
+    ] {
+        let e = Scene::from_toml_str(&format!("{base}{tag}{swing}"))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("tag[0].height_swing_m") && e.contains("ceiling"),
+            "{e}"
+        );
+    }
+    let robot = tag.replace("motion = \"hand-held\"\n", "");
+    let e = Scene::from_toml_str(&format!("{base}{robot}height_swing_m = 0.2\n"))
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("tag[0].height_swing_m") && e.contains("hand-held"),
+        "{e}"
+    );
 }
 
 #[test]

@@ -149,7 +149,8 @@ enum Command {
         /// Seed of the starts and of the subset.
         #[arg(long, default_value_t = 1)]
         seed: u64,
-        /// Height of the tags' antennas above the floor, m.
+        /// Height of the tags' antennas above the floor, m (with ground truth, truth files
+        /// that give heights place the ranges at them instead).
         #[arg(long, default_value_t = 0.1)]
         tag_height: f64,
         /// Without ground truth, a tag with an IMU: its accelerometer's noise per axis and
@@ -188,7 +189,8 @@ enum Command {
         /// Ground truth per capture, in order.
         #[arg(long, required = true)]
         truth: Vec<PathBuf>,
-        /// Height of the tags' antennas above the floor, m.
+        /// Height of the tags' antennas above the floor, m (with ground truth, truth files
+        /// that give heights place the ranges at them instead).
         #[arg(long, default_value_t = 0.1)]
         tag_height: f64,
     },

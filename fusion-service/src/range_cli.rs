@@ -116,6 +116,10 @@ fn theta_text(f: &cirrus_fusion::range_model::fitc::Fitc) -> String {
     format!("θ = ({}), σ = {:.3} m", parts.join(", "), f.noise.sqrt())
 }
 
+/// Truth files whose heights (`z`) lie farther than this from `--tag-height` on average draw a
+/// warning, m: the ranges are taken at the truth's heights, a tag filter at `--tag-height`.
+const TRUTH_HEIGHT_TOLERANCE_M: f64 = 0.05;
+
 /// A capture and its tags' true poses.
 type Loaded = (Capture, BTreeMap<DeviceId, PoseTrack>);
 
@@ -137,6 +141,19 @@ fn ranges(
         let capture = load_capture(c)?;
         let text = std::fs::read_to_string(t).with_context(|| format!("{}", t.display()))?;
         let poses = read_truth(&text).with_context(|| format!("{}", t.display()))?;
+        for (tag, track) in &poses {
+            let (sum, n) = track.heights.iter().fold((0.0, 0.0), |(s, n), &(_, z)| {
+                (s + (z - tag_height_m).abs(), n + 1.0)
+            });
+            if n > 0.0 && sum / n > TRUTH_HEIGHT_TOLERANCE_M {
+                eprintln!(
+                    "warning: {}: tag {}'s true heights lie {:.2} m from --tag-height {tag_height_m} m on average; the ranges are taken at the truth's heights",
+                    t.display(),
+                    tag.0,
+                    sum / n
+                );
+            }
+        }
         let before = (set.samples.len(), set.dropped);
         add_ranges(&mut set, &capture, &poses, tag_height_m, 0.1);
         eprintln!(
@@ -343,6 +360,9 @@ fn calibrate_without_truth(captures: &[PathBuf], out: &Path, o: &CalibrateOption
                 theta_text(&joint.fitted.fitc)
             );
     })?;
+    // The model records the estimated heights' mean (to the centimetre, as the service's
+    // configuration compares it with `[tags] height_m`): the height the tag filter takes.
+    let (mut sum, mut count) = (0.0, 0usize);
     for (seg, tag) in joint.segments.iter().zip(&tags) {
         if seg.height.is_none() {
             continue;
@@ -363,7 +383,22 @@ fn calibrate_without_truth(captures: &[PathBuf], out: &Path, o: &CalibrateOption
             "tag {}: its antenna's height estimated at {lo:.2}–{hi:.2} m (mean {mean:.2} m)",
             tag.0
         );
+        sum += z.iter().sum::<f64>();
+        count += z.len();
     }
+    #[allow(clippy::cast_precision_loss)] // a count of ranges
+    let recorded_height_m = if count > 0 {
+        let mean = (100.0 * sum / count as f64).round() / 100.0;
+        eprintln!(
+            "the model records a tag height of {mean:.2} m, the estimated heights' mean: the service's [tags] height_m must match it"
+        );
+        mean
+    } else {
+        if o.estimate_height {
+            eprintln!("--estimate-height: no tag with an IMU and no odometry: no height estimated");
+        }
+        o.tag_height_m
+    };
     let all = samples(&joint.segments, o.tag_height_m);
     let model = RangeModel::from_fit(
         &joint.fitted,
@@ -375,7 +410,7 @@ fn calibrate_without_truth(captures: &[PathBuf], out: &Path, o: &CalibrateOption
             captures: captures.iter().map(|c| c.display().to_string()).collect(),
             samples: all.len(),
             nll_per_range: joint.fitted.nll / all.len() as f64,
-            tag_height_m: o.tag_height_m,
+            tag_height_m: recorded_height_m,
         },
     )?;
     model

@@ -365,6 +365,15 @@ fn a_tag_raised_and_lowered_gets_its_height_from_the_ranges_and_its_acceleromete
         panic!("no height printed: {err}");
     };
     assert!(lo > 0.55 && lo < 0.85 && hi > 1.15 && hi < 1.45, "{err}");
+    // The model records the heights' mean, which the service's [tags] height_m must match.
+    let file: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("m.json")).unwrap()).unwrap();
+    let h = file["training"]["tag_height_m"].as_f64().unwrap();
+    assert!((h - 1.0).abs() < 0.05, "recorded {h} m");
+    assert!(
+        err.contains(&format!("records a tag height of {h:.2} m")),
+        "{err}"
+    );
     assert!(!err.contains("warning: --estimate-height"), "{err}");
     let (c, _) = common::vacuum::write_scene_capture(&dir, "hand-held-tag", 20.0, 71);
     let err = calibrate_without_truth(&c, &dir.join("m2.json"), 1.0, &["--estimate-height"]);

@@ -297,6 +297,20 @@ pub fn true_trajectories(
             if let Some(path) = path {
                 s.spline = s.spline.resampled(path);
             }
+            // An estimated height starts from the truth's too (at the knots, as
+            // `Spline::sample` places them), its bias from 0.
+            let track = truth.get(&tag);
+            if let (Some(h), Some(track)) = (s.height.as_mut(), track) {
+                let (t0, dt) = (s.spline.t0, s.spline.dt);
+                for (k, c) in h.coef.iter_mut().enumerate() {
+                    #[allow(clippy::cast_precision_loss)] // a knot's index
+                    let t = t0 + (k as f64 - 1.0) * dt;
+                    if let Some(z) = track.height_at(t) {
+                        *c = z;
+                    }
+                }
+                h.acc_bias = 0.0;
+            }
             s
         })
         .collect()

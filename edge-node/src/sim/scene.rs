@@ -666,15 +666,21 @@ impl Scene {
                     ));
                 }
                 let (lo, hi) = (t.height - t.height_swing_m, t.height + t.height_swing_m);
-                if !((0.0..=1.0).contains(&t.height_swing_m)
-                    && lo >= 0.05
-                    && hi <= self.room.height)
+                if t.height_swing_m != 0.0
+                    && !((0.0..=1.0).contains(&t.height_swing_m)
+                        && lo >= 0.05
+                        && hi <= self.room.height)
                 {
                     return Err(invalid(
                         format!("tag[{i}].height_swing_m"),
                         "must lie in [0, 1] m and keep the tag between 0.05 m and the ceiling",
                     ));
                 }
+            } else if t.height_swing_m != 0.0 {
+                return Err(invalid(
+                    format!("tag[{i}].height_swing_m"),
+                    "only a hand-held tag is raised and lowered",
+                ));
             }
         }
         for (i, p) in self.people.iter().enumerate() {

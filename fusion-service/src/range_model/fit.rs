@@ -156,6 +156,14 @@ pub enum FitError {
     /// A sample is not finite, or its pair is out of range.
     #[error("bad sample {0}")]
     Sample(usize),
+    /// An estimated height that does not fit its trajectory's knots.
+    #[error("an estimated height of {coefficients} coefficients for a trajectory of {knots} knots (or a non-finite bias)")]
+    Height {
+        /// Its coefficients.
+        coefficients: usize,
+        /// The trajectory's knots.
+        knots: usize,
+    },
     /// Every start failed.
     #[error("no start converged: {0}")]
     NoStart(String),

@@ -838,6 +838,7 @@ pub fn calibrate(
 ) -> Result<Joint, FitError> {
     use rand::seq::SliceRandom;
     let mut segments = segments;
+    check_heights(&segments)?;
     let mut k = 1;
     loop {
         let mut on = samples(&segments, p.joint.tag_height_m);
@@ -854,6 +855,21 @@ pub fn calibrate(
         segments = result.segments;
         k += 1;
     }
+}
+
+/// An error unless every estimated height has a coefficient per knot of its segment's spline.
+fn check_heights(segments: &[Segment]) -> Result<(), FitError> {
+    for s in segments {
+        if let Some(h) = &s.height {
+            if h.coef.len() != s.spline.coef.len() || !h.acc_bias.is_finite() {
+                return Err(FitError::Height {
+                    coefficients: h.coef.len(),
+                    knots: s.spline.coef.len(),
+                });
+            }
+        }
+    }
+    Ok(())
 }
 
 /// Refine `start` (a model fitted to the segments' starting trajectories, whose pairs index
@@ -879,9 +895,7 @@ pub fn refine(
             x0.extend([0.0, 0.0]);
         }
         if let Some(h) = &s.height {
-            if h.coef.len() != s.spline.coef.len() {
-                return Err(FitError::Sample(0));
-            }
+            check_heights(std::slice::from_ref(s))?;
             x0.extend(&h.coef);
             x0.push(h.acc_bias);
         }
@@ -902,15 +916,13 @@ pub fn refine(
         starts,
         n,
     };
-    problem
-        .heights(&mut x0)
-        .map_err(|e| FitError::NoStart(e.to_string()))?;
     let before = problem
         .objective(&x0)
         .map_err(|e| FitError::NoStart(e.to_string()))?;
-    problem
-        .newton(&mut x0, p.newton_iters)
-        .map_err(|e| FitError::NoStart(e.to_string()))?;
+    // Estimated heights are refitted to the model first (the Gauss–Newton steps hold them).
+    let no_start = |e: FitcError| FitError::NoStart(e.to_string());
+    problem.heights(&mut x0).map_err(no_start)?;
+    problem.newton(&mut x0, p.newton_iters).map_err(no_start)?;
     let res = Executor::new(
         Problem {
             starts: problem.starts.clone(),
@@ -1271,14 +1283,17 @@ pub fn segments(
             if let TagHeight::Estimated(h0) = height {
                 // The height from the ranges and the vertical readings along the start, then
                 // the start again at that height, and its height once more.
+                // Where the second start fails, the first stays, with its height.
                 let h = start_height(&spline, &ranges, &imu, imu_params, h0);
                 let at = |t: f64| h.at(&spline, t);
-                let Some(again) = super::imu::start(&ranges, &imu, &at, t0, t1, knot_s, imu_params)
-                else {
-                    continue;
-                };
-                (spline, biases) = again;
-                estimated = Some(start_height(&spline, &ranges, &imu, imu_params, h0));
+                if let Some(again) =
+                    super::imu::start(&ranges, &imu, &at, t0, t1, knot_s, imu_params)
+                {
+                    (spline, biases) = again;
+                    estimated = Some(start_height(&spline, &ranges, &imu, imu_params, h0));
+                } else {
+                    estimated = Some(h);
+                }
             }
             out.push(Segment {
                 ranges,
@@ -1492,18 +1507,6 @@ mod tests {
     /// vertical readings biased), for the tag-frame kernel and with the anchors' frames.
     #[test]
     fn the_estimated_heights_gradient_matches_finite_differences() {
-        let mut segments = imu_problem_data(3.0);
-        let seg = &mut segments[0];
-        for s in &mut seg.imu {
-            s.up = Some(crate::imu_level::GRAVITY_M_S2 + 0.3 * (2.0 * s.t).sin() + 0.04);
-        }
-        let nc = seg.spline.coef.len();
-        seg.height = Some(Height {
-            coef: (0..nc)
-                .map(|k| 0.1 + 0.2 * (0.3 * k as f64).sin())
-                .collect(),
-            acc_bias: 0.02,
-        });
         let frames: Vec<Rotation> = [
             [0.0, 0.0, 0.8],
             [0.0, 0.2, 2.4],
@@ -1513,21 +1516,28 @@ mod tests {
         .into_iter()
         .map(cirrus_protocol::capture::attitude_matrix)
         .collect();
-        // Without vertical readings too: theirs is the larger part of the height's gradient
-        // (super::height's test checks it alone), which would hide the ranges' part.
         for (kind, vertical) in [
             (KernelKind::P2, false),
             (KernelKind::P2, true),
             (KernelKind::P1Anchor, false),
         ] {
-            if kind.uses_anchor_frame() {
-                for r in &mut segments[0].ranges {
-                    r.frame = Some(frames[r.pair]);
-                }
+            // Each case from scratch: vertical readings (biased) or none.
+            let mut segments = imu_problem_data(3.0);
+            let seg = &mut segments[0];
+            for s in &mut seg.imu {
+                s.up = vertical
+                    .then(|| crate::imu_level::GRAVITY_M_S2 + 0.3 * (2.0 * s.t).sin() + 0.04);
             }
-            if !vertical {
-                for s in &mut segments[0].imu {
-                    s.up = None;
+            let nc = seg.spline.coef.len();
+            seg.height = Some(Height {
+                coef: (0..nc)
+                    .map(|k| 0.1 + 0.2 * (0.3 * k as f64).sin())
+                    .collect(),
+                acc_bias: 0.02,
+            });
+            if kind.uses_anchor_frame() {
+                for r in &mut seg.ranges {
+                    r.frame = Some(frames[r.pair]);
                 }
             }
             let m = 3;
