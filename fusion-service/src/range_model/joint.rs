@@ -1458,6 +1458,38 @@ mod tests {
         x
     }
 
+    /// The problem of `segments` (four pairs, default parameters, one segment) for the
+    /// gradient checks.
+    fn test_problem<'a>(
+        kind: KernelKind,
+        m: usize,
+        segments: &'a [Segment],
+        starts: &[usize],
+    ) -> Problem<'a> {
+        Problem {
+            kind,
+            m,
+            pairs: 4,
+            segments,
+            p: JointParams::default(),
+            starts: starts.to_vec(),
+            n: segments[0].ranges.len(),
+        }
+    }
+
+    /// The four anchors' frames of the anchor-frame tests: each turned its own way, one tipped.
+    fn anchor_frames() -> Vec<Rotation> {
+        [
+            [0.0, 0.0, 0.8],
+            [0.0, 0.2, 2.4],
+            [1.5, 0.0, -2.4],
+            [0.0, -0.3, -0.8],
+        ]
+        .into_iter()
+        .map(cirrus_protocol::capture::attitude_matrix)
+        .collect()
+    }
+
     /// The gradient against central differences at the `picks`.
     fn check_gradient(pr: &Problem<'_>, x: &[f64], picks: impl IntoIterator<Item = usize>) {
         let g = pr.gradient(x).unwrap();
@@ -1489,15 +1521,7 @@ mod tests {
             x.extend([b[0] + 0.01 * j as f64, b[1] - 0.02, b[2] + 0.001 * j as f64]);
         }
         x.extend([0.03, -0.004]);
-        let pr = Problem {
-            kind: KernelKind::P2,
-            m,
-            pairs: 4,
-            segments: &segments,
-            p: JointParams::default(),
-            starts: starts.clone(),
-            n: segments[0].ranges.len(),
-        };
+        let pr = test_problem(KernelKind::P2, m, &segments, &starts);
         // A spread of coefficients, every bias and both turn parameters.
         let n = x.len();
         check_gradient(&pr, &x, (starts[0]..n - 14).step_by(5).chain(n - 14..n));
@@ -1507,15 +1531,7 @@ mod tests {
     /// vertical readings biased), for the tag-frame kernel and with the anchors' frames.
     #[test]
     fn the_estimated_heights_gradient_matches_finite_differences() {
-        let frames: Vec<Rotation> = [
-            [0.0, 0.0, 0.8],
-            [0.0, 0.2, 2.4],
-            [1.5, 0.0, -2.4],
-            [0.0, -0.3, -0.8],
-        ]
-        .into_iter()
-        .map(cirrus_protocol::capture::attitude_matrix)
-        .collect();
+        let frames = anchor_frames();
         for (kind, vertical) in [
             (KernelKind::P2, false),
             (KernelKind::P2, true),
@@ -1567,15 +1583,7 @@ mod tests {
             let h = seg.height.as_ref().unwrap();
             x.extend(&h.coef);
             x.push(h.acc_bias);
-            let pr = Problem {
-                kind,
-                m,
-                pairs: 4,
-                segments: &segments,
-                p: JointParams::default(),
-                starts: starts.clone(),
-                n: segments[0].ranges.len(),
-            };
+            let pr = test_problem(kind, m, &segments, &starts);
             assert_eq!(pr.height_at(0), Some(h0));
             // A spread of the height's coefficients, its bias, and some of the rest.
             let n = x.len();
@@ -1754,15 +1762,7 @@ mod tests {
         let starts = vec![x.len()];
         x.extend(segments[0].spline.coef.iter().flatten());
         for kind in [KernelKind::P1, KernelKind::P2] {
-            let pr = Problem {
-                kind,
-                m,
-                pairs: 4,
-                segments: &segments,
-                p: JointParams::default(),
-                starts: starts.clone(),
-                n: segments[0].ranges.len(),
-            };
+            let pr = test_problem(kind, m, &segments, &starts);
             // Every kernel parameter and offset, and a spread of coefficients.
             let picks = (0..4)
                 .chain(4 + 3 * m..4 + 3 * m + 4)
@@ -1777,15 +1777,7 @@ mod tests {
     #[test]
     fn the_anchor_frame_kernels_gradient_matches_finite_differences() {
         let mut segments = problem_data(3.0);
-        let frames: Vec<Rotation> = [
-            [0.0, 0.0, 0.8],
-            [0.0, 0.2, 2.4],
-            [1.5, 0.0, -2.4],
-            [0.0, -0.3, -0.8],
-        ]
-        .into_iter()
-        .map(cirrus_protocol::capture::attitude_matrix)
-        .collect();
+        let frames = anchor_frames();
         for r in &mut segments[0].ranges {
             r.frame = Some(frames[r.pair]);
         }
@@ -1813,15 +1805,7 @@ mod tests {
         assert_eq!(x.len(), gp + 4);
         let starts = vec![x.len()];
         x.extend(segments[0].spline.coef.iter().flatten());
-        let pr = Problem {
-            kind: KernelKind::P1Anchor,
-            m,
-            pairs: 4,
-            segments: &segments,
-            p: JointParams::default(),
-            starts: starts.clone(),
-            n: segments[0].ranges.len(),
-        };
+        let pr = test_problem(KernelKind::P1Anchor, m, &segments, &starts);
         // Every kernel parameter (θ3 too), the noise, both halves of two pseudo-inputs, every
         // offset, and a spread of coefficients.
         let picks = (0..5)
