@@ -46,6 +46,14 @@ pub(crate) fn at(spline: &Spline, coef: &[f64], t: f64) -> f64 {
     (0..4).map(|k| w[k] * coef[i + k]).sum()
 }
 
+/// The first coefficient's index, the basis' second derivatives and the vertical
+/// acceleration z̈ at `t` of coefficients `coef` on `spline`'s knots.
+fn vertical_acc(spline: &Spline, coef: &[f64], t: f64) -> (usize, [f64; 4], f64) {
+    let (i, _, _, ddw) = spline.basis_derivs(t);
+    let zdd = (0..4).map(|k| ddw[k] * coef[i + k]).sum();
+    (i, ddw, zdd)
+}
+
 /// −log p(vertical IMU | height) up to a constant: Σ ½((z̈ + g + b − f_up)/σ)² over the
 /// samples that read the vertical. With `grad`, its gradient is added into (coefficients,
 /// bias).
@@ -60,8 +68,7 @@ pub(crate) fn vertical_term(
     let mut f = 0.0;
     for s in steps {
         let Some(up) = s.up else { continue };
-        let (i, _, _, ddw) = spline.basis_derivs(s.t);
-        let zdd: f64 = (0..4).map(|k| ddw[k] * coef[i + k]).sum();
+        let (i, ddw, zdd) = vertical_acc(spline, coef, s.t);
         let e = (zdd + GRAVITY_M_S2 + bias - up) / acc_std;
         f += 0.5 * e * e;
         if let Some((gc, gb)) = grad.as_mut() {
@@ -210,9 +217,7 @@ fn mean_bias(spline: &Spline, coef: &[f64], steps: &[ImuStep]) -> f64 {
     let (mut sum, mut count) = (0.0, 0.0);
     for s in steps {
         let Some(up) = s.up else { continue };
-        let (i, _, _, ddw) = spline.basis_derivs(s.t);
-        let zdd: f64 = (0..4).map(|k| ddw[k] * coef[i + k]).sum();
-        sum += up - GRAVITY_M_S2 - zdd;
+        sum += up - GRAVITY_M_S2 - vertical_acc(spline, coef, s.t).2;
         count += 1.0;
     }
     if count > 0.0 {

@@ -665,9 +665,10 @@ impl Problem<'_> {
     /// The estimated heights refitted to the model's offsets and its noise ([`fit_height`]:
     /// Gauss–Newton with everything else held), each kept only if the objective falls. The
     /// heights start from the ranges alone, which read long or short by their pairs' offsets.
-    fn heights(&self, x: &mut [f64]) -> Result<(), FitcError> {
+    /// `f` is the objective at `x` on entry; returns it at `x` on exit.
+    fn heights(&self, x: &mut [f64], mut f: f64) -> Result<f64, FitcError> {
         if (0..self.segments.len()).all(|s| self.height_at(s).is_none()) {
-            return Ok(());
+            return Ok(f);
         }
         let (xs, _) = self.inputs(x);
         let (lam, _) = self.fitc(x).precision_parts(&xs)?;
@@ -705,15 +706,15 @@ impl Problem<'_> {
                 acc_bias: x[h0 + nc],
             };
             let (h, _) = fit_height(&spline, &ranges, &seg.imu, self.p.imu.acc_std, start, 20);
-            let f = self.objective(x)?;
             let mut trial = x.to_vec();
             trial[h0..h0 + nc].copy_from_slice(&h.coef);
             trial[h0 + nc] = h.acc_bias;
-            if self.objective(&trial).is_ok_and(|ft| ft < f) {
+            if let Some(ft) = self.objective(&trial).ok().filter(|ft| *ft < f) {
                 x.copy_from_slice(&trial);
+                f = ft;
             }
         }
-        Ok(())
+        Ok(f)
     }
 
     fn objective(&self, p: &[f64]) -> Result<f64, FitcError> {
@@ -921,7 +922,7 @@ pub fn refine(
         .map_err(|e| FitError::NoStart(e.to_string()))?;
     // Estimated heights are refitted to the model first (the Gauss–Newton steps hold them).
     let no_start = |e: FitcError| FitError::NoStart(e.to_string());
-    problem.heights(&mut x0).map_err(no_start)?;
+    problem.heights(&mut x0, before).map_err(no_start)?;
     problem.newton(&mut x0, p.newton_iters).map_err(no_start)?;
     let res = Executor::new(
         Problem {
