@@ -1,7 +1,9 @@
 //! Tracking accuracy, thesis mode against default mode, over the simulated scenes: the table of
 //! the README. `cargo bench -p cirrus-tests --bench tracking` (optionally followed by `--`
 //! and scene file names of `edge-node/scenes/`); `CIRRUS_SEEDS=N` runs N seeds per scene
-//! instead of 3 (the scene's seed and the N − 1 after it).
+//! instead of 3 (the scene's seed and the N − 1 after it). Tuning runs: `CIRRUS_SEED_FROM=100`
+//! starts the seeds there instead (the tuning seeds 100–111 of docs/fusion.md), and
+//! `CIRRUS_MODES=default` runs only that mode.
 
 // Printing the table is this program's purpose.
 #![allow(clippy::print_stdout)]
@@ -28,6 +30,15 @@ fn main() {
     let seconds = 60.0;
     let converge = 10.0;
     let n: u64 = env_or("CIRRUS_SEEDS", 3u64).max(1);
+    let seed_from: Option<u64> = std::env::var("CIRRUS_SEED_FROM").ok().map(|s| {
+        s.parse()
+            .expect("CIRRUS_SEED_FROM: a seed (an unsigned integer)")
+    });
+    let modes = std::env::var("CIRRUS_MODES").unwrap_or_else(|_| "thesis,default".into());
+    let modes: Vec<&str> = modes.split(',').map(str::trim).collect();
+    if let Some(bad) = modes.iter().find(|m| !["thesis", "default"].contains(m)) {
+        panic!("CIRRUS_MODES: {bad:?} is not a mode (thesis, default)");
+    }
     println!(
         "{seconds} s per scene and seed, {n} seeds, scored at 10 Hz after {converge} s; errors in metres; tracks = distinct ids over the {n} runs"
     );
@@ -41,7 +52,7 @@ fn main() {
         .filter(|s| picked.is_empty() || picked.contains(s))
     {
         let sc = scene(&name);
-        for mode in ["thesis", "default"] {
+        for &mode in &modes {
             let started = std::time::Instant::now();
             // Each mode runs the edge filters it was measured with (thesis: Table 1; default:
             // profile "tracking"); CIRRUS_TRACKER appends TOML to the default mode's
@@ -50,7 +61,8 @@ fn main() {
                 "default" => std::env::var("CIRRUS_TRACKER").unwrap_or_default(),
                 _ => String::new(),
             };
-            let seeds: Vec<u64> = (0..n).map(|k| sc.seed + k).collect();
+            let first = seed_from.unwrap_or(sc.seed);
+            let seeds: Vec<u64> = (0..n).map(|k| first + k).collect();
             let s = evaluate_seeds(
                 &sc,
                 &config_for(&sc, mode, &extra),
