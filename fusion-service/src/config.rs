@@ -166,6 +166,7 @@ struct RawTags {
     aoa_tempering: Option<f64>,
     aoa_evidence_hz: Option<f64>,
     height_m: Option<f64>,
+    estimate_height: Option<bool>,
     anchor_height_m: Option<f64>,
     min_accuracy: Option<f64>,
     range_model: Option<std::path::PathBuf>,
@@ -576,6 +577,10 @@ fn build(raw: Raw, file: Option<&Path>, flags: &Overrides) -> Result<Config, Con
                 return Err(in_file("tags.height_m", "must lie in 0..=3 m".into()));
             }
             core.tags.height_m = h;
+        }
+        // IMU tags: the height estimated about `height_m` (a phone raised and lowered).
+        if t.estimate_height == Some(true) {
+            core.tags.imu_filter.height = Some(crate::imu_tag_filter::ImuHeightParams::default());
         }
         if let Some(h) = t.anchor_height_m {
             if !(h.is_finite() && (0.0..=10.0).contains(&h)) {
@@ -1013,5 +1018,23 @@ mod tests {
         assert_eq!(f.aoa_floor, imu.aoa_floor);
         assert_eq!(f.aoa_evidence_hz, imu.aoa_evidence_hz);
         assert_eq!(f.use_aoa, imu.use_aoa);
+        assert_eq!(imu.height, None);
+    }
+
+    #[test]
+    fn an_imu_tags_height_is_estimated_when_asked() {
+        let text = "site = \"lab\"\n[tags]\nids = [9]\nheight_m = 1.0\nestimate_height = true\n";
+        let c = Config::from_toml_str(text, None, &Overrides::default()).unwrap();
+        assert_eq!(c.core.tags.height_m, 1.0);
+        assert_eq!(
+            c.core.tags.imu_filter.height,
+            Some(crate::imu_tag_filter::ImuHeightParams::default())
+        );
+        let off = text.replace("true", "false");
+        let c = Config::from_toml_str(&off, None, &Overrides::default()).unwrap();
+        assert_eq!(c.core.tags.imu_filter.height, None);
+        let bad = text.replace("true", "1");
+        let e = Config::from_toml_str(&bad, None, &Overrides::default()).unwrap_err();
+        assert!(e.to_string().contains("estimate_height"), "{e}");
     }
 }

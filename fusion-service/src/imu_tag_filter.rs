@@ -5,8 +5,11 @@
 //! estimated, which a particle filter over (x, y, θ) cannot do (a first try, with the biases
 //! as noise, kept the position but lost the heading by 21–99°: docs/range-model.md).
 //!
-//! - **State**: x = (p_x, p_y, v_x, v_y, θ, b_ax, b_ay, b_g): position and velocity in the
-//!   room's frame, heading, the accelerometer's x and y biases and the gyroscope's z bias.
+//! - **State**: x = (p_x, p_y, v_x, v_y, θ, b_ax, b_ay, b_g, l_x, l_y, z, v_z, b_up):
+//!   position and velocity in the room's frame, heading, the accelerometer's x and y biases,
+//!   the gyroscope's z bias, the levelling's error; with [`ImuHeightParams`], the antenna's
+//!   height above the one the ranges are given for, its vertical velocity and the vertical
+//!   reading's bias (z̈ = f_up − g − b_up; without, the three stay 0).
 //! - **Process** (every IMU sample, the previous sample held): the IMU as in
 //!   [`crate::range_model::imu`] — specific force a = Rᵀ(θ)·p̈ + b_a along the tag's x and y,
 //!   angular rate ω = θ̇ + b_g — inverted: p̈ = R(θ)·(a − b_a), θ̇ = ω − b_g; the sensor's
@@ -15,7 +18,7 @@
 //!   unmodelled acceleration is `no_imu_acc`.
 //! - **Range update** (extended Kalman): the slant range ‖p − p_A‖ with the measurement's std,
 //!   or with a range model (thesis P1/P2, [`RangeExpectation`]) its pose-dependent mean μ(x, y,
-//!   θ) (Jacobian by central differences) and std σ(pose) times `range_model_inflation`.
+//!   θ, z) (Jacobian by central differences) and std σ(pose) times `range_model_inflation`.
 //!   Innovations beyond `gate` standard deviations are not applied (a range through the body).
 //! - **Start**: ranges alone do not show the heading. Once ranges from `min_anchors` anchors
 //!   span `init_window_s`, a least-squares fit of a position and a velocity over them starts
@@ -48,9 +51,9 @@ use crate::imu_level::{Leveller, RawImu};
 use crate::range_model::imu::{ImuParams, ImuStep};
 use crate::tag_tracker::{wrap_pi, RangeExpectation, TagEstimate};
 
-type State = SVector<f64, 10>;
-type Cov = SMatrix<f64, 10, 10>;
-type Row = SMatrix<f64, 1, 10>;
+type State = SVector<f64, 13>;
+type Cov = SMatrix<f64, 13, 13>;
+type Row = SMatrix<f64, 1, 13>;
 
 const PX: usize = 0;
 const PY: usize = 1;
@@ -63,6 +66,43 @@ const BG: usize = 7;
 /// The levelling's error, as the acceleration it adds in the room's frame (x, y).
 const LX: usize = 8;
 const LY: usize = 9;
+/// With [`ImuHeightParams`]: the antenna's height above the one the ranges are given for (the
+/// setup's tag height), its vertical velocity and the vertical reading's bias. Without, they
+/// stay 0 with no variance.
+const PZ: usize = 10;
+const VZ: usize = 11;
+const BUP: usize = 12;
+
+/// The tag's height estimated with its pose ([`ImuFilterParams::height`]): a phone raised
+/// and lowered as it is carried. Ranges to anchors at different heights see the height; the
+/// IMU's vertical specific force (gravity plus the vertical acceleration, less a bias in the
+/// state) carries it between them, as in the calibration's [`crate::range_model::height`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ImuHeightParams {
+    /// Prior standard deviation of the height about the setup's, m.
+    pub start_std_m: f64,
+    /// … of the vertical velocity, m/s.
+    pub start_vel_std: f64,
+    /// … of the vertical reading's bias, m/s².
+    pub bias0: f64,
+    /// Vertical acceleration the vertical reading does not explain, white, m/s² per √Hz.
+    pub unmodelled_acc: f64,
+    /// Vertical acceleration without a vertical reading (no recent IMU sample, or one that
+    /// gives none), white, m/s² per √Hz: the height then follows the ranges alone.
+    pub no_up_acc: f64,
+}
+
+impl Default for ImuHeightParams {
+    fn default() -> Self {
+        Self {
+            start_std_m: 0.3,
+            start_vel_std: 0.3,
+            bias0: 0.2,
+            unmodelled_acc: 0.1,
+            no_up_acc: 0.5,
+        }
+    }
+}
 
 /// Parameters of [`ImuTagFilter`].
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -164,6 +204,9 @@ pub struct ImuFilterParams {
     /// another way) puts its mass away from the angle ranges and IMU say; its AOA then only
     /// scores, and moves nothing, until the average is back above the threshold.
     pub aoa_agreement: AgreementParams,
+    /// Estimate the tag's height with its pose; `None`: the height is the setup's (each
+    /// range's `height_m` is the anchor's height above the tag's antenna).
+    pub height: Option<ImuHeightParams>,
 }
 
 impl Default for ImuFilterParams {
@@ -205,6 +248,7 @@ impl Default for ImuFilterParams {
             aoa_agreement: AgreementParams::default(),
             aoa_tempering: 1.0,
             aoa_max_prior_std_rad: 45f64.to_radians(),
+            height: None,
         }
     }
 }
@@ -429,6 +473,15 @@ impl ImuTagFilter {
         self.best().map(|h| [h.x[VX], h.x[VY]])
     }
 
+    /// With [`ImuHeightParams`], the best hypothesis' height of the antenna above the one
+    /// the ranges are given for and its standard deviation, m; `None` before the start or
+    /// when the height is held.
+    pub fn raised(&self) -> Option<(f64, f64)> {
+        self.p.height?;
+        self.best()
+            .map(|h| (h.x[PZ], h.p[(PZ, PZ)].max(0.0).sqrt()))
+    }
+
     /// Feed one input; the estimate after it, once started.
     pub fn update(&mut self, input: ImuInput<'_>) -> Option<TagEstimate> {
         match input {
@@ -534,6 +587,7 @@ impl ImuTagFilter {
             heading: wrap_pi(b.x[TH]),
             pos_std_m: (c[0][0] + c[1][1]).sqrt(),
             heading_std_rad: c[2][2].sqrt(),
+            raised_m: self.p.height.map(|_| b.x[PZ]),
         })
     }
 
@@ -632,6 +686,11 @@ impl ImuTagFilter {
                 p[(BAX, BAX)] = self.p.acc_bias0.powi(2);
                 p[(BAY, BAY)] = self.p.acc_bias0.powi(2);
                 p[(BG, BG)] = self.p.gyr_bias0.powi(2);
+                if let Some(hp) = self.p.height {
+                    p[(PZ, PZ)] = hp.start_std_m.powi(2);
+                    p[(VZ, VZ)] = hp.start_vel_std.powi(2);
+                    p[(BUP, BUP)] = hp.bias0.powi(2);
+                }
                 if self.leveller.is_some() {
                     level_err_prior(&mut p, self.p.level_err0.powi(2));
                 }
@@ -680,6 +739,7 @@ impl ImuTagFilter {
             .estimate()
             .is_some_and(|e| e.heading_std_rad < self.p.range_model_max_heading_std_rad);
         let model = model.filter(|_| settled && sure);
+        let with_height = self.p.height.is_some();
         let best = self.best_index();
         let gate2 = self.p.gate * self.p.gate;
         let decay = 1.0 / self.p.lost_window.max(1.0);
@@ -687,28 +747,38 @@ impl ImuTagFilter {
             let (expected, jac, r_var) = match model {
                 Some(m) => {
                     let pose = [h.x[PX], h.x[PY], h.x[TH]];
-                    let (mu, s) = m.expect(pose);
+                    let raised = h.x[PZ];
+                    let (mu, s) = m.expect(pose, raised);
                     let mut jac = Row::zeros();
+                    let step = 1e-4;
                     for (d, idx) in [PX, PY, TH].into_iter().enumerate() {
-                        let step = 1e-4;
                         let (mut up, mut down) = (pose, pose);
                         up[d] += step;
                         down[d] -= step;
-                        jac[idx] = (m.expect(up).0 - m.expect(down).0) / (2.0 * step);
+                        jac[idx] =
+                            (m.expect(up, raised).0 - m.expect(down, raised).0) / (2.0 * step);
+                    }
+                    if with_height {
+                        jac[PZ] = (m.expect(pose, raised + step).0
+                            - m.expect(pose, raised - step).0)
+                            / (2.0 * step);
                     }
                     (mu, jac, (s * self.p.range_model_inflation).powi(2))
                 }
                 None => {
                     let (dx, dy) = (h.x[PX] - anchor[0], h.x[PY] - anchor[1]);
+                    // The anchor's height above the antenna, which the state may have raised.
+                    let dz = height_m - h.x[PZ];
                     // Non-finite states give a non-finite r (max would hide a NaN).
-                    let r = if dx.is_finite() && dy.is_finite() {
-                        dx.hypot(dy).hypot(height_m).max(1e-6)
+                    let r = if dx.is_finite() && dy.is_finite() && dz.is_finite() {
+                        dx.hypot(dy).hypot(dz).max(1e-6)
                     } else {
                         f64::NAN
                     };
                     let mut jac = Row::zeros();
                     jac[PX] = dx / r;
                     jac[PY] = dy / r;
+                    jac[PZ] = -dz / r;
                     if std_m.is_nan() || std_m <= 0.0 {
                         continue;
                     }
@@ -910,9 +980,9 @@ fn propagate(
     f[(PX, VX)] = dt;
     f[(PY, VY)] = dt;
     let mut q = Cov::zeros();
-    let white_acc = |q: &mut Cov, density2: f64| {
-        // Continuous white acceleration of `density2` (m²/s³) per axis.
-        for (pi, vi) in [(PX, VX), (PY, VY)] {
+    let white_acc = |q: &mut Cov, density2: f64, axes: &[(usize, usize)]| {
+        // Continuous white acceleration of `density2` (m²/s³) on each (position, velocity).
+        for &(pi, vi) in axes {
             q[(pi, pi)] += density2 * dt.powi(3) / 3.0;
             q[(pi, vi)] += density2 * dt.powi(2) / 2.0;
             q[(vi, pi)] += density2 * dt.powi(2) / 2.0;
@@ -949,15 +1019,35 @@ fn propagate(
             f[(TH, BG)] = -dt;
             // The sensor's white noise: its per-sample variance over a sample period.
             let acc2 = p.imu.acc_std.powi(2) * sample_dt + p.unmodelled_acc.powi(2);
-            white_acc(&mut q, acc2);
+            white_acc(&mut q, acc2, &[(PX, VX), (PY, VY)]);
             q[(TH, TH)] += (p.imu.gyr_std.powi(2) * sample_dt + p.unmodelled_turn.powi(2)) * dt;
         }
         None => {
             x[PX] += x[VX] * dt;
             x[PY] += x[VY] * dt;
-            white_acc(&mut q, p.no_imu_acc.powi(2));
+            white_acc(&mut q, p.no_imu_acc.powi(2), &[(PX, VX), (PY, VY)]);
             q[(TH, TH)] += p.no_imu_turn.powi(2) * dt;
         }
+    }
+    if let Some(hp) = p.height {
+        // z̈ = f_up − g − b_up with a vertical reading; the vertical velocity held without.
+        f[(PZ, VZ)] = dt;
+        match imu.and_then(|s| s.up) {
+            Some(up) => {
+                let az = up - crate::imu_level::GRAVITY_M_S2 - x[BUP];
+                x[PZ] += x[VZ] * dt + 0.5 * dt * dt * az;
+                x[VZ] += az * dt;
+                f[(PZ, BUP)] = -0.5 * dt * dt;
+                f[(VZ, BUP)] = -dt;
+                let acc2 = p.imu.acc_std.powi(2) * sample_dt + hp.unmodelled_acc.powi(2);
+                white_acc(&mut q, acc2, &[(PZ, VZ)]);
+            }
+            None => {
+                x[PZ] += x[VZ] * dt;
+                white_acc(&mut q, hp.no_up_acc.powi(2), &[(PZ, VZ)]);
+            }
+        }
+        q[(BUP, BUP)] += p.imu.acc_bias_walk.powi(2) * dt;
     }
     q[(BAX, BAX)] += p.imu.acc_bias_walk.powi(2) * dt;
     q[(BAY, BAY)] += p.imu.acc_bias_walk.powi(2) * dt;
@@ -1195,10 +1285,10 @@ mod tests {
     }
 
     impl RangeExpectation for Exact {
-        fn expect(&self, pose: [f64; 3]) -> (f64, f64) {
+        fn expect(&self, pose: [f64; 3], raised_m: f64) -> (f64, f64) {
             let r = (pose[0] - self.anchor[0])
                 .hypot(pose[1] - self.anchor[1])
-                .hypot(HEIGHT);
+                .hypot(HEIGHT - raised_m);
             (r + bias(pose, self.anchor), 0.03)
         }
     }
@@ -1431,6 +1521,104 @@ mod tests {
         );
     }
 
+    /// The tag's height above 1.0 m, and its vertical acceleration, at `t`: ±0.3 m, period
+    /// 5.7 s (a phone raised and lowered as it is carried).
+    fn rising(t: f64) -> (f64, f64) {
+        let w = TAU / 5.7;
+        (0.3 * (w * t).sin(), -0.3 * w * w * (w * t).sin())
+    }
+
+    /// The vertical reading's bias, m/s².
+    const UP_BIAS: f64 = 0.06;
+
+    /// 30 s of the walk of [`run`] (level IMU, unbiased ranges) with the tag [`rising`], the
+    /// anchors' antennas alternately 0.7 m below and 1.2 m above its mean height (0.3 and
+    /// 2.2 m over a floor); the IMU's vertical specific force given (`UP_BIAS`, 0.05 m/s²
+    /// noise) when `with_up`. Position and height RMSE after 10 s, and the filter.
+    #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)] // sample counts
+    fn run_rising(p: ImuFilterParams, with_up: bool) -> (f64, f64, ImuTagFilter) {
+        let mut rng = Pcg64Mcg::seed_from_u64(11);
+        let mut n = || -> f64 { StandardNormal.sample(&mut rng) };
+        let walk = Walk::new(0.7);
+        let heights = [-0.7, 1.2, -0.7, 1.2, 1.2];
+        let mut f = ImuTagFilter::new(p);
+        let (mut se_p, mut se_z, mut k) = (0.0, 0.0, 0usize);
+        for i in 0..6000 {
+            let t = f64::from(i) / 200.0;
+            let (pos, _, acc, th, dth) = walk.at(t);
+            let (z, az) = rising(t);
+            let (s, c) = th.sin_cos();
+            f.update(ImuInput::Imu(ImuStep {
+                t,
+                acc: [
+                    c * acc[0] + s * acc[1] + BIAS[0] + 0.05 * n(),
+                    -s * acc[0] + c * acc[1] + BIAS[1] + 0.05 * n(),
+                ],
+                gyr: dth + BIAS[2] + 0.005 * n(),
+                up: with_up.then(|| az + crate::imu_level::GRAVITY_M_S2 + UP_BIAS + 0.05 * n()),
+            }));
+            if i % 2 == 1 {
+                let a = (i / 2) as usize % ANCHORS.len();
+                let anchor = ANCHORS[a];
+                let r = (pos[0] - anchor[0])
+                    .hypot(pos[1] - anchor[1])
+                    .hypot(heights[a] - z)
+                    + 0.03 * n();
+                let e = f.update(ImuInput::Range {
+                    t,
+                    anchor,
+                    range_m: r,
+                    std_m: 0.1,
+                    height_m: heights[a],
+                    model: None,
+                });
+                if let (Some(e), true) = (e, t >= 10.0) {
+                    se_p += (e.x - pos[0]).powi(2) + (e.y - pos[1]).powi(2);
+                    let raised = f.raised().map_or(0.0, |r| r.0);
+                    se_z += (raised - z).powi(2);
+                    k += 1;
+                }
+            }
+        }
+        let k = k.max(1) as f64;
+        ((se_p / k).sqrt(), (se_z / k).sqrt(), f)
+    }
+
+    #[test]
+    fn a_tag_raised_and_lowered_is_tracked_with_its_height() {
+        let held = ImuFilterParams::default();
+        let estimated = ImuFilterParams {
+            height: Some(ImuHeightParams::default()),
+            ..held
+        };
+        let (pos_held, z_held, f) = run_rising(held, true);
+        assert!(f.raised().is_none());
+        let (pos, z, f) = run_rising(estimated, true);
+        let (pos_ranges, z_ranges, _) = run_rising(estimated, false);
+        // Held at its mean, the height is off by the swing's RMS (0.21 m), and a range's
+        // error of up to 0.3·|Δz|/r pulls the position off.
+        assert!((z_held - 0.3 / 2f64.sqrt()).abs() < 0.01, "{z_held}");
+        // Estimated, the height is found to a few cm and the position is as good as with a
+        // tag at a constant height (3 cm of range noise over five anchors; measured 1.2 cm
+        // against 6.9 cm held, height 1.1 cm).
+        assert!(z < 0.02, "height RMSE {z} m");
+        assert!(
+            pos < 0.02 && pos < 0.3 * pos_held,
+            "{pos} m, held {pos_held} m"
+        );
+        let (raised, std) = f.raised().expect("started");
+        let truth = rising(29.995).0;
+        assert!(
+            (raised - truth).abs() < 3.0 * std + 0.01,
+            "{raised} ± {std} vs {truth}"
+        );
+        assert!((f.best().unwrap().x[BUP] - UP_BIAS).abs() < 0.02);
+        // Without the vertical reading the ranges alone follow the height, less well
+        // (measured 2.2 cm).
+        assert!(z_ranges < 0.04 && z_ranges > z, "{z_ranges} m");
+        assert!(pos_ranges < 0.5 * pos_held, "{pos_ranges} m");
+    }
+
     #[test]
     fn a_range_model_removes_a_pose_dependent_bias() {
         let walk = Walk::new(0.4);
@@ -1630,7 +1818,7 @@ mod tests {
     struct Broken;
 
     impl RangeExpectation for Broken {
-        fn expect(&self, _: [f64; 3]) -> (f64, f64) {
+        fn expect(&self, _: [f64; 3], _: f64) -> (f64, f64) {
             (f64::NAN, 0.03)
         }
     }

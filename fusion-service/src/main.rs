@@ -193,6 +193,10 @@ enum Command {
         /// that give heights place the ranges at them instead).
         #[arg(long, default_value_t = 0.1)]
         tag_height: f64,
+        /// Tags with an IMU and no odometry: the tag filter estimates their antenna's height
+        /// (about --tag-height), as the service does with `[tags] estimate_height`.
+        #[arg(long)]
+        estimate_height: bool,
     },
 }
 
@@ -352,7 +356,14 @@ fn main() -> ExitCode {
             captures,
             truth,
             tag_height,
-        } => exit(range_cli::eval_range(&model, &captures, &truth, tag_height)),
+            estimate_height,
+        } => exit(range_cli::eval_range(
+            &model,
+            &captures,
+            &truth,
+            tag_height,
+            estimate_height,
+        )),
         Command::Eval {
             capture,
             config,

@@ -427,6 +427,7 @@ pub(crate) fn eval_range(
     captures: &[PathBuf],
     truth: &[PathBuf],
     tag_height_m: f64,
+    estimate_height: bool,
 ) -> Result<()> {
     let m = RangeModel::load(model).with_context(|| format!("{}", model.display()))?;
     let (set, loaded) = ranges(captures, truth, tag_height_m)?;
@@ -476,7 +477,10 @@ pub(crate) fn eval_range(
     );
     let filter = TagParams::default();
     let plain = cirrus_fusion::imu_tag_filter::ImuTrackSetup::new(
-        cirrus_fusion::imu_tag_filter::ImuFilterParams::default(),
+        cirrus_fusion::imu_tag_filter::ImuFilterParams {
+            height: estimate_height.then(cirrus_fusion::imu_tag_filter::ImuHeightParams::default),
+            ..Default::default()
+        },
         tag_height_m,
     );
     let with_model = cirrus_fusion::imu_tag_filter::ImuTrackSetup {
@@ -524,14 +528,20 @@ pub(crate) fn eval_range(
                 );
                 continue;
             }
+            let height = |r: &cirrus_fusion::range_model::eval::TagRmse| {
+                r.height_m
+                    .map_or(String::new(), |z| format!(" (height {z:.3} m)"))
+            };
             println!(
-                "  {} tag {} ({kind}): without the model {:.3} m / {:.1}°, with it {:.3} m / {:.1}°",
+                "  {} tag {} ({kind}): without the model {:.3} m / {:.1}°{}, with it {:.3} m / {:.1}°{}",
                 path.display(),
                 tag.0,
                 without.pos_m,
                 without.heading_rad.to_degrees(),
+                height(&without),
                 with.pos_m,
-                with.heading_rad.to_degrees()
+                with.heading_rad.to_degrees(),
+                height(&with)
             );
         }
     }

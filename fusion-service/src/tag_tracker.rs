@@ -169,8 +169,10 @@ pub enum TagInput<'a> {
 /// A pose-dependent range model for one tag–anchor pair (thesis P1/P2): the range a tag at
 /// `pose` (x, y, heading) should measure, and that measurement's standard deviation.
 pub trait RangeExpectation: std::fmt::Debug {
-    /// (expected range, standard deviation), m.
-    fn expect(&self, pose: [f64; 3]) -> (f64, f64);
+    /// (expected range, standard deviation), m, with the tag's antenna `raised_m` above the
+    /// height the pair was set up for (0 for a tag held at it; the range + IMU filter's
+    /// estimated height, [`crate::imu_tag_filter::ImuHeightParams`]).
+    fn expect(&self, pose: [f64; 3], raised_m: f64) -> (f64, f64);
 }
 
 /// The filter's estimate.
@@ -188,6 +190,10 @@ pub struct TagEstimate {
     pub pos_std_m: f64,
     /// Circular standard deviation of the heading, rad.
     pub heading_std_rad: f64,
+    /// Where the filter estimates the height ([`crate::imu_tag_filter::ImuHeightParams`]):
+    /// the antenna's height above the one its ranges are given for, m; `None` where it is
+    /// held there.
+    pub raised_m: Option<f64>,
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -329,7 +335,7 @@ impl TagTracker {
                 match model {
                     Some(m) if usable => self.weigh(rng, |q| {
                         // The density, not just the exponent: σ differs between particles.
-                        let (mu, s) = m.expect([q.x, q.y, q.th]);
+                        let (mu, s) = m.expect([q.x, q.y, q.th], 0.0);
                         let log_density = -(mu - range_m).powi(2) / (2.0 * s * s) - s.ln();
                         (kappa * log_density).exp()
                     }),
@@ -444,6 +450,7 @@ impl TagTracker {
             heading: ss.atan2(sc),
             pos_std_m: var.sqrt(),
             heading_std_rad: (-2.0 * r.ln()).sqrt(),
+            raised_m: None,
         }
     }
 
@@ -694,7 +701,7 @@ mod tests {
     }
 
     impl RangeExpectation for Biased {
-        fn expect(&self, pose: [f64; 3]) -> (f64, f64) {
+        fn expect(&self, pose: [f64; 3], _: f64) -> (f64, f64) {
             let r = (pose[0] - self.anchor[0]).hypot(pose[1] - self.anchor[1]);
             (r + self.bias, self.std)
         }

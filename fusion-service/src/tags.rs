@@ -415,9 +415,10 @@ impl Tags {
         }
     }
 
-    /// The pose of every tag heard from within `stale_s` of `t`, and the filter it is from
-    /// (`"particles"` or `"imu"`).
-    fn poses_from(&self, t: f64) -> Vec<(TagPose, &'static str)> {
+    /// The pose of every tag heard from within `stale_s` of `t`, the filter it is from
+    /// (`"particles"` or `"imu"`) and, where that filter estimates it (`estimate_height`),
+    /// the antenna's height above the floor.
+    fn poses_from(&self, t: f64) -> Vec<(TagPose, &'static str, Option<f64>)> {
         self.tags
             .iter()
             .filter(|(_, s)| t - s.last_input <= self.p.stale_s)
@@ -441,6 +442,7 @@ impl Tags {
                         cov,
                     },
                     from,
+                    e.raised_m.map(|r| self.p.height_m + r),
                 )
             })
             .collect()
@@ -448,7 +450,7 @@ impl Tags {
 
     /// The pose of every tag heard from within `stale_s` of `t`.
     pub fn poses(&self, t: f64) -> Vec<TagPose> {
-        self.poses_from(t).into_iter().map(|(p, _)| p).collect()
+        self.poses_from(t).into_iter().map(|(p, ..)| p).collect()
     }
 
     /// `state/tags`: every tag's pose, and whether a model is loaded.
@@ -456,7 +458,13 @@ impl Tags {
         let tags: Vec<Value> = self
             .poses_from(t)
             .iter()
-            .map(|(p, from)| json!({"id": p.tag.0, "t": p.t, "x": p.x, "y": p.y, "heading": p.heading_rad, "cov": p.cov, "filter": from}))
+            .map(|(p, from, z)| {
+                let mut v = json!({"id": p.tag.0, "t": p.t, "x": p.x, "y": p.y, "heading": p.heading_rad, "cov": p.cov, "filter": from});
+                if let Some(z) = z {
+                    v["z"] = json!(z);
+                }
+                v
+            })
             .collect();
         let c = self.counts;
         let model = self.net.as_ref().map(|n| {
@@ -497,17 +505,23 @@ mod tests {
     /// Tag 9 walking along +x at 0.5 m/s from (1, 2) for `seconds`: IMU samples at 200 Hz
     /// (level, facing +x, at rest but for a bias), a range to each anchor every 40 ms, and
     /// with `odometry` wheel odometry every 15 ms too. The tags and the tag's true position.
-    #[allow(clippy::cast_possible_truncation)] // the mesh's f32 fields
     fn walk(seconds: f64, odometry: bool) -> (Tags, [f64; 2]) {
-        let mut rng = Pcg64Mcg::seed_from_u64(3);
-        let mut tags = Tags::new(
+        walk_with(
+            seconds,
+            odometry,
             TagsParams {
                 ids: vec![DeviceId(9)],
                 height_m: 0.0,
                 ..TagsParams::default()
             },
-            None,
-        );
+        )
+    }
+
+    /// [`walk`] with the tags' parameters `p`.
+    #[allow(clippy::cast_possible_truncation)] // the mesh's f32 fields
+    fn walk_with(seconds: f64, odometry: bool, p: TagsParams) -> (Tags, [f64; 2]) {
+        let mut rng = Pcg64Mcg::seed_from_u64(3);
+        let mut tags = Tags::new(p, None);
         tags.set_area(Area {
             min: [-0.5, -0.5],
             max: [4.5, 4.5],
@@ -566,6 +580,22 @@ mod tests {
         let s = tags.state(6.0, "home");
         assert_eq!(s["tags"][0]["filter"], "imu", "{s}");
         assert_eq!(s["updates"]["imu"], 1200, "{s}");
+        // The height is reported only where the filter estimates it (about `height_m`). The
+        // walk's ranges are horizontal distances to anchors on the floor: the antenna is on
+        // the floor too, not at the 0.5 m the filter starts from.
+        assert!(s["tags"][0].get("z").is_none(), "{s}");
+        let estimating = TagsParams {
+            ids: vec![DeviceId(9)],
+            height_m: 0.5,
+            imu_filter: ImuFilterParams {
+                height: Some(crate::imu_tag_filter::ImuHeightParams::default()),
+                ..ImuFilterParams::default()
+            },
+            ..TagsParams::default()
+        };
+        let s = walk_with(6.0, false, estimating).0.state(6.0, "home");
+        let z = s["tags"][0]["z"].as_f64().expect("a height");
+        assert!(z.abs() < 0.15, "{s}");
         let p = &tags.poses(6.0)[0];
         assert!(
             (p.x - pos[0]).hypot(p.y - pos[1]) < 0.05,

@@ -375,6 +375,50 @@ fn a_tag_raised_and_lowered_gets_its_height_from_the_ranges_and_its_acceleromete
         "{err}"
     );
     assert!(!err.contains("warning: --estimate-height"), "{err}");
+    // `eval-range --estimate-height`: the tag filter estimates the height too, on a held-out
+    // capture, and follows the tag closer than held at 1.0 m (measured: 0.043 and 0.022 m
+    // without and with the model, height 0.108 and 0.051 m off; held, 0.067 and 0.063 m).
+    let (held, held_truth) =
+        common::vacuum::write_scene_capture(&dir, "hand-held-rising", 25.0, 81);
+    let model = dir.join("m.json");
+    let run = |extra: &[&str]| {
+        let mut args = vec!["--tag-height", "1.0"];
+        args.extend_from_slice(extra);
+        let (ok, out, err) = eval_range(&model, &held, &held_truth, &args);
+        assert!(ok, "{out}\n{err}");
+        out
+    };
+    let estimated = run(&["--estimate-height"]);
+    let fixed = run(&[]);
+    // Without the model, then with it.
+    let heights: Vec<f64> = estimated
+        .split("(height ")
+        .skip(1)
+        .filter_map(|r| r.split_once(" m)")?.0.parse().ok())
+        .collect();
+    assert!(!fixed.contains("(height "), "{fixed}");
+    let (est, fix) = (scores(&estimated), scores(&fixed));
+    let [plain, corrected] = heights[..] else {
+        panic!("two heights scored: {estimated}");
+    };
+    // The swing is 0.21 m RMS. Without the model, the ranges' pose-dependent bias (±6 cm)
+    // passes into the height, which they tell only through the anchors' height spread.
+    assert!(
+        plain < 0.15,
+        "height {plain} m RMS off without the model: {estimated}"
+    );
+    assert!(
+        corrected < 0.1,
+        "height {corrected} m RMS off with it: {estimated}"
+    );
+    assert!(
+        est.tag_without < 0.8 * fix.tag_without && est.tag_with < 0.5 * fix.tag_with,
+        "{} / {} m with the height estimated, {} / {} m held",
+        est.tag_without,
+        est.tag_with,
+        fix.tag_without,
+        fix.tag_with
+    );
     let (c, _) = common::vacuum::write_scene_capture(&dir, "hand-held-tag", 20.0, 71);
     let err = calibrate_without_truth(&c, &dir.join("m2.json"), 1.0, &["--estimate-height"]);
     assert!(

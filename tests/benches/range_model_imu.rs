@@ -29,7 +29,8 @@
 //! `CIRRUS_RANGE_ROUNDS=3`, as `calibrate-range` runs that kernel.
 //! `CIRRUS_RANGE_HEIGHT=estimate` estimates the tag's height with its trajectory
 //! (`joint::TagHeight::Estimated`, from 1.0 m): with `CIRRUS_SCENE=hand-held-rising.toml`, a
-//! tag raised and lowered among anchors at two heights.
+//! tag raised and lowered among anchors at two heights; the tag filter then estimates the
+//! height too (`ImuFilterParams::height`).
 //! `CIRRUS_HELD_PATH=reversed` walks the held-out captures' tags along their path the other
 //! way round (`cirrus_tests::pipeline::held_out`; without it they retrace the training path).
 
@@ -40,7 +41,7 @@
 use std::time::Instant;
 
 use cirrus_fusion::imu_level::LevelParams;
-use cirrus_fusion::imu_tag_filter::ImuFilterParams;
+use cirrus_fusion::imu_tag_filter::{ImuFilterParams, ImuHeightParams};
 use cirrus_fusion::range_model::data::anchor_attitudes;
 use cirrus_fusion::range_model::eval::score;
 use cirrus_fusion::range_model::fit::{fit, FitParams};
@@ -137,13 +138,30 @@ fn main() {
         ..ImuParams::default()
     };
     println!("scene {scene}, IMU levelled: {level}");
-    let filter = ImuFilterParams {
+    // The tag filter estimates the height where the calibration does.
+    let held_height = ImuFilterParams {
         imu,
         ..ImuFilterParams::default()
     };
-    let tag_rmse = |model: Option<&RangeModel>| {
-        let (p, h) = held_out_imu_tag_rmse(&held, TAG, model, filter, TAG_HEIGHT_M);
-        format!("{p:.3} m / {h:.1}°")
+    let filter = ImuFilterParams {
+        height: matches!(height, TagHeight::Estimated(_)).then(ImuHeightParams::default),
+        ..held_height
+    };
+    let rmse_with = |filter: ImuFilterParams, model: Option<&RangeModel>| {
+        let (p, h, z) = held_out_imu_tag_rmse(&held, TAG, model, filter, TAG_HEIGHT_M);
+        match z {
+            Some(z) => format!("{p:.3} m / {h:.1}° (height {z:.3} m)"),
+            None => format!("{p:.3} m / {h:.1}°"),
+        }
+    };
+    // With the height estimated, the filter's figures with it held at TAG_HEIGHT_M follow.
+    let tag_rmse = |model: Option<&RangeModel>| match filter.height {
+        Some(_) => format!(
+            "{}; held at {TAG_HEIGHT_M} m: {}",
+            rmse_with(filter, model),
+            rmse_with(held_height, model)
+        ),
+        None => rmse_with(filter, model),
     };
     println!(
         "tag filter (ranges + IMU, extended Kalman) without a model (geometric ranges, std 0.1 m), held out, after 10 s: {}",

@@ -189,15 +189,15 @@ pub fn held_out_tag_rmse(
 }
 
 /// The range + IMU tag filter's RMSE over held-out captures, position (m) and heading (°),
-/// with `model` or without.
+/// with `model` or without; and the height's (m) where the filter estimates it.
 pub fn held_out_imu_tag_rmse(
     held: &TagCaptures,
     tag: cirrus_protocol::DeviceId,
     model: Option<&cirrus_fusion::range_model::RangeModel>,
     filter: cirrus_fusion::imu_tag_filter::ImuFilterParams,
     tag_height_m: f64,
-) -> (f64, f64) {
-    held_out_rmse(held, tag, |c, truth| {
+) -> (f64, f64, Option<f64>) {
+    held_out_scores(held, tag, |c, truth| {
         let setup = cirrus_fusion::imu_tag_filter::ImuTrackSetup {
             range_model: model,
             ..cirrus_fusion::imu_tag_filter::ImuTrackSetup::new(filter, tag_height_m)
@@ -206,7 +206,8 @@ pub fn held_out_imu_tag_rmse(
     })
 }
 
-/// The RMS over `held` of what `score` gives for each capture and `tag`'s truth.
+/// The RMS over `held` of what `score` gives for each capture and `tag`'s truth: position,
+/// heading.
 fn held_out_rmse(
     held: &TagCaptures,
     tag: cirrus_protocol::DeviceId,
@@ -218,15 +219,36 @@ fn held_out_rmse(
         cirrus_fusion::aoa::data::DataError,
     >,
 ) -> (f64, f64) {
-    let (mut p, mut h) = (0.0, 0.0);
+    let (p, h, _) = held_out_scores(held, tag, score);
+    (p, h)
+}
+
+/// [`held_out_rmse`], and the height's RMS where every capture scored it.
+fn held_out_scores(
+    held: &TagCaptures,
+    tag: cirrus_protocol::DeviceId,
+    score: impl Fn(
+        &cirrus_protocol::capture::Capture,
+        &cirrus_fusion::aoa::data::PoseTrack,
+    ) -> Result<
+        cirrus_fusion::range_model::eval::TagRmse,
+        cirrus_fusion::aoa::data::DataError,
+    >,
+) -> (f64, f64, Option<f64>) {
+    let (mut p, mut h, mut z) = (0.0, 0.0, Some(0.0));
     for (c, truth) in held {
         let r = score(c, &truth[&tag]).expect("surveyed anchors");
         p += r.pos_m.powi(2);
         h += r.heading_rad.powi(2);
+        z = z.zip(r.height_m).map(|(z, e)| z + e * e);
     }
     #[allow(clippy::cast_precision_loss)] // a few captures
     let n = held.len().max(1) as f64;
-    ((p / n).sqrt(), (h / n).sqrt().to_degrees())
+    (
+        (p / n).sqrt(),
+        (h / n).sqrt().to_degrees(),
+        z.map(|z| (z / n).sqrt()),
+    )
 }
 
 /// The RMSE of estimated trajectories against the truth at their ranges' times: position (m)

@@ -108,25 +108,33 @@ pub struct TagRmse {
     pub heading_rad: f64,
     /// Estimates scored.
     pub count: usize,
+    /// Height RMSE, m, where the filter estimates the height and the truth gives it.
+    pub height_m: Option<f64>,
 }
 
 /// The squared errors of a tag filter's estimates against the truth, from [`TAG_SETTLE_S`]
 /// after the capture's first record.
 struct Scoring<'a> {
     truth: &'a crate::aoa::data::PoseTrack,
+    /// The height the filter's ranges are given for, m.
+    tag_height_m: f64,
     t0: f64,
     se_pos: f64,
     se_heading: f64,
     n: usize,
+    se_height: f64,
+    n_height: usize,
 }
 
 impl<'a> Scoring<'a> {
     fn new(
         capture: &cirrus_protocol::capture::Capture,
         truth: &'a crate::aoa::data::PoseTrack,
+        tag_height_m: f64,
     ) -> Self {
         Self {
             truth,
+            tag_height_m,
             t0: capture
                 .records
                 .first()
@@ -134,6 +142,8 @@ impl<'a> Scoring<'a> {
             se_pos: 0.0,
             se_heading: 0.0,
             n: 0,
+            se_height: 0.0,
+            n_height: 0,
         }
     }
 
@@ -145,6 +155,10 @@ impl<'a> Scoring<'a> {
             self.se_pos += (e.x - q[0]).powi(2) + (e.y - q[1]).powi(2);
             self.se_heading += crate::tag_tracker::wrap_pi(e.heading - q[2]).powi(2);
             self.n += 1;
+            if let (Some(raised), Some(z)) = (e.raised_m, self.truth.height_at(e.t)) {
+                self.se_height += (self.tag_height_m + raised - z).powi(2);
+                self.n_height += 1;
+            }
         }
     }
 
@@ -154,6 +168,7 @@ impl<'a> Scoring<'a> {
             pos_m: (self.se_pos / k).sqrt(),
             heading_rad: (self.se_heading / k).sqrt(),
             count: self.n,
+            height_m: (self.n_height > 0).then(|| (self.se_height / self.n_height as f64).sqrt()),
         }
     }
 }
@@ -200,22 +215,23 @@ pub fn tag_rmse(
         tag_height_m,
         ..TrackSetup::new(filter)
     };
-    let mut scoring = Scoring::new(capture, truth);
+    let mut scoring = Scoring::new(capture, truth, tag_height_m);
     let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(seed);
     track_capture(capture, tag, &setup, &mut rng, |e| scoring.add(e))?;
     Ok(scoring.rmse())
 }
 
 /// Run the range + IMU tag filter [`crate::imu_tag_filter`] over `capture` as `setup` says
-/// and score its estimates from [`TAG_SETTLE_S`] after the first record against `truth`. For
-/// tags with an IMU and no odometry; deterministic.
+/// and score its estimates from [`TAG_SETTLE_S`] after the first record against `truth` (the
+/// height too, where the filter estimates it and the truth gives it). For tags with an IMU
+/// and no odometry; deterministic.
 pub fn imu_tag_rmse(
     capture: &cirrus_protocol::capture::Capture,
     tag: cirrus_protocol::DeviceId,
     truth: &crate::aoa::data::PoseTrack,
     setup: &crate::imu_tag_filter::ImuTrackSetup<'_>,
 ) -> Result<TagRmse, crate::aoa::data::DataError> {
-    let mut scoring = Scoring::new(capture, truth);
+    let mut scoring = Scoring::new(capture, truth, setup.tag_height_m);
     crate::imu_tag_filter::track_capture(capture, tag, setup, |e| scoring.add(e))?;
     Ok(scoring.rmse())
 }

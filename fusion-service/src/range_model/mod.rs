@@ -522,10 +522,10 @@ impl<'a> PairModel<'a> {
 }
 
 impl crate::tag_tracker::RangeExpectation for PairModel<'_> {
-    fn expect(&self, pose: [f64; 3]) -> (f64, f64) {
+    fn expect(&self, pose: [f64; 3], raised_m: f64) -> (f64, f64) {
         let c = self.model.correct_with(
             self.offset,
-            &range_input(pose, self.tag_height_m, self.anchor, self.frame),
+            &range_input(pose, self.tag_height_m + raised_m, self.anchor, self.frame),
         );
         (c.expected_m, c.std_m)
     }
@@ -659,6 +659,17 @@ mod tests {
         assert!(PairModel::new(&m, DeviceId(9), DeviceId(2), [3.0, 1.0, 0.9], 0.1).is_none());
         let plain = RangeModel::from_file(small_file()).unwrap();
         assert!(PairModel::new(&plain, DeviceId(9), DeviceId(2), [3.0, 1.0, 0.9], 0.1).is_some());
+        // A tag raised by 0.4 m is the pair set up 0.4 m higher, for both kinds of kernel:
+        // the range vector's z (and the anchor frame's vector) follow the antenna.
+        use crate::tag_tracker::RangeExpectation;
+        for model in [&m, &plain] {
+            let low = PairModel::new(model, DeviceId(9), DeviceId(1), [3.0, 1.0, 2.2], 0.6);
+            let high = PairModel::new(model, DeviceId(9), DeviceId(1), [3.0, 1.0, 2.2], 1.0);
+            let (low, high) = (low.unwrap(), high.unwrap());
+            let pose = [1.0, 1.5, 0.4];
+            assert_eq!(low.expect(pose, 0.4), high.expect(pose, 0.0));
+            assert_ne!(low.expect(pose, 0.0), high.expect(pose, 0.0));
+        }
         for (what, broken) in [
             (
                 "θ3 missing",
@@ -872,7 +883,7 @@ mod tests {
                         proptest::prop_assert!(c.expected_m.is_finite() && c.std_m.is_finite());
                         if let Some(p) = PairModel::new(&m, DeviceId(9), DeviceId(1), [3.0, 1.0, 0.9], 0.1) {
                             use crate::tag_tracker::RangeExpectation;
-                            let (e, sd) = p.expect([1.0, 1.0, 0.3]);
+                            let (e, sd) = p.expect([1.0, 1.0, 0.3], 0.2);
                             proptest::prop_assert!(e.is_finite() && sd.is_finite());
                         }
                     }

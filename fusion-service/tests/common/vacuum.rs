@@ -55,8 +55,12 @@ pub fn write_scene_capture(
     let mut t = String::new();
     for (id, track) in &truth {
         for (time, p) in &track.poses {
+            // The antenna's height, as the simulator's truth lines give it.
+            let z = track
+                .height_at(*time)
+                .map_or(String::new(), |z| format!(",\"z\":{z}"));
             t.push_str(&format!(
-                "{{\"type\":\"tag\",\"t\":{time},\"id\":\"{}\",\"x\":{},\"y\":{},\"heading\":{}}}\n",
+                "{{\"type\":\"tag\",\"t\":{time},\"id\":\"{}\",\"x\":{},\"y\":{},\"heading\":{}{z}}}\n",
                 id.0, p[0], p[1], p[2]
             ));
         }
