@@ -580,6 +580,13 @@ fn build(raw: Raw, file: Option<&Path>, flags: &Overrides) -> Result<Config, Con
         }
         // IMU tags: the height estimated about `height_m` (a phone raised and lowered).
         if t.estimate_height == Some(true) {
+            if t.anchor_height_m.is_some() {
+                return Err(in_file(
+                    "tags.estimate_height",
+                    "needs anchors at different heights, and tags.anchor_height_m puts them all at one"
+                        .into(),
+                ));
+            }
             core.tags.imu_filter.height = Some(crate::imu_tag_filter::ImuHeightParams::default());
         }
         if let Some(h) = t.anchor_height_m {
@@ -1033,6 +1040,9 @@ mod tests {
         let off = text.replace("true", "false");
         let c = Config::from_toml_str(&off, None, &Overrides::default()).unwrap();
         assert_eq!(c.core.tags.imu_filter.height, None);
+        let one = format!("{text}anchor_height_m = 1.2\n");
+        let e = Config::from_toml_str(&one, None, &Overrides::default()).unwrap_err();
+        assert!(e.to_string().contains("tags.estimate_height"), "{e}");
         let bad = text.replace("true", "1");
         let e = Config::from_toml_str(&bad, None, &Overrides::default()).unwrap_err();
         assert!(e.to_string().contains("estimate_height"), "{e}");

@@ -309,6 +309,12 @@ impl<R: Rng> Core<R> {
         self.tags.counts()
     }
 
+    /// Where tags' heights are estimated, the lowest and highest antenna of `map`'s anchors
+    /// when they span too little height to tell it ([`Tags::flat_anchors`]).
+    pub fn flat_anchors(&self, map: &cirrus_protocol::mesh::DevicePositions) -> Option<(f64, f64)> {
+        self.tags.flat_anchors(map)
+    }
+
     /// The tags' AOA model, if any, and whether it is in use.
     pub fn tag_model(&self) -> Option<(&AoaNet, bool)> {
         self.tags.model().map(|(n, used)| (n.as_ref(), used))

@@ -216,6 +216,7 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> Result<(
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     let mut dropped_log = Throttle::new(LOG_EVERY);
     let mut dropped_seen = 0;
+    let mut flat_warned = false;
     tokio::pin!(shutdown);
     loop {
         tokio::select! {
@@ -254,6 +255,7 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> Result<(
         if let Some(file) = &map_file {
             save_map(&shell, file);
         }
+        warn_flat_anchors(&shell, &mut flat_warned);
         publish(&session, &site, &mut shell.out, &mut mqtt).await;
     }
     cancel.store(true, Ordering::Relaxed);
@@ -305,6 +307,28 @@ fn restore_map(shell: &mut Shell, file: &std::path::Path) {
             shell.core.restore_map(s, t, &mut shell.out);
         }
         Err(e) => warn!(file = %file.display(), error = %e, "map file not used"),
+    }
+}
+
+/// Once, when a map puts the anchors within `MIN_ANCHOR_HEIGHT_SPREAD_M` of one height while
+/// `[tags] estimate_height` is on.
+fn warn_flat_anchors(shell: &Shell, warned: &mut bool) {
+    if *warned {
+        return;
+    }
+    for o in &shell.out {
+        if let Output::Devices(d) = o {
+            if let Some((lo, hi)) = shell.core.flat_anchors(d) {
+                warn!(
+                    lowest_m = lo,
+                    highest_m = hi,
+                    "tags.estimate_height: the anchors' antennas lie within {:.2} m of one height; the ranges barely tell a tag's height near them, nor above from below",
+                    hi - lo
+                );
+                *warned = true;
+                return;
+            }
+        }
     }
 }
 

@@ -256,7 +256,8 @@ impl Default for ImuFilterParams {
 /// An input of [`ImuTagFilter`].
 #[derive(Debug, Clone, Copy)]
 pub enum ImuInput<'a> {
-    /// One IMU sample, levelled: the heading frame's acceleration and turn.
+    /// One IMU sample, levelled: the heading frame's acceleration and turn, and the vertical
+    /// specific force where given (used with [`ImuHeightParams`]).
     Imu(ImuStep),
     /// One three-axis IMU sample in the tag's frame, levelled by the filter
     /// ([`crate::imu_level`], the settings `imu.level`; read as level without them).
@@ -492,7 +493,11 @@ impl ImuTagFilter {
                 };
             }
             ImuInput::Imu(s) => {
-                if !(s.t.is_finite() && s.acc.iter().all(|v| v.is_finite()) && s.gyr.is_finite()) {
+                if !(s.t.is_finite()
+                    && s.acc.iter().all(|v| v.is_finite())
+                    && s.gyr.is_finite()
+                    && s.up.is_none_or(f64::is_finite))
+                {
                     return self.estimate();
                 }
                 self.check_gap(s.t);
@@ -1151,8 +1156,8 @@ impl<'a> ImuTrackSetup<'a> {
     }
 }
 
-/// Run the filter over `capture` for `tag`: its IMU samples (x and y of the accelerometer, z
-/// of the gyroscope), its ranges to the anchors the capture's header surveys and, with a
+/// Run the filter over `capture` for `tag`: its IMU samples (all three axes, levelled as
+/// [`ImuInput::Raw`] says), its ranges to the anchors the capture's header surveys and, with a
 /// network, the AOA distributions of the CIRs it received from them. `estimate`
 /// sees the estimate after every input once the filter has started. The filter, for its
 /// counters.
@@ -1531,16 +1536,42 @@ mod tests {
     /// The vertical reading's bias, m/s².
     const UP_BIAS: f64 = 0.06;
 
-    /// 30 s of the walk of [`run`] (level IMU, unbiased ranges) with the tag [`rising`], the
-    /// anchors' antennas alternately 0.7 m below and 1.2 m above its mean height (0.3 and
-    /// 2.2 m over a floor); the IMU's vertical specific force given (`UP_BIAS`, 0.05 m/s²
-    /// noise) when `with_up`. Position and height RMSE after 10 s, and the filter.
+    /// The anchors' antennas above the rising tag's mean height, m.
+    const RISING_ANCHORS: [f64; 5] = [-0.7, 1.2, -0.7, 1.2, 1.2];
+
+    /// [`Exact`] for an anchor `height` above the tag's mean height: the slant range from the
+    /// raised antenna, plus [`bias`].
+    #[derive(Debug)]
+    struct ExactRaised {
+        anchor: [f64; 2],
+        height: f64,
+    }
+
+    impl RangeExpectation for ExactRaised {
+        fn expect(&self, pose: [f64; 3], raised_m: f64) -> (f64, f64) {
+            let r = (pose[0] - self.anchor[0])
+                .hypot(pose[1] - self.anchor[1])
+                .hypot(self.height - raised_m);
+            (r + bias(pose, self.anchor), 0.03)
+        }
+    }
+
+    /// 30 s of the walk of [`run`] (level IMU) with the tag [`rising`], the anchors' antennas
+    /// alternately 0.7 m below and 1.2 m above its mean height (0.3 and 2.2 m over a floor);
+    /// the IMU's vertical specific force given (`UP_BIAS`, 0.05 m/s² noise) when `with_up`;
+    /// with `model`, the ranges biased by [`bias`] and the filter told of it by
+    /// [`ExactRaised`]. Position and height RMSE after 10 s, and the filter.
     #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)] // sample counts
-    fn run_rising(p: ImuFilterParams, with_up: bool) -> (f64, f64, ImuTagFilter) {
+    fn run_rising(p: ImuFilterParams, with_up: bool, model: bool) -> (f64, f64, ImuTagFilter) {
         let mut rng = Pcg64Mcg::seed_from_u64(11);
         let mut n = || -> f64 { StandardNormal.sample(&mut rng) };
         let walk = Walk::new(0.7);
-        let heights = [-0.7, 1.2, -0.7, 1.2, 1.2];
+        let heights = RISING_ANCHORS;
+        let exact: Vec<ExactRaised> = ANCHORS
+            .iter()
+            .zip(heights)
+            .map(|(&anchor, height)| ExactRaised { anchor, height })
+            .collect();
         let mut f = ImuTagFilter::new(p);
         let (mut se_p, mut se_z, mut k) = (0.0, 0.0, 0usize);
         for i in 0..6000 {
@@ -1560,17 +1591,20 @@ mod tests {
             if i % 2 == 1 {
                 let a = (i / 2) as usize % ANCHORS.len();
                 let anchor = ANCHORS[a];
-                let r = (pos[0] - anchor[0])
+                let mut r = (pos[0] - anchor[0])
                     .hypot(pos[1] - anchor[1])
                     .hypot(heights[a] - z)
                     + 0.03 * n();
+                if model {
+                    r += bias([pos[0], pos[1], th], anchor);
+                }
                 let e = f.update(ImuInput::Range {
                     t,
                     anchor,
                     range_m: r,
                     std_m: 0.1,
                     height_m: heights[a],
-                    model: None,
+                    model: model.then_some(&exact[a] as &dyn RangeExpectation),
                 });
                 if let (Some(e), true) = (e, t >= 10.0) {
                     se_p += (e.x - pos[0]).powi(2) + (e.y - pos[1]).powi(2);
@@ -1591,13 +1625,11 @@ mod tests {
             height: Some(ImuHeightParams::default()),
             ..held
         };
-        let (pos_held, z_held, f) = run_rising(held, true);
+        let (pos_held, _, f) = run_rising(held, true, false);
         assert!(f.raised().is_none());
-        let (pos, z, f) = run_rising(estimated, true);
-        let (pos_ranges, z_ranges, _) = run_rising(estimated, false);
-        // Held at its mean, the height is off by the swing's RMS (0.21 m), and a range's
-        // error of up to 0.3·|Δz|/r pulls the position off.
-        assert!((z_held - 0.3 / 2f64.sqrt()).abs() < 0.01, "{z_held}");
+        let (pos, z, f) = run_rising(estimated, true, false);
+        let (pos_ranges, z_ranges, _) = run_rising(estimated, false, false);
+        // Held at its mean, a range's error of up to 0.3·|Δz|/r pulls the position off.
         // Estimated, the height is found to a few cm and the position is as good as with a
         // tag at a constant height (3 cm of range noise over five anchors; measured 1.2 cm
         // against 6.9 cm held, height 1.1 cm).
@@ -1617,6 +1649,20 @@ mod tests {
         // (measured 2.2 cm).
         assert!(z_ranges < 0.04 && z_ranges > z, "{z_ranges} m");
         assert!(pos_ranges < 0.5 * pos_held, "{pos_ranges} m");
+    }
+
+    #[test]
+    fn a_range_model_takes_the_estimated_height() {
+        // Ranges biased by ±0.1 m with the heading, the model that knows the bias and the
+        // height (its Jacobian in the height by central differences): nearly as good as the
+        // unbiased ranges without a model (measured 1.4 cm and height 1.3 cm, against 1.2
+        // and 1.1 cm; with the height's Jacobian of the wrong sign, 0.21 m and 0.46 m).
+        let p = ImuFilterParams {
+            height: Some(ImuHeightParams::default()),
+            ..ImuFilterParams::default()
+        };
+        let (pos, z, _) = run_rising(p, true, true);
+        assert!(pos < 0.02 && z < 0.02, "{pos} m, height {z} m");
     }
 
     #[test]

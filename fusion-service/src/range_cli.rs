@@ -53,8 +53,8 @@ pub(crate) struct CalibrateOptions {
 }
 
 /// With `--estimate-height`, anchors whose antennas span less than this in height draw a
-/// warning, m: the ranges then barely show a tag's height.
-const MIN_ANCHOR_HEIGHT_SPREAD_M: f64 = 0.5;
+/// warning, m: the ranges then barely show a tag's height (the service's threshold too).
+use cirrus_fusion::tags::MIN_ANCHOR_HEIGHT_SPREAD_M;
 
 /// Rounds without ground truth unless asked: three for the anchor-frame kernel, whose first
 /// fit, on the starting trajectory, switches its anchor term off (docs/range-model.md: on the

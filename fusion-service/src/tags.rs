@@ -32,6 +32,10 @@ use crate::range_model::{PairModel, RangeModel};
 use crate::tag_tracker::{TagInput, TagParams, TagTracker};
 use crate::thesis_tracker::Area;
 
+/// Anchors whose antennas span less than this in height draw a warning where tags' heights are
+/// estimated ([`Tags::flat_anchors`]), m: as `calibrate-range --estimate-height`'s.
+pub const MIN_ANCHOR_HEIGHT_SPREAD_M: f64 = 0.5;
+
 /// Tag parameters of the core.
 #[derive(Debug, Clone, PartialEq)]
 pub struct TagsParams {
@@ -157,6 +161,23 @@ impl Tags {
     /// Whether `d` is a tag.
     pub fn is_tag(&self, d: DeviceId) -> bool {
         self.p.ids.contains(&d)
+    }
+
+    /// Where the IMU filter estimates tags' heights (`estimate_height`) but the anchors of
+    /// `map` (its devices that are not tags, three at least) span less than
+    /// [`MIN_ANCHOR_HEIGHT_SPREAD_M`] in height: their lowest and highest antenna, m. The
+    /// ranges then barely tell a tag's height, nor above from below (the daemon warns).
+    pub fn flat_anchors(&self, map: &cirrus_protocol::mesh::DevicePositions) -> Option<(f64, f64)> {
+        self.p.imu_filter.height?;
+        let zs: Vec<f64> = map
+            .devices
+            .iter()
+            .filter(|d| !self.is_tag(d.id))
+            .map(|d| d.z)
+            .collect();
+        let lo = zs.iter().copied().fold(f64::INFINITY, f64::min);
+        let hi = zs.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        (zs.len() >= 3 && hi - lo < MIN_ANCHOR_HEIGHT_SPREAD_M).then_some((lo, hi))
     }
 
     /// The counters.
@@ -616,6 +637,58 @@ mod tests {
             &mut Pcg64Mcg::seed_from_u64(1),
         );
         assert_eq!(tags.counts().dropped, 1);
+    }
+
+    #[test]
+    fn anchors_at_one_height_are_named_where_heights_are_estimated() {
+        use cirrus_protocol::mesh::{DevicePosition, DevicePositions};
+        let map = |zs: [f64; 4]| DevicePositions {
+            t: 0.0,
+            devices: (1..=4u16)
+                .zip(zs)
+                .map(|(id, z)| DevicePosition {
+                    id: DeviceId(id),
+                    x: f64::from(id),
+                    y: 0.0,
+                    z,
+                    std_m: 0.01,
+                })
+                .collect(),
+        };
+        let estimating = |ids: Vec<DeviceId>| {
+            Tags::new(
+                TagsParams {
+                    ids,
+                    imu_filter: ImuFilterParams {
+                        height: Some(crate::imu_tag_filter::ImuHeightParams::default()),
+                        ..ImuFilterParams::default()
+                    },
+                    ..TagsParams::default()
+                },
+                None,
+            )
+        };
+        let tags = estimating(vec![DeviceId(9)]);
+        assert_eq!(
+            tags.flat_anchors(&map([0.9, 0.9, 1.2, 0.9])),
+            Some((0.9, 1.2))
+        );
+        assert_eq!(tags.flat_anchors(&map([0.3, 2.2, 0.3, 2.2])), None);
+        // A tag among the devices is no anchor: device 4 at 2.2 m is the tag here, so the
+        // three anchors lie within 0.3 m.
+        let tag_in_map = estimating(vec![DeviceId(4)]);
+        assert_eq!(
+            tag_in_map.flat_anchors(&map([0.9, 1.0, 1.2, 2.2])),
+            Some((0.9, 1.2))
+        );
+        // Fewer than three anchors (devices 1 and 2 beside tag 3), or heights held: nothing
+        // to say.
+        let mut three = map([0.9, 0.9, 0.9, 0.9]);
+        three.devices.truncate(3);
+        assert_eq!(estimating(vec![DeviceId(3)]).flat_anchors(&three), None);
+        assert_eq!(tags.flat_anchors(&three), Some((0.9, 0.9)));
+        let holding = Tags::new(TagsParams::default(), None);
+        assert_eq!(holding.flat_anchors(&map([0.9, 0.9, 0.9, 0.9])), None);
     }
 
     #[test]

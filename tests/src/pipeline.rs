@@ -235,7 +235,8 @@ fn held_out_scores(
         cirrus_fusion::aoa::data::DataError,
     >,
 ) -> (f64, f64, Option<f64>) {
-    let (mut p, mut h, mut z) = (0.0, 0.0, Some(0.0));
+    let (mut p, mut h) = (0.0, 0.0);
+    let mut z = (!held.is_empty()).then_some(0.0);
     for (c, truth) in held {
         let r = score(c, &truth[&tag]).expect("surveyed anchors");
         p += r.pos_m.powi(2);
