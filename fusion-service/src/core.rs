@@ -195,6 +195,9 @@ pub struct CoreCounts {
     pub clock_steps: u64,
     /// Target paths and ranges dropped: the same message again (same channel, time and value).
     pub duplicate: u64,
+    /// Later leading edges of a CIR (the edge filter's `multi_target`) the thesis tracker does
+    /// not take: P5 has one target path per CIR.
+    pub later_edges: u64,
 }
 
 /// A channel's last four target paths as (time, delay) bits, and where the next goes.
@@ -230,6 +233,9 @@ pub struct Core<R: Rng> {
     /// pair the last range's: what a repeated message would repeat.
     recent_tps: BTreeMap<(DeviceId, DeviceId), Recent>,
     recent_ranges: BTreeMap<(DeviceId, DeviceId), (u64, u32)>,
+    /// The CIR (time bits, channel) of the last target path: one more of the same is a later
+    /// leading edge.
+    last_cir: Option<(u64, (DeviceId, DeviceId))>,
     /// Whether `solution` came from an earlier run and no solve replaced it yet.
     restored: bool,
     published: Option<DevicePositions>,
@@ -279,6 +285,7 @@ impl<R: Rng> Core<R> {
             off_clock: BTreeMap::new(),
             recent_tps: BTreeMap::new(),
             recent_ranges: BTreeMap::new(),
+            last_cir: None,
             restored: false,
             published: None,
             new_ranges: false,
@@ -434,8 +441,15 @@ impl<R: Rng> Core<R> {
 
     fn target_path(&mut self, tp: &TargetPath, out: &mut Vec<Output>) {
         let delay = f64::from(tp.delay_ns);
+        let cir = (tp.t.to_bits(), (tp.tx, tp.rx));
+        let later_edge = self.last_cir.replace(cir) == Some(cir);
         if !tp.t.is_finite() || !delay.is_finite() || !(0.0..MAX_DELAY_NS).contains(&delay) {
             self.counts.invalid += 1;
+            if let Some(People::Default(t)) = self.people.as_mut() {
+                // The first edge of a CIR may lie before the first path; its later edges
+                // (multi-target extension) stay later edges.
+                t.skip(tp.t, (tp.tx, tp.rx));
+            }
             return;
         }
         self.clock(tp.t, out);
@@ -470,6 +484,7 @@ impl<R: Rng> Core<R> {
                     out.push(Output::TrackEnded { id, t: tp.t });
                 }
             }
+            Some(People::Thesis(_, _)) if later_edge => self.counts.later_edges += 1,
             Some(People::Thesis(t, last)) => {
                 *last = Some((tp.t, t.update(&o, &mut self.rng)));
                 self.counts.target_paths += 1;
@@ -919,10 +934,13 @@ mod tests {
     /// A core with the map of `RECT` (ranges during 0–2 s).
     #[allow(clippy::cast_possible_truncation)] // f32 on the wire
     fn mapped() -> (Core<Pcg64Mcg>, Vec<Output>) {
-        let mut core = Core::new(
-            CoreParams::new(Name::new("home").unwrap()),
-            Pcg64Mcg::seed_from_u64(5),
-        );
+        mapped_with(CoreParams::new(Name::new("home").unwrap()))
+    }
+
+    /// [`mapped`] with other parameters.
+    #[allow(clippy::cast_possible_truncation)] // f32 on the wire
+    fn mapped_with(p: CoreParams) -> (Core<Pcg64Mcg>, Vec<Output>) {
+        let mut core = Core::new(p, Pcg64Mcg::seed_from_u64(5));
         let mut out = Vec::new();
         for k in 0..20 {
             for (i, &(a, pa)) in RECT.iter().enumerate() {
@@ -1036,6 +1054,38 @@ mod tests {
         let c = core.counts();
         assert_eq!(c.target_paths, 2, "{c:?}");
         assert_eq!(c.duplicate, 2, "{c:?}");
+    }
+
+    #[test]
+    fn the_thesis_tracker_takes_only_a_cirs_first_edge() {
+        let mut p = CoreParams::new(Name::new("home").unwrap());
+        p.mode = Mode::Thesis;
+        let (mut core, mut out) = mapped_with(p);
+        let tp = |t: f64, delay_ns: f32| TargetPath {
+            t,
+            rx: DeviceId(1),
+            tx: DeviceId(2),
+            delay_ns,
+            quality: TpQuality {
+                segments: 5,
+                peak: 10.0,
+            },
+        };
+        // A first edge and a later one; then a first edge before the first path (dropped as
+        // out of range) and its CIR's later edge, which is still a later edge.
+        for (t, d) in [
+            (3.0, 2.0),
+            (3.0, 5.0),
+            (3.02, -0.5),
+            (3.02, 5.0),
+            (3.04, 2.0),
+        ] {
+            core.update(Input::TargetPath(tp(t, d)), &mut out);
+        }
+        let c = core.counts();
+        assert_eq!(c.target_paths, 2, "{c:?}");
+        assert_eq!(c.later_edges, 2, "{c:?}");
+        assert_eq!(c.invalid, 1, "{c:?}");
     }
 
     #[test]

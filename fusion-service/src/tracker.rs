@@ -628,6 +628,13 @@ impl Tracker {
         self.cull(t)
     }
 
+    /// A target path of the CIR at `t` on `channel` that is not given to [`Tracker::update`]
+    /// (its delay out of range): the CIR's later leading edges are still later edges, not a
+    /// first one.
+    pub fn skip(&mut self, t: f64, channel: (DeviceId, DeviceId)) {
+        self.last_cir = Some((t.to_bits(), channel));
+    }
+
     /// Each track's mean position, in track order.
     fn track_means(&self) -> Vec<[f64; 2]> {
         self.tracks
@@ -1065,6 +1072,22 @@ mod tests {
         assert_eq!(tr.update(&later, &mut rng).0, Assignment::Unexplained);
         // The next CIR of that channel is a first edge again.
         let next = Observation { t: 1.01, ..later };
+        assert_eq!(tr.update(&next, &mut rng).0, Assignment::Searcher);
+    }
+
+    #[test]
+    fn a_later_edge_after_a_skipped_first_edge_is_still_a_later_edge() {
+        // The core skips a first edge whose delay lies before the first path; the CIR's later
+        // edge must not be taken for its first (it would feed the searcher and say nobody
+        // was nearer).
+        let mut rng = Pcg64Mcg::seed_from_u64(6);
+        let mut tr = Tracker::new(TrackerParams::default(), AREA.into(), &mut rng);
+        let first = observe(0, 1.0, &[[2.0, 2.0]], &mut rng).unwrap();
+        tr.skip(first.t, first.channel);
+        assert_eq!(tr.update(&first, &mut rng).0, Assignment::Unexplained);
+        // Skipping another channel's CIR does not make this channel's next CIR a later edge.
+        let next = Observation { t: 1.01, ..first };
+        tr.skip(next.t, (DeviceId(9), DeviceId(8)));
         assert_eq!(tr.update(&next, &mut rng).0, Assignment::Searcher);
     }
 

@@ -85,10 +85,10 @@ fn main() {
     let d = |u: [f64; 3], v: [f64; 3]| {
         ((u[0] - v[0]).powi(2) + (u[1] - v[1]).powi(2) + (u[2] - v[2]).powi(2)).sqrt()
     };
-    println!("two-person flat, 40 s, tracking profile + multi_target:");
+    println!("two-person flat, 40 s, tracking profile (multi_target's gap_ns varied):");
     for gap in [0.5, 1.0, 2.0] {
         let params = Params::from_toml_str(&format!(
-            "profile = \"tracking\"\n[extensions.multi_target]\nenabled = true\ngap_ns = {gap}\n"
+            "profile = \"tracking\"\n[extensions.multi_target]\ngap_ns = {gap}\n"
         ))
         .expect("valid parameters");
         let mut receivers = Receivers::new(params, radio).expect("valid parameters");

@@ -167,8 +167,9 @@ impl Default for RxpaccRelative {
 /// The parameters the default person tracker of fusion-service was measured with
 /// (docs/fusion.md): Table 1 with recursive-mean and variance gains doubled (the target path
 /// then lags the person by about half as much: 0.1 s instead of 0.2 s), the CFAR threshold (no
-/// false tracks in an empty room) and the still-person mode (a standing person stays
-/// visible; with its imprint gap, a walker is not held where they stood).
+/// false tracks in an empty room), the still-person mode (a standing person stays visible;
+/// with its imprint gap, a walker is not held where they stood) and later leading edges (a
+/// second person farther along an ellipse is seen too).
 pub const TRACKING_PROFILE: &str = "alpha = 0.1
 alpha_var = 0.2
 
@@ -176,6 +177,9 @@ alpha_var = 0.2
 enabled = true
 
 [extensions.still_person]
+enabled = true
+
+[extensions.multi_target]
 enabled = true
 ";
 
@@ -427,7 +431,7 @@ mod tests {
     }
 
     #[test]
-    fn the_tracking_profile_is_table_1_with_four_changes() {
+    fn the_tracking_profile_is_table_1_with_five_changes() {
         let t = Params::tracking();
         let table1 = Params::default();
         assert_eq!((t.alpha, t.alpha_var), (0.1, 0.2));
@@ -442,6 +446,10 @@ mod tests {
                 cfar: Cfar {
                     enabled: true,
                     ..Cfar::default()
+                },
+                multi_target: MultiTarget {
+                    enabled: true,
+                    ..MultiTarget::default()
                 },
                 ..Extensions::default()
             }
