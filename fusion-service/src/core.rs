@@ -195,8 +195,9 @@ pub struct CoreCounts {
     pub clock_steps: u64,
     /// Target paths and ranges dropped: the same message again (same channel, time and value).
     pub duplicate: u64,
-    /// Later leading edges of a CIR (the edge filter's `multi_target`) the thesis tracker does
-    /// not take: P5 has one target path per CIR.
+    /// Target paths that are a later leading edge of their CIR (the edge filter's
+    /// `multi_target`): the default tracker takes them as such (they count in `target_paths`
+    /// too), the thesis tracker does not take them (P5 has one target path per CIR).
     pub later_edges: u64,
 }
 
@@ -233,9 +234,9 @@ pub struct Core<R: Rng> {
     /// pair the last range's: what a repeated message would repeat.
     recent_tps: BTreeMap<(DeviceId, DeviceId), Recent>,
     recent_ranges: BTreeMap<(DeviceId, DeviceId), (u64, u32)>,
-    /// The CIR (time bits, channel) of the last target path: one more of the same is a later
-    /// leading edge.
-    last_cir: Option<(u64, (DeviceId, DeviceId))>,
+    /// Per channel (tx, rx), the time bits of its last target path: another of the same time is
+    /// a later leading edge of that CIR. Per channel, since the nodes' target paths interleave.
+    last_cir: BTreeMap<(DeviceId, DeviceId), u64>,
     /// Whether `solution` came from an earlier run and no solve replaced it yet.
     restored: bool,
     published: Option<DevicePositions>,
@@ -285,7 +286,7 @@ impl<R: Rng> Core<R> {
             off_clock: BTreeMap::new(),
             recent_tps: BTreeMap::new(),
             recent_ranges: BTreeMap::new(),
-            last_cir: None,
+            last_cir: BTreeMap::new(),
             restored: false,
             published: None,
             new_ranges: false,
@@ -441,15 +442,15 @@ impl<R: Rng> Core<R> {
 
     fn target_path(&mut self, tp: &TargetPath, out: &mut Vec<Output>) {
         let delay = f64::from(tp.delay_ns);
-        let cir = (tp.t.to_bits(), (tp.tx, tp.rx));
-        let later_edge = self.last_cir.replace(cir) == Some(cir);
+        // Before any check: a first edge dropped below (one before the first path, say) still
+        // makes its CIR's next edges later edges.
+        let bits = tp.t.to_bits();
+        let later_edge = self.last_cir.insert((tp.tx, tp.rx), bits) == Some(bits);
+        if later_edge {
+            self.counts.later_edges += 1;
+        }
         if !tp.t.is_finite() || !delay.is_finite() || !(0.0..MAX_DELAY_NS).contains(&delay) {
             self.counts.invalid += 1;
-            if let Some(People::Default(t)) = self.people.as_mut() {
-                // The first edge of a CIR may lie before the first path; its later edges
-                // (multi-target extension) stay later edges.
-                t.skip(tp.t, (tp.tx, tp.rx));
-            }
             return;
         }
         self.clock(tp.t, out);
@@ -457,13 +458,15 @@ impl<R: Rng> Core<R> {
             self.counts.unlocated += 1;
             return;
         };
-        // For display: the first edge of each CIR (later edges share its time).
-        let latest = self
-            .latest_paths
-            .entry((tp.tx, tp.rx))
-            .or_insert((tp.t, delay));
-        if tp.t > latest.0 {
-            *latest = (tp.t, delay);
+        // For display: the first edge of each CIR.
+        if !later_edge {
+            let latest = self
+                .latest_paths
+                .entry((tp.tx, tp.rx))
+                .or_insert((tp.t, delay));
+            if tp.t > latest.0 {
+                *latest = (tp.t, delay);
+            }
         }
         let o = Observation {
             t: tp.t,
@@ -474,7 +477,11 @@ impl<R: Rng> Core<R> {
         };
         match self.people.as_mut() {
             Some(People::Default(t)) => {
-                let (a, dead) = t.update(&o, &mut self.rng);
+                let (a, dead) = if later_edge {
+                    t.update_later(&o, &mut self.rng)
+                } else {
+                    t.update(&o, &mut self.rng)
+                };
                 if a == crate::tracker::Assignment::Late {
                     self.counts.late += 1;
                 } else {
@@ -484,7 +491,7 @@ impl<R: Rng> Core<R> {
                     out.push(Output::TrackEnded { id, t: tp.t });
                 }
             }
-            Some(People::Thesis(_, _)) if later_edge => self.counts.later_edges += 1,
+            Some(People::Thesis(_, _)) if later_edge => {}
             Some(People::Thesis(t, last)) => {
                 *last = Some((tp.t, t.update(&o, &mut self.rng)));
                 self.counts.target_paths += 1;
@@ -839,7 +846,7 @@ impl<R: Rng> Core<R> {
         json!({"v": 1, "site": self.p.site.as_str(), "nodes": nodes,
                "dropped": {"unlocated": c.unlocated, "late": c.late, "invalid": c.invalid,
                            "ahead": c.ahead, "behind": c.behind, "duplicate": c.duplicate},
-               "clock_steps": c.clock_steps})
+               "clock_steps": c.clock_steps, "later_edges": c.later_edges})
     }
 
     /// What the filters see, for the web map's detail view: each particle cloud (at most
@@ -1054,6 +1061,35 @@ mod tests {
         let c = core.counts();
         assert_eq!(c.target_paths, 2, "{c:?}");
         assert_eq!(c.duplicate, 2, "{c:?}");
+    }
+
+    #[test]
+    fn later_edges_are_told_per_channel_and_after_a_dropped_first_edge() {
+        let (mut core, mut out) = mapped();
+        let tp = |tx: u16, delay_ns: f32| TargetPath {
+            t: 3.0,
+            rx: DeviceId(1),
+            tx: DeviceId(tx),
+            delay_ns,
+            quality: TpQuality {
+                segments: 5,
+                peak: 10.0,
+            },
+        };
+        // One instant of three channels: 2's first edge, 3's first edge, 2's later edge (the
+        // nodes' target paths interleave), 4's first edge before the first path (dropped) and
+        // its later edge.
+        for (tx, d) in [(2, 2.0), (3, 3.0), (2, 6.0), (4, -0.5), (4, 5.0)] {
+            core.update(Input::TargetPath(tp(tx, d)), &mut out);
+        }
+        let c = core.counts();
+        assert_eq!(c.later_edges, 2, "{c:?}");
+        assert_eq!(c.invalid, 1, "{c:?}");
+        assert_eq!(c.target_paths, 4, "{c:?}");
+        assert_eq!(core.state_nodes()["later_edges"], 2);
+        // The display shows each channel's first edge only.
+        assert_eq!(core.latest_paths[&(DeviceId(2), DeviceId(1))], (3.0, 2.0));
+        assert!(!core.latest_paths.contains_key(&(DeviceId(4), DeviceId(1))));
     }
 
     #[test]

@@ -501,9 +501,6 @@ pub struct Tracker {
     recent: VecDeque<Recent>,
     next_id: u32,
     offset_ns: f64,
-    /// The instant and channel of the last target path: a later one of the same pair is a later
-    /// leading edge of the same CIR (the edge filter's multi-target extension).
-    last_cir: Option<(u64, (DeviceId, DeviceId))>,
     /// Time the particles were last moved to.
     moved_t: Option<f64>,
     /// Latest time seen.
@@ -521,7 +518,6 @@ impl Tracker {
             recent: VecDeque::new(),
             next_id: 1,
             offset_ns: 0.0,
-            last_cir: None,
             moved_t: None,
             now: f64::NEG_INFINITY,
         }
@@ -628,13 +624,6 @@ impl Tracker {
         self.cull(t)
     }
 
-    /// A target path of the CIR at `t` on `channel` that is not given to [`Tracker::update`]
-    /// (its delay out of range): the CIR's later leading edges are still later edges, not a
-    /// first one.
-    pub fn skip(&mut self, t: f64, channel: (DeviceId, DeviceId)) {
-        self.last_cir = Some((t.to_bits(), channel));
-    }
-
     /// Each track's mean position, in track order.
     fn track_means(&self) -> Vec<[f64; 2]> {
         self.tracks
@@ -685,15 +674,29 @@ impl Tracker {
         dead
     }
 
-    /// One target path: predict to its time, associate it, update.
+    /// One target path, the first leading edge of its CIR: predict to its time, associate it,
+    /// update.
     pub fn update(&mut self, o: &Observation, rng: &mut impl Rng) -> (Assignment, Vec<u32>) {
+        self.take(o, false, rng)
+    }
+
+    /// A later leading edge of a CIR (the edge filter's multi-target extension), after its
+    /// first: associated like a first edge, but it says nothing of who was nearer and starts
+    /// no search. The caller tells the edges apart (the core, by time and channel).
+    pub fn update_later(&mut self, o: &Observation, rng: &mut impl Rng) -> (Assignment, Vec<u32>) {
+        self.take(o, true, rng)
+    }
+
+    fn take(
+        &mut self,
+        o: &Observation,
+        later_edge: bool,
+        rng: &mut impl Rng,
+    ) -> (Assignment, Vec<u32>) {
         if o.t < self.now - self.p.late_s {
             return (Assignment::Late, Vec::new());
         }
         let dead = self.advance(o.t, rng);
-        let cir = Some((o.t.to_bits(), o.channel));
-        let later_edge = self.last_cir == cir;
-        self.last_cir = cir;
         let floor = 1.0 / self.p.clutter_window_ns;
         let offset = self.offset_ns;
         let best = self
@@ -1064,30 +1067,14 @@ mod tests {
         let mut tr = Tracker::new(TrackerParams::default(), AREA.into(), &mut rng);
         let first = observe(0, 1.0, &[[2.0, 2.0]], &mut rng).unwrap();
         assert_eq!(tr.update(&first, &mut rng).0, Assignment::Searcher);
-        // The same CIR (time and channel) again, farther: a later leading edge.
+        // The same CIR's later leading edge, farther, explained by nobody.
         let later = Observation {
             delay_ns: first.delay_ns + 8.0,
             ..first
         };
-        assert_eq!(tr.update(&later, &mut rng).0, Assignment::Unexplained);
-        // The next CIR of that channel is a first edge again.
+        assert_eq!(tr.update_later(&later, &mut rng).0, Assignment::Unexplained);
+        // Given as a first edge, the same target path goes to the searcher.
         let next = Observation { t: 1.01, ..later };
-        assert_eq!(tr.update(&next, &mut rng).0, Assignment::Searcher);
-    }
-
-    #[test]
-    fn a_later_edge_after_a_skipped_first_edge_is_still_a_later_edge() {
-        // The core skips a first edge whose delay lies before the first path; the CIR's later
-        // edge must not be taken for its first (it would feed the searcher and say nobody
-        // was nearer).
-        let mut rng = Pcg64Mcg::seed_from_u64(6);
-        let mut tr = Tracker::new(TrackerParams::default(), AREA.into(), &mut rng);
-        let first = observe(0, 1.0, &[[2.0, 2.0]], &mut rng).unwrap();
-        tr.skip(first.t, first.channel);
-        assert_eq!(tr.update(&first, &mut rng).0, Assignment::Unexplained);
-        // Skipping another channel's CIR does not make this channel's next CIR a later edge.
-        let next = Observation { t: 1.01, ..first };
-        tr.skip(next.t, (DeviceId(9), DeviceId(8)));
         assert_eq!(tr.update(&next, &mut rng).0, Assignment::Searcher);
     }
 
