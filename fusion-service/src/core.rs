@@ -938,6 +938,20 @@ mod tests {
         (4, [0.0, 3.0]),
     ];
 
+    /// A target path of the channel `tx` → 1 at `t`.
+    fn tp_at(t: f64, tx: u16, delay_ns: f32) -> TargetPath {
+        TargetPath {
+            t,
+            rx: DeviceId(1),
+            tx: DeviceId(tx),
+            delay_ns,
+            quality: TpQuality {
+                segments: 5,
+                peak: 10.0,
+            },
+        }
+    }
+
     /// A core with the map of `RECT` (ranges during 0–2 s).
     #[allow(clippy::cast_possible_truncation)] // f32 on the wire
     fn mapped() -> (Core<Pcg64Mcg>, Vec<Output>) {
@@ -1044,19 +1058,9 @@ mod tests {
         core.update(Input::Range(r), &mut out);
         core.update(Input::Range(r), &mut out);
         assert_eq!(core.counts().ranges, ranges + 1);
-        let tp = |delay_ns: f32| TargetPath {
-            t: 3.0,
-            rx: DeviceId(1),
-            tx: DeviceId(2),
-            delay_ns,
-            quality: TpQuality {
-                segments: 5,
-                peak: 10.0,
-            },
-        };
         // The first edge, a later edge of the same CIR, and the first edge again.
         for d in [2.0, 5.0, 2.0] {
-            core.update(Input::TargetPath(tp(d)), &mut out);
+            core.update(Input::TargetPath(tp_at(3.0, 2, d)), &mut out);
         }
         let c = core.counts();
         assert_eq!(c.target_paths, 2, "{c:?}");
@@ -1066,21 +1070,11 @@ mod tests {
     #[test]
     fn later_edges_are_told_per_channel_and_after_a_dropped_first_edge() {
         let (mut core, mut out) = mapped();
-        let tp = |tx: u16, delay_ns: f32| TargetPath {
-            t: 3.0,
-            rx: DeviceId(1),
-            tx: DeviceId(tx),
-            delay_ns,
-            quality: TpQuality {
-                segments: 5,
-                peak: 10.0,
-            },
-        };
         // One instant of three channels: 2's first edge, 3's first edge, 2's later edge (the
         // nodes' target paths interleave), 4's first edge before the first path (dropped) and
         // its later edge.
         for (tx, d) in [(2, 2.0), (3, 3.0), (2, 6.0), (4, -0.5), (4, 5.0)] {
-            core.update(Input::TargetPath(tp(tx, d)), &mut out);
+            core.update(Input::TargetPath(tp_at(3.0, tx, d)), &mut out);
         }
         let c = core.counts();
         assert_eq!(c.later_edges, 2, "{c:?}");
@@ -1097,16 +1091,6 @@ mod tests {
         let mut p = CoreParams::new(Name::new("home").unwrap());
         p.mode = Mode::Thesis;
         let (mut core, mut out) = mapped_with(p);
-        let tp = |t: f64, delay_ns: f32| TargetPath {
-            t,
-            rx: DeviceId(1),
-            tx: DeviceId(2),
-            delay_ns,
-            quality: TpQuality {
-                segments: 5,
-                peak: 10.0,
-            },
-        };
         // A first edge and a later one; then a first edge before the first path (dropped as
         // out of range) and its CIR's later edge, which is still a later edge.
         for (t, d) in [
@@ -1116,7 +1100,7 @@ mod tests {
             (3.02, 5.0),
             (3.04, 2.0),
         ] {
-            core.update(Input::TargetPath(tp(t, d)), &mut out);
+            core.update(Input::TargetPath(tp_at(t, 2, d)), &mut out);
         }
         let c = core.counts();
         assert_eq!(c.target_paths, 2, "{c:?}");

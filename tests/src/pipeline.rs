@@ -183,9 +183,10 @@ pub fn held_out_tag_rmse(
     filter: cirrus_fusion::tag_tracker::TagParams,
     tag_height_m: f64,
 ) -> (f64, f64) {
-    held_out_rmse(held, tag, |c, truth| {
+    let (p, h, _) = held_out_scores(held, tag, |c, truth| {
         cirrus_fusion::range_model::eval::tag_rmse(c, tag, truth, model, filter, tag_height_m, 1)
-    })
+    });
+    (p, h)
 }
 
 /// The range + IMU tag filter's RMSE over held-out captures, position (m) and heading (°),
@@ -207,23 +208,7 @@ pub fn held_out_imu_tag_rmse(
 }
 
 /// The RMS over `held` of what `score` gives for each capture and `tag`'s truth: position,
-/// heading.
-fn held_out_rmse(
-    held: &TagCaptures,
-    tag: cirrus_protocol::DeviceId,
-    score: impl Fn(
-        &cirrus_protocol::capture::Capture,
-        &cirrus_fusion::aoa::data::PoseTrack,
-    ) -> Result<
-        cirrus_fusion::range_model::eval::TagRmse,
-        cirrus_fusion::aoa::data::DataError,
-    >,
-) -> (f64, f64) {
-    let (p, h, _) = held_out_scores(held, tag, score);
-    (p, h)
-}
-
-/// [`held_out_rmse`], and the height's RMS where every capture scored it.
+/// heading, and the height where every capture scored it.
 fn held_out_scores(
     held: &TagCaptures,
     tag: cirrus_protocol::DeviceId,
