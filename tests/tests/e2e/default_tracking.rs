@@ -4,16 +4,18 @@
 //! the figures for every scene.
 
 use cirrus_tests::pipeline::scene;
-use cirrus_tests::tracking::{config_for, evaluate};
+use cirrus_tests::tracking::{config_for, evaluate, evaluate_seeds};
 
 #[test]
 fn the_default_mode_tracks_a_walker_better_than_the_thesis_mode() {
     let sc = scene("four-devices-walker.toml");
-    let thesis = evaluate(&sc, &config_for(&sc, "thesis", ""), 40.0, 10.0);
-    let default = evaluate(&sc, &config_for(&sc, "default", ""), 40.0, 10.0);
-    // 30 s scored at 10 Hz: about 300 samples each.
+    // Three walks, pooled: one run's RMSE moves by ±0.05 m with the seed (docs/fusion.md).
+    let seeds = [sc.seed, sc.seed + 1, sc.seed + 2];
+    let thesis = evaluate_seeds(&sc, &config_for(&sc, "thesis", ""), 60.0, 10.0, &seeds);
+    let default = evaluate_seeds(&sc, &config_for(&sc, "default", ""), 60.0, 10.0, &seeds);
+    // 3 × 50 s scored at 10 Hz: about 1 500 samples each.
     assert!(
-        default.errors.len() > 250,
+        default.errors.len() > 1300,
         "{} samples",
         default.errors.len()
     );
