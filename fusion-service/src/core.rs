@@ -204,6 +204,17 @@ pub struct CoreCounts {
 /// A channel's last four target paths as (time, delay) bits, and where the next goes.
 type Recent = ([(u64, u32); 4], usize);
 
+/// A target path against its channel's recent ones ([`Core::remember_tp`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Edge {
+    /// The same message again.
+    Repeat,
+    /// The first leading edge of a CIR.
+    First,
+    /// A later leading edge of the CIR of the channel's last target path.
+    Later,
+}
+
 /// One node as `state/nodes` reports it.
 #[derive(Debug, Clone, PartialEq, Default)]
 struct NodeInfo {
@@ -231,12 +242,10 @@ pub struct Core<R: Rng> {
     /// The latest time of each device whose clock disagrees with the site's.
     off_clock: BTreeMap<DeviceId, f64>,
     /// Per channel (tx, rx), the last few target paths' (time, delay) bits, and per measuring
-    /// pair the last range's: what a repeated message would repeat.
+    /// pair the last range's: what a repeated message would repeat, and which target path is a
+    /// later leading edge of its CIR.
     recent_tps: BTreeMap<(DeviceId, DeviceId), Recent>,
     recent_ranges: BTreeMap<(DeviceId, DeviceId), (u64, u32)>,
-    /// Per channel (tx, rx), the time bits of its last target path: another of the same time is
-    /// a later leading edge of that CIR. Per channel, since the nodes' target paths interleave.
-    last_cir: BTreeMap<(DeviceId, DeviceId), u64>,
     /// Whether `solution` came from an earlier run and no solve replaced it yet.
     restored: bool,
     published: Option<DevicePositions>,
@@ -286,7 +295,6 @@ impl<R: Rng> Core<R> {
             off_clock: BTreeMap::new(),
             recent_tps: BTreeMap::new(),
             recent_ranges: BTreeMap::new(),
-            last_cir: BTreeMap::new(),
             restored: false,
             published: None,
             new_ranges: false,
@@ -354,12 +362,14 @@ impl<R: Rng> Core<R> {
             Input::CirWindow(w) if !self.admit(w.rx, w.t, out) => {}
             Input::Odometry(o) if !self.admit(o.device, o.t, out) => {}
             Input::Imu(m) if !self.admit(m.device, m.t, out) => {}
-            Input::TargetPath(tp) if self.repeated_tp(&tp) => self.counts.duplicate += 1,
+            Input::TargetPath(tp) => match self.remember_tp(&tp) {
+                Edge::Repeat => self.counts.duplicate += 1,
+                edge => {
+                    self.seen(tp.rx, tp.t, |n| n.target_paths += 1);
+                    self.target_path(&tp, edge == Edge::Later, out);
+                }
+            },
             Input::Range(r) if self.repeated_range(&r) => self.counts.duplicate += 1,
-            Input::TargetPath(tp) => {
-                self.seen(tp.rx, tp.t, |n| n.target_paths += 1);
-                self.target_path(&tp, out);
-            }
             Input::Range(r) if self.tags.is_tag(r.a) || self.tags.is_tag(r.b) => {
                 self.seen(r.a, r.t, |n| n.ranges += 1);
                 let sol = self.solution.as_ref();
@@ -440,12 +450,10 @@ impl<R: Rng> Core<R> {
             .map(|p| [p.x, p.y])
     }
 
-    fn target_path(&mut self, tp: &TargetPath, out: &mut Vec<Output>) {
+    /// A target path that is not a repeat; `later_edge`: a later leading edge of its CIR
+    /// ([`Core::remember_tp`]).
+    fn target_path(&mut self, tp: &TargetPath, later_edge: bool, out: &mut Vec<Output>) {
         let delay = f64::from(tp.delay_ns);
-        // Before any check: a first edge dropped below (one before the first path, say) still
-        // makes its CIR's next edges later edges.
-        let bits = tp.t.to_bits();
-        let later_edge = self.last_cir.insert((tp.tx, tp.rx), bits) == Some(bits);
         if later_edge {
             self.counts.later_edges += 1;
         }
@@ -605,19 +613,27 @@ impl<R: Rng> Core<R> {
     }
 
     /// Whether `tp` repeats one of the last four target paths of its channel (the same CIR's
-    /// later leading edges share its time but not its delay); remembers it otherwise.
-    fn repeated_tp(&mut self, tp: &TargetPath) -> bool {
+    /// later leading edges share its time but not its delay), and otherwise whether it is a
+    /// later leading edge of the CIR of the channel's last one (the same time); remembers it.
+    /// Per channel, since the nodes' target paths interleave; before any other check, so a
+    /// first edge the core drops still makes its CIR's next edges later ones.
+    fn remember_tp(&mut self, tp: &TargetPath) -> Edge {
         let me = (tp.t.to_bits(), tp.delay_ns.to_bits());
         let (ring, next) = self
             .recent_tps
             .entry((tp.tx, tp.rx))
             .or_insert(([(u64::MAX, u32::MAX); 4], 0));
         if ring.contains(&me) {
-            return true;
+            return Edge::Repeat;
         }
+        let last_t = ring[(*next + ring.len() - 1) % ring.len()].0;
         ring[*next] = me;
         *next = (*next + 1) % ring.len();
-        false
+        if last_t == me.0 {
+            Edge::Later
+        } else {
+            Edge::First
+        }
     }
 
     /// Whether `r` repeats the last range of its measuring pair; remembers it otherwise.
