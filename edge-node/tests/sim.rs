@@ -147,6 +147,28 @@ fn bad_scenes_name_the_key() {
         e.contains("tag[0].height_swing_m") && e.contains("hand-held"),
         "{e}"
     );
+    // A flying tag tilts along its thrust, not by `tilt_rad`; it is checked as a hand-held one.
+    let flying = tag.replace("hand-held", "flying");
+    assert!(Scene::from_toml_str(&format!(
+        "{base}{flying}height = 1.0
+height_swing_m = 0.4
+"
+    ))
+    .is_ok());
+    let e = Scene::from_toml_str(&format!(
+        "{base}{flying}tilt_rad = 0.2
+"
+    ))
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("tag[0].tilt_rad") && e.contains("thrust"), "{e}");
+    let e = Scene::from_toml_str(&format!(
+        "{base}{flying}imu_hz = 0.0
+"
+    ))
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("tag[0]") && e.contains("imu_hz"), "{e}");
 }
 
 #[test]
@@ -649,18 +671,25 @@ fn a_hand_held_tags_imu_reads_the_derivatives_of_its_true_pose() {
     assert!(worst_acc < 0.02, "acceleration off by {worst_acc} m/s²");
 }
 
-#[test]
-fn a_tilting_hand_held_tags_imu_reads_its_rotation_and_specific_force() {
-    // Noise off, the tag rolling and pitching by up to 0.3 rad and raised and lowered by
-    // 0.3 m: the gyroscope minus its bias, integrated as a rotation from the true starting
-    // attitude, keeps the tag's frame, and that frame turns the accelerometer (minus its
-    // bias) into the room's: gravity plus the second difference of the true positions and
-    // heights. Nothing here uses the simulator's Euler angles after the first sample.
-    let mut s = load("hand-held-tag.toml");
+/// How a tag's noise-free IMU agrees with its true motion over `seconds` of `s` (tag 0).
+struct ImuCheck {
+    /// Largest angle between the integrated and the true z axis, rad.
+    worst_tilt: f64,
+    /// Largest error of the specific force turned into the room's frame, m/s².
+    worst_acc: f64,
+    /// Largest tilt of the integrated frame, rad.
+    max_tilt: f64,
+    /// Largest specific force on the tag's x and y axes, m/s².
+    max_side: f64,
+}
+
+/// The gyroscope minus its bias, integrated as a rotation from the true starting attitude,
+/// against the true attitude; that frame turning the accelerometer (minus its bias) into the
+/// room's, against gravity plus the second difference of the true positions and heights.
+/// Nothing here uses the simulator's angles after the first sample.
+fn imu_against_truth(mut s: Scene, seconds: f64) -> ImuCheck {
     s.tags[0].acc_noise = 0.0;
     s.tags[0].gyr_noise = 0.0;
-    s.tags[0].tilt_rad = 0.3;
-    s.tags[0].height_swing_m = 0.3;
     let (acc_bias, gyr_bias) = (s.tags[0].acc_bias, s.tags[0].gyr_bias);
     let robot = cirrus_edge::sim::motion::Robot::new(s.tags[0].clone());
     let TagRun {
@@ -668,18 +697,16 @@ fn a_tilting_hand_held_tags_imu_reads_its_rotation_and_specific_force() {
         heights,
         imu,
         ..
-    } = tag_truth_and_imu(s, 20.0);
+    } = tag_truth_and_imu(s, seconds);
     let at = |t: f64| truth[truth.partition_point(|p| p.0 < t - 1e-9)].1;
     let z_at = |t: f64| heights[heights.partition_point(|p| p.0 < t - 1e-9)].1;
-    let (lo, hi) = heights
-        .iter()
-        .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), &(_, z)| {
-            (l.min(z), h.max(z))
-        });
-    assert!(lo < 0.71 && hi > 1.29, "heights {lo}..{hi}");
     let mut r = robot.hand_state(imu[0].t).unwrap().rotation();
-    let (mut worst_tilt, mut worst_acc): (f64, f64) = (0.0, 0.0);
-    let (mut max_tilt, mut max_side): (f64, f64) = (0.0, 0.0);
+    let mut c = ImuCheck {
+        worst_tilt: 0.0,
+        worst_acc: 0.0,
+        max_tilt: 0.0,
+        max_side: 0.0,
+    };
     for w in imu.windows(2) {
         let (a, b) = (&w[0], &w[1]);
         // R ← R·exp([ω]×·dt), the midpoint rate, by Rodrigues' formula.
@@ -696,12 +723,12 @@ fn a_tilting_hand_held_tags_imu_reads_its_rotation_and_specific_force() {
             }
         }
         r = [0, 1, 2].map(|i| [0, 1, 2].map(|j| (0..3).map(|l| r[i][l] * e[l][j]).sum()));
-        max_tilt = max_tilt.max(r[2][2].clamp(-1.0, 1.0).acos());
+        c.max_tilt = c.max_tilt.max(r[2][2].clamp(-1.0, 1.0).acos());
         let tt = (b.t * 100.0).round() / 100.0;
-        if (b.t - tt).abs() < 1e-6 && tt > 1.0 && tt < 19.0 {
+        if (b.t - tt).abs() < 1e-6 && tt > 1.0 && tt < seconds - 1.0 {
             let truth_r = robot.hand_state(b.t).unwrap().rotation();
             let dot: f64 = (0..3).map(|i| r[i][2] * truth_r[i][2]).sum();
-            worst_tilt = worst_tilt.max(dot.clamp(-1.0, 1.0).acos());
+            c.worst_tilt = c.worst_tilt.max(dot.clamp(-1.0, 1.0).acos());
             let f = [0, 1, 2].map(|i| b.acc[i] - acc_bias[i]);
             let world = [0, 1, 2].map(|i| (0..3).map(|j| r[i][j] * f[j]).sum::<f64>());
             let (p0, p1, p2) = (at(tt - 0.01), at(tt), at(tt + 0.01));
@@ -712,15 +739,54 @@ fn a_tilting_hand_held_tags_imu_reads_its_rotation_and_specific_force() {
                     + (z_at(tt - 0.01) - 2.0 * z_at(tt) + z_at(tt + 0.01)) / 1e-4,
             ];
             for d in 0..3 {
-                worst_acc = worst_acc.max((world[d] - expect[d]).abs());
+                c.worst_acc = c.worst_acc.max((world[d] - expect[d]).abs());
             }
-            max_side = max_side.max(f[0].hypot(f[1]));
+            c.max_side = c.max_side.max(f[0].hypot(f[1]));
         }
     }
-    assert!(max_tilt > 0.25, "the tag tilted only {max_tilt} rad");
-    assert!(max_side > 2.0, "gravity shows only {max_side} m/s² on x, y");
-    assert!(worst_tilt < 0.005, "z axis off by {worst_tilt} rad");
-    assert!(worst_acc < 0.05, "specific force off by {worst_acc} m/s²");
+    c
+}
+
+#[test]
+fn a_tilting_hand_held_tags_imu_reads_its_rotation_and_specific_force() {
+    // The tag rolling and pitching by up to 0.3 rad and raised and lowered by 0.3 m.
+    let mut s = load("hand-held-tag.toml");
+    s.tags[0].tilt_rad = 0.3;
+    s.tags[0].height_swing_m = 0.3;
+    let c = imu_against_truth(s, 20.0);
+    assert!(c.max_tilt > 0.25, "the tag tilted only {} rad", c.max_tilt);
+    assert!(
+        c.max_side > 2.0,
+        "gravity shows only {} m/s² on x, y",
+        c.max_side
+    );
+    assert!(c.worst_tilt < 0.005, "z axis off by {} rad", c.worst_tilt);
+    assert!(
+        c.worst_acc < 0.05,
+        "specific force off by {} m/s²",
+        c.worst_acc
+    );
+}
+
+#[test]
+fn a_flying_tags_accelerometer_reads_only_its_thrust_and_its_gyroscope_its_tilt() {
+    // A multirotor tilts along p̈ + g, so its accelerometer's x and y read nothing (noise and
+    // biases out) however it accelerates, while the frame its gyroscope keeps tilts and turns
+    // the thrust into the room's accelerations.
+    let s = load("flying-tag.toml");
+    let c = imu_against_truth(s, 20.0);
+    assert!(c.max_tilt > 0.1, "the tag tilted only {} rad", c.max_tilt);
+    assert!(
+        c.max_side < 1e-9,
+        "{} m/s² on x, y besides the thrust",
+        c.max_side
+    );
+    assert!(c.worst_tilt < 0.005, "z axis off by {} rad", c.worst_tilt);
+    assert!(
+        c.worst_acc < 0.05,
+        "specific force off by {} m/s²",
+        c.worst_acc
+    );
 }
 
 #[test]

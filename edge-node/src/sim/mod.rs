@@ -279,7 +279,7 @@ impl Simulator {
             .iter()
             .map(|t| match t.motion {
                 TagMotion::Robot => 1.0 / t.odometry_hz,
-                TagMotion::HandHeld => 1.0 / t.imu_hz,
+                TagMotion::HandHeld | TagMotion::Flying => 1.0 / t.imu_hz,
             })
             .collect();
         Ok(Self {
@@ -361,7 +361,7 @@ impl Simulator {
     fn azimuth(&self, r: usize, t: f64, me: [f64; 3], other: [f64; 3], heading: f64) -> f64 {
         let tilted = self.radios[r]
             .robot
-            .filter(|&i| self.robots[i].spec().tilt_rad > 0.0)
+            .filter(|&i| self.robots[i].spec().tilts())
             .and_then(|i| self.robots[i].hand_state(t));
         match tilted {
             Some(h) => {
@@ -665,10 +665,10 @@ impl Simulator {
         }
     }
 
-    /// Wheel odometry of robots, IMU samples of hand-held tags.
+    /// Wheel odometry of robots, IMU samples of hand-held and flying tags.
     fn odometry(&mut self, c0: f64, c1: f64) {
         for i in 0..self.robots.len() {
-            if self.robots[i].spec().motion == TagMotion::HandHeld {
+            if self.robots[i].spec().has_imu() {
                 self.imu(i, c0, c1);
                 continue;
             }
@@ -694,8 +694,8 @@ impl Simulator {
         }
     }
 
-    /// The IMU of a hand-held tag: specific force and angular rate in the tag's frame (x where
-    /// it points, y to its left, z up; rolled and pitched when the spec tilts it), plus the
+    /// The IMU of a hand-held or flying tag: specific force and angular rate in the tag's frame
+    /// (x where it points, y to its left, z up; rolled and pitched when it tilts), plus the
     /// spec's biases and white noise.
     fn imu(&mut self, i: usize, c0: f64, c1: f64) {
         let spec = self.robots[i].spec().clone();
@@ -709,7 +709,7 @@ impl Simulator {
             let Some(h) = self.robots[i].hand_state(t) else {
                 return;
             };
-            let (truth_acc, truth_gyr) = if spec.tilt_rad > 0.0 {
+            let (truth_acc, truth_gyr) = if spec.tilts() {
                 // Rᵀ·(p̈ + g), and the body rates of the Z-Y-X angles.
                 let m = h.rotation();
                 let f = [h.acc[0], h.acc[1], h.az + GRAVITY_M_S2];

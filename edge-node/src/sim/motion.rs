@@ -353,7 +353,7 @@ pub struct TagPose {
     pub heading: f64,
 }
 
-/// A hand-held tag's motion at one instant, in the room's frame.
+/// A hand-held or flying tag's motion at one instant, in the room's frame.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct HandState {
     /// Position, metres.
@@ -421,7 +421,13 @@ struct HandPath {
     tilt: f64,
     height: f64,
     swing: f64,
+    /// A flying tag's steady rate of yaw, rad/s (`None`: carried by hand, pointed along the
+    /// path).
+    yaw_rate: Option<f64>,
 }
+
+/// The step of the central differences that give a flying tag's roll and pitch rates, s.
+const TILT_RATE_STEP_S: f64 = 1e-4;
 
 impl HandPath {
     fn new(spec: &TagSpec) -> Self {
@@ -437,10 +443,40 @@ impl HandPath {
             tilt: spec.tilt_rad,
             height: spec.height,
             swing: spec.height_swing_m,
+            yaw_rate: (spec.motion == TagMotion::Flying).then_some(spec.turn_rate),
         }
     }
 
+    /// The state at `t`; a flying tag tilted along its thrust.
     fn at(&self, t: f64) -> HandState {
+        let mut s = self.path_at(t);
+        if self.yaw_rate.is_some() {
+            let h = TILT_RATE_STEP_S;
+            let ([r0, p0], [r1, p1]) = (
+                Self::thrust_tilt(&self.path_at(t - h)),
+                Self::thrust_tilt(&self.path_at(t + h)),
+            );
+            [s.roll, s.pitch] = Self::thrust_tilt(&s);
+            s.roll_rate = (r1 - r0) / (2.0 * h);
+            s.pitch_rate = (p1 - p0) / (2.0 * h);
+        }
+        s
+    }
+
+    /// Roll and pitch (Z-Y-X, under `s.heading`) that put the tag's z axis along the specific
+    /// force p̈ + g: R·e_z = R_z(ψ)·(cos φ sin θ, −sin φ, cos φ cos θ).
+    fn thrust_tilt(s: &HandState) -> [f64; 2] {
+        let (sn, cs) = s.heading.sin_cos();
+        let f = [
+            cs * s.acc[0] + sn * s.acc[1],
+            -sn * s.acc[0] + cs * s.acc[1],
+            s.az + super::GRAVITY_M_S2,
+        ];
+        [(-f[1]).atan2(f[0].hypot(f[2])), f[0].atan2(f[2])]
+    }
+
+    /// The state at `t` along the path, rolled and pitched by the hand's sway.
+    fn path_at(&self, t: f64) -> HandState {
         let n = self.ctrl.len();
         let s = (t / self.seg_s).rem_euclid(n as f64);
         // In [0, n): the segment index is exact.
@@ -498,8 +534,8 @@ impl HandPath {
             z: self.height + self.swing * sz,
             vz: self.swing * wz * cz,
             az: -self.swing * wz * wz * sz,
-            heading: travel + self.sway * (omega * t).sin(),
-            yaw_rate: turn + self.sway * omega * (omega * t).cos(),
+            heading: self.yaw_rate.map_or(travel, |w| w * t) + self.sway * (omega * t).sin(),
+            yaw_rate: self.yaw_rate.unwrap_or(turn) + self.sway * omega * (omega * t).cos(),
             roll: roll_amp * (wr * t).sin(),
             pitch: pitch_amp * (wp * t + 1.0).sin(),
             roll_rate: roll_amp * wr * (wr * t).cos(),
@@ -509,7 +545,8 @@ impl HandPath {
 }
 
 /// A tag's carrier: a differential-drive robot (drives straight between waypoints, turns on
-/// the spot at each) or a hand (a smooth path, [`TagMotion::HandHeld`]).
+/// the spot at each), a hand or a multirotor (a smooth path, [`TagMotion::HandHeld`],
+/// [`TagMotion::Flying`]).
 #[derive(Debug, Clone)]
 pub struct Robot {
     spec: TagSpec,
@@ -535,7 +572,7 @@ impl Robot {
             from: h,
             to: h,
         }];
-        let hand = (spec.motion == TagMotion::HandHeld).then(|| HandPath::new(&spec));
+        let hand = spec.has_imu().then(|| HandPath::new(&spec));
         Self {
             spec,
             legs,
@@ -544,7 +581,7 @@ impl Robot {
         }
     }
 
-    /// A hand-held tag's motion at `t` (`None` for a robot).
+    /// A hand-held or flying tag's motion at `t` (`None` for a robot).
     pub fn hand_state(&self, t: f64) -> Option<HandState> {
         self.hand.as_ref().map(|h| h.at(t))
     }

@@ -205,10 +205,15 @@ pub enum TagMotion {
     /// `sway_rad` either side of the walking direction (period 7 s), rolled and pitched by up
     /// to `tilt_rad` (level by default), with an IMU.
     HandHeld,
+    /// A small multirotor (thesis P2's quadcopter): the hand-held tag's smooth path at
+    /// `height` ± `height_swing_m`, yawing about its thrust axis at `turn_rate` (plus
+    /// `sway_rad`'s sway), and tilted so that the thrust axis (its z) lies along p̈ + g: its
+    /// accelerometer reads the thrust alone, plus the motors' vibration (`acc_noise`).
+    Flying,
 }
 
-/// A tag: a robot vacuum (differential drive through waypoints, wheel odometry) or a hand-held
-/// tag with an IMU.
+/// A tag: a robot vacuum (differential drive through waypoints, wheel odometry), or a hand-held
+/// or flying tag with an IMU.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct TagSpec {
@@ -272,6 +277,18 @@ pub struct TagSpec {
     /// Hand-held: gyroscope bias, rad/s.
     #[serde(default)]
     pub gyr_bias: [f64; 3],
+}
+
+impl TagSpec {
+    /// Whether the tag carries an IMU (hand-held or flying) rather than wheel odometry.
+    pub fn has_imu(&self) -> bool {
+        matches!(self.motion, TagMotion::HandHeld | TagMotion::Flying)
+    }
+
+    /// Whether the tag rolls and pitches (its IMU's axes are not level).
+    pub fn tilts(&self) -> bool {
+        self.motion == TagMotion::Flying || self.tilt_rad > 0.0
+    }
 }
 
 fn default_sway() -> f64 {
@@ -643,7 +660,13 @@ impl Scene {
                     "speed, turn_rate, odometry_hz must be positive",
                 ));
             }
-            if t.motion == TagMotion::HandHeld {
+            if t.motion == TagMotion::Flying && t.tilt_rad != 0.0 {
+                return Err(invalid(
+                    format!("tag[{i}].tilt_rad"),
+                    "a flying tag's tilt follows its thrust: leave tilt_rad out",
+                ));
+            }
+            if t.has_imu() {
                 if t.waypoints.len() < 3 {
                     return Err(invalid(
                         format!("tag[{i}].waypoints"),
@@ -679,7 +702,7 @@ impl Scene {
             } else if t.height_swing_m != 0.0 {
                 return Err(invalid(
                     format!("tag[{i}].height_swing_m"),
-                    "only a hand-held tag is raised and lowered",
+                    "only a hand-held or flying tag is raised and lowered",
                 ));
             }
         }
