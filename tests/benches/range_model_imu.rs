@@ -31,6 +31,12 @@
 //! (`joint::TagHeight::Estimated`, from 1.0 m): with `CIRRUS_SCENE=hand-held-rising.toml`, a
 //! tag raised and lowered among anchors at two heights; the tag filter then estimates the
 //! height too (`ImuFilterParams::height`).
+//! `CIRRUS_ACC_STD` and `CIRRUS_GYR_STD` set the IMU's noise per sample that the calibration
+//! and the tag filter take (`calibrate-range --acc-std`, `--gyr-std`; defaults 0.05 m/s² and
+//! 0.005 rad/s): `CIRRUS_SCENE=flying-tag.toml CIRRUS_RANGE_HEIGHT=estimate
+//! CIRRUS_ACC_STD=0.5` runs the flying tag, whose accelerometer the motors shake.
+//! `CIRRUS_RANGE_LEVER` sets the std of the prior that holds each trajectory's mean lever arm
+//! to its start's (`JointParams::lever_std_m`, metres; `off` drops it).
 //! `CIRRUS_HELD_PATH=reversed` walks the held-out captures' tags along their path the other
 //! way round (`cirrus_tests::pipeline::held_out`; without it they retrace the training path).
 
@@ -55,8 +61,8 @@ use cirrus_fusion::range_model::RangeModel;
 use cirrus_protocol::capture::Capture;
 use cirrus_protocol::DeviceId;
 use cirrus_tests::pipeline::{
-    env_or, height_error, held_out_imu_tag_rmse, range_data, trajectory_rmse, true_trajectories,
-    ModelSource, RangeData,
+    body_frame_offset, env_or, height_error, held_out_imu_tag_rmse, range_data, trajectory_rmse,
+    true_trajectories, ModelSource, RangeData,
 };
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
@@ -109,8 +115,9 @@ fn main() {
         truth_set.samples.len(),
         test.samples.len(),
     );
+    let captures = format!("{} seeds 71-73", scene.trim_end_matches(".toml"));
     let source = ModelSource {
-        captures: "hand-held-tag seeds 71-73",
+        captures: &captures,
         tag_height_m: TAG_HEIGHT_M,
         attitudes: if kind == KernelKind::P1Anchor {
             anchor_attitudes(
@@ -135,9 +142,14 @@ fn main() {
                 tau_hinted_s: env_or("CIRRUS_LEVEL_TAU", l.tau_hinted_s),
                 ..l
             }),
+        acc_std: env_or("CIRRUS_ACC_STD", ImuParams::default().acc_std),
+        gyr_std: env_or("CIRRUS_GYR_STD", ImuParams::default().gyr_std),
         ..ImuParams::default()
     };
-    println!("scene {scene}, IMU levelled: {level}");
+    println!(
+        "scene {scene}, IMU levelled: {level}, noise taken {} m/s², {} rad/s",
+        imu.acc_std, imu.gyr_std
+    );
     // The tag filter estimates the height where the calibration does.
     let held_height = ImuFilterParams {
         imu,
@@ -196,7 +208,10 @@ fn main() {
     let traj_rmse = |segs: &[Segment]| {
         let (p, h) = trajectory_rmse(segs, &truths, TAG);
         let (z, mean) = height_error(segs, &truths, TAG, TAG_HEIGHT_M);
-        format!("{p:.3} m / {h:.1}° (height {z:.3} m, mean {mean:+.3} m)")
+        let [fx, fy] = body_frame_offset(segs, &truths, TAG);
+        format!(
+            "{p:.3} m / {h:.1}° (height {z:.3} m, mean {mean:+.3} m; in the tag's frame {fx:+.3}, {fy:+.3} m)"
+        )
     };
     let t = Instant::now();
     let mut rng = Pcg64Mcg::seed_from_u64(3);
@@ -232,6 +247,11 @@ fn main() {
         imu,
         max_iters: iters,
         newton_iters: newton,
+        lever_std_m: match std::env::var("CIRRUS_RANGE_LEVER").as_deref() {
+            Ok("off") => None,
+            Ok(v) => Some(v.parse().expect("CIRRUS_RANGE_LEVER: metres or off")),
+            Err(_) => JointParams::default().lever_std_m,
+        },
         ..JointParams::default()
     };
     let joint = refine(&stage1, seg.segments.clone(), &jp).expect("a joint fit");

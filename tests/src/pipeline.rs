@@ -260,6 +260,32 @@ pub fn trajectory_rmse(
     ((se / n).sqrt(), (sh / n).sqrt().to_degrees())
 }
 
+/// Mean error of the segments' positions in the tag's true frame (forward, left) against
+/// `truths` at the ranges' times, m: a lever arm the trajectory took on
+/// (`JointParams::lever_std_m`).
+pub fn body_frame_offset(
+    segments: &[cirrus_fusion::range_model::joint::Segment],
+    truths: &[&TagTruth],
+    tag: DeviceId,
+) -> [f64; 2] {
+    let (mut m, mut n) = ([0.0; 2], 0usize);
+    for (s, truth) in segments.iter().zip(truths) {
+        for r in &s.ranges {
+            if let Some(q) = truth.get(&tag).and_then(|p| p.at(r.t, 0.1)) {
+                let e = s.spline.at(r.t);
+                let (sn, cs) = q[2].sin_cos();
+                let (dx, dy) = (e[0] - q[0], e[1] - q[1]);
+                m[0] += cs * dx + sn * dy;
+                m[1] += -sn * dx + cs * dy;
+                n += 1;
+            }
+        }
+    }
+    #[allow(clippy::cast_precision_loss)] // a count of ranges
+    let n = n.max(1) as f64;
+    m.map(|v| v / n)
+}
+
 /// RMS and mean error of the segments' tag heights against `truths`' at the ranges' times, m
 /// (`fixed_m` for a segment whose height is not estimated; truths without heights skipped).
 pub fn height_error(

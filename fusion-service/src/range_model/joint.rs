@@ -320,6 +320,17 @@ pub struct JointParams {
     /// alone stays at 0.023 m and −29 %, against 0.023 → 0.007 m and −32 % read as level
     /// (docs/range-model.md).
     pub newton_iters: usize,
+    /// How far an IMU segment's trajectory may move from its start on average in the tag's
+    /// own frame, m (a prior of this std on that mean; `None`: no such prior). The model
+    /// cannot tell a trajectory from the same one carried a fixed lever arm δ away in the
+    /// tag's frame: each range moves by the direction's component along δ, a function of the
+    /// direction in the tag's frame that the GP takes up, and the accelerometer then reads
+    /// (Ω̇× + Ω×Ω×)·δ more — a constant, which its bias takes up, for a tag turning steadily
+    /// about its z axis, as a multirotor yawing about its thrust does. With a noisy
+    /// accelerometer nothing else holds it: the simulated flying tag slid 0.26 m along it
+    /// (docs/range-model.md). The start, fitted to ranges without a model, fixes that lever
+    /// arm; this keeps it.
+    pub lever_std_m: Option<f64>,
 }
 
 impl Default for JointParams {
@@ -337,6 +348,7 @@ impl Default for JointParams {
             tag_height_m: 0.1,
             imu: ImuParams::default(),
             newton_iters: 10,
+            lever_std_m: Some(0.005),
         }
     }
 }
@@ -717,9 +729,47 @@ impl Problem<'_> {
         Ok(f)
     }
 
+    /// The prior on each IMU segment's mean move from its start in the tag's frame
+    /// ([`JointParams::lever_std_m`]): m = (1/K)·Σₖ Rᵀ(θ⁰ₖ)·(cₖ − c⁰ₖ) over the position
+    /// coefficients, turned by the start's headings, and ½|m|²/σ². Optionally adds its
+    /// gradient into `grad`.
+    fn lever(&self, p: &[f64], mut grad: Option<&mut [f64]>) -> f64 {
+        let Some(sigma) = self.p.lever_std_m else {
+            return 0.0;
+        };
+        let mut f = 0.0;
+        for (s, seg) in self.segments.iter().enumerate() {
+            if seg.biases.is_none() || seg.spline.coef.is_empty() {
+                continue;
+            }
+            let c0 = self.starts[s];
+            let k = seg.spline.coef.len() as f64;
+            let mut m = [0.0; 2];
+            for (j, c) in seg.spline.coef.iter().enumerate() {
+                let (sn, cs) = c[2].sin_cos();
+                let (dx, dy) = (p[c0 + 3 * j] - c[0], p[c0 + 3 * j + 1] - c[1]);
+                m[0] += (cs * dx + sn * dy) / k;
+                m[1] += (-sn * dx + cs * dy) / k;
+            }
+            let v = 1.0 / (sigma * sigma);
+            f += 0.5 * v * (m[0] * m[0] + m[1] * m[1]);
+            if let Some(g) = grad.as_deref_mut() {
+                for (j, c) in seg.spline.coef.iter().enumerate() {
+                    let (sn, cs) = c[2].sin_cos();
+                    g[c0 + 3 * j] += v * (cs * m[0] - sn * m[1]) / k;
+                    g[c0 + 3 * j + 1] += v * (sn * m[0] + cs * m[1]) / k;
+                }
+            }
+        }
+        f
+    }
+
     fn objective(&self, p: &[f64]) -> Result<f64, FitcError> {
         let (xs, r) = self.inputs(p);
-        Ok(self.fitc(p).nll(&xs, &r)? + self.odometry(p, None) + self.imu(p, None))
+        Ok(self.fitc(p).nll(&xs, &r)?
+            + self.odometry(p, None)
+            + self.imu(p, None)
+            + self.lever(p, None))
     }
 
     fn gradient(&self, p: &[f64]) -> Result<Vec<f64>, FitcError> {
@@ -781,6 +831,7 @@ impl Problem<'_> {
         }
         self.odometry(p, Some(&mut grad));
         self.imu(p, Some(&mut grad));
+        self.lever(p, Some(&mut grad));
         Ok(grad)
     }
 }
@@ -1510,13 +1561,72 @@ mod tests {
         }
     }
 
+    /// The reason for [`JointParams::lever_std_m`]: on a steady turn, the trajectory carried a
+    /// lever arm δ away in the tag's frame costs the IMU nothing once its accelerometer's bias
+    /// takes up the −ψ̇²·δ it then reads, and the prior is what holds it.
+    #[test]
+    fn a_lever_arm_on_a_steady_turn_costs_the_imu_only_its_bias_and_the_prior_holds_it() {
+        let mut segments = imu_problem_data(20.0);
+        let seg = &mut segments[0];
+        seg.spline = Spline::sample(0.0, 20.0, 0.1, circle);
+        let (w, b) = (0.25, [0.05, -0.03, 0.01]);
+        seg.biases = Some(Biases::constant(0.0, 20.0, 1.0, b));
+        let nb = seg.biases.as_ref().unwrap().knots.len();
+        let pr = test_problem(KernelKind::P2, 0, &segments, &[0]);
+        let at = |lever: [f64; 2], bias: [f64; 3]| {
+            let mut x: Vec<f64> = segments[0]
+                .spline
+                .coef
+                .iter()
+                .flat_map(|c| {
+                    let (sn, cs) = c[2].sin_cos();
+                    [
+                        c[0] + cs * lever[0] - sn * lever[1],
+                        c[1] + sn * lever[0] + cs * lever[1],
+                        c[2],
+                    ]
+                })
+                .collect();
+            for _ in 0..nb {
+                x.extend(bias);
+            }
+            x.extend([0.0, 0.0]);
+            (pr.imu(&x, None), pr.lever(&x, None))
+        };
+        let d = [0.2, -0.1];
+        let (f0, l0) = at([0.0; 2], b);
+        // The accelerometer reads Rᵀp̈ − ψ̇²·δ more: the bias that reads the same.
+        let (f1, l1) = at(d, [b[0] + w * w * d[0], b[1] + w * w * d[1], b[2]]);
+        let (f2, _) = at(d, b);
+        assert!(
+            f2 - f0 > 100.0,
+            "the lever arm with the bias held costs only {}",
+            f2 - f0
+        );
+        assert!(
+            (f1 - f0).abs() < 1e-3 * (f2 - f0),
+            "{f0} → {f1} (bias held: {f2})"
+        );
+        let sigma = JointParams::default().lever_std_m.unwrap();
+        let expect = 0.5 * (d[0] * d[0] + d[1] * d[1]) / (sigma * sigma);
+        assert_eq!(l0, 0.0);
+        assert!((l1 - expect).abs() < 1e-9 * expect, "{l1} against {expect}");
+    }
+
     #[test]
     fn the_imu_terms_gradient_matches_finite_differences() {
         let segments = imu_problem_data(3.0);
         let m = 3;
         let mut x = gp_start(m, 1.7, 0.2);
         let starts = vec![x.len()];
-        x.extend(segments[0].spline.coef.iter().flatten());
+        // Moved from the start, so that the lever arm's prior bites.
+        x.extend(
+            segments[0]
+                .spline
+                .coef
+                .iter()
+                .flat_map(|c| [c[0] + 0.004, c[1] - 0.003, c[2]]),
+        );
         let biases = segments[0].biases.as_ref().unwrap();
         for (j, b) in biases.knots.iter().enumerate() {
             x.extend([b[0] + 0.01 * j as f64, b[1] - 0.02, b[2] + 0.001 * j as f64]);
