@@ -683,6 +683,23 @@ struct ImuCheck {
     max_side: f64,
 }
 
+impl ImuCheck {
+    /// The integrated frame keeps the true tilt, and turns the specific force into the true
+    /// accelerations.
+    fn assert_follows_the_truth(&self) {
+        assert!(
+            self.worst_tilt < 0.005,
+            "z axis off by {} rad",
+            self.worst_tilt
+        );
+        assert!(
+            self.worst_acc < 0.05,
+            "specific force off by {} m/s²",
+            self.worst_acc
+        );
+    }
+}
+
 /// The gyroscope minus its bias, integrated as a rotation from the true starting attitude,
 /// against the true attitude; that frame turning the accelerometer (minus its bias) into the
 /// room's, against gravity plus the second difference of the true positions and heights.
@@ -760,12 +777,7 @@ fn a_tilting_hand_held_tags_imu_reads_its_rotation_and_specific_force() {
         "gravity shows only {} m/s² on x, y",
         c.max_side
     );
-    assert!(c.worst_tilt < 0.005, "z axis off by {} rad", c.worst_tilt);
-    assert!(
-        c.worst_acc < 0.05,
-        "specific force off by {} m/s²",
-        c.worst_acc
-    );
+    c.assert_follows_the_truth();
 }
 
 #[test]
@@ -781,12 +793,7 @@ fn a_flying_tags_accelerometer_reads_only_its_thrust_and_its_gyroscope_its_tilt(
         "{} m/s² on x, y besides the thrust",
         c.max_side
     );
-    assert!(c.worst_tilt < 0.005, "z axis off by {} rad", c.worst_tilt);
-    assert!(
-        c.worst_acc < 0.05,
-        "specific force off by {} m/s²",
-        c.worst_acc
-    );
+    c.assert_follows_the_truth();
 }
 
 #[test]
