@@ -329,7 +329,8 @@ pub struct JointParams {
     /// about its z axis, as a multirotor yawing about its thrust does. With a noisy
     /// accelerometer nothing else holds it: the simulated flying tag slid 0.26 m along it
     /// (docs/range-model.md). The start, fitted to ranges without a model, fixes that lever
-    /// arm; this keeps it.
+    /// arm; this keeps it. With several rounds ([`calibrate`]) each round's start is the
+    /// trajectory the round before left, so the lever arm may move by about this std per round.
     pub lever_std_m: Option<f64>,
 }
 
