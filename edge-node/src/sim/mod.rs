@@ -91,7 +91,7 @@ pub enum Event {
     Range(RangeRecord),
     /// Wheel odometry of a tag.
     Odometry(OdometryRecord),
-    /// An IMU sample of a hand-held tag.
+    /// An IMU sample of a hand-held or flying tag.
     Imu(ImuRecord),
     /// Where a person is.
     Person(PersonTruth),
@@ -357,7 +357,7 @@ impl Simulator {
     }
 
     /// The azimuth of `other` in the frame of tag radio `r` at `me`, heading `heading`: in
-    /// its tilted frame when it is a hand-held tag that tilts.
+    /// its tilted frame when it is a hand-held tag that tilts or a flying tag.
     fn azimuth(&self, r: usize, t: f64, me: [f64; 3], other: [f64; 3], heading: f64) -> f64 {
         let tilted = self.radios[r]
             .robot

@@ -594,7 +594,9 @@ impl Robot {
     /// Height of the tag's antenna at `t`, m: the spec's, or a hand-held tag's as it is
     /// raised and lowered.
     pub fn height(&self, t: f64) -> f64 {
-        self.hand.as_ref().map_or(self.spec.height, |h| h.at(t).z)
+        self.hand
+            .as_ref()
+            .map_or(self.spec.height, |h| h.path_at(t).z)
     }
 
     /// The spec.
@@ -643,7 +645,7 @@ impl Robot {
     /// Pose at time `t` ≥ 0.
     pub fn at(&mut self, t: f64) -> TagPose {
         if let Some(h) = &self.hand {
-            let s = h.at(t);
+            let s = h.path_at(t);
             return TagPose {
                 pos: s.pos,
                 heading: wrap_angle(s.heading),

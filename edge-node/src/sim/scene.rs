@@ -227,7 +227,7 @@ pub struct TagSpec {
     /// Driving speed, m/s.
     #[serde(default = "default_tag_speed")]
     pub speed: f64,
-    /// Turning rate on the spot, rad/s.
+    /// Turning rate on the spot, rad/s (flying: its steady rate of yaw).
     #[serde(default = "default_turn")]
     pub turn_rate: f64,
     /// Antenna height, metres.
@@ -670,7 +670,7 @@ impl Scene {
                 if t.waypoints.len() < 3 {
                     return Err(invalid(
                         format!("tag[{i}].waypoints"),
-                        "a hand-held tag's path needs at least 3 control points",
+                        "a hand-held or flying tag's path needs at least 3 control points",
                     ));
                 }
                 let finite = |v: &[f64]| v.iter().all(|x| x.is_finite());

@@ -18,7 +18,8 @@
 //! the random starts of P2 §6.4 ([`super::fit::fit`]); then everything moves together under
 //! L-BFGS ([`refine`]), after Gauss–Newton steps with the model held on the trajectories of
 //! IMU tags read as level or levelled along their gyroscope ([`super::newton`]). The anchors
-//! are fixed (surveyed, or the network map), which fixes the frame.
+//! are fixed (surveyed, or the network map), which fixes the frame. An IMU segment's mean move
+//! from its start in the tag's frame has a Gaussian prior too ([`JointParams::lever_std_m`]).
 
 use argmin::core::{CostFunction, Executor, Gradient, State};
 use argmin::solver::linesearch::MoreThuenteLineSearch;
@@ -571,7 +572,9 @@ impl Problem<'_> {
     /// Up to `iters` Gauss–Newton steps on the coefficients and biases of the IMU segments
     /// whose readings do not follow the start's errors ([`ImuReading::takes_steps`]), the model,
     /// offsets, heading turns and other segments held ([`super::newton`]); a step is kept
-    /// only when the objective falls. Returns the steps kept.
+    /// only when the objective falls. The curvature leaves out the lever arm's prior
+    /// ([`JointParams::lever_std_m`]), which the gradient and that test include. Returns the
+    /// steps kept.
     fn newton(&self, x: &mut [f64], iters: usize) -> Result<usize, FitcError> {
         let imu: Vec<usize> = (0..self.segments.len())
             .filter(|&s| {
@@ -1596,7 +1599,7 @@ mod tests {
         };
         let d = [0.2, -0.1];
         let (f0, l0) = at([0.0; 2], b);
-        // The accelerometer reads Rᵀp̈ − ψ̇²·δ more: the bias that reads the same.
+        // The accelerometer reads −ψ̇²·δ more than Rᵀp̈: the bias that reads the same.
         let (f1, l1) = at(d, [b[0] + w * w * d[0], b[1] + w * w * d[1], b[2]]);
         let (f2, _) = at(d, b);
         assert!(
