@@ -237,6 +237,21 @@ fn held_out_scores(
     )
 }
 
+/// Each estimated pose (x, y, θ) at a range's time with the true one, where the truth has it.
+/// Segment i belongs to `truths[i]`, tag `tag`.
+fn against_truth<'a>(
+    segments: &'a [cirrus_fusion::range_model::joint::Segment],
+    truths: &'a [&TagTruth],
+    tag: DeviceId,
+) -> impl Iterator<Item = ([f64; 3], [f64; 3])> + 'a {
+    segments.iter().zip(truths).flat_map(move |(s, truth)| {
+        s.ranges.iter().filter_map(move |r| {
+            let q = truth.get(&tag).and_then(|p| p.at(r.t, 0.1))?;
+            Some((s.spline.at(r.t), q))
+        })
+    })
+}
+
 /// The RMSE of estimated trajectories against the truth at their ranges' times: position (m)
 /// and heading (°). Segment i belongs to `truths[i]`, tag `tag`.
 pub fn trajectory_rmse(
@@ -245,15 +260,10 @@ pub fn trajectory_rmse(
     tag: DeviceId,
 ) -> (f64, f64) {
     let (mut se, mut sh, mut n) = (0.0, 0.0, 0usize);
-    for (s, truth) in segments.iter().zip(truths) {
-        for r in &s.ranges {
-            if let Some(q) = truth.get(&tag).and_then(|p| p.at(r.t, 0.1)) {
-                let e = s.spline.at(r.t);
-                se += (e[0] - q[0]).powi(2) + (e[1] - q[1]).powi(2);
-                sh += cirrus_fusion::tag_tracker::wrap_pi(e[2] - q[2]).powi(2);
-                n += 1;
-            }
-        }
+    for (e, q) in against_truth(segments, truths, tag) {
+        se += (e[0] - q[0]).powi(2) + (e[1] - q[1]).powi(2);
+        sh += cirrus_fusion::tag_tracker::wrap_pi(e[2] - q[2]).powi(2);
+        n += 1;
     }
     #[allow(clippy::cast_precision_loss)] // a count of ranges
     let n = n.max(1) as f64;
@@ -269,17 +279,12 @@ pub fn body_frame_offset(
     tag: DeviceId,
 ) -> [f64; 2] {
     let (mut m, mut n) = ([0.0; 2], 0usize);
-    for (s, truth) in segments.iter().zip(truths) {
-        for r in &s.ranges {
-            if let Some(q) = truth.get(&tag).and_then(|p| p.at(r.t, 0.1)) {
-                let e = s.spline.at(r.t);
-                let (sn, cs) = q[2].sin_cos();
-                let (dx, dy) = (e[0] - q[0], e[1] - q[1]);
-                m[0] += cs * dx + sn * dy;
-                m[1] += -sn * dx + cs * dy;
-                n += 1;
-            }
-        }
+    for (e, q) in against_truth(segments, truths, tag) {
+        let (sn, cs) = q[2].sin_cos();
+        let (dx, dy) = (e[0] - q[0], e[1] - q[1]);
+        m[0] += cs * dx + sn * dy;
+        m[1] += -sn * dx + cs * dy;
+        n += 1;
     }
     #[allow(clippy::cast_precision_loss)] // a count of ranges
     let n = n.max(1) as f64;
