@@ -40,12 +40,12 @@ fn main() {
         panic!("CIRRUS_MODES: {bad:?} is not a mode (thesis, default)");
     }
     println!(
-        "{seconds} s per scene and seed, {n} seeds, scored at 10 Hz after {converge} s; errors in metres; tracks = distinct ids over the {n} runs"
+        "{seconds} s per scene and seed, {n} seeds, scored at 10 Hz after {converge} s; errors in metres; tracks = distinct ids over the {n} runs; id switches = times a person covered within 1 m is covered by another track than before, summed over the runs"
     );
     println!(
-        "| scene | mode | RMSE | median | max | coverage (worst person) | ghost tracks | tracks | false occupancy | map error |"
+        "| scene | mode | RMSE | median | max | coverage (worst person) | ghost tracks | tracks | id switches | false occupancy | map error |"
     );
-    println!("|---|---|---|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|");
     for name in SCENES
         .iter()
         .map(|s| s.to_string())
@@ -91,13 +91,14 @@ fn main() {
                 format!("{:.1} %", 100.0 * s.min_coverage())
             };
             println!(
-                "| {} | {mode} | {} | {} | {} | {coverage} | {:.2} | {} | {fo} | {:.3} | ({:.1} s)",
+                "| {} | {mode} | {} | {} | {} | {coverage} | {:.2} | {} | {} | {fo} | {:.3} | ({:.1} s)",
                 name.trim_end_matches(".toml"),
                 m(s.rmse()),
                 m(s.median()),
                 m(s.max()),
                 s.ghosts_per_sample(),
                 s.track_ids,
+                s.id_switches,
                 s.map_error_m,
                 started.elapsed().as_secs_f64(),
             );

@@ -75,6 +75,7 @@ pub fn evaluate_seeds(
         all.track_ids += s.track_ids;
         all.samples += s.samples;
         all.ghosts += s.ghosts;
+        all.id_switches += s.id_switches;
         all.map_error_m = all.map_error_m.max(s.map_error_m);
     }
     all.coverage = coverage
@@ -101,6 +102,9 @@ pub struct Score {
     pub samples: usize,
     /// Present tracks matched to nobody, summed over the samples.
     pub ghosts: usize,
+    /// Identity switches (CLEAR MOT): samples at which a person covered by a track within 1 m
+    /// is covered by another id than the last track that covered them.
+    pub id_switches: usize,
     /// Worst device position error of the final map, metres.
     pub map_error_m: f64,
     /// Every event, in order.
@@ -206,6 +210,7 @@ pub fn evaluate(scene: &Scene, config: &Config, seconds: f64, converge_s: f64) -
         .collect();
     let mut next_sample = converge_s;
     let mut ids = std::collections::BTreeSet::new();
+    let mut last_id: BTreeMap<String, u32> = BTreeMap::new();
     let mut fed = 0;
     sim.run_until(seconds, &mut |e| {
         let t = e.t();
@@ -237,11 +242,11 @@ pub fn evaluate(scene: &Scene, config: &Config, seconds: f64, converge_s: f64) -
         }
         fed = events.len();
         while t >= next_sample {
-            let live: Vec<[f64; 2]> = tracks
-                .values()
-                .filter(|(_, present, seen)| *present && *seen > next_sample - 0.25)
-                .map(|(p, _, _)| *p)
-                .collect();
+            let (live_ids, live): (Vec<u32>, Vec<[f64; 2]>) = tracks
+                .iter()
+                .filter(|(_, (_, present, seen))| *present && *seen > next_sample - 0.25)
+                .map(|(id, (p, _, _))| (*id, *p))
+                .unzip();
             let names: Vec<&String> = people.keys().collect();
             let pos: Vec<[f64; 2]> = people.values().copied().collect();
             let matching = assign(&pos, &live);
@@ -256,6 +261,13 @@ pub fn evaluate(scene: &Scene, config: &Config, seconds: f64, converge_s: f64) -
                     score.errors.push(d);
                     if d <= 1.0 {
                         c.0 += 1;
+                        let id = live_ids[j];
+                        if last_id
+                            .insert(names[i].clone(), id)
+                            .is_some_and(|l| l != id)
+                        {
+                            score.id_switches += 1;
+                        }
                     }
                 }
             }
