@@ -1,5 +1,6 @@
-//! Target-path updates per second of the thesis particle filter on one core, at N_p = 200 (the
-//! thesis) and 2000. Run with `cargo bench -p cirrus-fusion --bench tracker`.
+//! Target-path updates per second on one core, at N_p = 200 (the thesis) and 2000: the thesis
+//! particle filter, the default tracker, and the default tracker with hard association. Run with
+//! `cargo bench -p cirrus-fusion --bench tracker`.
 
 // Printing the figures is this program's purpose.
 #![allow(clippy::print_stdout)]
@@ -73,36 +74,47 @@ fn main() {
             1e6 / rate
         );
     }
-    println!("default tracker (one person tracked, the searcher idle), same stream:");
-    for particles in [200usize, 2000] {
-        let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(1);
-        let mut tracker = Tracker::new(
-            TrackerParams {
-                particles,
-                ..TrackerParams::default()
-            },
-            area.into(),
-            &mut rng,
-        );
-        let n = updates(quick, particles);
-        let mut timed = Duration::ZERO;
-        let mut counted = 0usize;
-        for k in 0..n + 5_000 {
-            let o = observation(k);
-            // The first 5000 target paths find the person (searcher and birth), untimed.
-            let start = Instant::now();
-            black_box(tracker.update(&o, &mut rng));
-            if k >= 5_000 {
-                timed += start.elapsed();
-                counted += 1;
-            }
+    // The default is soft association; hard association (`soft_association = 0`) is timed in
+    // the same run so the two compare on the same machine load.
+    for (name, soft) in [
+        ("default tracker", 1.0),
+        ("default tracker, hard association", 0.0),
+    ] {
+        println!("{name} (one person tracked, the searcher idle), same stream:");
+        for particles in [200usize, 2000] {
+            let rate = default_rate(quick, particles, soft, area);
+            println!(
+                "  N_p = {particles:>4}: {:>9.0} updates/s ({:.1} µs each)",
+                rate,
+                1e6 / rate
+            );
         }
-        let tracks = tracker.tracks().len();
-        let rate = counted as f64 / timed.as_secs_f64();
-        println!(
-            "  N_p = {particles:>4}: {:>9.0} updates/s ({:.1} µs each), {tracks} track(s)",
-            rate,
-            1e6 / rate
-        );
     }
+}
+
+/// Updates per second of the default tracker with this share of soft association, once the
+/// person is found: the first 5000 target paths (searcher and birth) are not timed.
+fn default_rate(quick: bool, particles: usize, soft: f64, area: Area) -> f64 {
+    let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(1);
+    let mut tracker = Tracker::new(
+        TrackerParams {
+            particles,
+            soft_association: soft,
+            ..TrackerParams::default()
+        },
+        area.into(),
+        &mut rng,
+    );
+    let n = updates(quick, particles);
+    let mut timed = Duration::ZERO;
+    for k in 0..n + 5_000 {
+        let o = observation(k);
+        let start = Instant::now();
+        black_box(tracker.update(&o, &mut rng));
+        if k >= 5_000 {
+            timed += start.elapsed();
+        }
+    }
+    assert_eq!(tracker.tracks().len(), 1, "the walker is tracked, once");
+    n as f64 / timed.as_secs_f64()
 }

@@ -891,6 +891,7 @@ fn tracker_params(t: &toml::Table) -> Result<TrackerParams, (String, String)> {
             "lost_spread_m" => p.lost_spread_m = num()?,
             "offset_gain_ns" => p.offset_gain_ns = num()?,
             "max_offset_ns" => p.max_offset_ns = num()?,
+            "soft_association" => p.soft_association = num()?,
             _ => return Err((k.clone(), "is not a tracker parameter".into())),
         }
     }

@@ -127,6 +127,16 @@ pub struct TrackerParams {
     pub offset_gain_ns: f64,
     /// Largest offset the estimate may reach, ns.
     pub max_offset_ns: f64,
+    /// Soft association (JPDA-style), 0–1. A target path that joins a track (its best
+    /// explains it by `assoc_ratio` over the clutter density) weighs every track by a mixture:
+    /// with the probability β that it is this track's, its likelihood; otherwise that of
+    /// someone else's target path, which says nothing about this person but, for a first edge,
+    /// that they were not nearer (`occlusion_weight`). β is each track's predictive likelihood
+    /// over the sum of all of them and of `assoc_ratio / clutter_window_ns`
+    /// (`association_probabilities`), blended by this share with hard association (β = 1 for
+    /// the best, 0 for the others; 0 turns the mixture off). Support and the offset follow the
+    /// best track only.
+    pub soft_association: f64,
 }
 
 impl Default for TrackerParams {
@@ -164,6 +174,7 @@ impl Default for TrackerParams {
             max_tracks: 8,
             offset_gain_ns: 0.002,
             max_offset_ns: 3.0,
+            soft_association: 1.0,
         }
     }
 }
@@ -282,6 +293,69 @@ impl Cloud {
             } else {
                 l.powf(p.tempering)
             };
+            total += *w;
+        }
+        let n = self.particles.len();
+        if !(total > 0.0 && total.is_finite()) {
+            self.weights.fill(1.0 / n.max(1) as f64);
+            return;
+        }
+        let mut sq = 0.0;
+        for w in &mut self.weights {
+            *w /= total;
+            sq += *w * *w;
+        }
+        if 1.0 / sq < 0.5 * n as f64 {
+            self.resample(rng, floor, 0.02, 0.05);
+        }
+    }
+
+    /// Weigh by a mixture: with probability `beta` the target path is this track's (ℓ over its
+    /// predictive likelihood `l`), otherwise someone else's, which says nothing here but, with
+    /// `cut`, that this person was not nearer (particles below `cut` weighted `w_occ`, over
+    /// the cloud's mean of that weight). Tempered as a whole; normalise; resample if the
+    /// effective size fell below half.
+    #[allow(clippy::too_many_arguments)]
+    fn weigh_mixture(
+        &mut self,
+        o: &Observation,
+        offset: f64,
+        p: &TrackerParams,
+        beta: f64,
+        l: f64,
+        cut: Option<f64>,
+        w_occ: f64,
+        floor: &Floor,
+        rng: &mut impl Rng,
+    ) {
+        // Each particle's excess delay, computed once for both terms.
+        let delays: Vec<f64> = self
+            .particles
+            .iter()
+            .map(|q| excess_delay_ns(o.tx, o.rx, [q.x, q.y]))
+            .collect();
+        let occ = |e: f64| match cut {
+            Some(c) if e < c => w_occ,
+            _ => 1.0,
+        };
+        let mean_occ: f64 = delays
+            .iter()
+            .zip(&self.weights)
+            .map(|(e, w)| w * occ(*e))
+            .sum();
+        let mut total = 0.0;
+        for (e, w) in delays.iter().zip(self.weights.iter_mut()) {
+            let own = if beta > 0.0 && l > 0.0 {
+                beta * lik_at(o, offset, *e, p) / l
+            } else {
+                0.0
+            };
+            let other = if mean_occ > 0.0 {
+                (1.0 - beta) * occ(*e) / mean_occ
+            } else {
+                0.0
+            };
+            *w *= (own + other).powf(p.tempering);
             total += *w;
         }
         let n = self.particles.len();
@@ -439,9 +513,30 @@ impl Floor {
     }
 }
 
+/// The probability that a target path is each track's (JPDA with one measurement): track j's
+/// predictive likelihood `ls[j]` against the sum of all of them and of `clutter`, the density
+/// of target paths nobody tracked explains; blended by `soft` (0–1) with hard association, all
+/// to the `best` track.
+fn association_probabilities(ls: &[f64], best: usize, clutter: f64, soft: f64) -> Vec<f64> {
+    let total: f64 = ls.iter().sum::<f64>() + clutter;
+    ls.iter()
+        .enumerate()
+        .map(|(j, l)| {
+            let hard = if j == best { 1.0 } else { 0.0 };
+            let shared = if total > 0.0 { l / total } else { hard };
+            soft * shared + (1.0 - soft) * hard
+        })
+        .collect()
+}
+
 /// The likelihood of a target path at a position: Cauchy with a clutter floor.
 fn lik(o: &Observation, offset: f64, pos: [f64; 2], p: &TrackerParams) -> f64 {
-    let r = o.delay_ns - offset - excess_delay_ns(o.tx, o.rx, pos);
+    lik_at(o, offset, excess_delay_ns(o.tx, o.rx, pos), p)
+}
+
+/// [`lik`] at a position of this excess delay on the channel, ns.
+fn lik_at(o: &Observation, offset: f64, excess_ns: f64, p: &TrackerParams) -> f64 {
+    let r = o.delay_ns - offset - excess_ns;
     (1.0 - p.clutter) * cauchy(r, p.gamma_ns) + p.clutter / p.clutter_window_ns
 }
 
@@ -699,11 +794,15 @@ impl Tracker {
         let dead = self.advance(o.t, rng);
         let floor = 1.0 / self.p.clutter_window_ns;
         let offset = self.offset_ns;
-        let best = self
+        let ls: Vec<f64> = self
             .tracks
             .iter()
+            .map(|k| k.cloud.likelihood(o, offset, &self.p))
+            .collect();
+        let best = ls
+            .iter()
+            .copied()
             .enumerate()
-            .map(|(i, k)| (i, k.cloud.likelihood(o, offset, &self.p)))
             .max_by(|a, b| a.1.total_cmp(&b.1));
         if let Some((i, l)) = best {
             if l > self.p.assoc_ratio * floor {
@@ -738,7 +837,32 @@ impl Tracker {
                     }
                 }
                 k.support_t = o.t;
-                k.cloud.weigh(o, offset, &p, &self.floor, rng);
+                if p.soft_association > 0.0 {
+                    let betas = association_probabilities(
+                        &ls,
+                        i,
+                        p.assoc_ratio * floor,
+                        p.soft_association,
+                    );
+                    let cut = (p.occlusion_weight < 1.0 && !later_edge)
+                        .then_some(o.delay_ns - offset - p.support_ns);
+                    for ((k, beta), l) in self.tracks.iter_mut().zip(betas).zip(&ls) {
+                        k.cloud.weigh_mixture(
+                            o,
+                            offset,
+                            &p,
+                            beta,
+                            *l,
+                            cut,
+                            p.occlusion_weight,
+                            &self.floor,
+                            rng,
+                        );
+                    }
+                } else {
+                    self.tracks[i].cloud.weigh(o, offset, &p, &self.floor, rng);
+                }
+                let k = &self.tracks[i];
                 if p.offset_gain_ns > 0.0 && k.support >= p.present_rate {
                     let m = k.cloud.mean();
                     let r = o.delay_ns - offset - excess_delay_ns(o.tx, o.rx, [m.x, m.y]);
@@ -748,7 +872,7 @@ impl Tracker {
                     }
                 }
                 // Only the first leading edge of a CIR says that nobody was nearer.
-                if p.occlusion_weight < 1.0 && !later_edge {
+                if p.occlusion_weight < 1.0 && !later_edge && p.soft_association == 0.0 {
                     let cut = o.delay_ns - offset - p.support_ns;
                     let w = p.occlusion_weight.powf(p.tempering);
                     for (j, other) in self.tracks.iter_mut().enumerate() {
@@ -1141,6 +1265,82 @@ mod tests {
             }
             assert_eq!(there, expect_track_there);
         }
+    }
+
+    #[test]
+    fn association_probabilities_by_hand() {
+        // Likelihoods 3 and 1 against a clutter density of 1: 3/5 and 1/5, the rest clutter.
+        let soft = association_probabilities(&[3.0, 1.0], 0, 1.0, 1.0);
+        assert!((soft[0] - 0.6).abs() < 1e-12 && (soft[1] - 0.2).abs() < 1e-12);
+        assert_eq!(
+            association_probabilities(&[3.0, 1.0], 0, 1.0, 0.0),
+            [1.0, 0.0]
+        );
+        let half = association_probabilities(&[3.0, 1.0], 0, 1.0, 0.5);
+        assert!((half[0] - 0.8).abs() < 1e-12 && (half[1] - 0.1).abs() < 1e-12);
+    }
+
+    /// Four particles on two ellipses of the channel (0, 0) → (4, 0): two where the excess
+    /// delay is 1 m / c (at (2, 1.5): 2 × 2.5 m − 4 m), two at (2, 0.75) (2 × 2.136 m − 4 m).
+    fn two_ellipse_cloud() -> (Cloud, Observation, f64, f64) {
+        let q = |x, y| Particle {
+            x,
+            y,
+            vx: 0.0,
+            vy: 0.0,
+        };
+        let cloud = Cloud {
+            particles: vec![q(2.0, 1.5), q(2.0, 1.5), q(2.0, 0.75), q(2.0, 0.75)],
+            weights: vec![0.25; 4],
+            scratch: Vec::new(),
+            picks: Vec::new(),
+        };
+        let c = 0.299_792_458; // m/ns
+        let far = 1.0 / c;
+        let near = (2.0 * (4.0f64 + 0.5625).sqrt() - 4.0) / c;
+        let o = Observation {
+            t: 0.0,
+            channel: (DeviceId(0), DeviceId(1)),
+            tx: [0.0, 0.0],
+            rx: [4.0, 0.0],
+            delay_ns: far,
+        };
+        (cloud, o, far, near)
+    }
+
+    #[test]
+    fn a_target_path_surely_a_tracks_weighs_it_by_its_tempered_likelihood() {
+        let p = TrackerParams::default();
+        let (mut cloud, o, far, near) = two_ellipse_cloud();
+        let mut rng = Pcg64Mcg::seed_from_u64(3);
+        // The Cauchy likelihood with its clutter floor, written out.
+        let l = |r: f64| {
+            let g = p.gamma_ns;
+            (1.0 - p.clutter) / (std::f64::consts::PI * g * (1.0 + (r / g).powi(2)))
+                + p.clutter / p.clutter_window_ns
+        };
+        let total = cloud.likelihood(&o, 0.0, &p);
+        assert!((total - 0.5 * (l(0.0) + l(far - near))).abs() < 1e-12);
+        cloud.weigh_mixture(&o, 0.0, &p, 1.0, total, None, 1.0, &AREA.into(), &mut rng);
+        let ratio = (l(0.0) / l(far - near)).powf(p.tempering);
+        assert!((cloud.weights[0] / cloud.weights[2] - ratio).abs() < 1e-9);
+        assert!((cloud.weights.iter().sum::<f64>() - 1.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn a_target_path_surely_someone_elses_only_says_this_person_was_not_nearer() {
+        let p = TrackerParams::default();
+        let (mut cloud, o, far, near) = two_ellipse_cloud();
+        let mut rng = Pcg64Mcg::seed_from_u64(3);
+        let l = cloud.likelihood(&o, 0.0, &p);
+        // Without a cut (a later edge) it says nothing: the weights stay equal.
+        cloud.weigh_mixture(&o, 0.0, &p, 0.0, l, None, 0.3, &AREA.into(), &mut rng);
+        assert!(cloud.weights.iter().all(|w| (w - 0.25).abs() < 1e-12));
+        // A first edge at `far`: the particles nearer than it lose 0.3^α against the others.
+        let cut = 0.5 * (far + near);
+        cloud.weigh_mixture(&o, 0.0, &p, 0.0, l, Some(cut), 0.3, &AREA.into(), &mut rng);
+        let ratio = 0.3f64.powf(p.tempering);
+        assert!((cloud.weights[2] / cloud.weights[0] - ratio).abs() < 1e-9);
     }
 
     #[test]
