@@ -103,7 +103,8 @@ pub struct Score {
     /// Present tracks matched to nobody, summed over the samples.
     pub ghosts: usize,
     /// Identity switches (CLEAR MOT): samples at which a person covered by a track within 1 m
-    /// is covered by another id than the last track that covered them.
+    /// is covered by another id than the last track that covered them, while that track is
+    /// no longer within 1 m of them ([`identity_switched`]).
     pub id_switches: usize,
     /// Worst device position error of the final map, metres.
     pub map_error_m: f64,
@@ -184,6 +185,21 @@ fn assign(people: &[[f64; 2]], tracks: &[[f64; 2]]) -> Vec<Option<usize>> {
     best.1
 }
 
+/// CLEAR MOT's identity switch, for a person the assignment covers with track `id`: a
+/// correspondence that still holds (`held`: the person's last track is live and within the
+/// threshold of them) is kept whatever the assignment says, so two people close together whose
+/// assignment flips between samples switch nothing; otherwise a track other than the last is
+/// a switch and becomes the person's track.
+fn identity_switched(last: &mut Option<u32>, id: u32, held: impl Fn(u32) -> bool) -> bool {
+    match *last {
+        Some(l) if l == id || held(l) => false,
+        previous => {
+            *last = Some(id);
+            previous.is_some()
+        }
+    }
+}
+
 fn dist(a: [f64; 2], b: [f64; 2]) -> f64 {
     ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt()
 }
@@ -210,7 +226,7 @@ pub fn evaluate(scene: &Scene, config: &Config, seconds: f64, converge_s: f64) -
         .collect();
     let mut next_sample = converge_s;
     let mut ids = std::collections::BTreeSet::new();
-    let mut last_id: BTreeMap<String, u32> = BTreeMap::new();
+    let mut last_id: BTreeMap<String, Option<u32>> = BTreeMap::new();
     let mut fed = 0;
     sim.run_until(seconds, &mut |e| {
         let t = e.t();
@@ -261,11 +277,14 @@ pub fn evaluate(scene: &Scene, config: &Config, seconds: f64, converge_s: f64) -
                     score.errors.push(d);
                     if d <= 1.0 {
                         c.0 += 1;
-                        let id = live_ids[j];
-                        if last_id
-                            .insert(names[i].clone(), id)
-                            .is_some_and(|l| l != id)
-                        {
+                        let last = last_id.entry(names[i].clone()).or_insert(None);
+                        let held = |l: u32| {
+                            live_ids
+                                .iter()
+                                .zip(&live)
+                                .any(|(k, q)| *k == l && dist(pos[i], *q) <= 1.0)
+                        };
+                        if identity_switched(last, live_ids[j], held) {
                             score.id_switches += 1;
                         }
                     }
@@ -305,4 +324,24 @@ pub fn evaluate(scene: &Scene, config: &Config, seconds: f64, converge_s: f64) -
         .unwrap_or(f64::INFINITY);
     score.events = events;
     score
+}
+
+#[cfg(test)]
+mod tests {
+    use super::identity_switched;
+
+    #[test]
+    fn an_identity_switches_only_when_the_last_correspondence_no_longer_holds() {
+        let mut last = None;
+        // The first track to cover a person is no switch, nor is the same track again.
+        assert!(!identity_switched(&mut last, 7, |_| false));
+        assert!(!identity_switched(&mut last, 7, |_| false));
+        // Another track while track 7 is still within the threshold: kept, no switch.
+        assert!(!identity_switched(&mut last, 9, |l| l == 7));
+        assert_eq!(last, Some(7));
+        // Track 7 gone or too far: track 9 is a switch, and the person's track from then on.
+        assert!(identity_switched(&mut last, 9, |_| false));
+        assert_eq!(last, Some(9));
+        assert!(!identity_switched(&mut last, 9, |_| false));
+    }
 }
