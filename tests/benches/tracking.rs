@@ -3,13 +3,14 @@
 //! and scene file names of `edge-node/scenes/`); `CIRRUS_SEEDS=N` runs N seeds per scene
 //! instead of 3 (the scene's seed and the N − 1 after it). Tuning runs: `CIRRUS_SEED_FROM=100`
 //! starts the seeds there instead (the tuning seeds 100–111 of docs/fusion.md), and
-//! `CIRRUS_MODES=default` runs only that mode.
+//! `CIRRUS_MODES=default` runs only that mode. A second table says where each person's samples
+//! went when they were not covered (`Outcome`).
 
 // Printing the table is this program's purpose.
 #![allow(clippy::print_stdout)]
 
 use cirrus_tests::pipeline::{env_or, scene};
-use cirrus_tests::tracking::{config_for, evaluate_seeds};
+use cirrus_tests::tracking::{config_for, evaluate_seeds, Outcome};
 
 const SCENES: [&str; 8] = [
     "three-devices.toml",
@@ -46,6 +47,7 @@ fn main() {
         "| scene | mode | RMSE | median | max | coverage (worst person) | ghost tracks | tracks | id switches | false occupancy | map error |"
     );
     println!("|---|---|---|---|---|---|---|---|---|---|---|");
+    let mut outcomes = Vec::new();
     for name in SCENES
         .iter()
         .map(|s| s.to_string())
@@ -102,6 +104,26 @@ fn main() {
                 s.map_error_m,
                 started.elapsed().as_secs_f64(),
             );
+            let all: usize = s.outcomes.iter().sum();
+            if all > 0 {
+                let share = |o: Outcome| 100.0 * s.outcomes[o as usize] as f64 / all as f64;
+                outcomes.push(format!(
+                    "| {} | {mode} | {:.1} % | {:.1} % | {:.1} % | {:.1} % | {:.1} % |",
+                    name.trim_end_matches(".toml"),
+                    share(Outcome::Covered),
+                    share(Outcome::Shared),
+                    share(Outcome::NotPresent),
+                    share(Outcome::Off),
+                    share(Outcome::Lost),
+                ));
+            }
         }
+    }
+    println!();
+    println!("Where each person's samples went (the first that applies): covered by a present track within 1 m; shared = a present track within 1 m covers another person; not present = a live track within 1 m lacks support; off = the nearest present track is 1-2 m away; lost = no track within 2 m");
+    println!("| scene | mode | covered | shared | not present | off | lost |");
+    println!("|---|---|---|---|---|---|---|");
+    for row in outcomes {
+        println!("{row}");
     }
 }

@@ -76,6 +76,9 @@ pub fn evaluate_seeds(
         all.samples += s.samples;
         all.ghosts += s.ghosts;
         all.id_switches += s.id_switches;
+        for (a, o) in all.outcomes.iter_mut().zip(s.outcomes) {
+            *a += o;
+        }
         all.map_error_m = all.map_error_m.max(s.map_error_m);
     }
     all.coverage = coverage
@@ -106,6 +109,8 @@ pub struct Score {
     /// is covered by another id than the last track that covered them, while that track is
     /// no longer within 1 m of them ([`identity_switched`]).
     pub id_switches: usize,
+    /// Per (sample, person), where it went, counted by [`Outcome`] in its order.
+    pub outcomes: [usize; Outcome::ALL.len()],
     /// Worst device position error of the final map, metres.
     pub map_error_m: f64,
     /// Every event, in order.
@@ -136,6 +141,56 @@ impl Score {
     /// The smallest coverage over the people (1 with nobody).
     pub fn min_coverage(&self) -> f64 {
         self.coverage.values().copied().fold(1.0, f64::min)
+    }
+}
+
+/// Where a person's sample went: covered, or why not (the first that applies, in this order).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Outcome {
+    /// A present track within 1 m is matched to them.
+    Covered,
+    /// A present track within 1 m of them covers another person: two people, one track.
+    Shared,
+    /// A track within 1 m of them, live but not present (too little support).
+    NotPresent,
+    /// The nearest present track is 1–2 m away.
+    Off,
+    /// No track within 2 m.
+    Lost,
+}
+
+impl Outcome {
+    /// Every outcome, in order.
+    pub const ALL: [Outcome; 5] = [
+        Outcome::Covered,
+        Outcome::Shared,
+        Outcome::NotPresent,
+        Outcome::Off,
+        Outcome::Lost,
+    ];
+
+    /// Classify a person at `person`: `own`, the distance to the present track matched to
+    /// them; `shared`, the present tracks that cover someone else; `present`, every present
+    /// track; `not_present`, the live tracks that are not present.
+    pub fn of(
+        person: [f64; 2],
+        own: Option<f64>,
+        shared: &[[f64; 2]],
+        present: &[[f64; 2]],
+        not_present: &[[f64; 2]],
+    ) -> Outcome {
+        let within = |set: &[[f64; 2]], r: f64| set.iter().any(|q| dist(person, *q) <= r);
+        if own.is_some_and(|d| d <= 1.0) {
+            Outcome::Covered
+        } else if within(shared, 1.0) {
+            Outcome::Shared
+        } else if within(not_present, 1.0) {
+            Outcome::NotPresent
+        } else if within(present, 2.0) {
+            Outcome::Off
+        } else {
+            Outcome::Lost
+        }
     }
 }
 
@@ -267,6 +322,24 @@ pub fn evaluate(scene: &Scene, config: &Config, seconds: f64, converge_s: f64) -
             let pos: Vec<[f64; 2]> = people.values().copied().collect();
             let matching = assign(&pos, &live);
             let matched = matching.iter().flatten().count();
+            let not_present: Vec<[f64; 2]> = tracks
+                .values()
+                .filter(|(_, present, seen)| !*present && *seen > next_sample - 0.25)
+                .map(|(p, _, _)| *p)
+                .collect();
+            for (i, m) in matching.iter().enumerate() {
+                let own = m.map(|j| dist(pos[i], live[j]));
+                let shared: Vec<[f64; 2]> = matching
+                    .iter()
+                    .enumerate()
+                    .filter_map(|(k, n)| match n {
+                        Some(j) if k != i && dist(pos[k], live[*j]) <= 1.0 => Some(live[*j]),
+                        _ => None,
+                    })
+                    .collect();
+                let o = Outcome::of(pos[i], own, &shared, &live, &not_present);
+                score.outcomes[o as usize] += 1;
+            }
             score.samples += 1;
             score.ghosts += live.len() - matched;
             for (i, m) in matching.into_iter().enumerate() {
@@ -328,7 +401,32 @@ pub fn evaluate(scene: &Scene, config: &Config, seconds: f64, converge_s: f64) -
 
 #[cfg(test)]
 mod tests {
-    use super::identity_switched;
+    use super::{identity_switched, Outcome};
+
+    #[test]
+    fn a_persons_sample_goes_to_the_first_outcome_that_applies() {
+        let me = [0.0, 0.0];
+        let near = [0.6, 0.0];
+        let far = [1.5, 0.0];
+        assert_eq!(
+            Outcome::of(me, Some(0.6), &[], &[near], &[]),
+            Outcome::Covered
+        );
+        // Matched only at 1.5 m, while someone else's track is 0.6 m away: shared.
+        assert_eq!(
+            Outcome::of(me, Some(1.5), &[near], &[near, far], &[near]),
+            Outcome::Shared
+        );
+        assert_eq!(
+            Outcome::of(me, None, &[], &[far], &[near]),
+            Outcome::NotPresent
+        );
+        assert_eq!(Outcome::of(me, Some(1.5), &[], &[far], &[]), Outcome::Off);
+        assert_eq!(
+            Outcome::of(me, None, &[], &[[2.5, 0.0]], &[far]),
+            Outcome::Lost
+        );
+    }
 
     #[test]
     fn an_identity_switches_only_when_the_last_correspondence_no_longer_holds() {
