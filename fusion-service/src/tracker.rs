@@ -295,19 +295,7 @@ impl Cloud {
             };
             total += *w;
         }
-        let n = self.particles.len();
-        if !(total > 0.0 && total.is_finite()) {
-            self.weights.fill(1.0 / n.max(1) as f64);
-            return;
-        }
-        let mut sq = 0.0;
-        for w in &mut self.weights {
-            *w /= total;
-            sq += *w * *w;
-        }
-        if 1.0 / sq < 0.5 * n as f64 {
-            self.resample(rng, floor, 0.02, 0.05);
-        }
+        self.normalise(total, floor, rng);
     }
 
     /// Weigh by a mixture: with probability `beta` the target path is this track's (ℓ over its
@@ -358,6 +346,12 @@ impl Cloud {
             *w *= (own + other).powf(p.tempering);
             total += *w;
         }
+        self.normalise(total, floor, rng);
+    }
+
+    /// Divide the weights by their `total` (uniform if it is 0 or not finite); resample if the
+    /// effective size fell below half.
+    fn normalise(&mut self, total: f64, floor: &Floor, rng: &mut impl Rng) {
         let n = self.particles.len();
         if !(total > 0.0 && total.is_finite()) {
             self.weights.fill(1.0 / n.max(1) as f64);
