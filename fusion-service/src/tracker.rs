@@ -267,12 +267,20 @@ impl Cloud {
         [[xx, xy], [xy, yy]]
     }
 
-    /// Σ w·ℓ: the predictive likelihood of a target path.
-    fn likelihood(&self, o: &Observation, offset: f64, p: &TrackerParams) -> f64 {
+    /// Each particle's excess delay on the target path's channel, ns.
+    fn delays(&self, o: &Observation) -> Vec<f64> {
         self.particles
             .iter()
+            .map(|q| excess_delay_ns(o.tx, o.rx, [q.x, q.y]))
+            .collect()
+    }
+
+    /// Σ w·ℓ: the predictive likelihood of a target path, from the particles' `delays`.
+    fn likelihood(&self, delays: &[f64], o: &Observation, offset: f64, p: &TrackerParams) -> f64 {
+        delays
+            .iter()
             .zip(&self.weights)
-            .map(|(q, w)| w * lik(o, offset, [q.x, q.y], p))
+            .map(|(e, w)| w * lik_at(o, offset, *e, p))
             .sum()
     }
 
@@ -300,30 +308,25 @@ impl Cloud {
 
     /// Weigh by a mixture: with probability `beta` the target path is this track's (ℓ over its
     /// predictive likelihood `l`), otherwise someone else's, which says nothing here but, with
-    /// `cut`, that this person was not nearer (particles below `cut` weighted `w_occ`, over
-    /// the cloud's mean of that weight). Tempered as a whole; normalise; resample if the
-    /// effective size fell below half.
+    /// `cut`, that this person was not nearer (particles below `cut` weighted
+    /// `occlusion_weight`, over the cloud's mean of that weight). `delays`: the particles'
+    /// excess delays on the channel ([`Cloud::delays`]). Tempered as a whole; normalise;
+    /// resample if the effective size fell below half.
     #[allow(clippy::too_many_arguments)]
     fn weigh_mixture(
         &mut self,
+        delays: &[f64],
         o: &Observation,
         offset: f64,
         p: &TrackerParams,
         beta: f64,
         l: f64,
         cut: Option<f64>,
-        w_occ: f64,
         floor: &Floor,
         rng: &mut impl Rng,
     ) {
-        // Each particle's excess delay, computed once for both terms.
-        let delays: Vec<f64> = self
-            .particles
-            .iter()
-            .map(|q| excess_delay_ns(o.tx, o.rx, [q.x, q.y]))
-            .collect();
         let occ = |e: f64| match cut {
-            Some(c) if e < c => w_occ,
+            Some(c) if e < c => p.occlusion_weight,
             _ => 1.0,
         };
         let mean_occ: f64 = delays
@@ -788,10 +791,13 @@ impl Tracker {
         let dead = self.advance(o.t, rng);
         let floor = 1.0 / self.p.clutter_window_ns;
         let offset = self.offset_ns;
+        // Each track's particles' excess delays, for its predictive likelihood and its update.
+        let delays: Vec<Vec<f64>> = self.tracks.iter().map(|k| k.cloud.delays(o)).collect();
         let ls: Vec<f64> = self
             .tracks
             .iter()
-            .map(|k| k.cloud.likelihood(o, offset, &self.p))
+            .zip(&delays)
+            .map(|(k, d)| k.cloud.likelihood(d, o, offset, &self.p))
             .collect();
         let best = ls
             .iter()
@@ -840,18 +846,11 @@ impl Tracker {
                     );
                     let cut = (p.occlusion_weight < 1.0 && !later_edge)
                         .then_some(o.delay_ns - offset - p.support_ns);
-                    for ((k, beta), l) in self.tracks.iter_mut().zip(betas).zip(&ls) {
-                        k.cloud.weigh_mixture(
-                            o,
-                            offset,
-                            &p,
-                            beta,
-                            *l,
-                            cut,
-                            p.occlusion_weight,
-                            &self.floor,
-                            rng,
-                        );
+                    for (((k, d), beta), l) in
+                        self.tracks.iter_mut().zip(&delays).zip(betas).zip(&ls)
+                    {
+                        k.cloud
+                            .weigh_mixture(d, o, offset, &p, beta, *l, cut, &self.floor, rng);
                     }
                 } else {
                     self.tracks[i].cloud.weigh(o, offset, &p, &self.floor, rng);
@@ -1313,9 +1312,10 @@ mod tests {
             (1.0 - p.clutter) / (std::f64::consts::PI * g * (1.0 + (r / g).powi(2)))
                 + p.clutter / p.clutter_window_ns
         };
-        let total = cloud.likelihood(&o, 0.0, &p);
+        let d = cloud.delays(&o);
+        let total = cloud.likelihood(&d, &o, 0.0, &p);
         assert!((total - 0.5 * (l(0.0) + l(far - near))).abs() < 1e-12);
-        cloud.weigh_mixture(&o, 0.0, &p, 1.0, total, None, 1.0, &AREA.into(), &mut rng);
+        cloud.weigh_mixture(&d, &o, 0.0, &p, 1.0, total, None, &AREA.into(), &mut rng);
         let ratio = (l(0.0) / l(far - near)).powf(p.tempering);
         assert!((cloud.weights[0] / cloud.weights[2] - ratio).abs() < 1e-9);
         assert!((cloud.weights.iter().sum::<f64>() - 1.0).abs() < 1e-12);
@@ -1326,14 +1326,16 @@ mod tests {
         let p = TrackerParams::default();
         let (mut cloud, o, far, near) = two_ellipse_cloud();
         let mut rng = Pcg64Mcg::seed_from_u64(3);
-        let l = cloud.likelihood(&o, 0.0, &p);
+        let d = cloud.delays(&o);
+        let l = cloud.likelihood(&d, &o, 0.0, &p);
         // Without a cut (a later edge) it says nothing: the weights stay equal.
-        cloud.weigh_mixture(&o, 0.0, &p, 0.0, l, None, 0.3, &AREA.into(), &mut rng);
+        cloud.weigh_mixture(&d, &o, 0.0, &p, 0.0, l, None, &AREA.into(), &mut rng);
         assert!(cloud.weights.iter().all(|w| (w - 0.25).abs() < 1e-12));
-        // A first edge at `far`: the particles nearer than it lose 0.3^α against the others.
+        // A first edge at `far`: the particles nearer than it lose `occlusion_weight`^α
+        // against the others.
         let cut = 0.5 * (far + near);
-        cloud.weigh_mixture(&o, 0.0, &p, 0.0, l, Some(cut), 0.3, &AREA.into(), &mut rng);
-        let ratio = 0.3f64.powf(p.tempering);
+        cloud.weigh_mixture(&d, &o, 0.0, &p, 0.0, l, Some(cut), &AREA.into(), &mut rng);
+        let ratio = p.occlusion_weight.powf(p.tempering);
         assert!((cloud.weights[2] / cloud.weights[0] - ratio).abs() < 1e-9);
     }
 
