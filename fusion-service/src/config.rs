@@ -23,6 +23,7 @@
 //! [floor]                     # where people can be; default: the devices' box + 0.5 m
 //! min = [0.0, 0.0]            # a box, or instead the home's outline (default mode keeps
 //! max = [5.0, 4.0]            # people inside it): outline = [[0, 0], [6, 0], [6, 3], [0, 3]]
+//! wall_margin_m = 0.3         # people's centres stay this far inside those walls
 //!
 //! [presence]
 //! hold_s = 60.0
@@ -79,7 +80,7 @@ use crate::core::{CoreParams, Mode};
 use crate::map::{Dims, Reference};
 use crate::presence::Zone;
 use crate::thesis_tracker::Area;
-use crate::tracker::{Floor, TrackerParams};
+use crate::tracker::{Floor, TrackerParams, DEFAULT_WALL_MARGIN_M};
 
 /// The web map's address when `[web]` gives none: this machine only.
 pub const DEFAULT_WEB: &str = "127.0.0.1:8480";
@@ -254,6 +255,7 @@ struct RawFloor {
     min: Option<[f64; 2]>,
     max: Option<[f64; 2]>,
     outline: Option<Vec<[f64; 2]>>,
+    wall_margin_m: Option<f64>,
 }
 
 #[derive(Debug, Default, Deserialize)]
@@ -440,7 +442,11 @@ fn build(raw: Raw, file: Option<&Path>, flags: &Overrides) -> Result<Config, Con
         }
     }
     if let Some(f) = raw.floor {
-        core.floor = Some(match (f.min, f.max, f.outline) {
+        let margin = f.wall_margin_m.unwrap_or(DEFAULT_WALL_MARGIN_M);
+        if !(margin.is_finite() && (0.0..=1.0).contains(&margin)) {
+            return Err(in_file("floor.wall_margin_m", "must lie in 0..=1 m".into()));
+        }
+        let floor = match (f.min, f.max, f.outline) {
             (Some(min), Some(max), None) => {
                 let ok = min.iter().chain(&max).all(|v| v.is_finite())
                     && min[0] < max[0]
@@ -477,7 +483,13 @@ fn build(raw: Raw, file: Option<&Path>, flags: &Overrides) -> Result<Config, Con
                     "give either min and max (a box) or outline (a polygon)".into(),
                 ))
             }
-        });
+        };
+        core.floor = Some(floor.with_margin(margin).ok_or_else(|| {
+            in_file(
+                "floor.wall_margin_m",
+                format!("{margin} m along the walls leaves no floor"),
+            )
+        })?);
     }
     // Presence.
     if let Some(h) = raw.presence.hold_s {
@@ -1009,6 +1021,35 @@ fn collinear<'a>(points: impl IntoIterator<Item = &'a [f64; 3]>) -> bool {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_floor_keeps_a_wall_margin_named_in_its_errors() {
+        let box_floor = "site = \"home\"\n[floor]\nmin = [0.0, 0.0]\nmax = [4.0, 3.0]\n";
+        let c = Config::from_toml_str(box_floor, None, &Overrides::default()).unwrap();
+        let f = c.core.floor.unwrap();
+        assert_eq!(f.margin_m, DEFAULT_WALL_MARGIN_M);
+        assert!(!f.contains([0.1, 1.0]) && f.contains([0.5, 1.0]));
+        let none = format!("{box_floor}wall_margin_m = 0.0\n");
+        let c = Config::from_toml_str(&none, None, &Overrides::default()).unwrap();
+        assert!(c.core.floor.unwrap().contains([0.0, 1.0]));
+        for bad in ["-0.1", "1.5", "nan"] {
+            let text = format!("{box_floor}wall_margin_m = {bad}\n");
+            let e = Config::from_toml_str(&text, None, &Overrides::default())
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains("floor.wall_margin_m"), "{bad}: {e}");
+        }
+        // 1 m along the walls of a 1.5 m wide corridor leaves no floor.
+        let narrow =
+            "site = \"home\"\n[floor]\nmin = [0.0, 0.0]\nmax = [1.5, 6.0]\nwall_margin_m = 1.0\n";
+        let e = Config::from_toml_str(narrow, None, &Overrides::default())
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("floor.wall_margin_m") && e.contains("leaves no floor"),
+            "{e}"
+        );
+    }
 
     #[test]
     fn the_tags_aoa_settings_apply_to_both_filters() {

@@ -433,28 +433,38 @@ fn uniform_particle(floor: &Floor, rng: &mut impl Rng) -> Particle {
 }
 
 /// Where people can be: a box, and optionally the home's outline inside it (an L-shaped flat's
-/// box holds floor nobody can stand on).
+/// box holds floor nobody can stand on), less a margin along its walls.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Floor {
     /// The box.
     pub area: Area,
     /// The outline, metres, in order (at least three corners); `None`: the whole box.
     pub outline: Option<Vec<[f64; 2]>>,
+    /// How far a person's centre stays from the walls (the box's sides, or the outline), m:
+    /// half a body's width when the walls are what the floor was given as; 0 for a floor that
+    /// is not made of walls (the devices' box).
+    pub margin_m: f64,
 }
 
-/// Whether `q` lies on an edge of the polygon `o` (within 1 nm).
-fn on_outline(q: [f64; 2], o: &[[f64; 2]]) -> bool {
-    (0..o.len()).any(|i| {
-        let (a, b) = (o[i], o[(i + 1) % o.len()]);
-        let (ab, aq) = ([b[0] - a[0], b[1] - a[1]], [q[0] - a[0], q[1] - a[1]]);
-        let len2 = ab[0] * ab[0] + ab[1] * ab[1];
-        let t = if len2 > 0.0 {
-            ((aq[0] * ab[0] + aq[1] * ab[1]) / len2).clamp(0.0, 1.0)
-        } else {
-            0.0
-        };
-        dist(q, [a[0] + t * ab[0], a[1] + t * ab[1]]) <= 1e-9
-    })
+/// Default of `[floor] wall_margin_m`: a person's centre stays about half a body's width
+/// (shoulders ≈ 0.4–0.5 m) and a hand's clearance from a wall (docs/fusion.md, "Two people").
+pub const DEFAULT_WALL_MARGIN_M: f64 = 0.3;
+
+/// Distance from `q` to the nearest edge of the polygon `o`, m.
+fn to_outline(q: [f64; 2], o: &[[f64; 2]]) -> f64 {
+    (0..o.len())
+        .map(|i| {
+            let (a, b) = (o[i], o[(i + 1) % o.len()]);
+            let (ab, aq) = ([b[0] - a[0], b[1] - a[1]], [q[0] - a[0], q[1] - a[1]]);
+            let len2 = ab[0] * ab[0] + ab[1] * ab[1];
+            let t = if len2 > 0.0 {
+                ((aq[0] * ab[0] + aq[1] * ab[1]) / len2).clamp(0.0, 1.0)
+            } else {
+                0.0
+            };
+            dist(q, [a[0] + t * ab[0], a[1] + t * ab[1]])
+        })
+        .fold(f64::INFINITY, f64::min)
 }
 
 impl From<Area> for Floor {
@@ -462,6 +472,7 @@ impl From<Area> for Floor {
         Floor {
             area,
             outline: None,
+            margin_m: 0.0,
         }
     }
 }
@@ -475,19 +486,53 @@ impl Floor {
         Some(Floor {
             area: Area::around(outline.iter().copied(), 0.0)?,
             outline: Some(outline),
+            margin_m: 0.0,
         })
     }
 
-    /// Whether `p` is on the floor (its edge included: particles stopped at a wall of the box
-    /// lie exactly on it).
+    /// This floor less `margin_m` along its walls; `None` if that leaves no floor (no point of
+    /// a 5 cm grid over the box) or the margin is negative or not finite.
+    pub fn with_margin(self, margin_m: f64) -> Option<Floor> {
+        if !(margin_m.is_finite() && margin_m >= 0.0) {
+            return None;
+        }
+        let f = Floor { margin_m, ..self };
+        let a = f.area;
+        // Grid steps of 5 cm, or coarser over a box wider than 500 m.
+        let step = |lo: f64, hi: f64| ((hi - lo) / 10_000.0).max(0.05);
+        let (sx, sy) = (step(a.min[0], a.max[0]), step(a.min[1], a.max[1]));
+        let mut x = a.min[0];
+        while x <= a.max[0] {
+            let mut y = a.min[1];
+            while y <= a.max[1] {
+                if f.contains([x, y]) {
+                    return Some(f);
+                }
+                y += sy;
+            }
+            x += sx;
+        }
+        None
+    }
+
+    /// Whether `p` is on the floor: at least `margin_m` inside its walls (with no margin, the
+    /// edge included: particles stopped at a wall of the box lie exactly on it).
     pub fn contains(&self, p: [f64; 2]) -> bool {
         let a = &self.area;
-        (a.min[0]..=a.max[0]).contains(&p[0])
-            && (a.min[1]..=a.max[1]).contains(&p[1])
-            && self
-                .outline
-                .as_deref()
-                .is_none_or(|o| point_in_polygon(p, o) || on_outline(p, o))
+        let m = if self.outline.is_some() {
+            0.0
+        } else {
+            self.margin_m
+        };
+        (a.min[0] + m..=a.max[0] - m).contains(&p[0])
+            && (a.min[1] + m..=a.max[1] - m).contains(&p[1])
+            && self.outline.as_deref().is_none_or(|o| {
+                if self.margin_m > 0.0 {
+                    point_in_polygon(p, o) && to_outline(p, o) >= self.margin_m
+                } else {
+                    point_in_polygon(p, o) || to_outline(p, o) <= 1e-9
+                }
+            })
     }
 
     /// A point drawn uniformly over the floor (by rejection from the box; a floor covering
@@ -1232,6 +1277,46 @@ mod tests {
         // Uniform over the L: its arm x > 2.5 is 2.5 × 2 of its 15 m².
         let arm = drawn.iter().filter(|p| p[0] > 2.5).count() as f64 / 4000.0;
         assert!((arm - 5.0 / 15.0).abs() < 0.03, "{arm}");
+    }
+
+    #[test]
+    fn a_wall_margin_keeps_the_floor_that_far_inside_every_wall() {
+        // The L of 5 × 4 m less its 2.5 × 2 m corner, with 0.3 m along its walls.
+        let f = l_floor().with_margin(0.3).unwrap();
+        for inside in [
+            [0.35, 0.35],
+            [1.0, 1.0],
+            [4.65, 1.0],
+            [2.1, 3.6],
+            [2.0, 1.7],
+        ] {
+            assert!(f.contains(inside), "{inside:?}");
+        }
+        // 0.2 m from an outer wall, 0.2 m from each inner wall of the cut corner, 0.28 m from
+        // the inner corner itself (though 0.2 m from the line of each wall), and the cut
+        // corner's floor.
+        for outside in [
+            [0.2, 1.0],
+            [4.8, 1.0],
+            [2.7, 1.8],
+            [2.3, 2.5],
+            [2.3, 1.8],
+            [4.0, 3.0],
+        ] {
+            assert!(!f.contains(outside), "{outside:?}");
+        }
+        // A box: its sides move in by the margin.
+        let b = Floor::from(AREA).with_margin(0.5).unwrap();
+        assert!(b.contains([0.5, 0.5]) && b.contains([4.5, 3.5]));
+        assert!(!b.contains([0.49, 2.0]) && !b.contains([2.0, 3.51]));
+        // Drawn particles keep the margin too.
+        let mut rng = Pcg64Mcg::seed_from_u64(4);
+        assert!((0..2000).all(|_| f.contains(f.sample(&mut rng))));
+        // A margin that leaves nothing, or a negative one, is refused.
+        assert!(Floor::from(AREA).with_margin(2.1).is_none());
+        assert!(l_floor().with_margin(-0.1).is_none());
+        assert!(l_floor().with_margin(f64::NAN).is_none());
+        assert_eq!(l_floor().with_margin(0.0), Some(l_floor()));
     }
 
     #[test]

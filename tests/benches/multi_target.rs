@@ -4,7 +4,8 @@
 //! delays of the two people: near the person the first edge did not match ("the other
 //! person"), near the same person, or neither (within 1.5 ns). First, from the ground truth
 //! alone: how often each person is the nearer one (smaller excess path) on enough ellipses
-//! for first echoes to locate them (seeds 100–111, 10–60 s).
+//! for first echoes to locate them (seeds 100–111, 10–60 s); then, through the edge filters,
+//! how often every edge reported (first and later) matched each person on enough ellipses.
 
 // Printing the figures is this program's purpose.
 #![allow(clippy::print_stdout)]
@@ -75,8 +76,128 @@ fn first_echo_visibility() {
     println!();
 }
 
+/// What a tracker could see of each person with every edge the tracking profile reports
+/// (first and later): per 10 Hz sample, on how many ellipses some edge of the last 0.2 s lay
+/// within 1.5 ns of that person's excess delay (0.1 s earlier, the filters' lag); seeds
+/// 100–111, 10–60 s. An upper bound on what later edges can add to the first echoes.
+fn edge_visibility() {
+    let c = cirrus_protocol::SPEED_OF_LIGHT * 1e-9;
+    let d = |u: [f64; 3], v: [f64; 3]| {
+        ((u[0] - v[0]).powi(2) + (u[1] - v[1]).powi(2) + (u[2] - v[2]).powi(2)).sqrt()
+    };
+    let mut counts = [[0usize; 7]; 2];
+    let (mut both, mut both_first, mut n) = (0usize, 0usize, 0usize);
+    for seed in 100..112u64 {
+        let mut sc = scene("two-people.toml");
+        sc.seed = seed;
+        let ids: Vec<DeviceId> = sc.devices.iter().map(|d| DeviceId(d.id)).collect();
+        let pos: BTreeMap<DeviceId, [f64; 3]> =
+            sc.devices.iter().map(|d| (DeviceId(d.id), d.pos)).collect();
+        let ellipse = |a: DeviceId, b: DeviceId| -> usize {
+            let (i, j) = (
+                ids.iter().position(|x| *x == a.min(b)).unwrap_or(0),
+                ids.iter().position(|x| *x == a.max(b)).unwrap_or(0),
+            );
+            // Index of the unordered pair (i < j) among the n(n−1)/2.
+            i * ids.len() - i * (i + 1) / 2 + (j - i - 1)
+        };
+        let radio = Radio::dw1000(sc.radio.preamble_symbols);
+        let params = Params::from_toml_str("profile = \"tracking\"").expect("valid parameters");
+        let mut receivers = Receivers::new(params, radio).expect("valid parameters");
+        let mut sim = Simulator::new(sc).expect("a valid scene");
+        // Each person's positions, newest last, to look 0.1 s back.
+        let mut people: BTreeMap<String, Vec<(f64, [f64; 3])>> = BTreeMap::new();
+        // Per person and ellipse: the last time an edge (any / a first edge) matched them.
+        let mut seen: [[(f64, f64); 6]; 2] = [[(f64::NEG_INFINITY, f64::NEG_INFINITY); 6]; 2];
+        let mut next = 10.0;
+        sim.run_until(60.0, &mut |e| match e {
+            Event::Person(p) => {
+                let h = people.entry(p.id).or_default();
+                h.push((p.t, [p.x, p.y, 1.25]));
+                if h.len() > 64 {
+                    h.remove(0);
+                }
+                if p.t < next || people.len() != 2 {
+                    return;
+                }
+                next += 0.1;
+                n += 1;
+                let mut k_first = [0usize; 2];
+                for (k, s) in seen.iter().enumerate() {
+                    let any = s.iter().filter(|(t, _)| p.t - t <= 0.2).count();
+                    k_first[k] = s.iter().filter(|(_, t)| p.t - t <= 0.2).count();
+                    counts[k][any.min(6)] += 1;
+                }
+                let any: Vec<usize> = seen
+                    .iter()
+                    .map(|s| s.iter().filter(|(t, _)| p.t - t <= 0.2).count())
+                    .collect();
+                both += usize::from(any.iter().all(|&f| f >= 3));
+                both_first += usize::from(k_first.iter().all(|&f| f >= 3));
+            }
+            Event::Cir(r) => {
+                let Outcome::Target(first) = receivers.update(r.rx, r.tx, &Cir::from(&r)) else {
+                    return;
+                };
+                if people.len() < 2 {
+                    return;
+                }
+                let (a, b) = (pos[&r.tx], pos[&r.rx]);
+                let e = ellipse(r.tx, r.rx);
+                // Where each person was 0.1 s before this CIR.
+                let ex: Vec<f64> = people
+                    .values()
+                    .map(|h| {
+                        let q = h
+                            .iter()
+                            .rev()
+                            .find(|(t, _)| *t <= r.t - 0.1)
+                            .or(h.first())
+                            .map(|(_, q)| *q)
+                            .unwrap_or([0.0; 3]);
+                        (d(a, q) + d(q, b) - d(a, b)) / c
+                    })
+                    .collect();
+                let later: Vec<f64> = receivers
+                    .bank(r.rx)
+                    .and_then(|b| b.channel(r.tx))
+                    .map(|f| f.later_targets().map(|l| l.delay_ns).collect())
+                    .unwrap_or_default();
+                for (k, x) in ex.iter().enumerate() {
+                    if (first.delay_ns - x).abs() <= 1.5 {
+                        seen[k][e] = (r.t, r.t);
+                    } else if later.iter().any(|l| (l - x).abs() <= 1.5) {
+                        seen[k][e].0 = r.t;
+                    }
+                }
+            }
+            _ => {}
+        });
+    }
+    let pct = |v: usize| 100.0 * v as f64 / n.max(1) as f64;
+    println!(
+        "every edge, tracking profile ({n} samples): both people seen on ≥ 3 ellipses within \
+         0.2 s in {:.1} % of them (first edges alone: {:.1} %)",
+        pct(both),
+        pct(both_first)
+    );
+    for (k, c) in counts.iter().enumerate() {
+        let s: Vec<String> = c
+            .iter()
+            .enumerate()
+            .map(|(e, v)| format!("{e}: {:.0} %", pct(*v)))
+            .collect();
+        println!(
+            "  person {k}, ellipses on which they were seen: {}",
+            s.join(", ")
+        );
+    }
+    println!();
+}
+
 fn main() {
     first_echo_visibility();
+    edge_visibility();
     let sc = scene("two-people.toml");
     let pos: BTreeMap<DeviceId, [f64; 3]> =
         sc.devices.iter().map(|d| (DeviceId(d.id), d.pos)).collect();

@@ -108,21 +108,24 @@ fn main() {
             if all > 0 {
                 let share = |o: Outcome| 100.0 * s.outcomes[o as usize] as f64 / all as f64;
                 outcomes.push(format!(
-                    "| {} | {mode} | {:.1} % | {:.1} % | {:.1} % | {:.1} % | {:.1} % |",
+                    "| {} | {mode} | {:.1} % | {:.1} % | {:.1} % | {:.1} % | {:.1} % | {} | {:.0} % | {:.0} % |",
                     name.trim_end_matches(".toml"),
                     share(Outcome::Covered),
                     share(Outcome::Shared),
                     share(Outcome::NotPresent),
                     share(Outcome::Off),
                     share(Outcome::Lost),
+                    s.gaps.len(),
+                    100.0 * s.uncovered_in_gaps_of(10),
+                    100.0 * s.uncovered_in_gaps_of(50),
                 ));
             }
         }
     }
     println!();
-    println!("Where each person's samples went (the first that applies): covered by a present track within 1 m; shared = a present track within 1 m covers another person; not present = a live track within 1 m lacks support; off = the nearest present track is 1-2 m away; lost = no track within 2 m");
-    println!("| scene | mode | covered | shared | not present | off | lost |");
-    println!("|---|---|---|---|---|---|---|");
+    println!("Where each person's samples went (the first that applies): covered by a present track within 1 m; shared = a present track within 1 m covers another person; not present = a live track within 1 m lacks support; off = the nearest present track is 1-2 m away; lost = no track within 2 m; gaps = stretches in which a person was not covered, and the share of the uncovered samples in stretches of 1 s or more and of 5 s or more");
+    println!("| scene | mode | covered | shared | not present | off | lost | gaps | in gaps ≥ 1 s | ≥ 5 s |");
+    println!("|---|---|---|---|---|---|---|---|---|---|");
     for row in outcomes {
         println!("{row}");
     }

@@ -80,6 +80,7 @@ pub fn evaluate_seeds(
             *a += o;
         }
         all.map_error_m = all.map_error_m.max(s.map_error_m);
+        all.gaps.extend(s.gaps);
     }
     all.coverage = coverage
         .into_iter()
@@ -113,6 +114,9 @@ pub struct Score {
     pub outcomes: [usize; Outcome::ALL.len()],
     /// Worst device position error of the final map, metres.
     pub map_error_m: f64,
+    /// Length (samples) of each stretch in which a person was not covered, one entry per
+    /// stretch and person, a stretch still open at the end included.
+    pub gaps: Vec<usize>,
     /// Every event, in order.
     pub events: Vec<EvalEvent>,
 }
@@ -136,6 +140,13 @@ impl Score {
     /// Present tracks matched to nobody, per sample.
     pub fn ghosts_per_sample(&self) -> f64 {
         self.ghosts as f64 / self.samples.max(1) as f64
+    }
+
+    /// Share of the uncovered samples that lie in stretches of at least `len` samples.
+    pub fn uncovered_in_gaps_of(&self, len: usize) -> f64 {
+        let all: usize = self.gaps.iter().sum();
+        let long: usize = self.gaps.iter().filter(|g| **g >= len).sum();
+        long as f64 / all.max(1) as f64
     }
 
     /// The smallest coverage over the people (1 with nobody).
@@ -282,6 +293,8 @@ pub fn evaluate(scene: &Scene, config: &Config, seconds: f64, converge_s: f64) -
     let mut next_sample = converge_s;
     let mut ids = std::collections::BTreeSet::new();
     let mut last_id: BTreeMap<String, Option<u32>> = BTreeMap::new();
+    // Per person, the length of the uncovered stretch they are in (0: covered).
+    let mut gap: BTreeMap<String, usize> = BTreeMap::new();
     let mut fed = 0;
     sim.run_until(seconds, &mut |e| {
         let t = e.t();
@@ -345,6 +358,14 @@ pub fn evaluate(scene: &Scene, config: &Config, seconds: f64, converge_s: f64) -
             for (i, m) in matching.into_iter().enumerate() {
                 let c = covered.entry(names[i].clone()).or_default();
                 c.1 += 1;
+                let hit = m.is_some_and(|j| dist(pos[i], live[j]) <= 1.0);
+                let g = gap.entry(names[i].clone()).or_insert(0);
+                if hit && *g > 0 {
+                    score.gaps.push(*g);
+                    *g = 0;
+                } else if !hit {
+                    *g += 1;
+                }
                 if let Some(j) = m {
                     let d = dist(pos[i], live[j]);
                     score.errors.push(d);
@@ -373,6 +394,7 @@ pub fn evaluate(scene: &Scene, config: &Config, seconds: f64, converge_s: f64) -
         }
     });
     ev.finish(&mut events);
+    score.gaps.extend(gap.into_values().filter(|g| *g > 0));
     score.coverage = covered
         .into_iter()
         .map(|(k, (hit, n))| (k, hit as f64 / n.max(1) as f64))
