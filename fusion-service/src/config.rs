@@ -904,6 +904,7 @@ fn tracker_params(t: &toml::Table) -> Result<TrackerParams, (String, String)> {
             "offset_gain_ns" => p.offset_gain_ns = num()?,
             "max_offset_ns" => p.max_offset_ns = num()?,
             "soft_association" => p.soft_association = num()?,
+            "contradiction_ratio" => p.contradiction_ratio = num()?,
             _ => return Err((k.clone(), "is not a tracker parameter".into())),
         }
     }

@@ -28,7 +28,9 @@
 //!   tracked.
 //! - **Confidence and death**: a track's support is the rate of target paths it explains
 //!   (exponentially weighted, time constant `support_tau_s`); it is *present* above
-//!   `present_rate` and dies below `death_rate`. Two tracks that stay closer than
+//!   `present_rate`, unless the first edges that contradict it (a person where it is would
+//!   have been the first echo) come more often than `contradiction_ratio` times that, and it
+//!   dies below `death_rate`. Two tracks that stay closer than
 //!   `merge_distance_m` for `merge_s` are one person: the weaker one is dropped.
 //! - **Tempered updates** (ℓ^α, α = `tempering`): the errors of consecutive target paths of a
 //!   channel are strongly correlated (lag-10 autocorrelation 0.3–0.7 on the simulated radio,
@@ -137,6 +139,15 @@ pub struct TrackerParams {
     /// the best, 0 for the others; 0 turns the mixture off). Support and the offset follow the
     /// best track only.
     pub soft_association: f64,
+    /// A track is present only while the first edges that contradict it arrive at no more than
+    /// this many times its support rate. A first edge contradicts a track when it came more
+    /// than `support_ns` later than the track's own excess delay on that channel: had a person
+    /// stood at the track's mean, theirs would have been the first echo. A track that has
+    /// left its person, or a ghost near a radio (where every channel of that radio has a small
+    /// excess delay), is contradicted by the people's first edges; a tracked person is only when
+    /// their own echo is missed. Same time constant as the support; a large value (1e9) turns
+    /// the rule off.
+    pub contradiction_ratio: f64,
 }
 
 impl Default for TrackerParams {
@@ -175,6 +186,7 @@ impl Default for TrackerParams {
             offset_gain_ns: 0.002,
             max_offset_ns: 3.0,
             soft_association: 1.0,
+            contradiction_ratio: 1.5,
         }
     }
 }
@@ -592,6 +604,10 @@ struct Track {
     ellipses: Vec<((DeviceId, DeviceId), f64, f64)>,
     born: f64,
     close_since: Option<f64>,
+    /// Rate of the first edges that contradict it (`TrackerParams::contradiction_ratio`), and
+    /// its time.
+    contradiction: f64,
+    contradiction_t: f64,
 }
 
 /// The ellipse of a channel: its device pair, lower id first.
@@ -616,6 +632,11 @@ impl Track {
     /// The support rate decayed to `t`.
     fn support_at(&self, t: f64, tau: f64) -> f64 {
         self.support * (-(t - self.support_t).max(0.0) / tau).exp()
+    }
+
+    /// The contradiction rate decayed to `t`.
+    fn contradiction_at(&self, t: f64, tau: f64) -> f64 {
+        self.contradiction * (-(t - self.contradiction_t).max(0.0) / tau).exp()
     }
 }
 
@@ -690,7 +711,8 @@ impl Tracker {
 
     fn state(&self, k: &Track) -> TrackState {
         let m = k.cloud.mean();
-        let support = k.support_at(self.now, self.p.support_tau_s);
+        let tau = self.p.support_tau_s;
+        let support = k.support_at(self.now, tau);
         let lag = self.p.measurement_lag_s;
         TrackState {
             id: k.id,
@@ -700,8 +722,8 @@ impl Tracker {
             support,
             confidence: support / (support + self.p.present_rate),
             present: support >= self.p.present_rate
-                && k.ellipses_at(self.now, self.p.support_tau_s, self.p.ellipse_rate)
-                    >= self.p.birth_channels,
+                && k.ellipses_at(self.now, tau, self.p.ellipse_rate) >= self.p.birth_channels
+                && k.contradiction_at(self.now, tau) <= self.p.contradiction_ratio * support,
             born: k.born,
         }
     }
@@ -836,6 +858,9 @@ impl Tracker {
         let dead = self.advance(o.t, rng);
         let floor = 1.0 / self.p.clutter_window_ns;
         let offset = self.offset_ns;
+        if !later_edge {
+            self.count_contradictions(o);
+        }
         // Each track's particles' excess delays, for its predictive likelihood and its update.
         let delays: Vec<Vec<f64>> = self.tracks.iter().map(|k| k.cloud.delays(o)).collect();
         let ls: Vec<f64> = self
@@ -929,6 +954,22 @@ impl Tracker {
         }
         self.search(o, rng);
         (Assignment::Searcher, dead)
+    }
+
+    /// A first edge contradicts each track nearer than it (`TrackerParams::contradiction_ratio`).
+    fn count_contradictions(&mut self, o: &Observation) {
+        let (tau, cut) = (
+            self.p.support_tau_s,
+            o.delay_ns - self.offset_ns - self.p.support_ns,
+        );
+        for k in &mut self.tracks {
+            let m = k.cloud.mean();
+            k.contradiction = k.contradiction_at(o.t, tau);
+            k.contradiction_t = o.t;
+            if excess_delay_ns(o.tx, o.rx, [m.x, m.y]) < cut {
+                k.contradiction += 1.0 / tau;
+            }
+        }
     }
 
     fn search(&mut self, o: &Observation, rng: &mut impl Rng) {
@@ -1025,6 +1066,8 @@ impl Tracker {
             ellipses: channels.iter().map(|&e| (e, p.ellipse_rate, o.t)).collect(),
             born: o.t,
             close_since: None,
+            contradiction: 0.0,
+            contradiction_t: o.t,
         });
         self.recent.clear();
         self.searcher = Cloud::uniform(p.searcher_particles, &self.floor, rng);
@@ -1384,6 +1427,65 @@ mod tests {
             delay_ns: far,
         };
         (cloud, o, far, near)
+    }
+
+    #[test]
+    fn a_track_contradicted_by_first_edges_more_than_supported_is_not_present() {
+        let p = TrackerParams::default();
+        let mut rng = Pcg64Mcg::seed_from_u64(5);
+        let mut tr = Tracker::new(p, Floor::from(AREA), &mut rng);
+        // A track at (2, 0.75), supported at 40/s on three ellipses, at t = 0.
+        let (cloud, o, far, near) = two_ellipse_cloud();
+        let mut cloud = cloud;
+        cloud.particles.truncate(0);
+        cloud.particles.extend([2.0; 4].map(|x| Particle {
+            x,
+            y: 0.75,
+            vx: 0.0,
+            vy: 0.0,
+        }));
+        let e = |a, b| (DeviceId(a), DeviceId(b));
+        tr.tracks.push(Track {
+            id: 1,
+            cloud,
+            support: 40.0,
+            support_t: 0.0,
+            ellipses: vec![
+                (e(0, 1), 10.0, 0.0),
+                (e(0, 2), 10.0, 0.0),
+                (e(1, 2), 10.0, 0.0),
+            ],
+            born: -10.0,
+            close_since: None,
+            contradiction: 0.0,
+            contradiction_t: 0.0,
+        });
+        tr.now = 0.0;
+        let present = |tr: &Tracker| tr.state(&tr.tracks[0]).present;
+        assert!(present(&tr));
+        // A first edge at the far ellipse (1 m of excess path) came more than support_ns after
+        // the track's own excess delay (near, 0.27 m): it contradicts the track, 1/τ each.
+        assert!(far - p.support_ns > near);
+        for _ in 0..60 {
+            tr.count_contradictions(&o);
+        }
+        assert_eq!(tr.tracks[0].contradiction, 60.0);
+        // 60/s against 1.5 × 40/s: still present; one more and it is not.
+        assert!(present(&tr));
+        tr.count_contradictions(&o);
+        assert!(!present(&tr));
+        // A first edge at the track's own delay, or one within support_ns after it, does not
+        // contradict it; the rate decays with the support's time constant.
+        for delay_ns in [near, near + 0.9 * p.support_ns] {
+            tr.count_contradictions(&Observation { delay_ns, ..o });
+        }
+        assert_eq!(tr.tracks[0].contradiction, 61.0);
+        let k = &tr.tracks[0];
+        let later = k.contradiction_at(p.support_tau_s, p.support_tau_s);
+        assert!((later - 61.0 / std::f64::consts::E).abs() < 1e-9);
+        // A later leading edge says nothing of who was nearer: it contradicts nobody.
+        tr.update_later(&o, &mut rng);
+        assert_eq!(tr.tracks[0].contradiction, 61.0);
     }
 
     #[test]
