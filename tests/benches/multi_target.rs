@@ -62,14 +62,19 @@ fn first_echo_visibility() {
         "first echoes, from the truth ({n} samples): both people the nearer one on ≥ 3 ellipses in {:.1} % of them",
         pct(both)
     );
+    per_person(&counts, n, "are the nearer");
+}
+
+/// Per person, the share of the `n` samples with each count of ellipses (6: six or more).
+fn per_person(counts: &[[usize; 7]; 2], n: usize, what: &str) {
     for (k, c) in counts.iter().enumerate() {
         let s: Vec<String> = c
             .iter()
             .enumerate()
-            .map(|(e, v)| format!("{e}: {:.0} %", pct(*v)))
+            .map(|(e, v)| format!("{e}: {:.0} %", 100.0 * *v as f64 / n.max(1) as f64))
             .collect();
         println!(
-            "  person {k}, ellipses on which they are the nearer: {}",
+            "  person {k}, ellipses on which they {what}: {}",
             s.join(", ")
         );
     }
@@ -122,18 +127,14 @@ fn edge_visibility() {
                 }
                 next += 0.1;
                 n += 1;
-                let mut k_first = [0usize; 2];
+                let (mut any, mut first) = ([0usize; 2], [0usize; 2]);
                 for (k, s) in seen.iter().enumerate() {
-                    let any = s.iter().filter(|(t, _)| p.t - t <= 0.2).count();
-                    k_first[k] = s.iter().filter(|(_, t)| p.t - t <= 0.2).count();
-                    counts[k][any.min(6)] += 1;
+                    any[k] = s.iter().filter(|(t, _)| p.t - t <= 0.2).count();
+                    first[k] = s.iter().filter(|(_, t)| p.t - t <= 0.2).count();
+                    counts[k][any[k].min(6)] += 1;
                 }
-                let any: Vec<usize> = seen
-                    .iter()
-                    .map(|s| s.iter().filter(|(t, _)| p.t - t <= 0.2).count())
-                    .collect();
                 both += usize::from(any.iter().all(|&f| f >= 3));
-                both_first += usize::from(k_first.iter().all(|&f| f >= 3));
+                both_first += usize::from(first.iter().all(|&f| f >= 3));
             }
             Event::Cir(r) => {
                 let Outcome::Target(first) = receivers.update(r.rx, r.tx, &Cir::from(&r)) else {
@@ -181,18 +182,7 @@ fn edge_visibility() {
         pct(both),
         pct(both_first)
     );
-    for (k, c) in counts.iter().enumerate() {
-        let s: Vec<String> = c
-            .iter()
-            .enumerate()
-            .map(|(e, v)| format!("{e}: {:.0} %", pct(*v)))
-            .collect();
-        println!(
-            "  person {k}, ellipses on which they were seen: {}",
-            s.join(", ")
-        );
-    }
-    println!();
+    per_person(&counts, n, "were seen");
 }
 
 fn main() {
