@@ -146,7 +146,7 @@ pub struct TrackerParams {
     /// left its person, or a ghost near a radio (where every channel of that radio has a small
     /// excess delay), is contradicted by the people's first edges; a tracked person is only when
     /// their own echo is missed. Same time constant as the support; a large value (1e9) turns
-    /// the rule off.
+    /// the rule off; 0 withholds presence from any track once it has been contradicted.
     pub contradiction_ratio: f64,
 }
 
@@ -502,42 +502,51 @@ impl Floor {
         })
     }
 
-    /// This floor less `margin_m` along its walls; `None` if that leaves no floor (no point of
-    /// a 5 cm grid over the box) or the margin is negative or not finite.
+    /// This floor less `margin_m` along its walls; `None` if the margin is negative or not
+    /// finite, or if it leaves less than a 10 cm wide box, or less than 1 % of that box (points
+    /// of a 5 cm grid) on the floor: particles would find no room.
     pub fn with_margin(self, margin_m: f64) -> Option<Floor> {
         if !(margin_m.is_finite() && margin_m >= 0.0) {
             return None;
         }
         let f = Floor { margin_m, ..self };
-        let a = f.area;
+        let a = f.inner();
+        if a.max[0] - a.min[0] < 0.1 || a.max[1] - a.min[1] < 0.1 {
+            return None;
+        }
         // Grid steps of 5 cm, or coarser over a box wider than 500 m.
         let step = |lo: f64, hi: f64| ((hi - lo) / 10_000.0).max(0.05);
         let (sx, sy) = (step(a.min[0], a.max[0]), step(a.min[1], a.max[1]));
+        let (mut on, mut all) = (0usize, 0usize);
         let mut x = a.min[0];
         while x <= a.max[0] {
             let mut y = a.min[1];
             while y <= a.max[1] {
-                if f.contains([x, y]) {
-                    return Some(f);
-                }
+                all += 1;
+                on += usize::from(f.contains([x, y]));
                 y += sy;
             }
             x += sx;
         }
-        None
+        (on > 0 && on * 100 >= all).then_some(f)
+    }
+
+    /// The box less the margin on every side: the floor lies inside it (a point of an outline
+    /// within `margin_m` of its box is within `margin_m` of the outline).
+    pub fn inner(&self) -> Area {
+        let (a, m) = (self.area, self.margin_m);
+        Area {
+            min: [a.min[0] + m, a.min[1] + m],
+            max: [a.max[0] - m, a.max[1] - m],
+        }
     }
 
     /// Whether `p` is on the floor: at least `margin_m` inside its walls (with no margin, the
     /// edge included: particles stopped at a wall of the box lie exactly on it).
     pub fn contains(&self, p: [f64; 2]) -> bool {
-        let a = &self.area;
-        let m = if self.outline.is_some() {
-            0.0
-        } else {
-            self.margin_m
-        };
-        (a.min[0] + m..=a.max[0] - m).contains(&p[0])
-            && (a.min[1] + m..=a.max[1] - m).contains(&p[1])
+        let a = self.inner();
+        (a.min[0]..=a.max[0]).contains(&p[0])
+            && (a.min[1]..=a.max[1]).contains(&p[1])
             && self.outline.as_deref().is_none_or(|o| {
                 if self.margin_m > 0.0 {
                     point_in_polygon(p, o) && to_outline(p, o) >= self.margin_m
@@ -547,10 +556,11 @@ impl Floor {
             })
     }
 
-    /// A point drawn uniformly over the floor (by rejection from the box; a floor covering
-    /// less than a thousandth of its box gets box points after 1000 draws).
+    /// A point drawn uniformly over the floor (by rejection from the box less the margin; a
+    /// floor covering less than a thousandth of that gets points off the floor after 1000
+    /// draws, which `with_margin` refuses).
     fn sample(&self, rng: &mut impl Rng) -> [f64; 2] {
-        let a = &self.area;
+        let a = self.inner();
         let mut draw = || {
             [
                 rng.random_range(a.min[0]..=a.max[0]),
@@ -747,7 +757,9 @@ impl Tracker {
         let sv = self.p.sigma_v * (1.0 - a * a).sqrt();
         let sp = self.p.sigma_pos * dt.sqrt();
         let floor = &self.floor;
-        let area = floor.area;
+        // Within the margin of the box's sides: a particle that walks into a wall slides along
+        // it.
+        let area = floor.inner();
         for k in &mut self.tracks {
             for q in &mut k.cloud.particles {
                 let from = [q.x, q.y];
@@ -964,10 +976,12 @@ impl Tracker {
         );
         for k in &mut self.tracks {
             let m = k.cloud.mean();
-            k.contradiction = k.contradiction_at(o.t, tau);
-            k.contradiction_t = o.t;
+            // A late edge (nodes' messages interleave) counts, decayed, at the rate's own time.
+            let t = k.contradiction_t.max(o.t);
+            k.contradiction = k.contradiction_at(t, tau);
+            k.contradiction_t = t;
             if excess_delay_ns(o.tx, o.rx, [m.x, m.y]) < cut {
-                k.contradiction += 1.0 / tau;
+                k.contradiction += (-(t - o.t) / tau).exp() / tau;
             }
         }
     }
@@ -1357,6 +1371,16 @@ mod tests {
         assert!((0..2000).all(|_| f.contains(f.sample(&mut rng))));
         // A margin that leaves nothing, or a negative one, is refused.
         assert!(Floor::from(AREA).with_margin(2.1).is_none());
+        // A box 1.2 m wide less 0.6 m leaves a line, 1.99 m of a 4 m box a 2 cm strip.
+        let square = |w: f64| {
+            Floor::from(Area {
+                min: [0.0, 0.0],
+                max: [w, w],
+            })
+        };
+        assert!(square(1.2).with_margin(0.6).is_none());
+        assert!(square(4.0).with_margin(1.99).is_none());
+        assert!(square(2.0).with_margin(0.9).is_some());
         assert!(l_floor().with_margin(-0.1).is_none());
         assert!(l_floor().with_margin(f64::NAN).is_none());
         assert_eq!(l_floor().with_margin(0.0), Some(l_floor()));
@@ -1367,7 +1391,12 @@ mod tests {
         // Target paths that only a person standing in the cut-out corner would give: in the
         // box a track is born there; on the L no particle ever goes there.
         let corner = [4.0, 3.0];
-        for (floor, expect_track_there) in [(Floor::from(AREA), true), (l_floor(), false)] {
+        let with_margin = l_floor().with_margin(0.3).unwrap();
+        for (floor, expect_track_there) in [
+            (Floor::from(AREA), true),
+            (l_floor(), false),
+            (with_margin, false),
+        ] {
             let mut rng = Pcg64Mcg::seed_from_u64(3);
             let mut tr = Tracker::new(TrackerParams::default(), floor.clone(), &mut rng);
             let mut there = false;
@@ -1431,7 +1460,11 @@ mod tests {
 
     #[test]
     fn a_track_contradicted_by_first_edges_more_than_supported_is_not_present() {
-        let p = TrackerParams::default();
+        // τ = 1 s: each contradiction adds exactly 1/τ = 1, so the counts below are exact.
+        let p = TrackerParams {
+            support_tau_s: 1.0,
+            ..TrackerParams::default()
+        };
         let mut rng = Pcg64Mcg::seed_from_u64(5);
         let mut tr = Tracker::new(p, Floor::from(AREA), &mut rng);
         // A track at (2, 0.75), supported at 40/s on three ellipses, at t = 0.
@@ -1483,9 +1516,19 @@ mod tests {
         let k = &tr.tracks[0];
         let later = k.contradiction_at(p.support_tau_s, p.support_tau_s);
         assert!((later - 61.0 / std::f64::consts::E).abs() < 1e-9);
+        // A late first edge counts decayed to the rate's time: 0.1 s late, e^−0.1.
+        tr.count_contradictions(&Observation { t: -0.1, ..o });
+        let late = 61.0 + (-0.1f64).exp();
+        assert!((tr.tracks[0].contradiction - late).abs() < 1e-12);
+        assert_eq!(tr.tracks[0].contradiction_t, 0.0);
         // A later leading edge says nothing of who was nearer: it contradicts nobody.
-        tr.update_later(&o, &mut rng);
-        assert_eq!(tr.tracks[0].contradiction, 61.0);
+        let (a, _) = tr.update_later(&o, &mut rng);
+        assert_ne!(a, Assignment::Late);
+        assert!((tr.tracks[0].contradiction - late).abs() < 1e-12);
+        // A first edge through `update` is counted.
+        let (a, _) = tr.update(&o, &mut rng);
+        assert_ne!(a, Assignment::Late);
+        assert!((tr.tracks[0].contradiction - (late + 1.0)).abs() < 1e-12);
     }
 
     #[test]

@@ -98,14 +98,17 @@ fn edge_visibility() {
         let ids: Vec<DeviceId> = sc.devices.iter().map(|d| DeviceId(d.id)).collect();
         let pos: BTreeMap<DeviceId, [f64; 3]> =
             sc.devices.iter().map(|d| (DeviceId(d.id), d.pos)).collect();
-        let ellipse = |a: DeviceId, b: DeviceId| -> usize {
-            let (i, j) = (
-                ids.iter().position(|x| *x == a.min(b)).unwrap_or(0),
-                ids.iter().position(|x| *x == a.max(b)).unwrap_or(0),
+        // Index of the unordered pair among the n(n−1)/2; `None` for a device not in the
+        // scene or a device with itself.
+        let ellipse = |a: DeviceId, b: DeviceId| -> Option<usize> {
+            let (u, v) = (
+                ids.iter().position(|x| *x == a)?,
+                ids.iter().position(|x| *x == b)?,
             );
-            // Index of the unordered pair (i < j) among the n(n−1)/2.
-            i * ids.len() - i * (i + 1) / 2 + (j - i - 1)
+            let (i, j) = (u.min(v), u.max(v));
+            (i < j).then(|| i * ids.len() - i * (i + 1) / 2 + (j - i - 1))
         };
+        let pairs = ids.len() * ids.len().saturating_sub(1) / 2;
         let radio = Radio::dw1000(sc.radio.preamble_symbols);
         let params = Params::from_toml_str("profile = \"tracking\"").expect("valid parameters");
         let mut receivers = Receivers::new(params, radio).expect("valid parameters");
@@ -113,7 +116,7 @@ fn edge_visibility() {
         // Each person's positions, newest last, to look 0.1 s back.
         let mut people: BTreeMap<String, Vec<(f64, [f64; 3])>> = BTreeMap::new();
         // Per person and ellipse: the last time an edge (any / a first edge) matched them.
-        let mut seen: [[(f64, f64); 6]; 2] = [[(f64::NEG_INFINITY, f64::NEG_INFINITY); 6]; 2];
+        let mut seen = vec![vec![(f64::NEG_INFINITY, f64::NEG_INFINITY); pairs]; 2];
         let mut next = 10.0;
         sim.run_until(60.0, &mut |e| match e {
             Event::Person(p) => {
@@ -143,8 +146,12 @@ fn edge_visibility() {
                 if people.len() < 2 {
                     return;
                 }
-                let (a, b) = (pos[&r.tx], pos[&r.rx]);
-                let e = ellipse(r.tx, r.rx);
+                let (Some(e), Some(a), Some(b)) =
+                    (ellipse(r.tx, r.rx), pos.get(&r.tx), pos.get(&r.rx))
+                else {
+                    return;
+                };
+                let (a, b) = (*a, *b);
                 // Where each person was 0.1 s before this CIR.
                 let ex: Vec<f64> = people
                     .values()
