@@ -870,8 +870,10 @@ impl Tracker {
         let dead = self.advance(o.t, rng);
         let floor = 1.0 / self.p.clutter_window_ns;
         let offset = self.offset_ns;
+        // Each track's excess delay at its mean, for its contradictions and its support.
+        let at_mean = self.excess_at_means(o);
         if !later_edge {
-            self.count_contradictions(o);
+            self.count_contradictions(o, &at_mean);
         }
         // Each track's particles' excess delays, for its predictive likelihood and its update.
         let delays: Vec<Vec<f64>> = self.tracks.iter().map(|k| k.cloud.delays(o)).collect();
@@ -893,19 +895,15 @@ impl Tracker {
                 // Support counts only target paths that agree with the track's position (a
                 // lost track that still wins stray target paths fades) and that no older track
                 // explains as well (a ghost living on a tracked person's echoes fades).
-                let agrees = |k: &Track| {
-                    let m = k.cloud.mean();
-                    (o.delay_ns - offset - excess_delay_ns(o.tx, o.rx, [m.x, m.y])).abs()
-                        <= p.support_ns
-                };
+                let agrees = |j: usize| (o.delay_ns - offset - at_mean[j]).abs() <= p.support_ns;
                 let born = self.tracks[i].born;
                 let shared = self
                     .tracks
                     .iter()
                     .enumerate()
-                    .any(|(j, other)| j != i && other.born < born && agrees(other));
+                    .any(|(j, other)| j != i && other.born < born && agrees(j));
+                let agree = agrees(i);
                 let k = &mut self.tracks[i];
-                let agree = agrees(k);
                 k.support = k.support_at(o.t, tau);
                 if agree && !shared {
                     k.support += 1.0 / tau;
@@ -968,19 +966,27 @@ impl Tracker {
         (Assignment::Searcher, dead)
     }
 
-    /// A first edge contradicts each track nearer than it (`TrackerParams::contradiction_ratio`).
-    fn count_contradictions(&mut self, o: &Observation) {
+    /// Each track's excess delay on `o`'s channel at the track's mean, ns, in track order.
+    fn excess_at_means(&self, o: &Observation) -> Vec<f64> {
+        self.track_means()
+            .into_iter()
+            .map(|m| excess_delay_ns(o.tx, o.rx, m))
+            .collect()
+    }
+
+    /// A first edge contradicts each track nearer than it (`TrackerParams::contradiction_ratio`);
+    /// `at_mean`: [`Tracker::excess_at_means`].
+    fn count_contradictions(&mut self, o: &Observation, at_mean: &[f64]) {
         let (tau, cut) = (
             self.p.support_tau_s,
             o.delay_ns - self.offset_ns - self.p.support_ns,
         );
-        for k in &mut self.tracks {
-            let m = k.cloud.mean();
+        for (k, x) in self.tracks.iter_mut().zip(at_mean) {
             // A late edge (nodes' messages interleave) counts, decayed, at the rate's own time.
             let t = k.contradiction_t.max(o.t);
             k.contradiction = k.contradiction_at(t, tau);
             k.contradiction_t = t;
-            if excess_delay_ns(o.tx, o.rx, [m.x, m.y]) < cut {
+            if *x < cut {
                 k.contradiction += (-(t - o.t) / tau).exp() / tau;
             }
         }
@@ -1495,29 +1501,33 @@ mod tests {
         });
         tr.now = 0.0;
         let present = |tr: &Tracker| tr.state(&tr.tracks[0]).present;
+        let count = |tr: &mut Tracker, o: &Observation| {
+            let at_mean = tr.excess_at_means(o);
+            tr.count_contradictions(o, &at_mean);
+        };
         assert!(present(&tr));
         // A first edge at the far ellipse (1 m of excess path) came more than support_ns after
         // the track's own excess delay (near, 0.27 m): it contradicts the track, 1/τ each.
         assert!(far - p.support_ns > near);
         for _ in 0..60 {
-            tr.count_contradictions(&o);
+            count(&mut tr, &o);
         }
         assert_eq!(tr.tracks[0].contradiction, 60.0);
         // 60/s against 1.5 × 40/s: still present; one more and it is not.
         assert!(present(&tr));
-        tr.count_contradictions(&o);
+        count(&mut tr, &o);
         assert!(!present(&tr));
         // A first edge at the track's own delay, or one within support_ns after it, does not
         // contradict it; the rate decays with the support's time constant.
         for delay_ns in [near, near + 0.9 * p.support_ns] {
-            tr.count_contradictions(&Observation { delay_ns, ..o });
+            count(&mut tr, &Observation { delay_ns, ..o });
         }
         assert_eq!(tr.tracks[0].contradiction, 61.0);
         let k = &tr.tracks[0];
         let later = k.contradiction_at(p.support_tau_s, p.support_tau_s);
         assert!((later - 61.0 / std::f64::consts::E).abs() < 1e-9);
         // A late first edge counts decayed to the rate's time: 0.1 s late, e^−0.1.
-        tr.count_contradictions(&Observation { t: -0.1, ..o });
+        count(&mut tr, &Observation { t: -0.1, ..o });
         let late = 61.0 + (-0.1f64).exp();
         assert!((tr.tracks[0].contradiction - late).abs() < 1e-12);
         assert_eq!(tr.tracks[0].contradiction_t, 0.0);
