@@ -47,7 +47,7 @@ use cirrus_protocol::DeviceId;
 use rand::{Rng, RngExt};
 use rand_distr::{Distribution, StandardNormal};
 
-use cirrus_edge::sim::scene::point_in_polygon;
+use cirrus_edge::sim::scene::{distance_to_outline, point_in_polygon};
 
 use crate::thesis_tracker::{cauchy, excess_delay_ns, systematic_resample, Area, Observation};
 
@@ -462,23 +462,6 @@ pub struct Floor {
 /// (shoulders ≈ 0.4–0.5 m) and a hand's clearance from a wall (docs/fusion.md, "Two people").
 pub const DEFAULT_WALL_MARGIN_M: f64 = 0.3;
 
-/// Distance from `q` to the nearest edge of the polygon `o`, m.
-fn to_outline(q: [f64; 2], o: &[[f64; 2]]) -> f64 {
-    (0..o.len())
-        .map(|i| {
-            let (a, b) = (o[i], o[(i + 1) % o.len()]);
-            let (ab, aq) = ([b[0] - a[0], b[1] - a[1]], [q[0] - a[0], q[1] - a[1]]);
-            let len2 = ab[0] * ab[0] + ab[1] * ab[1];
-            let t = if len2 > 0.0 {
-                ((aq[0] * ab[0] + aq[1] * ab[1]) / len2).clamp(0.0, 1.0)
-            } else {
-                0.0
-            };
-            dist(q, [a[0] + t * ab[0], a[1] + t * ab[1]])
-        })
-        .fold(f64::INFINITY, f64::min)
-}
-
 impl From<Area> for Floor {
     fn from(area: Area) -> Self {
         Floor {
@@ -549,9 +532,9 @@ impl Floor {
             && (a.min[1]..=a.max[1]).contains(&p[1])
             && self.outline.as_deref().is_none_or(|o| {
                 if self.margin_m > 0.0 {
-                    point_in_polygon(p, o) && to_outline(p, o) >= self.margin_m
+                    point_in_polygon(p, o) && distance_to_outline(p, o) >= self.margin_m
                 } else {
-                    point_in_polygon(p, o) || to_outline(p, o) <= 1e-9
+                    point_in_polygon(p, o) || distance_to_outline(p, o) <= 1e-9
                 }
             })
     }

@@ -6,7 +6,9 @@ use std::f64::consts::{PI, TAU};
 use rand::RngExt;
 use rand_pcg::Pcg64Mcg;
 
-use super::scene::{point_in_polygon, PersonKind, PersonSpec, Posture, TagMotion, TagSpec};
+use super::scene::{
+    distance_to_outline, point_in_polygon, PersonKind, PersonSpec, Posture, TagMotion, TagSpec,
+};
 
 /// One straight stretch (or a pause, when `from == to`) of a person's trajectory.
 #[derive(Debug, Clone, Copy)]
@@ -49,18 +51,6 @@ pub struct Person {
 
 /// Keep walkers this far from walls, metres.
 const WALL_MARGIN: f64 = 0.35;
-
-fn dist_to_segment(q: [f64; 2], a: [f64; 2], b: [f64; 2]) -> f64 {
-    let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
-    let len2 = dx * dx + dy * dy;
-    let u = if len2 > 0.0 {
-        (((q[0] - a[0]) * dx + (q[1] - a[1]) * dy) / len2).clamp(0.0, 1.0)
-    } else {
-        0.0
-    };
-    let (px, py) = (a[0] + u * dx, a[1] + u * dy);
-    ((q[0] - px).powi(2) + (q[1] - py).powi(2)).sqrt()
-}
 
 impl Person {
     /// A person of the scene with its own random stream.
@@ -106,10 +96,7 @@ impl Person {
                 self.rng.random_range(lo[0]..hi[0]),
                 self.rng.random_range(lo[1]..hi[1]),
             ];
-            let n = self.corners.len();
-            let clear = (0..n).all(|i| {
-                dist_to_segment(q, self.corners[i], self.corners[(i + 1) % n]) >= WALL_MARGIN
-            });
+            let clear = distance_to_outline(q, &self.corners) >= WALL_MARGIN;
             if point_in_polygon(q, &self.corners) && clear {
                 return q;
             }

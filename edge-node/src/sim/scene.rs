@@ -779,6 +779,25 @@ pub fn polygon_area(p: &[[f64; 2]]) -> f64 {
         / 2.0
 }
 
+/// Distance from `q` to the nearest edge of the polygon `p` (∞ for no corners).
+pub fn distance_to_outline(q: [f64; 2], p: &[[f64; 2]]) -> f64 {
+    let n = p.len();
+    (0..n)
+        .map(|i| {
+            let (a, b) = (p[i], p[(i + 1) % n]);
+            let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
+            let len2 = dx * dx + dy * dy;
+            let u = if len2 > 0.0 {
+                (((q[0] - a[0]) * dx + (q[1] - a[1]) * dy) / len2).clamp(0.0, 1.0)
+            } else {
+                0.0
+            };
+            let (px, py) = (a[0] + u * dx, a[1] + u * dy);
+            ((q[0] - px).powi(2) + (q[1] - py).powi(2)).sqrt()
+        })
+        .fold(f64::INFINITY, f64::min)
+}
+
 /// Whether `q` lies inside the polygon `p` (even–odd rule).
 pub fn point_in_polygon(q: [f64; 2], p: &[[f64; 2]]) -> bool {
     let n = p.len();
