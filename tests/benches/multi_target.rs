@@ -16,7 +16,7 @@ use cirrus_edge::bank::Receivers;
 use cirrus_edge::cir_filter::{Cir, Outcome, Params, Radio};
 use cirrus_edge::sim::{Event, Simulator};
 use cirrus_protocol::DeviceId;
-use cirrus_tests::pipeline::scene;
+use cirrus_tests::pipeline::{nearest_on_ellipses, scene};
 
 /// Share of 10 Hz samples in which both people are the nearer one on at least three ellipses,
 /// and per person the distribution of that count.
@@ -41,16 +41,7 @@ fn first_echo_visibility() {
             next += 0.1;
             n += 1;
             let pos: Vec<[f64; 2]> = people.values().copied().collect();
-            let d = |a: [f64; 3], q: [f64; 2]| {
-                ((a[0] - q[0]).powi(2) + (a[1] - q[1]).powi(2) + (a[2] - 1.25).powi(2)).sqrt()
-            };
-            let mut first = [0usize; 2];
-            for (i, a) in devs.iter().enumerate() {
-                for b in &devs[i + 1..] {
-                    let path = |q: [f64; 2]| d(*a, q) + d(*b, q);
-                    first[usize::from(path(pos[0]) >= path(pos[1]))] += 1;
-                }
-            }
+            let first = nearest_on_ellipses(&devs, &pos);
             for k in 0..2 {
                 counts[k][first[k].min(6)] += 1;
             }

@@ -22,11 +22,8 @@ use std::collections::BTreeMap;
 
 use cirrus_edge::sim::{Event, Scene, Simulator};
 use cirrus_fusion::eval::Evaluator;
-use cirrus_tests::pipeline::scene;
+use cirrus_tests::pipeline::{nearest_on_ellipses, scene};
 use cirrus_tests::tracking::config_for;
-
-/// Height of a standing person's torso in the simulator, m (`cirrus_edge::sim::motion`).
-const TORSO_Z_M: f64 = 1.25;
 
 fn main() {
     let args: Vec<String> = std::env::args().skip(1).collect();
@@ -73,9 +70,9 @@ fn main() {
             next += 0.1;
             let pos: Vec<[f64; 2]> = people.values().copied().collect();
             let mut line = format!("{:5.1}", next - 0.1);
-            for (k, p) in pos.iter().enumerate() {
-                let nearest = nearest_on(&radios, &pos, k);
-                line += &format!(" P{k}({:4.1},{:4.1})n{nearest}", p[0], p[1]);
+            let nearest = nearest_on_ellipses(&radios, &pos);
+            for (k, (p, n)) in pos.iter().zip(&nearest).enumerate() {
+                line += &format!(" P{k}({:4.1},{:4.1})n{n}", p[0], p[1]);
             }
             let state = ev.core().state_tracks();
             for tr in state["tracks"].as_array().into_iter().flatten() {
@@ -102,27 +99,4 @@ fn main() {
             println!("{line}");
         }
     });
-}
-
-/// On how many ellipses (pairs of radios) person `k` is the nearest of `people` (the smallest
-/// path radio → person → radio), so that the first echo there is theirs.
-fn nearest_on(radios: &[[f64; 3]], people: &[[f64; 2]], k: usize) -> usize {
-    let d = |a: [f64; 3], q: [f64; 2]| {
-        ((a[0] - q[0]).powi(2) + (a[1] - q[1]).powi(2) + (a[2] - TORSO_Z_M).powi(2)).sqrt()
-    };
-    let mut n = 0;
-    for (i, a) in radios.iter().enumerate() {
-        for b in &radios[i + 1..] {
-            let path = |q: [f64; 2]| d(*a, q) + d(*b, q);
-            let mine = path(people[k]);
-            if people
-                .iter()
-                .enumerate()
-                .all(|(j, q)| j == k || path(*q) > mine)
-            {
-                n += 1;
-            }
-        }
-    }
-    n
 }

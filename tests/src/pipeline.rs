@@ -423,6 +423,36 @@ pub fn run(scene: Scene, params: &Params, seconds: f64) -> Detections {
     out
 }
 
+/// Height of a standing person's torso in the simulator, m (`cirrus_edge::sim::motion`): where
+/// the truth puts a person's echo.
+pub const TORSO_Z_M: f64 = 1.25;
+
+/// Per person of `people` (standing, torso at [`TORSO_Z_M`]), on how many ellipses (pairs of
+/// `radios`) they are the nearest, i.e. have the smallest path radio → person → radio, so that
+/// the first echo there is theirs. A tie goes to the later person.
+pub fn nearest_on_ellipses(radios: &[[f64; 3]], people: &[[f64; 2]]) -> Vec<usize> {
+    let d = |a: [f64; 3], q: [f64; 2]| {
+        ((a[0] - q[0]).powi(2) + (a[1] - q[1]).powi(2) + (a[2] - TORSO_Z_M).powi(2)).sqrt()
+    };
+    let mut counts = vec![0usize; people.len()];
+    for (i, a) in radios.iter().enumerate() {
+        for b in &radios[i + 1..] {
+            let path = |q: [f64; 2]| d(*a, q) + d(*b, q);
+            let nearest = (0..people.len()).reduce(|best, k| {
+                if path(people[k]) <= path(people[best]) {
+                    k
+                } else {
+                    best
+                }
+            });
+            if let Some(k) = nearest {
+                counts[k] += 1;
+            }
+        }
+    }
+    counts
+}
+
 /// The median of `v`.
 pub fn median(mut v: Vec<f64>) -> f64 {
     if v.is_empty() {
