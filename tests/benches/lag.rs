@@ -17,7 +17,7 @@ use cirrus_edge::cir_filter::{Cir, Outcome, Params, Radio};
 use cirrus_edge::sim::{Event, Simulator};
 use cirrus_fusion::eval::{EvalEvent, Evaluator};
 use cirrus_protocol::DeviceId;
-use cirrus_tests::pipeline::{median, scene};
+use cirrus_tests::pipeline::{median, scene, TORSO_Z_M};
 use cirrus_tests::tracking::config_for;
 
 const SHIFTS: [f64; 6] = [0.0, 0.1, 0.2, 0.3, 0.4, 0.6];
@@ -60,7 +60,7 @@ fn target_paths(params: &Params, label: &str) {
             .iter()
             .filter_map(|&(t, tx, rx, delay)| {
                 let (x, y) = at(&truth, t - shift)?;
-                let p = [x, y, 1.25];
+                let p = [x, y, TORSO_Z_M];
                 let (a, b) = (pos[&tx], pos[&rx]);
                 Some((delay - (d(a, p) + d(p, b) - d(a, b)) / c).abs())
             })

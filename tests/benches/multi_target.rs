@@ -16,7 +16,7 @@ use cirrus_edge::bank::Receivers;
 use cirrus_edge::cir_filter::{Cir, Outcome, Params, Radio};
 use cirrus_edge::sim::{Event, Simulator};
 use cirrus_protocol::DeviceId;
-use cirrus_tests::pipeline::{nearest_on_ellipses, scene};
+use cirrus_tests::pipeline::{nearest_on_ellipses, scene, TORSO_Z_M};
 
 /// Share of 10 Hz samples in which both people are the nearer one on at least three ellipses,
 /// and per person the distribution of that count.
@@ -112,7 +112,7 @@ fn edge_visibility() {
         sim.run_until(60.0, &mut |e| match e {
             Event::Person(p) => {
                 let h = people.entry(p.id).or_default();
-                h.push((p.t, [p.x, p.y, 1.25]));
+                h.push((p.t, [p.x, p.y, TORSO_Z_M]));
                 if h.len() > 64 {
                     h.remove(0);
                 }
@@ -206,7 +206,7 @@ fn main() {
         let (mut firsts, mut unseen, mut later, mut other, mut same) = (0, 0, 0, 0, 0);
         sim.run_until(40.0, &mut |e| match e {
             Event::Person(p) => {
-                people.insert(p.id, [p.x, p.y, 1.25]);
+                people.insert(p.id, [p.x, p.y, TORSO_Z_M]);
             }
             Event::Cir(r) => {
                 let (a, b) = (pos[&r.tx], pos[&r.rx]);

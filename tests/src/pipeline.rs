@@ -8,6 +8,10 @@ use cirrus_edge::cir_filter::{Cir, Outcome, Params, Radio};
 use cirrus_edge::sim::{Event, Scene, Simulator};
 use cirrus_protocol::DeviceId;
 
+/// Height of a standing person's torso in the simulator, m (`cirrus_edge::sim::motion`): where
+/// the truth puts a person's echo.
+pub const TORSO_Z_M: f64 = 1.25;
+
 /// A scene of `edge-node/scenes/`.
 pub fn scene(name: &str) -> Scene {
     let path = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR"))
@@ -393,7 +397,7 @@ pub fn run(scene: Scene, params: &Params, seconds: f64) -> Detections {
     };
     sim.run_until(seconds, &mut |e| match e {
         Event::Person(p) => {
-            people.insert(p.id, [p.x, p.y, 1.25]);
+            people.insert(p.id, [p.x, p.y, TORSO_Z_M]);
         }
         Event::Cir(r) => {
             let (Some(&a), Some(&b)) = (pos.get(&r.tx), pos.get(&r.rx)) else {
@@ -422,10 +426,6 @@ pub fn run(scene: Scene, params: &Params, seconds: f64) -> Detections {
     });
     out
 }
-
-/// Height of a standing person's torso in the simulator, m (`cirrus_edge::sim::motion`): where
-/// the truth puts a person's echo.
-pub const TORSO_Z_M: f64 = 1.25;
 
 /// Per person of `people` (standing, torso at [`TORSO_Z_M`]), on how many ellipses (pairs of
 /// `radios`) they are the nearest, i.e. have the smallest path radio → person → radio, so that
