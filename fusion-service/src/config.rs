@@ -29,6 +29,10 @@
 //! hold_s = 60.0
 //! period_s = 10.0
 //!
+//! [trail]                     # each track smoothed with later reports (trail/<id>)
+//! lag_s = 0.5                 # how late; 0: no trails
+//! window_s = 0.8              # how far back the fit reaches
+//!
 //! [[zone]]
 //! name = "living-room"
 //! polygon = [[0.0, 0.0], [5.0, 0.0], [5.0, 4.0], [0.0, 4.0]]
@@ -142,6 +146,8 @@ struct Raw {
     floor: Option<RawFloor>,
     #[serde(default)]
     presence: RawPresence,
+    #[serde(default)]
+    trail: RawTrail,
     #[serde(default)]
     zone: Vec<RawZone>,
     filter: Option<toml::Table>,
@@ -263,6 +269,13 @@ struct RawFloor {
 struct RawPresence {
     hold_s: Option<f64>,
     period_s: Option<f64>,
+}
+
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawTrail {
+    lag_s: Option<f64>,
+    window_s: Option<f64>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -503,6 +516,22 @@ fn build(raw: Raw, file: Option<&Path>, flags: &Overrides) -> Result<Config, Con
             return Err(in_file("presence.period_s", "must be positive".into()));
         }
         core.presence_period_s = p;
+    }
+    // Trails: a few seconds at most, so that what they hold stays small.
+    if let Some(l) = raw.trail.lag_s {
+        if !(l.is_finite() && (0.0..=10.0).contains(&l)) {
+            return Err(in_file("trail.lag_s", "must be 0 to 10 s".into()));
+        }
+        core.trail.lag_s = l;
+    }
+    if let Some(w) = raw.trail.window_s {
+        if !(positive(w) && w <= 10.0) {
+            return Err(in_file(
+                "trail.window_s",
+                "must be above 0 and at most 10 s".into(),
+            ));
+        }
+        core.trail.window_s = w;
     }
     // Tags.
     let mut aoa = None;
@@ -1050,6 +1079,36 @@ mod tests {
             e.contains("floor.wall_margin_m") && e.contains("leaves no floor"),
             "{e}"
         );
+    }
+
+    #[test]
+    fn trail_settings_are_checked_and_named() {
+        let c = Config::from_toml_str("site = \"home\"\n", None, &Overrides::default()).unwrap();
+        assert_eq!(c.core.trail, crate::trail::TrailParams::default());
+        let text = "site = \"home\"\n[trail]\nlag_s = 0\nwindow_s = 1.5\n";
+        let c = Config::from_toml_str(text, None, &Overrides::default()).unwrap();
+        assert_eq!((c.core.trail.lag_s, c.core.trail.window_s), (0.0, 1.5));
+        for (key, bad) in [
+            ("lag_s", "-0.5"),
+            ("lag_s", "11"),
+            ("lag_s", "nan"),
+            ("window_s", "0"),
+            ("window_s", "inf"),
+        ] {
+            let text = format!("site = \"home\"\n[trail]\n{key} = {bad}\n");
+            let e = Config::from_toml_str(&text, None, &Overrides::default())
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains(&format!("trail.{key}")), "{key} = {bad}: {e}");
+        }
+        let e = Config::from_toml_str(
+            "site = \"home\"\n[trail]\nlag = 1\n",
+            None,
+            &Overrides::default(),
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("lag"), "{e}");
     }
 
     #[test]

@@ -13,6 +13,8 @@
 //! - Every `track_period_s` each live track goes out ([`Output::Track`]), and the present ones
 //!   feed [`Presence`]; zone changes go out at once, every zone again every
 //!   `presence_period_s`.
+//! - Each track's reports also feed its **trail** ([`crate::trail`]): the same path smoothed
+//!   with the next `lag_s` of reports, out ([`Output::Trail`]) that much later.
 //! - **Node status and liveliness** update the node table that `state/nodes` answers with.
 
 use std::collections::BTreeMap;
@@ -34,6 +36,7 @@ use crate::presence::{Person, Presence, Zone};
 use crate::tags::{Tags, TagsParams};
 use crate::thesis_tracker::{Area, Observation, ThesisParams, ThesisTracker};
 use crate::tracker::{Floor, Tracker, TrackerParams};
+use crate::trail::{TrailOutput, TrailParams, Trails};
 
 /// Which person tracker runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -71,6 +74,8 @@ pub struct CoreParams {
     pub hold_s: f64,
     /// Tracks are reported this often, s.
     pub track_period_s: f64,
+    /// Tracks' trails (the smoothed path, a little late).
+    pub trail: TrailParams,
     /// Every zone is reported this often, s.
     pub presence_period_s: f64,
     /// A measurement this far ahead of the site clock, or behind it, is dropped unless other
@@ -96,6 +101,7 @@ impl CoreParams {
             zones: Vec::new(),
             hold_s: 60.0,
             track_period_s: 0.1,
+            trail: TrailParams::default(),
             presence_period_s: 10.0,
             max_clock_step_s: 5.0,
             tags: TagsParams::default(),
@@ -155,6 +161,21 @@ pub enum Output {
         /// When.
         t: f64,
     },
+    /// A point of a track's trail: the track at `track.t`, smoothed with the reports of the
+    /// next `lag_s` (so it goes out that much later).
+    Trail {
+        /// The estimate.
+        track: Track,
+        /// Whether the track was present at `track.t`.
+        present: bool,
+    },
+    /// A track's trail is complete (after its track ended); its key should be deleted.
+    TrailEnded {
+        /// The track.
+        id: u32,
+        /// The time of its last point.
+        t: f64,
+    },
     /// A zone's occupancy changed, or its periodic report.
     Presence(Occupancy),
     /// A tag's pose, every `track_period_s` while the tag is heard from.
@@ -169,6 +190,15 @@ pub enum Output {
         /// The accepted network.
         accepted: Option<SharedNet>,
     },
+}
+
+impl From<TrailOutput> for Output {
+    fn from(o: TrailOutput) -> Self {
+        match o {
+            TrailOutput::Point { track, present } => Output::Trail { track, present },
+            TrailOutput::Ended { id, t } => Output::TrailEnded { id, t },
+        }
+    }
 }
 
 /// Counters of what the core received and dropped.
@@ -258,6 +288,7 @@ pub struct Core<R: Rng> {
     next_track: f64,
     next_presence: f64,
     last_tracks: Vec<(Track, bool)>,
+    trails: Trails,
     counts: CoreCounts,
     /// The latest target path per channel (tx, rx): its time and delay, ns (first edge).
     latest_paths: BTreeMap<(DeviceId, DeviceId), (f64, f64)>,
@@ -289,6 +320,7 @@ impl<R: Rng> Core<R> {
             tags: Tags::new(p.tags.clone(), aoa),
             map: NetworkMap::new(p.map.clone()),
             presence: Presence::new(p.zones.clone(), p.hold_s, 0.0),
+            trails: Trails::new(p.trail),
             p,
             rng,
             solution: None,
@@ -708,6 +740,7 @@ impl<R: Rng> Core<R> {
         for (k, _) in self.last_tracks.drain(..) {
             out.push(Output::TrackEnded { id: k.id, t });
         }
+        self.finish_trails(out);
         if self.people.is_some() {
             let devices: Vec<[f64; 2]> = self
                 .solution
@@ -721,6 +754,14 @@ impl<R: Rng> Core<R> {
         self.next_solve = f64::NEG_INFINITY;
         self.next_track = f64::NEG_INFINITY;
         self.next_presence = f64::NEG_INFINITY;
+    }
+
+    /// Complete every trail with the reports it has (the capture ended, or the clock stepped
+    /// back): their last points, then [`Output::TrailEnded`].
+    pub fn finish_trails(&mut self, out: &mut Vec<Output>) {
+        let mut trail = Vec::new();
+        self.trails.finish(&mut trail);
+        out.extend(trail.into_iter().map(Output::from));
     }
 
     fn report_tracks(&mut self, t: f64, out: &mut Vec<Output>) {
@@ -774,6 +815,9 @@ impl<R: Rng> Core<R> {
                 present: *present,
             });
         }
+        let mut trail = Vec::new();
+        self.trails.update(t, &self.last_tracks, &mut trail);
+        out.extend(trail.into_iter().map(Output::from));
         out.extend(
             self.presence
                 .update(t, &people)
@@ -1153,6 +1197,58 @@ mod tests {
                 );
             }
         }
+    }
+
+    #[test]
+    fn each_track_report_gets_its_trail_point_lag_later_and_a_step_back_completes_the_trails() {
+        let (mut core, mut out) = mapped();
+        let _ = watch(&mut core, &mut out, 2.0, 4.0, |_| 0.0);
+        let lag = core.params().trail.lag_s;
+        let times = |out: &[Output], trail: bool| -> Vec<(u32, f64)> {
+            out.iter()
+                .filter_map(|o| match (o, trail) {
+                    (Output::Track { track, .. }, false) | (Output::Trail { track, .. }, true) => {
+                        Some((track.id, track.t))
+                    }
+                    _ => None,
+                })
+                .collect()
+        };
+        let reports = times(&out, false);
+        let points = times(&out, true);
+        assert!(reports.len() > 20, "{} reports", reports.len());
+        // A point for each report of a live track at least `lag` old, for no later one; every
+        // report of a track that ended has its point.
+        let last = reports
+            .iter()
+            .map(|r| r.1)
+            .fold(f64::NEG_INFINITY, f64::max);
+        let live: Vec<u32> = core.last_tracks.iter().map(|(k, _)| k.id).collect();
+        let due: Vec<(u32, f64)> = reports
+            .iter()
+            .copied()
+            .filter(|r| r.1 + lag <= last || !live.contains(&r.0))
+            .collect();
+        let mut sorted = points.clone();
+        sorted.sort_by(|a, b| a.0.cmp(&b.0).then(a.1.total_cmp(&b.1)));
+        let mut want = due;
+        want.sort_by(|a, b| a.0.cmp(&b.0).then(a.1.total_cmp(&b.1)));
+        assert_eq!(sorted, want);
+        // Every node's clock steps back: the old clock's tracks end, and their trails are
+        // completed (a point for every report) and end too.
+        let ids: std::collections::BTreeSet<u32> = reports.iter().map(|r| r.0).collect();
+        let _ = watch(&mut core, &mut out, 6.0, 4.0, |_| -3600.0);
+        let ended: std::collections::BTreeSet<u32> = out
+            .iter()
+            .filter_map(|o| match o {
+                Output::TrailEnded { id, .. } => Some(*id),
+                _ => None,
+            })
+            .collect();
+        assert!(ids.is_subset(&ended), "{ids:?} ended {ended:?}");
+        let old_points = times(&out, true).into_iter().filter(|p| p.1 > 0.0).count();
+        let old_reports = times(&out, false).into_iter().filter(|p| p.1 > 0.0).count();
+        assert_eq!(old_points, old_reports);
     }
 
     #[test]

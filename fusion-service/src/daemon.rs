@@ -363,9 +363,12 @@ async fn publish(
         let result = match action(site, &o) {
             Ok(Action::Put(key, json)) => {
                 if let Some(m) = mqtt.as_mut() {
-                    // Presence and the map are state: retained. Tracks and tag poses are
-                    // streams.
-                    let retain = !matches!(o, Output::Track { .. } | Output::TagPose(_));
+                    // Presence and the map are state: retained. Tracks, trails and tag poses
+                    // are streams.
+                    let retain = !matches!(
+                        o,
+                        Output::Track { .. } | Output::Trail { .. } | Output::TagPose(_)
+                    );
                     m.publish(&key.to_string(), json.clone(), retain);
                 }
                 session
@@ -393,7 +396,7 @@ async fn publish(
 enum Action {
     /// Put this JSON on the key.
     Put(Key, Vec<u8>),
-    /// Delete the key (a track ended).
+    /// Delete the key (a track or its trail ended).
     Delete(Key),
     /// Nothing to publish (the shell handles it: learning).
     None,
@@ -407,6 +410,10 @@ fn action(site: &Name, o: &Output) -> Result<Action, MeshError> {
             Action::Put(Key::Track { site, id: track.id }, mesh::to_json(track)?)
         }
         Output::TrackEnded { id, .. } => Action::Delete(Key::Track { site, id: *id }),
+        Output::Trail { track, .. } => {
+            Action::Put(Key::Trail { site, id: track.id }, mesh::to_json(track)?)
+        }
+        Output::TrailEnded { id, .. } => Action::Delete(Key::Trail { site, id: *id }),
         Output::TagPose(p) => Action::Put(Key::TagPose { site, tag: p.tag }, mesh::to_json(p)?),
         Output::Presence(p) => Action::Put(
             Key::Presence {
@@ -901,7 +908,26 @@ mod tests {
         assert_eq!(mesh::from_json::<mesh::Track>(&json).unwrap(), track);
         assert_eq!(
             action(&site, &Output::TrackEnded { id: 7, t: 2.0 }).unwrap(),
-            Action::Delete(Key::Track { site, id: 7 })
+            Action::Delete(Key::Track {
+                site: site.clone(),
+                id: 7
+            })
+        );
+        let Action::Put(key, json) = action(
+            &site,
+            &Output::Trail {
+                track,
+                present: true,
+            },
+        )
+        .unwrap() else {
+            panic!("a trail point is put")
+        };
+        assert_eq!(key.to_string(), "cirrus/home/trail/7");
+        assert_eq!(mesh::from_json::<mesh::Track>(&json).unwrap(), track);
+        assert_eq!(
+            action(&site, &Output::TrailEnded { id: 7, t: 2.0 }).unwrap(),
+            Action::Delete(Key::Trail { site, id: 7 })
         );
     }
 }

@@ -12,6 +12,10 @@
 //!   changes (the last is the final map);
 //! - `{"type":"track","t":…,"id":…,"x":…,"y":…,"present":…}` for each live track every
 //!   `track_period_s` (default 0.1 s), and once with `"present":false` when it ends;
+//! - `{"type":"trail","t":…,"id":…,"x":…,"y":…,"present":…}`: each track's trail
+//!   ([`crate::trail`]), one point per track record, written `[trail] lag_s` later (so out of
+//!   time order with the tracks) and its `t` the time it describes; at the end of the capture
+//!   the trails are completed;
 //! - `{"type":"presence","t":…,"zone":"…","occupied":…,"count":…}` when a zone changes;
 //! - `{"type":"tag","t":…,"id":"…","x":…,"y":…,"heading":…}` for each tag heard from;
 //! - `{"type":"aoa-model","t":…,"job":…,"candidate":…,"current":…,"accepted":…,"in_use":…}`
@@ -52,6 +56,19 @@ pub enum EvalEvent {
         /// Metres.
         y: f64,
         /// Whether its evidence says a person is there now.
+        present: bool,
+    },
+    /// A point of a track's trail: where the track was at `t`, smoothed with later reports.
+    Trail {
+        /// The time it describes.
+        t: f64,
+        /// Track id.
+        id: u32,
+        /// Metres.
+        x: f64,
+        /// Metres.
+        y: f64,
+        /// Whether the track was present at `t`.
         present: bool,
     },
     /// A zone changed.
@@ -105,6 +122,13 @@ impl EvalEvent {
                 y,
                 present,
             } => json!({"type": "track", "t": t, "id": id, "x": x, "y": y, "present": present}),
+            EvalEvent::Trail {
+                t,
+                id,
+                x,
+                y,
+                present,
+            } => json!({"type": "trail", "t": t, "id": id, "x": x, "y": y, "present": present}),
             EvalEvent::Tag {
                 t,
                 id,
@@ -205,8 +229,11 @@ impl Evaluator {
         self.drain(out);
     }
 
-    /// The end of the capture: every live track is reported ended.
+    /// The end of the capture: the trails are completed and every live track is reported
+    /// ended.
     pub fn finish(&mut self, out: &mut Vec<EvalEvent>) {
+        self.core.finish_trails(&mut self.outputs);
+        self.drain(out);
         let t = self.core.now();
         for (id, (x, y)) in std::mem::take(&mut self.last_pos) {
             out.push(EvalEvent::Track {
@@ -285,6 +312,15 @@ impl Evaluator {
                         });
                     }
                 }
+                Output::Trail { track, present } => out.push(EvalEvent::Trail {
+                    t: track.t,
+                    id: track.id,
+                    x: track.x,
+                    y: track.y,
+                    present,
+                }),
+                // The trail's last point was its end.
+                Output::TrailEnded { .. } => {}
                 Output::TagPose(p) => out.push(EvalEvent::Tag {
                     t: p.t,
                     id: p.tag.0,

@@ -409,6 +409,14 @@ fn target_paths_of_a_person_become_a_track_near_the_person() {
             })
             .await
             .unwrap();
+        let (tx, mut trails) = tokio::sync::mpsc::unbounded_channel();
+        let _trail_sub = session
+            .declare_subscriber("cirrus/home/trail/*")
+            .callback(move |s| {
+                let _ = tx.send((s.key_expr().to_string(), s.payload().to_bytes().to_vec()));
+            })
+            .await
+            .unwrap();
         let sent = Instant::now();
         let (_, t_last) = square_map(&session, 1000.0).await;
         // Target paths run on from the ranges' clock (the service's clock moved on with the
@@ -461,6 +469,25 @@ fn target_paths_of_a_person_become_a_track_near_the_person() {
                 .to_string()
             );
             nearest = nearest.min(dist([track.x, track.y], person));
+        }
+        // The track's trail follows on its own key, half a second behind.
+        let mut nearest = f64::INFINITY;
+        while nearest > 0.2 {
+            let Ok(Some((key, json))) =
+                tokio::time::timeout_at(deadline.into(), trails.recv()).await
+            else {
+                panic!("no trail point within 0.2 m of {person:?} in 10 s (nearest {nearest} m)");
+            };
+            let point: Track = mesh::from_json(&json).expect("trail/<id> is a v1 Track");
+            assert_eq!(
+                key,
+                Key::Trail {
+                    site: site(),
+                    id: point.id
+                }
+                .to_string()
+            );
+            nearest = nearest.min(dist([point.x, point.y], person));
         }
         session.close().await.unwrap();
         service.stop().await;

@@ -95,6 +95,37 @@ fn eval_is_deterministic_and_writes_the_documented_lines() {
         let (x, y) = (l["x"].as_f64().unwrap(), l["y"].as_f64().unwrap());
         assert!((-0.5..5.5).contains(&x) && (-0.5..4.5).contains(&y), "{l}");
     }
+    // Trails: a point per report of each track, at the report's time (the trails are
+    // completed at the end), and nothing else; the track's last line, its end, is no report.
+    let key = |l: &Value| {
+        (
+            l["id"].as_u64().unwrap(),
+            l["t"].as_f64().unwrap().to_bits(),
+        )
+    };
+    let trail: std::collections::BTreeSet<(u64, u64)> = lines
+        .iter()
+        .filter(|l| l["type"] == "trail")
+        .map(key)
+        .collect();
+    let mut reports: std::collections::BTreeMap<u64, Vec<(u64, u64)>> = Default::default();
+    for l in &tracks {
+        reports.entry(key(l).0).or_default().push(key(l));
+    }
+    let mut all = std::collections::BTreeSet::new();
+    for lines in reports.values() {
+        let (_, before_end) = lines.split_last().unwrap();
+        for k in before_end {
+            assert!(trail.contains(k), "no trail point for report {k:?}");
+        }
+        all.extend(lines.iter().copied());
+    }
+    assert!(trail.is_subset(&all), "trail points at no report's time");
+    for l in lines.iter().filter(|l| l["type"] == "trail") {
+        let (x, y) = (l["x"].as_f64().unwrap(), l["y"].as_f64().unwrap());
+        assert!((-0.5..5.5).contains(&x) && (-0.5..4.5).contains(&y), "{l}");
+        assert!(l["present"].is_boolean(), "{l}");
+    }
     // Presence: the living room became occupied with one person.
     assert!(lines.iter().any(|l| l["type"] == "presence"
         && l["zone"] == "living-room"

@@ -10,6 +10,7 @@
 //! cirrus/<site>/node/<device>/alive          liveliness token
 //! cirrus/<site>/map/devices                  DevicePositions JSON
 //! cirrus/<site>/track/<id>                   Track        JSON
+//! cirrus/<site>/trail/<id>                   Track        JSON (the track smoothed, late)
 //! cirrus/<site>/tag/<id>/pose                TagPose      JSON
 //! cirrus/<site>/presence/<zone>              Occupancy    JSON
 //! cirrus/<site>/state/<path…>                queries answered in JSON
@@ -103,6 +104,13 @@ pub enum Key {
         /// Track id.
         id: u32,
     },
+    /// One person track's trail (its path smoothed, a little late).
+    Trail {
+        /// Site.
+        site: Name,
+        /// Track id.
+        id: u32,
+    },
     /// Pose of one tag.
     TagPose {
         /// Site.
@@ -174,6 +182,7 @@ impl Key {
             | Key::Alive { site, .. }
             | Key::DeviceMap { site }
             | Key::Track { site, .. }
+            | Key::Trail { site, .. }
             | Key::TagPose { site, .. }
             | Key::Presence { site, .. }
             | Key::State { site, .. } => site,
@@ -194,6 +203,7 @@ impl fmt::Display for Key {
             Key::Alive { device, .. } => write!(f, "node/{device}/alive"),
             Key::DeviceMap { .. } => f.write_str("map/devices"),
             Key::Track { id, .. } => write!(f, "track/{id}"),
+            Key::Trail { id, .. } => write!(f, "trail/{id}"),
             Key::TagPose { tag, .. } => write!(f, "tag/{tag}/pose"),
             Key::Presence { zone, .. } => write!(f, "presence/{zone}"),
             Key::State { path, .. } => {
@@ -292,6 +302,10 @@ impl FromStr for Key {
                 site,
                 id: track_id(id)?,
             },
+            ["trail", id] => Key::Trail {
+                site,
+                id: track_id(id)?,
+            },
             ["tag", t, "pose"] => Key::TagPose {
                 site,
                 tag: device("tag", t)?,
@@ -348,6 +362,11 @@ pub mod selector {
     /// Every person track: `cirrus/<site>/track/*`.
     pub fn tracks(site: &Name) -> String {
         format!("{ROOT}/{site}/track/*")
+    }
+
+    /// Every person track's trail: `cirrus/<site>/trail/*`.
+    pub fn trails(site: &Name) -> String {
+        format!("{ROOT}/{site}/trail/*")
     }
 
     /// Every tag pose: `cirrus/<site>/tag/*/pose`.
@@ -442,6 +461,13 @@ mod tests {
                     id: 4_000_000_000,
                 },
                 "cirrus/home/track/4000000000",
+            ),
+            (
+                Key::Trail {
+                    site: s.clone(),
+                    id: 7,
+                },
+                "cirrus/home/trail/7",
             ),
             (
                 Key::TagPose {
@@ -548,6 +574,7 @@ mod tests {
         assert_eq!(selector::alive(&s), "cirrus/home/node/*/alive");
         assert_eq!(selector::statuses(&s), "cirrus/home/node/*/status");
         assert_eq!(selector::tracks(&s), "cirrus/home/track/*");
+        assert_eq!(selector::trails(&s), "cirrus/home/trail/*");
         assert_eq!(selector::tag_poses(&s), "cirrus/home/tag/*/pose");
         assert_eq!(selector::presence(&s), "cirrus/home/presence/*");
         assert_eq!(selector::state(&s), "cirrus/home/state/**");

@@ -4,13 +4,14 @@
 //! instead of 3 (the scene's seed and the N − 1 after it). Tuning runs: `CIRRUS_SEED_FROM=100`
 //! starts the seeds there instead (the tuning seeds 100–111 of docs/fusion.md), and
 //! `CIRRUS_MODES=default` runs only that mode. A second table says where each person's samples
-//! went when they were not covered (`Outcome`).
+//! went when they were not covered (`Outcome`). The last two columns score the tracks' trails
+//! (`cirrus_fusion::trail`: smoothed, half a second late) at the times they describe.
 
 // Printing the table is this program's purpose.
 #![allow(clippy::print_stdout)]
 
 use cirrus_tests::pipeline::{env_or, scene};
-use cirrus_tests::tracking::{config_for, evaluate_seeds, Outcome};
+use cirrus_tests::tracking::{config_for, evaluate_seeds, Outcome, Score};
 
 const SCENES: [&str; 8] = [
     "three-devices.toml",
@@ -44,9 +45,9 @@ fn main() {
         "{seconds} s per scene and seed, {n} seeds, scored at 10 Hz after {converge} s; errors in metres; tracks = distinct ids over the {n} runs; id switches = times a person covered within 1 m is covered by another track than before, summed over the runs"
     );
     println!(
-        "| scene | mode | RMSE | median | max | coverage (worst person) | ghost tracks | tracks | id switches | false occupancy | map error |"
+        "| scene | mode | RMSE | median | max | coverage (worst person) | ghost tracks | tracks | id switches | false occupancy | map error | trail RMSE | trail coverage |"
     );
-    println!("|---|---|---|---|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|");
     let mut outcomes = Vec::new();
     for name in SCENES
         .iter()
@@ -65,13 +66,14 @@ fn main() {
             };
             let first = seed_from.unwrap_or(sc.seed);
             let seeds: Vec<u64> = (0..n).map(|k| first + k).collect();
-            let s = evaluate_seeds(
+            let both = evaluate_seeds(
                 &sc,
                 &config_for(&sc, mode, &extra),
                 seconds,
                 converge,
                 &seeds,
             );
+            let (s, trail) = (&both.tracks, &both.trails);
             let fo = if sc.people.is_empty() {
                 format!(
                     "{:.1} %",
@@ -87,21 +89,30 @@ fn main() {
                     format!("{x:.3}")
                 }
             };
-            let coverage = if sc.people.is_empty() {
+            let coverage = |s: &Score| {
+                if sc.people.is_empty() {
+                    "–".to_string()
+                } else {
+                    format!("{:.1} %", 100.0 * s.min_coverage())
+                }
+            };
+            let trail_rmse = if trail.errors.is_empty() {
                 "–".to_string()
             } else {
-                format!("{:.1} %", 100.0 * s.min_coverage())
+                format!("{:.3}", trail.rmse())
             };
             println!(
-                "| {} | {mode} | {} | {} | {} | {coverage} | {:.2} | {} | {} | {fo} | {:.3} | ({:.1} s)",
+                "| {} | {mode} | {} | {} | {} | {} | {:.2} | {} | {} | {fo} | {:.3} | {trail_rmse} | {} | ({:.1} s)",
                 name.trim_end_matches(".toml"),
                 m(s.rmse()),
                 m(s.median()),
                 m(s.max()),
+                coverage(s),
                 s.ghosts_per_sample(),
                 s.track_ids,
                 s.id_switches,
                 s.map_error_m,
+                coverage(trail),
                 started.elapsed().as_secs_f64(),
             );
             let all: usize = s.outcomes.iter().sum();

@@ -46,29 +46,46 @@ pub fn config_for(scene: &Scene, mode: &str, extra: &str) -> Config {
 }
 
 /// `scene` with each of `seeds` (people walk other ways, noise differs), scored together:
-/// errors pooled, coverage per person averaged, counts summed, the worst map error.
+/// errors pooled, coverage per person averaged, counts summed, the worst map error (tracks
+/// and trails alike; no events).
 pub fn evaluate_seeds(
     scene: &Scene,
     config: &Config,
     seconds: f64,
     converge_s: f64,
     seeds: &[u64],
-) -> Score {
+) -> Scores {
+    let runs: Vec<Scores> = seeds
+        .iter()
+        .map(|&seed| {
+            let mut s = evaluate(
+                &Scene {
+                    seed,
+                    ..scene.clone()
+                },
+                config,
+                seconds,
+                converge_s,
+            );
+            s.tracks.events.clear();
+            s
+        })
+        .collect();
+    Scores {
+        tracks: pool(runs.iter().map(|r| &r.tracks)),
+        trails: pool(runs.iter().map(|r| &r.trails)),
+    }
+}
+
+/// Runs' scores pooled: errors pooled, coverage per person averaged, counts summed, the worst
+/// map error.
+fn pool<'a>(runs: impl Iterator<Item = &'a Score>) -> Score {
     let mut all = Score::default();
     let mut coverage: BTreeMap<String, Vec<f64>> = BTreeMap::new();
-    for &seed in seeds {
-        let s = evaluate(
-            &Scene {
-                seed,
-                ..scene.clone()
-            },
-            config,
-            seconds,
-            converge_s,
-        );
-        all.errors.extend(s.errors);
-        for (k, c) in s.coverage {
-            coverage.entry(k).or_default().push(c);
+    for s in runs {
+        all.errors.extend(&s.errors);
+        for (k, c) in &s.coverage {
+            coverage.entry(k.clone()).or_default().push(*c);
         }
         all.false_occupied_samples += s.false_occupied_samples;
         all.empty_samples += s.empty_samples;
@@ -80,7 +97,7 @@ pub fn evaluate_seeds(
             *a += o;
         }
         all.map_error_m = all.map_error_m.max(s.map_error_m);
-        all.gaps.extend(s.gaps);
+        all.gaps.extend(&s.gaps);
     }
     all.coverage = coverage
         .into_iter()
@@ -117,7 +134,7 @@ pub struct Score {
     /// Length (samples) of each stretch in which a person was not covered, one entry per
     /// stretch and person, a stretch still open at the end included.
     pub gaps: Vec<usize>,
-    /// Every event, in order.
+    /// Every event, in order (a single run's tracks only).
     pub events: Vec<EvalEvent>,
 }
 
@@ -270,31 +287,35 @@ fn dist(a: [f64; 2], b: [f64; 2]) -> f64 {
     ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt()
 }
 
-/// Run `scene` for `seconds` through the evaluator with `config`; score after `converge_s`.
-pub fn evaluate(scene: &Scene, config: &Config, seconds: f64, converge_s: f64) -> Score {
+/// The people and the zones at one scoring instant (10 Hz after convergence).
+#[derive(Debug, Clone)]
+struct Sample {
+    t: f64,
+    /// Each person's position, by name.
+    people: BTreeMap<String, [f64; 2]>,
+    /// How many events the evaluator had written then.
+    fed: usize,
+    /// Whether any zone was occupied then.
+    occupied: bool,
+}
+
+/// One position report of a track or a trail: (track id, position, present, time it describes).
+type Report = (u32, [f64; 2], bool, f64);
+
+/// Each trail's points in time order: (time, position, present), by track id.
+type TrailPoints = BTreeMap<u32, Vec<(f64, [f64; 2], bool)>>;
+
+/// Run `scene` for `seconds` through the evaluator with `config`; score its tracks and its
+/// trails after `converge_s`.
+pub fn evaluate(scene: &Scene, config: &Config, seconds: f64, converge_s: f64) -> Scores {
     let header = scene.capture_header().expect("a valid scene");
-    let truth_devices: BTreeMap<u16, [f64; 2]> = scene
-        .devices
-        .iter()
-        .map(|d| (d.id, [d.pos[0], d.pos[1]]))
-        .collect();
     let mut ev = Evaluator::new(config, &header).expect("valid parameters");
     let mut sim = Simulator::new(scene.clone()).expect("a valid scene");
     let mut people: BTreeMap<String, [f64; 2]> = BTreeMap::new();
-    let mut tracks: BTreeMap<u32, ([f64; 2], bool, f64)> = BTreeMap::new();
     let mut occupied: BTreeMap<String, bool> = BTreeMap::new();
     let mut events = Vec::new();
-    let mut score = Score::default();
-    let mut covered: BTreeMap<String, (usize, usize)> = scene
-        .people
-        .iter()
-        .map(|p| (p.id.clone(), (0, 0)))
-        .collect();
+    let mut samples = Vec::new();
     let mut next_sample = converge_s;
-    let mut ids = std::collections::BTreeSet::new();
-    let mut last_id: BTreeMap<String, Option<u32>> = BTreeMap::new();
-    // Per person, the length of the uncovered stretch they are in (0: covered).
-    let mut gap: BTreeMap<String, usize> = BTreeMap::new();
     let mut fed = 0;
     sim.run_until(seconds, &mut |e| {
         let t = e.t();
@@ -305,107 +326,114 @@ pub fn evaluate(scene: &Scene, config: &Config, seconds: f64, converge_s: f64) -
             ev.update(&r, &mut events);
         }
         for x in &events[fed..] {
-            match x {
-                EvalEvent::Track {
-                    t,
-                    id,
-                    x,
-                    y,
-                    present,
-                } => {
-                    ids.insert(*id);
-                    tracks.insert(*id, ([*x, *y], *present, *t));
-                }
-                EvalEvent::Presence {
-                    zone, occupied: o, ..
-                } => {
-                    occupied.insert(zone.clone(), *o);
-                }
-                EvalEvent::Devices { .. } | EvalEvent::Tag { .. } | EvalEvent::AoaModel { .. } => {}
+            if let EvalEvent::Presence {
+                zone, occupied: o, ..
+            } = x
+            {
+                occupied.insert(zone.clone(), *o);
             }
         }
         fed = events.len();
         while t >= next_sample {
-            let (live_ids, live): (Vec<u32>, Vec<[f64; 2]>) = tracks
-                .iter()
-                .filter(|(_, (_, present, seen))| *present && *seen > next_sample - 0.25)
-                .map(|(id, (p, _, _))| (*id, *p))
-                .unzip();
-            let names: Vec<&String> = people.keys().collect();
-            let pos: Vec<[f64; 2]> = people.values().copied().collect();
-            let matching = assign(&pos, &live);
-            let matched = matching.iter().flatten().count();
-            let not_present: Vec<[f64; 2]> = tracks
-                .values()
-                .filter(|(_, present, seen)| !*present && *seen > next_sample - 0.25)
-                .map(|(p, _, _)| *p)
-                .collect();
-            for (i, m) in matching.iter().enumerate() {
-                let own = m.map(|j| dist(pos[i], live[j]));
-                let shared: Vec<[f64; 2]> = matching
-                    .iter()
-                    .enumerate()
-                    .filter_map(|(k, n)| match n {
-                        Some(j) if k != i && dist(pos[k], live[*j]) <= 1.0 => Some(live[*j]),
-                        _ => None,
-                    })
-                    .collect();
-                let o = Outcome::of(pos[i], own, &shared, &live, &not_present);
-                score.outcomes[o as usize] += 1;
-            }
-            score.samples += 1;
-            score.ghosts += live.len() - matched;
-            for (i, m) in matching.into_iter().enumerate() {
-                let c = covered.entry(names[i].clone()).or_default();
-                c.1 += 1;
-                let hit = m.is_some_and(|j| dist(pos[i], live[j]) <= 1.0);
-                let g = gap.entry(names[i].clone()).or_insert(0);
-                if hit && *g > 0 {
-                    score.gaps.push(*g);
-                    *g = 0;
-                } else if !hit {
-                    *g += 1;
-                }
-                if let Some(j) = m {
-                    let d = dist(pos[i], live[j]);
-                    score.errors.push(d);
-                    if d <= 1.0 {
-                        c.0 += 1;
-                        let last = last_id.entry(names[i].clone()).or_insert(None);
-                        let held = |l: u32| {
-                            live_ids
-                                .iter()
-                                .zip(&live)
-                                .any(|(k, q)| *k == l && dist(pos[i], *q) <= 1.0)
-                        };
-                        if identity_switched(last, live_ids[j], held) {
-                            score.id_switches += 1;
-                        }
-                    }
-                }
-            }
-            if scene.people.is_empty() {
-                score.empty_samples += 1;
-                if occupied.values().any(|o| *o) {
-                    score.false_occupied_samples += 1;
-                }
-            }
+            samples.push(Sample {
+                t: next_sample,
+                people: people.clone(),
+                fed,
+                occupied: occupied.values().any(|o| *o),
+            });
             next_sample += 0.1;
         }
     });
     ev.finish(&mut events);
-    score.gaps.extend(gap.into_values().filter(|g| *g > 0));
-    score.coverage = covered
-        .into_iter()
-        .map(|(k, (hit, n))| (k, hit as f64 / n.max(1) as f64))
+    // Tracks as the scorer had them at each sample (every event written by then); trails
+    // at the time they describe, since they are written later: each trail's points joined by
+    // straight lines, as a path is drawn, and read at the samples.
+    let mut tracks: Vec<(f64, Report)> = Vec::new();
+    let mut trails = TrailPoints::new();
+    for (i, e) in events.iter().enumerate() {
+        match e {
+            EvalEvent::Track {
+                t,
+                id,
+                x,
+                y,
+                present,
+            } => tracks.push((i as f64, (*id, [*x, *y], *present, *t))),
+            EvalEvent::Trail {
+                t,
+                id,
+                x,
+                y,
+                present,
+            } => trails
+                .entry(*id)
+                .or_default()
+                .push((*t, [*x, *y], *present)),
+            _ => {}
+        }
+    }
+    let trails = on_grid(&trails, &samples);
+    let map_error_m = map_error(scene, &events);
+    let mut tracks = score_reports(scene, &samples, &tracks, |s| s.fed as f64 - 0.5);
+    let mut trails = score_reports(scene, &samples, &trails, |s| s.t + 1e-9);
+    tracks.map_error_m = map_error_m;
+    trails.map_error_m = map_error_m;
+    tracks.events = events;
+    Scores { tracks, trails }
+}
+
+/// Each trail's points (in time order) read at the samples' times between its first and
+/// last: the straight line between the points before and after, present as the one before.
+/// Reports ordered by time.
+fn on_grid(trails: &TrailPoints, samples: &[Sample]) -> Vec<(f64, Report)> {
+    let mut out = Vec::new();
+    for (id, points) in trails {
+        let mut k = 0;
+        for s in samples {
+            while k + 1 < points.len() && points[k + 1].0 <= s.t {
+                k += 1;
+            }
+            let (t0, p0, present) = points[k];
+            if s.t < t0 {
+                continue;
+            }
+            let Some(&(t1, p1, _)) = points.get(k + 1) else {
+                if s.t == t0 {
+                    out.push((s.t, (*id, p0, present, s.t)));
+                }
+                break;
+            };
+            let w = (s.t - t0) / (t1 - t0);
+            let p = [p0[0] + w * (p1[0] - p0[0]), p0[1] + w * (p1[1] - p0[1])];
+            out.push((s.t, (*id, p, present, s.t)));
+        }
+    }
+    out.sort_by(|a, b| a.0.total_cmp(&b.0));
+    out
+}
+
+/// A run's tracks and trails, scored alike ([`Score`]; the trails' carry no events).
+#[derive(Debug, Clone, Default)]
+pub struct Scores {
+    /// The tracks, as they are reported.
+    pub tracks: Score,
+    /// The tracks' trails (smoothed, reported later; scored at the time they describe).
+    pub trails: Score,
+}
+
+/// The worst device's distance from its true position in the last map of `events`.
+fn map_error(scene: &Scene, events: &[EvalEvent]) -> f64 {
+    let truth: BTreeMap<u16, [f64; 2]> = scene
+        .devices
+        .iter()
+        .map(|d| (d.id, [d.pos[0], d.pos[1]]))
         .collect();
-    score.track_ids = ids.len();
-    score.map_error_m = events
+    events
         .iter()
         .rev()
         .find_map(|e| match e {
             EvalEvent::Devices { positions, .. } => Some(
-                truth_devices
+                truth
                     .iter()
                     .map(|(id, t)| {
                         positions
@@ -416,8 +444,112 @@ pub fn evaluate(scene: &Scene, config: &Config, seconds: f64, converge_s: f64) -
             ),
             _ => None,
         })
-        .unwrap_or(f64::INFINITY);
-    score.events = events;
+        .unwrap_or(f64::INFINITY)
+}
+
+/// Score `reports` (ordered by their key) at each sample: a sample sees the reports whose key
+/// is at most `seen_by(sample)`, each track at its latest one, when that is less than 0.25 s
+/// older than the sample.
+fn score_reports(
+    scene: &Scene,
+    samples: &[Sample],
+    reports: &[(f64, Report)],
+    seen_by: impl Fn(&Sample) -> f64,
+) -> Score {
+    let mut score = Score::default();
+    let mut tracks: BTreeMap<u32, ([f64; 2], bool, f64)> = BTreeMap::new();
+    let mut covered: BTreeMap<String, (usize, usize)> = scene
+        .people
+        .iter()
+        .map(|p| (p.id.clone(), (0, 0)))
+        .collect();
+    let mut ids = std::collections::BTreeSet::new();
+    let mut last_id: BTreeMap<String, Option<u32>> = BTreeMap::new();
+    // Per person, the length of the uncovered stretch they are in (0: covered).
+    let mut gap: BTreeMap<String, usize> = BTreeMap::new();
+    let mut next = 0;
+    for sample in samples {
+        let by = seen_by(sample);
+        while next < reports.len() && reports[next].0 <= by {
+            let (id, pos, present, t) = reports[next].1;
+            ids.insert(id);
+            tracks.insert(id, (pos, present, t));
+            next += 1;
+        }
+        let at = sample.t;
+        let (live_ids, live): (Vec<u32>, Vec<[f64; 2]>) = tracks
+            .iter()
+            .filter(|(_, (_, present, seen))| *present && *seen > at - 0.25)
+            .map(|(id, (p, _, _))| (*id, *p))
+            .unzip();
+        let names: Vec<&String> = sample.people.keys().collect();
+        let pos: Vec<[f64; 2]> = sample.people.values().copied().collect();
+        let matching = assign(&pos, &live);
+        let matched = matching.iter().flatten().count();
+        let not_present: Vec<[f64; 2]> = tracks
+            .values()
+            .filter(|(_, present, seen)| !*present && *seen > at - 0.25)
+            .map(|(p, _, _)| *p)
+            .collect();
+        for (i, m) in matching.iter().enumerate() {
+            let own = m.map(|j| dist(pos[i], live[j]));
+            let shared: Vec<[f64; 2]> = matching
+                .iter()
+                .enumerate()
+                .filter_map(|(k, n)| match n {
+                    Some(j) if k != i && dist(pos[k], live[*j]) <= 1.0 => Some(live[*j]),
+                    _ => None,
+                })
+                .collect();
+            let o = Outcome::of(pos[i], own, &shared, &live, &not_present);
+            score.outcomes[o as usize] += 1;
+        }
+        score.samples += 1;
+        score.ghosts += live.len() - matched;
+        for (i, m) in matching.into_iter().enumerate() {
+            let c = covered.entry(names[i].clone()).or_default();
+            c.1 += 1;
+            let hit = m.is_some_and(|j| dist(pos[i], live[j]) <= 1.0);
+            let g = gap.entry(names[i].clone()).or_insert(0);
+            if hit && *g > 0 {
+                score.gaps.push(*g);
+                *g = 0;
+            } else if !hit {
+                *g += 1;
+            }
+            if let Some(j) = m {
+                let d = dist(pos[i], live[j]);
+                score.errors.push(d);
+                if d <= 1.0 {
+                    c.0 += 1;
+                    let last = last_id.entry(names[i].clone()).or_insert(None);
+                    let held = |l: u32| {
+                        live_ids
+                            .iter()
+                            .zip(&live)
+                            .any(|(k, q)| *k == l && dist(pos[i], *q) <= 1.0)
+                    };
+                    if identity_switched(last, live_ids[j], held) {
+                        score.id_switches += 1;
+                    }
+                }
+            }
+        }
+        if scene.people.is_empty() {
+            score.empty_samples += 1;
+            if sample.occupied {
+                score.false_occupied_samples += 1;
+            }
+        }
+    }
+    // Reports after the last sample still count as ids.
+    ids.extend(reports[next..].iter().map(|r| r.1 .0));
+    score.gaps.extend(gap.into_values().filter(|g| *g > 0));
+    score.coverage = covered
+        .into_iter()
+        .map(|(k, (hit, n))| (k, hit as f64 / n.max(1) as f64))
+        .collect();
+    score.track_ids = ids.len();
     score
 }
 

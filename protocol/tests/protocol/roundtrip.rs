@@ -72,6 +72,7 @@ proptest! {
             Key::TargetPath { site: site.clone(), device: d, tx },
             Key::Range { site: site.clone(), device: d, peer: tx },
             Key::Track { site: site.clone(), id },
+            Key::Trail { site: site.clone(), id },
             Key::Presence { site: site.clone(), zone: zone.clone() },
             Key::State { site: site.clone(), path: vec![zone.clone(), site.clone()] },
         ] {

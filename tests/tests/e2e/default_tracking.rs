@@ -11,8 +11,9 @@ fn the_default_mode_tracks_a_walker_better_than_the_thesis_mode() {
     let sc = scene("four-devices-walker.toml");
     // Three walks, pooled: one run's RMSE moves by ±0.05 m with the seed (docs/fusion.md).
     let seeds = [sc.seed, sc.seed + 1, sc.seed + 2];
-    let thesis = evaluate_seeds(&sc, &config_for(&sc, "thesis", ""), 60.0, 10.0, &seeds);
-    let default = evaluate_seeds(&sc, &config_for(&sc, "default", ""), 60.0, 10.0, &seeds);
+    let thesis = evaluate_seeds(&sc, &config_for(&sc, "thesis", ""), 60.0, 10.0, &seeds).tracks;
+    let both = evaluate_seeds(&sc, &config_for(&sc, "default", ""), 60.0, 10.0, &seeds);
+    let (default, trail) = (&both.tracks, &both.trails);
     // 3 × 50 s scored at 10 Hz: about 1 500 samples each.
     assert!(
         default.errors.len() > 1300,
@@ -31,18 +32,32 @@ fn the_default_mode_tracks_a_walker_better_than_the_thesis_mode() {
         "coverage {:.2}",
         default.min_coverage()
     );
+    // The trails use half a second more of the evidence for each point: a smoother must do
+    // better than the filter it smooths (twelve seeds: a third less error, docs/fusion.md),
+    // on as many samples.
+    assert!(
+        trail.rmse() < 0.85 * default.rmse(),
+        "trail {:.3} m vs track {:.3} m",
+        trail.rmse(),
+        default.rmse()
+    );
+    assert!(
+        trail.min_coverage() > 0.9,
+        "trail coverage {:.2}",
+        trail.min_coverage()
+    );
 }
 
 #[test]
 fn an_empty_room_gets_no_track_and_no_occupancy() {
     let sc = scene("empty-room.toml");
-    let s = evaluate(&sc, &config_for(&sc, "default", ""), 40.0, 5.0);
+    let s = evaluate(&sc, &config_for(&sc, "default", ""), 40.0, 5.0).tracks;
     assert!(s.empty_samples > 300);
     assert_eq!(s.track_ids, 0, "tracks born in an empty room");
     assert_eq!(s.false_occupied_samples, 0);
     // The thesis tracker, by construction, reports someone from its first target path on
     // (after the filters' 1000-CIR warm-up, about 5.3 s).
-    let t = evaluate(&sc, &config_for(&sc, "thesis", ""), 40.0, 6.0);
+    let t = evaluate(&sc, &config_for(&sc, "thesis", ""), 40.0, 6.0).tracks;
     assert!(
         t.false_occupied_samples * 10 > t.empty_samples * 9,
         "{} of {}",
