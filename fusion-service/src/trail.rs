@@ -144,20 +144,14 @@ impl Trails {
 }
 
 impl History {
-    /// Forget the reports that no point still to come can use.
+    /// Forget the reports that no point still to come can use: those more than `window_s`
+    /// before the next report to get its point (or, when all have theirs, the last).
     fn prune(&mut self, window_s: f64) {
-        let Some((next, _)) = self.reports.get(self.emitted) else {
-            // Every report has its point: keep the window before the next one.
-            if let Some((last, _)) = self.reports.back() {
-                let keep_from = last.t - window_s;
-                while self.reports.front().is_some_and(|(k, _)| k.t < keep_from) {
-                    self.reports.pop_front();
-                    self.emitted -= 1;
-                }
-            }
+        let Some((anchor, _)) = self.reports.get(self.emitted).or(self.reports.back()) else {
             return;
         };
-        let keep_from = next.t - window_s;
+        let keep_from = anchor.t - window_s;
+        // Times increase, so every report dropped lies before the anchor and has its point.
         while self.reports.front().is_some_and(|(k, _)| k.t < keep_from) {
             self.reports.pop_front();
             self.emitted -= 1;
