@@ -160,6 +160,47 @@ async fn subscribed(session: &zenoh::Session, site: &str) {
 /// queue rather than dropping (zenoh's default for puts): what the service does with each
 /// message is under test, not zenoh's congestion (a loaded CI machine once lost the two puts
 /// after the megabyte).
+/// A subscriber on `selector` and the (key, payload) of each sample it receives.
+async fn samples_of(
+    session: &zenoh::Session,
+    selector: &str,
+) -> (
+    zenoh::pubsub::Subscriber<()>,
+    tokio::sync::mpsc::UnboundedReceiver<(String, Vec<u8>)>,
+) {
+    let (tx, rx) = tokio::sync::mpsc::unbounded_channel();
+    let sub = session
+        .declare_subscriber(selector)
+        .callback(move |s| {
+            let _ = tx.send((s.key_expr().to_string(), s.payload().to_bytes().to_vec()));
+        })
+        .await
+        .unwrap();
+    (sub, rx)
+}
+
+/// Read `Track` messages until one lies within 0.2 m of `person` (panics at `deadline`),
+/// each on the key `key(id)` of its id.
+async fn near_until(
+    rx: &mut tokio::sync::mpsc::UnboundedReceiver<(String, Vec<u8>)>,
+    key: impl Fn(u32) -> Key,
+    person: [f64; 2],
+    deadline: Instant,
+) {
+    let mut nearest = f64::INFINITY;
+    while nearest > 0.2 {
+        let Ok(Some((k, json))) = tokio::time::timeout_at(deadline.into(), rx.recv()).await else {
+            panic!(
+                "nothing on {} within 0.2 m of {person:?} in time (nearest {nearest} m)",
+                key(0)
+            );
+        };
+        let track: Track = mesh::from_json(&json).expect("a v1 Track");
+        assert_eq!(k, key(track.id).to_string());
+        nearest = nearest.min(dist([track.x, track.y], person));
+    }
+}
+
 async fn put(session: &zenoh::Session, key: &Key, payload: Vec<u8>) {
     session
         .put(key.to_string(), payload)
@@ -401,22 +442,8 @@ fn target_paths_of_a_person_become_a_track_near_the_person() {
     runtime().block_on(async {
         let service = Service::start(&toml(port, ""), port).await;
         let session = zenoh::open(client_config(port)).await.unwrap();
-        let (tx, mut tracks) = tokio::sync::mpsc::unbounded_channel();
-        let _sub = session
-            .declare_subscriber("cirrus/home/track/*")
-            .callback(move |s| {
-                let _ = tx.send((s.key_expr().to_string(), s.payload().to_bytes().to_vec()));
-            })
-            .await
-            .unwrap();
-        let (tx, mut trails) = tokio::sync::mpsc::unbounded_channel();
-        let _trail_sub = session
-            .declare_subscriber("cirrus/home/trail/*")
-            .callback(move |s| {
-                let _ = tx.send((s.key_expr().to_string(), s.payload().to_bytes().to_vec()));
-            })
-            .await
-            .unwrap();
+        let (_sub, mut tracks) = samples_of(&session, "cirrus/home/track/*").await;
+        let (_trail_sub, mut trails) = samples_of(&session, "cirrus/home/trail/*").await;
         let sent = Instant::now();
         let (_, t_last) = square_map(&session, 1000.0).await;
         // Target paths run on from the ranges' clock (the service's clock moved on with the
@@ -452,43 +479,11 @@ fn target_paths_of_a_person_become_a_track_near_the_person() {
             }
         }
         let deadline = Instant::now() + Duration::from_secs(10);
-        let mut nearest = f64::INFINITY;
-        while nearest > 0.2 {
-            let Ok(Some((key, json))) =
-                tokio::time::timeout_at(deadline.into(), tracks.recv()).await
-            else {
-                panic!("no track within 0.2 m of {person:?} in 10 s (nearest {nearest} m)");
-            };
-            let track: Track = mesh::from_json(&json).expect("track/<id> is a v1 message");
-            assert_eq!(
-                key,
-                Key::Track {
-                    site: site(),
-                    id: track.id
-                }
-                .to_string()
-            );
-            nearest = nearest.min(dist([track.x, track.y], person));
-        }
+        let track_key = |id| Key::Track { site: site(), id };
+        near_until(&mut tracks, track_key, person, deadline).await;
         // The track's trail follows on its own key, half a second behind.
-        let mut nearest = f64::INFINITY;
-        while nearest > 0.2 {
-            let Ok(Some((key, json))) =
-                tokio::time::timeout_at(deadline.into(), trails.recv()).await
-            else {
-                panic!("no trail point within 0.2 m of {person:?} in 10 s (nearest {nearest} m)");
-            };
-            let point: Track = mesh::from_json(&json).expect("trail/<id> is a v1 Track");
-            assert_eq!(
-                key,
-                Key::Trail {
-                    site: site(),
-                    id: point.id
-                }
-                .to_string()
-            );
-            nearest = nearest.min(dist([point.x, point.y], person));
-        }
+        let trail_key = |id| Key::Trail { site: site(), id };
+        near_until(&mut trails, trail_key, person, deadline).await;
         session.close().await.unwrap();
         service.stop().await;
     });
