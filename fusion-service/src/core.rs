@@ -859,12 +859,17 @@ impl<R: Rng> Core<R> {
 
     /// `state/tracks`: the live tracks as last reported.
     pub fn state_tracks(&self) -> Value {
+        let trails: BTreeMap<u32, &Track> = self.trails.latest().map(|k| (k.id, k)).collect();
         let tracks: Vec<Value> = self
             .last_tracks
             .iter()
             .map(|(k, present)| {
+                let trail = trails
+                    .get(&k.id)
+                    .map(|p| json!({"t": p.t, "x": p.x, "y": p.y}));
                 json!({"id": k.id, "t": k.t, "x": k.x, "y": k.y, "vx": k.vx, "vy": k.vy,
-                       "cov": k.cov, "confidence": k.confidence, "present": present})
+                       "cov": k.cov, "confidence": k.confidence, "present": present,
+                       "trail": trail})
             })
             .collect();
         json!({"v": 1, "site": self.p.site.as_str(),
@@ -1234,6 +1239,20 @@ mod tests {
         let mut want = due;
         want.sort_by(|a, b| a.0.cmp(&b.0).then(a.1.total_cmp(&b.1)));
         assert_eq!(sorted, want);
+        // state/tracks gives each live track its trail's last point, `lag` or more behind.
+        let state = core.state_tracks();
+        for k in state["tracks"].as_array().unwrap() {
+            let (t, trail) = (k["t"].as_f64().unwrap(), &k["trail"]);
+            let tt = trail["t"].as_f64().expect("a trail point");
+            assert!(tt <= t - lag + 1e-9 && tt > t - lag - 0.2, "{k}");
+            let id = k["id"].as_u64().unwrap();
+            let last_point = points
+                .iter()
+                .filter(|p| u64::from(p.0) == id)
+                .map(|p| p.1)
+                .fold(f64::NEG_INFINITY, f64::max);
+            assert_eq!(tt, last_point, "{k}");
+        }
         // Every node's clock steps back: the old clock's tracks end, and their trails are
         // completed (a point for every report) and end too.
         let ids: std::collections::BTreeSet<u32> = reports.iter().map(|r| r.0).collect();

@@ -63,6 +63,8 @@ struct History {
     reports: VecDeque<(Track, bool)>,
     /// How many of `reports` already have their point.
     emitted: usize,
+    /// The last point out.
+    last: Option<Track>,
 }
 
 /// Every live track's trail.
@@ -114,11 +116,18 @@ impl Trails {
         let p = self.p;
         for h in self.tracks.values_mut() {
             while h.emitted < h.reports.len() && h.reports[h.emitted].0.t + p.lag_s <= now {
-                out.push(point(&p, h, h.emitted));
+                let (track, present) = point(&p, h, h.emitted);
+                out.push(TrailOutput::Point { track, present });
+                h.last = Some(track);
                 h.emitted += 1;
             }
             h.prune(p.window_s);
         }
+    }
+
+    /// The last point out of each live track's trail (a track's trail ends with it), by id.
+    pub fn latest(&self) -> impl Iterator<Item = &Track> + '_ {
+        self.tracks.values().filter_map(|h| h.last.as_ref())
     }
 
     /// Complete and end every trail (the capture ended, or the clock stepped back).
@@ -134,7 +143,8 @@ impl Trails {
             return;
         };
         while h.emitted < h.reports.len() {
-            out.push(point(&self.p, &h, h.emitted));
+            let (track, present) = point(&self.p, &h, h.emitted);
+            out.push(TrailOutput::Point { track, present });
             h.emitted += 1;
         }
         if let Some((k, _)) = h.reports.back() {
@@ -159,10 +169,10 @@ impl History {
     }
 }
 
-/// The trail point of report `i`: the least-squares line through the reports within
-/// [τ − window, τ + lag], at τ. With fewer than three reports, or all at one time, the report
-/// itself.
-fn point(p: &TrailParams, h: &History, i: usize) -> TrailOutput {
+/// The trail point of report `i`, with the report's presence: the least-squares line through
+/// the reports within [τ − window, τ + lag], at τ. With fewer than three reports, or all at one
+/// time, the report itself.
+fn point(p: &TrailParams, h: &History, i: usize) -> (Track, bool) {
     let (at, present) = h.reports[i];
     let tau = at.t;
     let near: Vec<&Track> = h
@@ -185,7 +195,7 @@ fn point(p: &TrailParams, h: &History, i: usize) -> TrailOutput {
         (track.x, track.vx) = fit(|k| k.x);
         (track.y, track.vy) = fit(|k| k.y);
     }
-    TrailOutput::Point { track, present }
+    (track, present)
 }
 
 #[cfg(test)]
@@ -309,6 +319,25 @@ mod tests {
         let n = out.len();
         trails.update(2.2, &[], &mut out);
         assert_eq!(out.len(), n);
+    }
+
+    #[test]
+    fn latest_is_each_live_trails_last_point() {
+        let mut trails = Trails::new(TrailParams::default());
+        let mut out = Vec::new();
+        for i in 0..=10 {
+            let t = f64::from(i) * 0.1;
+            trails.update(t, &[report(1, t, t, 0.0)], &mut out);
+        }
+        let last = points(&out).pop().unwrap();
+        assert_eq!(trails.latest().copied().collect::<Vec<_>>(), vec![last]);
+        assert!((last.t - 0.5).abs() < 1e-12);
+        trails.update(1.1, &[], &mut out);
+        assert_eq!(
+            trails.latest().count(),
+            0,
+            "an ended trail has no latest point"
+        );
     }
 
     #[test]
