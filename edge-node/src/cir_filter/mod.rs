@@ -618,6 +618,14 @@ impl ChannelFilter {
             return None;
         }
         let mut first = self.leading_edge(0, median_ratio, mask)?;
+        if still && self.p.extensions.still_person.skip_vacated {
+            // Where someone stood until recently, h_B still holds their echo and h has lost
+            // it: |h − h_B| is high there, but nobody is. An edge only the background mean's
+            // test sees, over a window that lost amplitude, is passed over.
+            while let Some(next) = self.vacated(first.1) {
+                first = self.leading_edge(next, median_ratio, mask)?;
+            }
+        }
         let gap_ns = self.p.extensions.still_person.change_gap_ns;
         if still && gap_ns.is_finite() {
             // The background mean also holds whoever stood somewhere until recently: where they
@@ -659,6 +667,16 @@ impl ChannelFilter {
             }
         }
         Some(first.0)
+    }
+
+    /// Whether the leading edge at segment l is a vacated spot: no segment of its window
+    /// l ..= l + N_win flagged by the change test, and the mean below the background mean
+    /// there in sum. Then the segment after the window, where the search goes on.
+    fn vacated(&self, l: usize) -> Option<usize> {
+        let end = (l + self.p.n_win).min(self.n_knots - 2);
+        let change = (l..=end).any(|n| self.flags[n] & CHANGE != 0);
+        let gained: f64 = (l..=end).map(|n| self.h[n] - self.mean_bg[n]).sum();
+        (!change && gained < 0.0).then_some(end + 1)
     }
 
     /// The first segment l ≥ `from` with a positive flag and ≥ N_seg positive segments in

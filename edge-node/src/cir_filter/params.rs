@@ -109,6 +109,10 @@ pub struct StillPerson {
     /// recently (h_B still holds them), and the change test's edge is reported instead.
     /// `inf`: never (the edge nearest the first path, whichever test found it).
     pub change_gap_ns: f64,
+    /// A leading edge that only the background mean's test finds, where the mean h has lost
+    /// amplitude against h_B over its window (Σ (h − h_B) < 0: an echo the background holds
+    /// is gone, someone left that spot), is passed over for the next edge.
+    pub skip_vacated: bool,
 }
 
 impl Default for StillPerson {
@@ -118,6 +122,7 @@ impl Default for StillPerson {
             alpha_mean_bg: 0.0005,
             factor: 3.0,
             change_gap_ns: 3.0,
+            skip_vacated: true,
         }
     }
 }
@@ -168,8 +173,8 @@ impl Default for RxpaccRelative {
 /// (docs/fusion.md): Table 1 with recursive-mean and variance gains doubled (the target path
 /// then lags the person by about half as much: 0.1 s instead of 0.2 s), the CFAR threshold (no
 /// false tracks in an empty room), the still-person mode (a standing person stays visible;
-/// with its imprint gap, a walker is not held where they stood) and later leading edges (a
-/// second person farther along an ellipse is seen too).
+/// with its imprint gap and vacated spots passed over, a person is not held where they stood)
+/// and later leading edges (a second person farther along an ellipse is seen too).
 pub const TRACKING_PROFILE: &str = "alpha = 0.1
 alpha_var = 0.2
 
@@ -408,6 +413,9 @@ mod tests {
         // The imprint gap: inf switches it off, a negative or NaN gap is refused.
         let p = Params::from_toml_str("[extensions.still_person]\nchange_gap_ns = inf").unwrap();
         assert_eq!(p.extensions.still_person.change_gap_ns, f64::INFINITY);
+        assert!(p.extensions.still_person.skip_vacated, "on by default");
+        let p = Params::from_toml_str("[extensions.still_person]\nskip_vacated = false").unwrap();
+        assert!(!p.extensions.still_person.skip_vacated);
         for bad in ["-1.0", "nan"] {
             let e =
                 Params::from_toml_str(&format!("[extensions.still_person]\nchange_gap_ns = {bad}"))

@@ -313,10 +313,21 @@ fn multi_target_reports_later_leading_edges_after_a_quiet_gap() {
 
 /// A still-person filter past warm-up: h̃B = 1 everywhere, h̃ = 2 on the `change` segments
 /// (half-open ranges of segments `(from, to)`)
-/// (the change test counts where h̃ > 1.3), |h − h_B| = 4 on the `mean` ones (the background
-/// mean's test counts where it exceeds 3·h̃B = 3), CFAR off.
+/// (the change test counts where h̃ > 1.3), h − h_B = +4 on the `mean` ones (the background
+/// mean's test counts where |h − h_B| exceeds 3·h̃B = 3: someone stands there), CFAR off.
 fn still_detector(
     mean: &[(usize, usize)],
+    change: &[(usize, usize)],
+    gap_ns: f64,
+) -> ChannelFilter {
+    still_detector_vacated(mean, &[], change, gap_ns)
+}
+
+/// [`still_detector`] with h − h_B = −4 on the `vacated` segments too (the background holds an
+/// echo the mean has lost: someone left there).
+fn still_detector_vacated(
+    mean: &[(usize, usize)],
+    vacated: &[(usize, usize)],
     change: &[(usize, usize)],
     gap_ns: f64,
 ) -> ChannelFilter {
@@ -330,9 +341,37 @@ fn still_detector(
         f.var[l] = if within(change, l) { 2.0 } else { 1.0 };
         f.var_bg[l] = 1.0;
         f.h[l] = 10.0;
-        f.mean_bg[l] = if within(mean, l) { 14.0 } else { 10.0 };
+        f.mean_bg[l] = if within(mean, l) {
+            6.0
+        } else if within(vacated, l) {
+            14.0
+        } else {
+            10.0
+        };
     }
     f
+}
+
+#[test]
+fn a_spot_someone_left_is_passed_over_for_the_person_standing_beyond_it() {
+    let first = |mean: &[(usize, usize)], vacated: &[(usize, usize)], change: &[(usize, usize)]| {
+        still_detector_vacated(mean, vacated, change, 3.0)
+            .detect()
+            .map(|d| d.delay_ns)
+    };
+    // Left at 20 (1 ns), standing at 60 (11 ns), no change anywhere: the person at 11 ns.
+    assert_eq!(first(&[(60, 68)], &[(20, 28)], &[]), Some(11.0));
+    // Nobody beyond the vacated spot: nothing.
+    assert_eq!(first(&[], &[(20, 28)], &[]), None);
+    // A change at the vacated spot (someone walks there again): it stands.
+    assert_eq!(first(&[(60, 68)], &[(20, 28)], &[(20, 28)]), Some(1.0));
+    // Switched off: the vacated spot is the first edge.
+    let mut f = still_detector_vacated(&[(60, 68)], &[(20, 28)], &[], 3.0);
+    f.p.extensions.still_person.skip_vacated = false;
+    assert_eq!(f.detect().map(|d| d.delay_ns), Some(1.0));
+    // Half gained, half lost over one window: the sum decides (here gained, 5 against 4
+    // segments of the 9): the edge stands.
+    assert_eq!(first(&[(24, 29)], &[(20, 24)], &[]), Some(1.0));
 }
 
 #[test]
