@@ -83,11 +83,6 @@ impl Trails {
         }
     }
 
-    /// The parameters.
-    pub fn params(&self) -> &TrailParams {
-        &self.p
-    }
-
     /// The tracker's reports at time `now`: every live track, with whether it is present.
     /// Pushes the trail points that are due (reports at least `lag_s` old), and completes and
     /// ends the trails of the tracks that are no longer reported.

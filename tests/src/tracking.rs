@@ -47,7 +47,7 @@ pub fn config_for(scene: &Scene, mode: &str, extra: &str) -> Config {
 
 /// `scene` with each of `seeds` (people walk other ways, noise differs), scored together:
 /// errors pooled, coverage per person averaged, counts summed, the worst map error (tracks
-/// and trails alike; no events).
+/// and trails alike).
 pub fn evaluate_seeds(
     scene: &Scene,
     config: &Config,
@@ -58,7 +58,7 @@ pub fn evaluate_seeds(
     let runs: Vec<Scores> = seeds
         .iter()
         .map(|&seed| {
-            let mut s = evaluate(
+            evaluate(
                 &Scene {
                     seed,
                     ..scene.clone()
@@ -66,9 +66,7 @@ pub fn evaluate_seeds(
                 config,
                 seconds,
                 converge_s,
-            );
-            s.tracks.events.clear();
-            s
+            )
         })
         .collect();
     Scores {
@@ -134,8 +132,6 @@ pub struct Score {
     /// Length (samples) of each stretch in which a person was not covered, one entry per
     /// stretch and person, a stretch still open at the end included.
     pub gaps: Vec<usize>,
-    /// Every event, in order (a single run's tracks only).
-    pub events: Vec<EvalEvent>,
 }
 
 impl Score {
@@ -378,7 +374,6 @@ pub fn evaluate(scene: &Scene, config: &Config, seconds: f64, converge_s: f64) -
     let mut trails = score_reports(scene, &samples, &trails, |s| s.t + 1e-9);
     tracks.map_error_m = map_error_m;
     trails.map_error_m = map_error_m;
-    tracks.events = events;
     Scores { tracks, trails }
 }
 
@@ -412,7 +407,7 @@ fn on_grid(trails: &TrailPoints, samples: &[Sample]) -> Vec<(f64, Report)> {
     out
 }
 
-/// A run's tracks and trails, scored alike ([`Score`]; the trails' carry no events).
+/// A run's tracks and trails, scored alike ([`Score`]).
 #[derive(Debug, Clone, Default)]
 pub struct Scores {
     /// The tracks, as they are reported.
