@@ -4,7 +4,8 @@
 //! delays of the two people: near the person the first edge did not match ("the other
 //! person"), near the same person, or neither (within 1.5 ns). First, from the ground truth
 //! alone: how often each person is the nearer one (smaller excess path) on enough ellipses
-//! for first echoes to locate them (seeds 100–111, 10–60 s); then, through the edge filters,
+//! for first echoes to locate them (seeds 100–111, 10–60 s; the flat's four radios, then the
+//! same flat with six, `two-people-six-devices.toml`); then, through the edge filters,
 //! how often every edge reported (first and later) matched each person on enough ellipses.
 
 // Printing the figures is this program's purpose.
@@ -19,12 +20,12 @@ use cirrus_protocol::DeviceId;
 use cirrus_tests::pipeline::{nearest_on_ellipses, scene, TORSO_Z_M};
 
 /// Share of 10 Hz samples in which both people are the nearer one on at least three ellipses,
-/// and per person the distribution of that count.
-fn first_echo_visibility() {
+/// and per person the distribution of that count, in scene `name`.
+fn first_echo_visibility(name: &str) {
     let mut counts = [[0usize; 7]; 2];
     let (mut both, mut n) = (0usize, 0usize);
     for seed in 100..112u64 {
-        let mut sc = scene("two-people.toml");
+        let mut sc = scene(name);
         sc.seed = seed;
         let devs: Vec<[f64; 3]> = sc.devices.iter().map(|d| d.pos).collect();
         let mut sim = Simulator::new(sc).expect("a valid scene");
@@ -50,7 +51,7 @@ fn first_echo_visibility() {
     }
     let pct = |v: usize| 100.0 * v as f64 / n.max(1) as f64;
     println!(
-        "first echoes, from the truth ({n} samples): both people the nearer one on ≥ 3 ellipses in {:.1} % of them",
+        "{name}, first echoes, from the truth ({n} samples): both people the nearer one on ≥ 3 ellipses in {:.1} % of them",
         pct(both)
     );
     per_person(&counts, n, "are the nearer");
@@ -184,7 +185,8 @@ fn edge_visibility() {
 }
 
 fn main() {
-    first_echo_visibility();
+    first_echo_visibility("two-people.toml");
+    first_echo_visibility("two-people-six-devices.toml");
     edge_visibility();
     let sc = scene("two-people.toml");
     let pos: BTreeMap<DeviceId, [f64; 3]> =

@@ -13,13 +13,14 @@
 use cirrus_tests::pipeline::{env_or, scene};
 use cirrus_tests::tracking::{config_for, evaluate_seeds, Outcome, Score};
 
-const SCENES: [&str; 8] = [
+const SCENES: [&str; 9] = [
     "three-devices.toml",
     "four-devices-walker.toml",
     "five-devices.toml",
     "six-devices.toml",
     "long-pauses.toml",
     "two-people.toml",
+    "two-people-six-devices.toml",
     "cluttered.toml",
     "empty-room.toml",
 ];

@@ -49,6 +49,27 @@ fn the_default_mode_tracks_a_walker_better_than_the_thesis_mode() {
 }
 
 #[test]
+fn with_six_radios_two_people_who_cross_paths_are_both_tracked() {
+    // The two-person flat with six radios: each person is the nearer one, so sends the first
+    // echo, on enough ellipses most of the time (with four, only half of it; docs/fusion.md).
+    let sc = scene("two-people-six-devices.toml");
+    let seeds = [sc.seed, sc.seed + 1];
+    let s = evaluate_seeds(&sc, &config_for(&sc, "default", ""), 40.0, 10.0, &seeds).tracks;
+    // 2 × 30 s scored at 10 Hz; coverage is the worse-served person's share of them with a
+    // present track within 1 m.
+    assert!(s.samples > 550, "{} samples", s.samples);
+    assert!(
+        s.min_coverage() > 0.85,
+        "the worse-tracked person covered {:.2}",
+        s.min_coverage()
+    );
+    assert!(s.rmse() < 0.4, "RMSE {:.3} m", s.rmse());
+    // A ghost track would count as a third person in a zone.
+    let ghosts = s.ghosts_per_sample();
+    assert!(ghosts < 0.2, "{ghosts:.2} ghost tracks per sample");
+}
+
+#[test]
 fn an_empty_room_gets_no_track_and_no_occupancy() {
     let sc = scene("empty-room.toml");
     let s = evaluate(&sc, &config_for(&sc, "default", ""), 40.0, 5.0).tracks;
