@@ -1,6 +1,6 @@
 //! The default tracker on the simulated radio, through the edge filters' tracking profile and
 //! the fusion core (the path of `fusion-service eval`): better than the thesis mode on the same
-//! scene, and silent in an empty room. `cargo bench -p cirrus-tests --bench tracking` prints
+//! scene, both of two people tracked where six radios see them, and silent in an empty room. `cargo bench -p cirrus-tests --bench tracking` prints
 //! the figures for every scene.
 
 use cirrus_tests::pipeline::scene;
@@ -49,7 +49,7 @@ fn the_default_mode_tracks_a_walker_better_than_the_thesis_mode() {
 }
 
 #[test]
-fn with_six_radios_two_people_who_cross_paths_are_both_tracked() {
+fn with_six_radios_both_of_two_people_are_tracked() {
     // The two-person flat with six radios: each person is the nearer one, so sends the first
     // echo, on enough ellipses most of the time (with four, only half of it; docs/fusion.md).
     let sc = scene("two-people-six-devices.toml");
