@@ -86,6 +86,16 @@ fn every_example_scene_parses_and_round_trips() {
 }
 
 #[test]
+fn the_six_radio_two_person_flat_differs_from_the_four_radio_one_by_its_two_radios_alone() {
+    // docs/fusion.md compares the two as the same room, clutter, people and walks.
+    let four = load("two-people.toml");
+    let mut six = load("two-people-six-devices.toml");
+    assert_eq!(six.devices.len(), four.devices.len() + 2);
+    six.devices.truncate(four.devices.len());
+    assert_eq!(six, four);
+}
+
+#[test]
 fn bad_scenes_name_the_key() {
     let base = "[room]\nsize = [4.0, 4.0]\n[[device]]\nid = 1\npos = [1.0, 1.0, 1.0]\n[[device]]\nid = 2\npos = [3.0, 1.0, 1.0]\n";
     // A typo is refused, not defaulted.

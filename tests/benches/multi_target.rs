@@ -63,7 +63,10 @@ fn per_person(counts: &[[usize; 7]; 2], n: usize, what: &str) {
         let s: Vec<String> = c
             .iter()
             .enumerate()
-            .map(|(e, v)| format!("{e}: {:.0} %", 100.0 * *v as f64 / n.max(1) as f64))
+            .map(|(e, v)| {
+                let more = if e + 1 == c.len() { "+" } else { "" };
+                format!("{e}{more}: {:.0} %", 100.0 * *v as f64 / n.max(1) as f64)
+            })
             .collect();
         println!(
             "  person {k}, ellipses on which they {what}: {}",

@@ -1,7 +1,7 @@
 //! The default tracker on the simulated radio, through the edge filters' tracking profile and
 //! the fusion core (the path of `fusion-service eval`): better than the thesis mode on the same
-//! scene, both of two people tracked where six radios see them, and silent in an empty room. `cargo bench -p cirrus-tests --bench tracking` prints
-//! the figures for every scene.
+//! scene, both of two people tracked where six radios see them, and silent in an empty room.
+//! `cargo bench -p cirrus-tests --bench tracking` prints the figures for every scene.
 
 use cirrus_tests::pipeline::scene;
 use cirrus_tests::tracking::{config_for, evaluate, evaluate_seeds};
