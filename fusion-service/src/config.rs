@@ -934,6 +934,11 @@ fn tracker_params(t: &toml::Table) -> Result<TrackerParams, (String, String)> {
             "max_offset_ns" => p.max_offset_ns = num()?,
             "soft_association" => p.soft_association = num()?,
             "contradiction_ratio" => p.contradiction_ratio = num()?,
+            "encounter_m" => p.encounter_m = num()?,
+            "encounter_speed" => p.encounter_speed = num()?,
+            "encounter_exit_m" => p.encounter_exit_m = num()?,
+            "encounter_s" => p.encounter_s = num()?,
+            "encounter_tempering" => p.encounter_tempering = num()?,
             _ => return Err((k.clone(), "is not a tracker parameter".into())),
         }
     }
@@ -951,6 +956,15 @@ fn tracker_params(t: &toml::Table) -> Result<TrackerParams, (String, String)> {
         return Err((
             "clutter".into(),
             "clutter and searcher_reseed must be below 1".into(),
+        ));
+    }
+    if p.encounter_m > 0.0 && p.encounter_exit_m < p.encounter_m {
+        return Err((
+            "encounter_exit_m".into(),
+            format!(
+                "must be at least encounter_m ({} m): an encounter ends farther apart than it begins",
+                p.encounter_m
+            ),
         ));
     }
     Ok(p)
@@ -1079,6 +1093,33 @@ mod tests {
             e.contains("floor.wall_margin_m") && e.contains("leaves no floor"),
             "{e}"
         );
+    }
+
+    #[test]
+    fn encounters_are_set_and_checked_under_tracker() {
+        let read = |keys: &str| {
+            Config::from_toml_str(
+                &format!("site = \"home\"\n[tracker]\n{keys}"),
+                None,
+                &Overrides::default(),
+            )
+        };
+        let c =
+            read("encounter_m = 0.8\nencounter_exit_m = 1.2\nencounter_tempering = 0.1\n").unwrap();
+        let p = c.core.tracker;
+        assert_eq!(
+            (p.encounter_m, p.encounter_exit_m, p.encounter_tempering),
+            (0.8, 1.2, 0.1)
+        );
+        // Off needs no exit distance; an exit nearer than the start is refused, by name.
+        assert_eq!(
+            read("encounter_m = 0\n").unwrap().core.tracker.encounter_m,
+            0.0
+        );
+        let e = read("encounter_m = 1.5\n").unwrap_err().to_string();
+        assert!(e.contains("tracker.encounter_exit_m"), "{e}");
+        let e = read("encounter_speed = -1\n").unwrap_err().to_string();
+        assert!(e.contains("tracker.encounter_speed"), "{e}");
     }
 
     #[test]

@@ -32,6 +32,13 @@
 //!   have been the first echo) come more often than `contradiction_ratio` times that, and it
 //!   dies below `death_rate`. Two tracks that stay closer than
 //!   `merge_distance_m` for `merge_s` are one person: the weaker one is dropped.
+//! - **Encounters**: two tracks with a present track's support that close in on each other
+//!   (nearer than `encounter_m`, at `encounter_speed` or more) are people passing each other,
+//!   whose echoes cannot be told apart while they are near. Until they are `encounter_exit_m`
+//!   apart (at most `encounter_s`) their particles keep their velocities and target paths
+//!   weigh them with `encounter_tempering` in place of α, so that each track leaves the
+//!   crossing on the walk it came in with, instead of both stopping where the two met and
+//!   following one of them.
 //! - **Tempered updates** (ℓ^α, α = `tempering`): the errors of consecutive target paths of a
 //!   channel are strongly correlated (lag-10 autocorrelation 0.3–0.7 on the simulated radio,
 //!   the body's limbs swing through the gait), so treating each as independent evidence makes
@@ -148,6 +155,22 @@ pub struct TrackerParams {
     /// their own echo is missed. Same time constant as the support; a large value (1e9) turns
     /// the rule off; 0 withholds presence from any track once it has been contradicted.
     pub contradiction_ratio: f64,
+    /// Encounters, people passing each other: two tracks with a present track's support
+    /// (`present_rate`) that are nearer than this, m, and closing in at `encounter_speed` or
+    /// more. Their target paths cannot then be told apart (each CIR's first echo is either
+    /// person's, and together the echoes pull both clouds to where the two meet, where the
+    /// velocities they came with return to zero), so during the encounter each one's particles
+    /// keep their velocities (no return to zero, no velocity diffusion) and target paths weigh it
+    /// with `encounter_tempering` instead of `tempering`. 0 turns encounters off.
+    pub encounter_m: f64,
+    /// Closing speed that starts an encounter, m/s.
+    pub encounter_speed: f64,
+    /// An encounter goes on while the tracks stay this near, m ...
+    pub encounter_exit_m: f64,
+    /// ... for at most this long, s (a new one begins if they are still closing in).
+    pub encounter_s: f64,
+    /// The likelihood's exponent α for a track in an encounter.
+    pub encounter_tempering: f64,
 }
 
 impl Default for TrackerParams {
@@ -187,6 +210,11 @@ impl Default for TrackerParams {
             max_offset_ns: 3.0,
             soft_association: 1.0,
             contradiction_ratio: 1.5,
+            encounter_m: 1.0,
+            encounter_speed: 0.4,
+            encounter_exit_m: 1.3,
+            encounter_s: 1.5,
+            encounter_tempering: 0.05,
         }
     }
 }
@@ -597,6 +625,8 @@ struct Track {
     ellipses: Vec<((DeviceId, DeviceId), f64, f64)>,
     born: f64,
     close_since: Option<f64>,
+    /// Since when it is in an encounter (`TrackerParams::encounter_m`).
+    encounter_since: Option<f64>,
     /// Rate of the first edges that contradict it (`TrackerParams::contradiction_ratio`), and
     /// its time.
     contradiction: f64,
@@ -625,6 +655,17 @@ impl Track {
     /// The support rate decayed to `t`.
     fn support_at(&self, t: f64, tau: f64) -> f64 {
         self.support * (-(t - self.support_t).max(0.0) / tau).exp()
+    }
+
+    /// The parameters its update uses now: `p`, with `encounter_tempering` during an encounter.
+    fn params_now(&self, p: &TrackerParams) -> TrackerParams {
+        match self.encounter_since {
+            Some(_) => TrackerParams {
+                tempering: p.encounter_tempering,
+                ..*p
+            },
+            None => *p,
+        }
     }
 
     /// The contradiction rate decayed to `t`.
@@ -744,6 +785,12 @@ impl Tracker {
         // it.
         let area = floor.inner();
         for k in &mut self.tracks {
+            // In an encounter a track goes on as it came.
+            let (a, sv) = if k.encounter_since.is_some() {
+                (1.0, 0.0)
+            } else {
+                (a, sv)
+            };
             for q in &mut k.cloud.particles {
                 let from = [q.x, q.y];
                 q.x += q.vx * dt + sp * normal(rng);
@@ -825,7 +872,49 @@ impl Tracker {
         for &i in drop.iter().rev() {
             dead.push(self.tracks.remove(i).id);
         }
+        self.mark_encounters(t);
         dead
+    }
+
+    /// Which tracks are in an encounter at `t` (`TrackerParams::encounter_m`).
+    fn mark_encounters(&mut self, t: f64) {
+        let p = self.p;
+        if p.encounter_m <= 0.0 {
+            return;
+        }
+        let means: Vec<Particle> = self.tracks.iter().map(|k| k.cloud.mean()).collect();
+        let strong: Vec<bool> = self
+            .tracks
+            .iter()
+            .map(|k| k.support_at(t, p.support_tau_s) >= p.present_rate)
+            .collect();
+        for i in 0..self.tracks.len() {
+            let inside = self.tracks[i].encounter_since.is_some();
+            let (m, within) = (
+                means[i],
+                if inside {
+                    p.encounter_exit_m
+                } else {
+                    p.encounter_m
+                },
+            );
+            let met = strong[i]
+                && (0..self.tracks.len()).any(|j| {
+                    let n = means[j];
+                    let (dx, dy) = (m.x - n.x, m.y - n.y);
+                    let d = dx.hypot(dy);
+                    // The rate at which their distance shrinks, m/s.
+                    let closing = -(dx * (m.vx - n.vx) + dy * (m.vy - n.vy)) / d.max(1e-9);
+                    j != i && strong[j] && d < within && (inside || closing >= p.encounter_speed)
+                });
+            let k = &mut self.tracks[i];
+            k.encounter_since = match k.encounter_since {
+                _ if !met => None,
+                Some(since) if t - since >= p.encounter_s => None,
+                Some(since) => Some(since),
+                None => Some(t),
+            };
+        }
     }
 
     /// One target path, the first leading edge of its CIR: predict to its time, associate it,
@@ -912,11 +1001,13 @@ impl Tracker {
                     for (((k, d), beta), l) in
                         self.tracks.iter_mut().zip(&delays).zip(betas).zip(&ls)
                     {
+                        let pk = k.params_now(&p);
                         k.cloud
-                            .weigh_mixture(d, o, offset, &p, beta, *l, cut, &self.floor, rng);
+                            .weigh_mixture(d, o, offset, &pk, beta, *l, cut, &self.floor, rng);
                     }
                 } else {
-                    self.tracks[i].cloud.weigh(o, offset, &p, &self.floor, rng);
+                    let pk = self.tracks[i].params_now(&p);
+                    self.tracks[i].cloud.weigh(o, offset, &pk, &self.floor, rng);
                 }
                 let k = &self.tracks[i];
                 if p.offset_gain_ns > 0.0 && k.support >= p.present_rate {
@@ -1069,6 +1160,7 @@ impl Tracker {
             ellipses: channels.iter().map(|&e| (e, p.ellipse_rate, o.t)).collect(),
             born: o.t,
             close_since: None,
+            encounter_since: None,
             contradiction: 0.0,
             contradiction_t: o.t,
         });
@@ -1212,9 +1304,8 @@ mod tests {
     #[test]
     fn two_people_walking_in_two_corners_keep_their_ids() {
         // Alice circles in the lower left, Bob in the upper right, never nearer than 1.6 m;
-        // each channel reports only the nearer one. (People who pass within about 1.5 m can
-        // exchange coordinates — each track keeps its line but takes the other's position
-        // along it — which is open work, see docs/fusion.md.)
+        // each channel reports only the nearer one. (People walking through each other:
+        // `two_people_crossing_keep_their_ids`.)
         let mut rng = Pcg64Mcg::seed_from_u64(3);
         let mut tr = Tracker::new(TrackerParams::default(), AREA.into(), &mut rng);
         let alice = |t: f64| [1.4 + 0.6 * (t * 1.2).cos(), 1.3 + 0.6 * (t * 1.2).sin()];
@@ -1245,6 +1336,56 @@ mod tests {
             "both tracked {:.0} % of the time",
             100.0 * share
         );
+    }
+
+    /// Alice and Bob walk to and fro along the diagonals of a 3.4 m × 2.4 m rectangle at about
+    /// 1 m/s and pass each other in its middle every 4 s, 0.3 s apart; each channel reports
+    /// only the nearer one. Whether the tracker, with `p`, follows both for 14 s under the ids
+    /// it first gave them (sampled at 10 Hz while they are more than 1.5 m apart; each covered
+    /// by a present track within 0.6 m in 70 % of those samples at least).
+    fn crossing_keeps_ids(p: TrackerParams, seed: u64) -> bool {
+        let mut rng = Pcg64Mcg::seed_from_u64(100 + seed);
+        let mut tr = Tracker::new(p, AREA.into(), &mut rng);
+        let to_and_fro = |a: [f64; 2], b: [f64; 2], t: f64| {
+            let u = (t / 4.0) % 2.0;
+            let s = if u < 1.0 { u } else { 2.0 - u };
+            [a[0] + s * (b[0] - a[0]), a[1] + s * (b[1] - a[1])]
+        };
+        let start = 0.5 + 0.1 * seed as f64;
+        let alice = |t: f64| to_and_fro([0.8, 0.8], [4.2, 3.2], t + start);
+        let bob = |t: f64| to_and_fro([0.8, 3.2], [4.2, 0.8], t + start + 0.3);
+        let (mut ids, mut kept, mut both, mut n) = (None, true, 0, 0);
+        for k in 0..600 * 14 {
+            let t = f64::from(k) / 600.0;
+            let o = observe(k as usize, t, &[alice(t), bob(t)], &mut rng).unwrap();
+            tr.update(&o, &mut rng);
+            if t < 2.0 || k % 60 != 0 || dist(alice(t), bob(t)) < 1.5 {
+                continue;
+            }
+            n += 1;
+            let tracks = tr.tracks();
+            if let (Some(a), Some(b)) = (near(&tracks, alice(t), 0.6), near(&tracks, bob(t), 0.6)) {
+                both += 1;
+                kept &= a != b && *ids.get_or_insert((a, b)) == (a, b);
+            }
+        }
+        kept && f64::from(both) > 0.7 * f64::from(n)
+    }
+
+    #[test]
+    fn two_people_crossing_keep_their_ids() {
+        // Through an encounter both tracks go on as they came; without encounters they stop
+        // where the two meet and then both follow whoever's echoes pull harder (measured over
+        // twenty seeds: ids kept through three crossings in 19 runs with encounters, in none
+        // without).
+        let runs = |p: TrackerParams| (0..6).filter(|&s| crossing_keeps_ids(p, s)).count();
+        let with = runs(TrackerParams::default());
+        let without = runs(TrackerParams {
+            encounter_m: 0.0,
+            ..TrackerParams::default()
+        });
+        assert!(with >= 5, "ids kept in {with} of 6 runs with encounters");
+        assert!(without <= 2, "ids kept in {without} of 6 runs without");
     }
 
     #[test]
@@ -1479,6 +1620,7 @@ mod tests {
             ],
             born: -10.0,
             close_since: None,
+            encounter_since: None,
             contradiction: 0.0,
             contradiction_t: 0.0,
         });
