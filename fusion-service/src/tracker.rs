@@ -851,11 +851,14 @@ impl Tracker {
             alive
         });
         // Merging: two tracks on one person.
-        let means = self.track_means();
+        let mut means: Vec<Particle> = self.tracks.iter().map(|k| k.cloud.mean()).collect();
+        let at = |m: &Particle| [m.x, m.y];
         let mut drop = Vec::new();
         for i in 0..self.tracks.len() {
             let near = (0..self.tracks.len()).find(|&j| {
-                j != i && dist(means[i], means[j]) < self.p.merge_distance_m && !drop.contains(&j)
+                j != i
+                    && dist(at(&means[i]), at(&means[j])) < self.p.merge_distance_m
+                    && !drop.contains(&j)
             });
             match near {
                 Some(j) => {
@@ -871,18 +874,19 @@ impl Tracker {
         }
         for &i in drop.iter().rev() {
             dead.push(self.tracks.remove(i).id);
+            means.remove(i);
         }
-        self.mark_encounters(t);
+        self.mark_encounters(t, &means);
         dead
     }
 
-    /// Which tracks are in an encounter at `t` (`TrackerParams::encounter_m`).
-    fn mark_encounters(&mut self, t: f64) {
+    /// Which tracks are in an encounter at `t` (`TrackerParams::encounter_m`); `means`: each
+    /// track's cloud mean, in track order.
+    fn mark_encounters(&mut self, t: f64, means: &[Particle]) {
         let p = self.p;
         if p.encounter_m <= 0.0 {
             return;
         }
-        let means: Vec<Particle> = self.tracks.iter().map(|k| k.cloud.mean()).collect();
         let strong: Vec<bool> = self
             .tracks
             .iter()
