@@ -894,23 +894,23 @@ impl Tracker {
             .collect();
         for i in 0..self.tracks.len() {
             let inside = self.tracks[i].encounter_since.is_some();
-            let (m, within) = (
-                means[i],
-                if inside {
-                    p.encounter_exit_m
-                } else {
-                    p.encounter_m
-                },
-            );
+            let within = if inside {
+                p.encounter_exit_m
+            } else {
+                p.encounter_m
+            };
+            let m = means[i];
             let met = strong[i]
-                && (0..self.tracks.len()).any(|j| {
-                    let n = means[j];
-                    let (dx, dy) = (m.x - n.x, m.y - n.y);
-                    let d = dx.hypot(dy);
-                    // The rate at which their distance shrinks, m/s.
-                    let closing = -(dx * (m.vx - n.vx) + dy * (m.vy - n.vy)) / d.max(1e-9);
-                    j != i && strong[j] && d < within && (inside || closing >= p.encounter_speed)
-                });
+                && (0..self.tracks.len())
+                    .filter(|&j| j != i && strong[j])
+                    .any(|j| {
+                        let n = means[j];
+                        let (dx, dy) = (m.x - n.x, m.y - n.y);
+                        let d = dx.hypot(dy);
+                        // The rate at which their distance shrinks, m/s.
+                        let closing = -(dx * (m.vx - n.vx) + dy * (m.vy - n.vy)) / d.max(1e-9);
+                        d < within && (inside || closing >= p.encounter_speed)
+                    });
             let k = &mut self.tracks[i];
             k.encounter_since = match k.encounter_since {
                 _ if !met => None,
