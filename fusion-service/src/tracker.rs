@@ -840,18 +840,23 @@ impl Tracker {
         let tau = self.p.support_tau_s;
         let mut dead = Vec::new();
         // Fading: a track lives a little while (one time constant) before it can die; a track
-        // whose cloud has spread over more than `lost_spread_m` is lost.
-        self.tracks.retain(|k| {
-            let spread = largest_std(k.cloud.cov(&k.cloud.mean()));
+        // whose cloud has spread over more than `lost_spread_m` is lost. Each live track's
+        // cloud mean is kept, in track order, for merging and encounters below.
+        let mut means: Vec<Particle> = Vec::with_capacity(self.tracks.len());
+        let mut live = Vec::with_capacity(self.tracks.len());
+        for k in std::mem::take(&mut self.tracks) {
+            let m = k.cloud.mean();
             let alive = (t - k.born < tau || k.support_at(t, tau) >= self.p.death_rate)
-                && spread <= self.p.lost_spread_m;
-            if !alive {
+                && largest_std(k.cloud.cov(&m)) <= self.p.lost_spread_m;
+            if alive {
+                live.push(k);
+                means.push(m);
+            } else {
                 dead.push(k.id);
             }
-            alive
-        });
+        }
+        self.tracks = live;
         // Merging: two tracks on one person.
-        let mut means: Vec<Particle> = self.tracks.iter().map(|k| k.cloud.mean()).collect();
         let at = |m: &Particle| [m.x, m.y];
         let mut drop = Vec::new();
         for i in 0..self.tracks.len() {
