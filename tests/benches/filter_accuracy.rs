@@ -68,14 +68,22 @@ fn main() {
             p.extensions.cfar.enabled = true;
             p
         }),
+        ("+ both, half height", {
+            let mut p = Params::default();
+            p.extensions.still_person.enabled = true;
+            p.extensions.cfar.enabled = true;
+            p.extensions.constant_fraction.enabled = true;
+            p
+        }),
     ];
     println!("CIR filter on the synthetic channel, {SEEDS} seeds per scenario");
     println!(
-        "{:<18} {:>9} {:>10} {:>10} {:>9} {:>10} {:>9} {:>11}",
+        "{:<20} {:>9} {:>10} {:>10} {:>10} {:>9} {:>10} {:>9} {:>11}",
         "mode",
         "walk det",
         "med err",
         "med |err|",
+        "spread",
         "|err|<1ns",
         "standing",
         "empty FA",
@@ -110,12 +118,14 @@ fn main() {
         }
         let pct = |a: usize, b: usize| 100.0 * a as f64 / b as f64;
         let within = errors.iter().filter(|e| e.abs() < 1.0).count();
+        let med = median(errors.clone());
         println!(
-            "{:<18} {:>8.1}% {:>7.2} ns {:>7.2} ns {:>8.1}% {:>9.1}% {:>8.2}% {:>10.2}%",
+            "{:<20} {:>8.1}% {:>7.2} ns {:>7.2} ns {:>7.2} ns {:>8.1}% {:>9.1}% {:>8.2}% {:>10.2}%",
             name,
             pct(det, walking),
-            median(errors.clone()),
+            med,
             median(errors.iter().map(|e| e.abs()).collect()),
+            median(errors.iter().map(|e| (e - med).abs()).collect()),
             pct(within, errors.len()),
             pct(standing_det, standing),
             pct(fa, fa_n),

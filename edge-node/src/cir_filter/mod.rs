@@ -27,8 +27,8 @@ mod params;
 use cirrus_protocol::link::{Complex16, FpIndex};
 
 pub use params::{
-    Cfar, Extensions, MultiTarget, Params, ParamsError, RxpaccRelative, StillPerson,
-    TRACKING_PROFILE,
+    Cfar, ConstantFraction, Extensions, MultiTarget, Params, ParamsError, RxpaccRelative,
+    StillPerson, TRACKING_PROFILE,
 };
 
 /// What the filter needs to know about the radio.
@@ -679,6 +679,63 @@ impl ChannelFilter {
         (!change && gained < 0.0).then_some(end + 1)
     }
 
+    /// The constant-fraction time of the leading edge at segment l whose window ends at `end`,
+    /// in segments (fractional), when that extension is on: where the echo's height, read back
+    /// from its largest value in the window, last lies below `fraction` of that value,
+    /// interpolated linearly between segments, at most N_win segments before l. A threshold
+    /// crossing comes earlier on a strong echo's rise than on a weak one's; a fixed fraction
+    /// of the echo's own height does not depend on its strength. The height is that of the
+    /// test that found the edge (segment l and at least N_seg of the window flagged by it):
+    /// the excess variance h̃ − h̃B for the change test (someone moving), the mean's
+    /// displacement |h − h_B| for the still-person test (someone standing). `None` (the edge
+    /// stays at l) when neither test holds the window alone.
+    fn constant_fraction_edge(&self, l: usize, end: usize) -> Option<f64> {
+        let cf = &self.p.extensions.constant_fraction;
+        if !cf.enabled {
+            return None;
+        }
+        let holds = |test: u8| {
+            self.flags[l] & test != 0
+                && (l..=end).filter(|&n| self.flags[n] & test != 0).count() >= self.p.n_seg
+        };
+        if holds(CHANGE) {
+            self.fraction_crossing(l, end, cf.fraction, |n| self.var[n] - self.var_bg[n])
+        } else if holds(MEAN) {
+            self.fraction_crossing(l, end, cf.fraction, |n| (self.h[n] - self.mean_bg[n]).abs())
+        } else {
+            None
+        }
+    }
+
+    /// Where `height`, read back from its first largest value in l ..= end, last lies below
+    /// `fraction` of it (no further back than N_win segments before l), in segments,
+    /// interpolated linearly; `None` for a window with no positive height.
+    fn fraction_crossing(
+        &self,
+        l: usize,
+        end: usize,
+        fraction: f64,
+        height: impl Fn(usize) -> f64,
+    ) -> Option<f64> {
+        let top = (l..=end).fold(l, |m, n| if height(n) > height(m) { n } else { m });
+        let level = fraction * height(top);
+        if level <= 0.0 {
+            return None;
+        }
+        let lowest = l.saturating_sub(self.p.n_win);
+        let mut k = top;
+        while k > lowest && height(k - 1) >= level {
+            k -= 1;
+        }
+        if k == 0 || height(k - 1) >= level {
+            // Still above the level where the search stops: the edge is no earlier than that.
+            return Some(k as f64);
+        }
+        // height(k − 1) < level ≤ height(k): the crossing lies between them.
+        let (a, b) = (height(k - 1), height(k));
+        Some((k - 1) as f64 + (level - a) / (b - a))
+    }
+
     /// The first segment l ≥ `from` with a positive flag and ≥ N_seg positive segments in
     /// l ..= l + N_win (eq. 5.14 from `from` on): its detection and l. A flag is positive when
     /// it holds a test of `mask` (`CHANGE`, `MEAN`).
@@ -697,9 +754,10 @@ impl ChannelFilter {
                 let peak = (l..=end)
                     .map(|n| self.statistic(n, median_ratio, mask & MEAN != 0))
                     .fold(f64::NEG_INFINITY, f64::max);
+                let at = self.constant_fraction_edge(l, end).unwrap_or(l as f64);
                 return Some((
                     Detection {
-                        delay_ns: -self.p.before_fp_ns + l as f64 * self.knot_ns,
+                        delay_ns: -self.p.before_fp_ns + at * self.knot_ns,
                         // At most n_win + 1 segments; saturate for absurd windows.
                         segments: u8::try_from(count).unwrap_or(u8::MAX),
                         peak,

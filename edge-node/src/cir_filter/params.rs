@@ -67,6 +67,30 @@ pub struct Extensions {
     /// Report the leading edges of later changes too (a second person farther along the
     /// channel), not only the first.
     pub multi_target: MultiTarget,
+    /// Time a leading edge of the change test at a constant fraction of its echo's largest
+    /// excess variance instead of at the first segment above the threshold, so that the
+    /// delay no longer depends on how strong the echo is against the threshold.
+    pub constant_fraction: ConstantFraction,
+}
+
+/// See [`Extensions::constant_fraction`].
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ConstantFraction {
+    /// On or off.
+    pub enabled: bool,
+    /// f ∈ (0, 1): the edge is where the excess variance h̃ − h̃B, read back from its largest
+    /// value in the detection window, falls below f times that value.
+    pub fraction: f64,
+}
+
+impl Default for ConstantFraction {
+    fn default() -> Self {
+        Self {
+            enabled: false,
+            fraction: 0.5,
+        }
+    }
 }
 
 /// See [`Extensions::multi_target`].
@@ -173,8 +197,10 @@ impl Default for RxpaccRelative {
 /// (docs/fusion.md): Table 1 with recursive-mean and variance gains doubled (the target path
 /// then lags the person by about half as much: 0.1 s instead of 0.2 s), the CFAR threshold (no
 /// false tracks in an empty room), the still-person mode (a standing person stays visible;
-/// with its imprint gap and vacated spots passed over, a person is not held where they stood)
-/// and later leading edges (a second person farther along an ellipse is seen too).
+/// with its imprint gap and vacated spots passed over, a person is not held where they stood),
+/// later leading edges (a second person farther along an ellipse is seen too) and
+/// constant-fraction timing of the change test's edges (a weak echo is not timed later than a
+/// strong one).
 pub const TRACKING_PROFILE: &str = "alpha = 0.1
 alpha_var = 0.2
 
@@ -185,6 +211,9 @@ enabled = true
 enabled = true
 
 [extensions.multi_target]
+enabled = true
+
+[extensions.constant_fraction]
 enabled = true
 ";
 
@@ -357,6 +386,13 @@ impl Params {
         {
             return bad("extensions.rxpacc_relative.fraction", "must lie in [0, 1]");
         }
+        let f = x.constant_fraction.fraction;
+        if !(f.is_finite() && f > 0.0 && f < 1.0) {
+            return bad(
+                "extensions.constant_fraction.fraction",
+                "must lie in (0, 1)",
+            );
+        }
         if !(1..=4).contains(&x.multi_target.max) {
             return bad("extensions.multi_target.max", "must lie in 1..=4");
         }
@@ -410,6 +446,16 @@ mod tests {
                 reason: "must lie in 1..=n_win + 1"
             }
         );
+        // The constant fraction must lie strictly between 0 and 1.
+        for bad in ["0.0", "1.0", "-0.5", "nan"] {
+            assert_eq!(
+                Params::from_toml_str(&format!("[extensions.constant_fraction]\nfraction = {bad}")),
+                Err(ParamsError::Invalid {
+                    key: "extensions.constant_fraction.fraction",
+                    reason: "must lie in (0, 1)"
+                })
+            );
+        }
         // The imprint gap: inf switches it off, a negative or NaN gap is refused.
         let p = Params::from_toml_str("[extensions.still_person]\nchange_gap_ns = inf").unwrap();
         assert_eq!(p.extensions.still_person.change_gap_ns, f64::INFINITY);
@@ -439,7 +485,7 @@ mod tests {
     }
 
     #[test]
-    fn the_tracking_profile_is_table_1_with_five_changes() {
+    fn the_tracking_profile_is_table_1_with_six_changes() {
         let t = Params::tracking();
         let table1 = Params::default();
         assert_eq!((t.alpha, t.alpha_var), (0.1, 0.2));
@@ -458,6 +504,10 @@ mod tests {
                 multi_target: MultiTarget {
                     enabled: true,
                     ..MultiTarget::default()
+                },
+                constant_fraction: ConstantFraction {
+                    enabled: true,
+                    fraction: 0.5,
                 },
                 ..Extensions::default()
             }

@@ -625,3 +625,95 @@ proptest! {
         prop_assert!(f.mean().iter().all(|v| v.is_finite()));
     }
 }
+
+#[test]
+fn constant_fraction_times_an_edge_between_segments_by_hand() {
+    // h̃B = 1, so the excess h̃ − h̃B is h̃ − 1; segments 40..=48 above β·h̃B = 1.3.
+    let excess = [0.5, 1.0, 2.0, 4.0, 8.0, 8.0, 4.0, 2.0, 1.0];
+    let var = |l: usize| {
+        1.0 + if (40..49).contains(&l) {
+            excess[l - 40]
+        } else {
+            0.0
+        }
+    };
+    // Off: the first positive segment, −4 + 40·0.25 = 6 ns.
+    assert_eq!(detector(var).detect().unwrap().delay_ns, 6.0);
+    // On, f = 0.4: the window's first largest excess is 8 (segment 44), the level 3.2; read
+    // back, segment 43 (4) is above it and 42 (2) below: 42 + (3.2 − 2)/(4 − 2) = 42.6 segments,
+    // −4 + 42.6·0.25 = 6.65 ns.
+    let mut f = detector(var);
+    f.p.extensions.constant_fraction = ConstantFraction {
+        enabled: true,
+        fraction: 0.4,
+    };
+    let d = f.detect().unwrap();
+    assert!((d.delay_ns - 6.65).abs() < 1e-12, "{}", d.delay_ns);
+    // The window's count and peak are those of the published test.
+    assert_eq!(d.segments, 9);
+    assert!((d.peak - (9.0 - 1.3)).abs() < 1e-12);
+}
+
+#[test]
+fn constant_fraction_timing_does_not_depend_on_the_echo_strength() {
+    // An echo's excess variance A·exp(−(l − c)²/2s²), c = 50.3 segments, s = 4 segments (1 ns),
+    // on h̃B = 1: the published test's edge is where A·g first exceeds 0.3, which a strong echo
+    // reaches 2–3 s before its peak and a weak one 1.5 s before.
+    let (c, s) = (50.3, 4.0);
+    let echo =
+        move |a: f64| move |l: usize| 1.0 + a * (-(l as f64 - c).powi(2) / (2.0 * s * s)).exp();
+    let threshold = |a: f64| detector(echo(a)).detect().unwrap().delay_ns;
+    let constant = |a: f64| {
+        let mut f = detector(echo(a));
+        f.p.extensions.constant_fraction.enabled = true;
+        f.detect().unwrap().delay_ns
+    };
+    let (weak, strong) = (1.0, 10.0);
+    // Threshold crossings: c − s·√(2 ln(A/0.3)), rounded up to a segment: 45 and 40.
+    assert_eq!(threshold(weak), -4.0 + 45.0 * 0.25);
+    assert_eq!(threshold(strong), -4.0 + 40.0 * 0.25);
+    // At half height the weak echo's edge is c − s·√(2 ln(2·g(50))) segments, g(50) the
+    // largest sampled value of its window (45..=53), up to the linear interpolation's error.
+    let g50 = (-(0.3f64).powi(2) / (2.0 * s * s)).exp();
+    let half = c - s * (2.0 * (2.0 * g50).ln()).sqrt();
+    assert!(
+        (constant(weak) - (-4.0 + half * 0.25)).abs() < 0.01,
+        "{}",
+        constant(weak)
+    );
+    // Ten times the strength moves the threshold's edge by 1.25 ns, the constant fraction's
+    // by less than 0.15 ns (the strong echo's window, 40..=48, ends before its peak).
+    assert!((threshold(weak) - threshold(strong)).abs() > 1.2);
+    assert!(
+        (constant(weak) - constant(strong)).abs() < 0.15,
+        "{} {}",
+        constant(weak),
+        constant(strong)
+    );
+}
+
+#[test]
+fn constant_fraction_times_a_standing_persons_edge_at_the_means_displacement() {
+    // Only the background mean's test sees someone at 60..=69 (|h − h_B| = 4 > 3·h̃B): h̃ is
+    // flat, so the echo's height is the mean's displacement. Off: −4 + 60·0.25 = 11 ns.
+    let still = || still_detector(&[(60, 70)], &[], 3.0);
+    assert_eq!(still().detect().unwrap().delay_ns, 11.0);
+    // On, f = 0.5: the displacement steps 0 → 4 between segments 59 and 60, so half of it lies
+    // at 59 + (2 − 0)/(4 − 0) = 59.5 segments, −4 + 59.5·0.25 = 10.875 ns.
+    let mut f = still();
+    f.p.extensions.constant_fraction.enabled = true;
+    assert_eq!(f.detect().unwrap().delay_ns, 10.875);
+    // A ramp: displacement 3.2, 3.6, 4, 5, 6, 8, 8, … from segment 60 (all above 3): the first
+    // largest is 8 at 65, half of it 4 at segment 62 exactly.
+    let mut f = still();
+    let ramp = [3.2, 3.6, 4.0, 5.0, 6.0, 8.0];
+    for l in 60..70 {
+        f.mean_bg[l] = 10.0 - ramp.get(l - 60).copied().unwrap_or(8.0);
+    }
+    f.p.extensions.constant_fraction.enabled = true;
+    assert_eq!(f.detect().unwrap().delay_ns, -4.0 + 62.0 * 0.25);
+    // A window the two tests share, neither holding N_seg of it alone: left on its segment.
+    let mut f = still_detector(&[(60, 63)], &[(63, 66)], 3.0);
+    f.p.extensions.constant_fraction.enabled = true;
+    assert_eq!(f.detect().unwrap().delay_ns, 11.0);
+}
