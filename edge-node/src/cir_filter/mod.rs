@@ -16,7 +16,8 @@
 //! - The first accepted CIR only initialises h (eq. 5.10). The first `warmup` accepted CIRs (that
 //!   one included) use α̃B = `alpha_bg_warmup` and report no target; detection runs from the next.
 //! - Eq. 5.14 counts the N_win + 1 segments l ..= l + N_win, truncated at the last segment; the
-//!   delay reported is the knot time τ_start + l·Δτ_knots of the first qualifying segment.
+//!   delay reported is the knot time τ_start + l·Δτ_knots of the first qualifying segment
+//!   (the `constant_fraction` extension times it between knots instead).
 //! - Outlier rule 2 checks the used samples with τ < −`guard_ns`; rule 3 the largest used sample.
 //!
 //! No heap allocation happens per update: every buffer is sized from the parameters when the
