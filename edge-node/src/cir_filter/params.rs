@@ -67,9 +67,10 @@ pub struct Extensions {
     /// Report the leading edges of later changes too (a second person farther along the
     /// channel), not only the first.
     pub multi_target: MultiTarget,
-    /// Time a leading edge of the change test at a constant fraction of its echo's largest
-    /// excess variance instead of at the first segment above the threshold, so that the
-    /// delay no longer depends on how strong the echo is against the threshold.
+    /// Time a leading edge at a constant fraction of its echo's largest height (the excess
+    /// variance for the change test, the mean's displacement for the still-person test)
+    /// instead of at the first segment above the threshold, so that the delay no longer
+    /// depends on how strong the echo is against the threshold.
     pub constant_fraction: ConstantFraction,
 }
 
@@ -79,8 +80,9 @@ pub struct Extensions {
 pub struct ConstantFraction {
     /// On or off.
     pub enabled: bool,
-    /// f ∈ (0, 1): the edge is where the excess variance h̃ − h̃B, read back from its largest
-    /// value in the detection window, falls below f times that value.
+    /// f ∈ (0, 1): the edge is where the echo's height (h̃ − h̃B for the change test,
+    /// |h − h_B| for the still-person test), read back from its largest value in the detection
+    /// window, falls below f times that value.
     pub fraction: f64,
 }
 
@@ -199,8 +201,8 @@ impl Default for RxpaccRelative {
 /// false tracks in an empty room), the still-person mode (a standing person stays visible;
 /// with its imprint gap and vacated spots passed over, a person is not held where they stood),
 /// later leading edges (a second person farther along an ellipse is seen too) and
-/// constant-fraction timing of the change test's edges (a weak echo is not timed later than a
-/// strong one).
+/// constant-fraction timing of the leading edges (a weak echo is not timed later than a strong
+/// one).
 pub const TRACKING_PROFILE: &str = "alpha = 0.1
 alpha_var = 0.2
 
