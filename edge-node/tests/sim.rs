@@ -243,6 +243,7 @@ fn person(kind: PersonKind) -> PersonSpec {
         waypoints: vec![],
         pos: None,
         posture: Posture::Standing,
+        tag: None,
     }
 }
 
@@ -856,4 +857,66 @@ fn a_raised_and_lowered_tags_ranges_follow_its_height() {
     let sxx: f64 = pairs.iter().map(|p| (p.0 - mx).powi(2)).sum();
     let slope = sxy / sxx;
     assert!((slope - 1.0).abs() < 0.15, "slope {slope}");
+}
+
+#[test]
+fn a_carrier_walks_where_the_tag_they_carry_is() {
+    // The hand-held tag's room with one person carrying its tag: the two truths agree at
+    // every instant, and the person's echo comes from there.
+    let mut s = load("hand-held-tag.toml");
+    s.people.push(PersonSpec {
+        tag: Some(s.tags[0].id),
+        ..person(PersonKind::Carrier)
+    });
+    let mut people = Vec::new();
+    let mut tags = Vec::new();
+    Simulator::new(s)
+        .unwrap()
+        .run_until(20.0, &mut |e| match e {
+            Event::Person(p) => people.push((p.t, p.x, p.y, p.moving)),
+            Event::Tag(t) => tags.push((t.t, t.x, t.y)),
+            _ => {}
+        });
+    assert!(people.len() > 100 && tags.len() > 100);
+    let mut compared = 0;
+    for &(t, x, y) in &tags {
+        if let Some(&(_, px, py, moving)) = people.iter().find(|p| (p.0 - t).abs() < 1e-9) {
+            assert!(
+                (px - x).hypot(py - y) < 1e-9,
+                "at {t} s: {px},{py} against {x},{y}"
+            );
+            assert!(moving);
+            compared += 1;
+        }
+    }
+    assert!(compared > 100, "{compared} instants in common");
+    // The person covers the tag's loop: several metres from where they started.
+    let (x0, y0) = (people[0].1, people[0].2);
+    let far = people
+        .iter()
+        .map(|p| (p.1 - x0).hypot(p.2 - y0))
+        .fold(0.0, f64::max);
+    assert!(far > 2.0, "{far} m");
+}
+
+#[test]
+fn a_carrier_needs_a_hand_held_tag_and_only_a_carrier_carries_one() {
+    let mut s = load("hand-held-tag.toml");
+    s.people.push(person(PersonKind::Carrier));
+    let e = s.validate().unwrap_err().to_string();
+    assert!(e.contains("person[0].tag"), "{e}");
+    s.people[0].tag = Some(99);
+    assert!(s.validate().is_err());
+    s.people[0].tag = Some(s.tags[0].id);
+    s.validate().unwrap();
+    s.people[0].kind = PersonKind::Walker;
+    let e = s.validate().unwrap_err().to_string();
+    assert!(e.contains("person[0].tag"), "{e}");
+    // A robot's tag is not carried.
+    let mut v = load("vacuum-tag.toml");
+    v.people.push(PersonSpec {
+        tag: Some(v.tags[0].id),
+        ..person(PersonKind::Carrier)
+    });
+    assert!(v.validate().is_err());
 }

@@ -112,6 +112,7 @@ pub fn demo_scene(text: &str, people: usize) -> Result<Scene, DemoError> {
         waypoints: Vec::new(),
         pos: None,
         posture: Default::default(),
+        tag: None,
     });
     scene.people.truncate(people.max(1));
     while scene.people.len() < people.max(1) {

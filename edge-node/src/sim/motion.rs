@@ -47,14 +47,26 @@ pub struct Person {
     legs: Vec<Leg>,
     next_waypoint: usize,
     last_heading: f64,
+    /// A carrier's path: the one of the tag they carry.
+    carried: Option<HandPath>,
 }
 
 /// Keep walkers this far from walls, metres.
 const WALL_MARGIN: f64 = 0.35;
 
 impl Person {
-    /// A person of the scene with its own random stream.
-    pub fn new(spec: PersonSpec, corners: Vec<[f64; 2]>, rng: Pcg64Mcg) -> Self {
+    /// A person of the scene with its own random stream; a carrier with the spec of the tag
+    /// they carry (`carried`; ignored for the other kinds).
+    pub fn new(
+        spec: PersonSpec,
+        corners: Vec<[f64; 2]>,
+        rng: Pcg64Mcg,
+        carried: Option<&TagSpec>,
+    ) -> Self {
+        let carried = (spec.kind == PersonKind::Carrier)
+            .then_some(carried)
+            .flatten()
+            .map(HandPath::new);
         let mut p = Self {
             spec,
             rng,
@@ -62,11 +74,13 @@ impl Person {
             legs: Vec::new(),
             next_waypoint: 1,
             last_heading: 0.0,
+            carried,
         };
         let start = match p.spec.kind {
             PersonKind::Walker => p.spec.start.unwrap_or_else(|| p.random_point()),
             PersonKind::Path => p.spec.waypoints[0],
             PersonKind::Still => p.spec.pos.unwrap_or([0.0, 0.0]),
+            PersonKind::Carrier => p.carried.as_ref().map_or([0.0; 2], |h| h.path_at(0.0).pos),
         };
         p.legs.push(Leg {
             t0: f64::NEG_INFINITY,
@@ -117,7 +131,9 @@ impl Person {
         let walked = last.s0 + dist(last.from, last.to);
         let was_pause = last.from == last.to;
         match self.spec.kind {
-            PersonKind::Still => {
+            // A carrier's position comes from the tag's path, not from legs; one long leg
+            // keeps the list finite.
+            PersonKind::Still | PersonKind::Carrier => {
                 self.legs.push(Leg {
                     t0: last.t1,
                     t1: last.t1 + 3600.0,
@@ -171,6 +187,20 @@ impl Person {
 
     /// State at time `t` (seconds, ≥ 0). Queries may go back in time within the trajectory.
     pub fn at(&mut self, t: f64) -> PersonState {
+        if let Some(h) = &self.carried {
+            let s = h.path_at(t);
+            let speed = s.vel[0].hypot(s.vel[1]);
+            // The path's speed varies little about the tag's nominal speed (one segment per
+            // mean leg / speed): the gait's phase follows the nominal distance.
+            return PersonState {
+                pos: s.pos,
+                vel: s.vel,
+                heading: s.vel[1].atan2(s.vel[0]),
+                moving: speed > 1e-3,
+                walked: h.speed * t,
+                posture: self.spec.posture,
+            };
+        }
         while self.legs.last().is_some_and(|l| l.t1 <= t) {
             self.extend();
         }
@@ -404,6 +434,8 @@ pub const HEIGHT_PERIOD_S: f64 = 5.7;
 struct HandPath {
     ctrl: Vec<[f64; 2]>,
     seg_s: f64,
+    /// The nominal speed, m/s.
+    speed: f64,
     sway: f64,
     tilt: f64,
     height: f64,
@@ -426,6 +458,7 @@ impl HandPath {
         Self {
             ctrl: spec.waypoints.clone(),
             seg_s: mean_leg / spec.speed,
+            speed: spec.speed,
             sway: spec.sway_rad,
             tilt: spec.tilt_rad,
             height: spec.height,

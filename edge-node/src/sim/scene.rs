@@ -144,6 +144,10 @@ pub enum PersonKind {
     Path,
     /// Standing or sitting still at `pos`.
     Still,
+    /// Carrying the hand-held tag `tag`: they walk its smooth path (the tag's position on the
+    /// floor is theirs, as a tag worn on a lanyard or held before the chest), at its speed.
+    /// A calibration walk: the tag's positions tell where the person is.
+    Carrier,
 }
 
 /// Standing or sitting.
@@ -183,6 +187,9 @@ pub struct PersonSpec {
     /// Posture (still).
     #[serde(default)]
     pub posture: Posture,
+    /// The id of the hand-held tag they carry (carrier).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tag: Option<u16>,
 }
 
 fn default_speed() -> f64 {
@@ -742,6 +749,18 @@ impl Scene {
                         ))
                     }
                 },
+                PersonKind::Carrier => {
+                    let carried = p.tag.and_then(|id| self.tags.iter().find(|t| t.id == id));
+                    if !carried.is_some_and(|t| t.motion == TagMotion::HandHeld) {
+                        return Err(invalid(
+                            key("tag"),
+                            "a carrier needs the id of a hand-held tag of the scene",
+                        ));
+                    }
+                }
+            }
+            if p.tag.is_some() && p.kind != PersonKind::Carrier {
+                return Err(invalid(key("tag"), "only a carrier carries a tag"));
             }
         }
         Ok(())
