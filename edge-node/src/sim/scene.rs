@@ -144,9 +144,11 @@ pub enum PersonKind {
     Path,
     /// Standing or sitting still at `pos`.
     Still,
-    /// Carrying the hand-held tag `tag`: they walk its smooth path (the tag's position on the
-    /// floor is theirs, as a tag worn on a lanyard or held before the chest), at its speed.
-    /// A calibration walk: the tag's positions tell where the person is.
+    /// Carrying the hand-held tag `tag`: they walk its smooth path at its speed, the tag's
+    /// position on the floor theirs. A calibration walk: the tag's positions tell where the
+    /// person is. The tag is then inside their body, so every range it makes passes through
+    /// it (`ranging.body_extra_m`): the range + IMU filter places such a tag about 0.66 m rms
+    /// off, against 0.07 m with `body_extra_m = 0` (docs/fusion.md, "Against a carried tag").
     Carrier,
 }
 
