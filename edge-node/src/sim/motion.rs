@@ -131,8 +131,8 @@ impl Person {
         let walked = last.s0 + dist(last.from, last.to);
         let was_pause = last.from == last.to;
         match self.spec.kind {
-            // A carrier's position comes from the tag's path, not from legs; one long leg
-            // keeps the list finite.
+            // A carrier's position comes from the tag's path: `at` answers before it reads
+            // or extends the legs, which keep the one leg at its start.
             PersonKind::Still | PersonKind::Carrier => {
                 self.legs.push(Leg {
                     t0: last.t1,
