@@ -220,7 +220,7 @@ impl Simulator {
                     p.clone(),
                     corners.clone(),
                     stream(scene.seed, 100 + i as u64),
-                    p.tag.and_then(|id| scene.tags.iter().find(|t| t.id == id)),
+                    scene.carried_tag(p),
                 )
             })
             .collect();

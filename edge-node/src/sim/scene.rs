@@ -489,6 +489,13 @@ impl Scene {
         Ok(s)
     }
 
+    /// The tag a person of the scene names (`person.tag`), if the scene has it.
+    pub fn carried_tag(&self, person: &PersonSpec) -> Option<&TagSpec> {
+        person
+            .tag
+            .and_then(|id| self.tags.iter().find(|t| t.id == id))
+    }
+
     /// The scene as TOML (reads back to an equal scene).
     pub fn to_toml_string(&self) -> String {
         // Serialising plain data with string keys cannot fail.
@@ -752,8 +759,10 @@ impl Scene {
                     }
                 },
                 PersonKind::Carrier => {
-                    let carried = p.tag.and_then(|id| self.tags.iter().find(|t| t.id == id));
-                    if !carried.is_some_and(|t| t.motion == TagMotion::HandHeld) {
+                    if !self
+                        .carried_tag(p)
+                        .is_some_and(|t| t.motion == TagMotion::HandHeld)
+                    {
                         return Err(invalid(
                             key("tag"),
                             "a carrier needs the id of a hand-held tag of the scene",
